@@ -1,0 +1,1 @@
+"""The ``effiscene`` command line (installed as ``effiscene.cli``)."""

@@ -1,0 +1,1 @@
+"""ONNX export of the effiscene networks (installed as ``effiscene.export``)."""
