@@ -1,0 +1,182 @@
+"""Rigid flow, backward warping and the forward-backward check (numpy, no torch).
+
+Convention
+----------
+Flow ``(H, W, 2)`` float32, channel 0 = u (x, right), channel 1 = v (y, down),
+in pixels; pixel ``(i, j)`` at ``(x, y) = (j, i)`` moves to ``(j + u, i + v)``.
+Pixel centres at integer coordinates. Bilinear sampling uses zero padding with
+exactly the weights of ``torch.nn.functional.grid_sample(..., mode="bilinear",
+padding_mode="zeros", align_corners=True)``, so the numpy and torch versions
+agree to rounding.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .camera import Z_EPS, backproject, check_K, project
+from .pose import check_T
+
+__all__ = ["rigid_flow", "warp_backward", "fb_consistency", "inside_image", "bilinear_sample"]
+
+
+def _check_flow(flow: np.ndarray, name: str = "flow") -> np.ndarray:
+    flow = np.asarray(flow)
+    if flow.ndim != 3 or flow.shape[-1] != 2:
+        raise ValueError(f"{name} must have shape (H, W, 2), got {flow.shape}")
+    return flow
+
+
+def rigid_flow(
+    depth: np.ndarray, T_t1_t: np.ndarray, K: np.ndarray, eps: float = Z_EPS
+) -> tuple[np.ndarray, np.ndarray]:
+    """Flow a static scene induces under camera motion (paper eq. 2).
+
+    ``p' = K · (R · D(p) · K⁻¹ · p + t)``, ``flow = p'_{xy} / z' − p``.
+
+    Args:
+        depth: ``(H, W)`` z-depth of frame t in metres (``<= 0`` = unknown).
+        T_t1_t: ``(4, 4)`` pose mapping camera-t points into camera t+1.
+        K: ``(3, 3)`` intrinsics at the depth map's resolution.
+        eps: smallest target z (metres) accepted as in front of camera t+1.
+
+    Returns:
+        ``(flow (H, W, 2) float32, valid (H, W) bool)``; ``valid`` = depth > 0,
+        finite, and target ``z' > eps``. Flow is 0 where not valid. ``valid``
+        does not require the target to be inside the image (see
+        :func:`inside_image`).
+    """
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise ValueError(f"depth must have shape (H, W), got {depth.shape}")
+    T = check_T(T_t1_t, "T_t1_t")
+    K = check_K(K)
+    d = depth.astype(np.float64, copy=False)
+    finite = np.isfinite(d)
+    d = np.where(finite, d, 0.0)
+    pts = backproject(d, K)
+    pts1 = pts @ T[:3, :3].T + T[:3, 3]
+    pix, z = project(pts1, K)
+    H, W = d.shape
+    xs = np.arange(W, dtype=np.float64)[None, :]
+    ys = np.arange(H, dtype=np.float64)[:, None]
+    valid = finite & (d > 0) & (z > eps)
+    flow = np.empty((H, W, 2), dtype=np.float32)
+    flow[..., 0] = np.where(valid, pix[..., 0] - xs, 0.0)
+    flow[..., 1] = np.where(valid, pix[..., 1] - ys, 0.0)
+    return flow, valid
+
+
+def bilinear_sample(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Sample ``img`` at float pixel coordinates, bilinear, zero padding.
+
+    Args:
+        img: ``(H, W)`` or ``(H, W, C)``.
+        x, y: coordinate arrays of one common shape ``S`` (pixel centres at
+            integers). Non-finite coordinates sample 0.
+
+    Returns:
+        ``S`` (or ``S + (C,)``) array, float32 for float32/integer images,
+        float64 for float64 images. Each of the four neighbours contributes
+        only when it lies inside the image (like grid_sample's "zeros").
+    """
+    img = np.asarray(img)
+    if img.ndim not in (2, 3):
+        raise ValueError(f"img must have shape (H, W) or (H, W, C), got {img.shape}")
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    if x.shape != y.shape:
+        raise ValueError(f"x and y must have the same shape, got {x.shape} and {y.shape}")
+    H, W = img.shape[:2]
+    dtype = np.float64 if img.dtype == np.float64 else np.float32
+    src = img.astype(dtype, copy=False)
+    fin = np.isfinite(x) & np.isfinite(y)
+    # Far outside: every neighbour is out of bounds, so the sample is 0.
+    x = np.where(fin, np.clip(x, -2.0, W + 1.0), -2.0)
+    y = np.where(fin, np.clip(y, -2.0, H + 1.0), -2.0)
+    x0 = np.floor(x)
+    y0 = np.floor(y)
+    fx1 = (x - x0).astype(dtype)
+    fy1 = (y - y0).astype(dtype)
+    x0 = x0.astype(np.int64)
+    y0 = y0.astype(np.int64)
+    out = None
+    for dy, wy in ((0, 1 - fy1), (1, fy1)):
+        yi = y0 + dy
+        oky = (yi >= 0) & (yi < H)
+        yc = np.clip(yi, 0, H - 1)
+        for dx, wx in ((0, 1 - fx1), (1, fx1)):
+            xi = x0 + dx
+            ok = oky & (xi >= 0) & (xi < W)
+            w = np.where(ok, wx * wy, 0).astype(dtype)
+            v = src[yc, np.clip(xi, 0, W - 1)]
+            term = v * (w[..., None] if src.ndim == 3 else w)
+            out = term if out is None else out + term
+    return out
+
+
+def inside_image(flow: np.ndarray) -> np.ndarray:
+    """``(H, W)`` bool: the flow target ``x + flow`` lies in ``[0, W−1] × [0, H−1]`` (and is finite)."""
+    flow = _check_flow(flow)
+    H, W = flow.shape[:2]
+    tx = np.arange(W, dtype=np.float64)[None, :] + flow[..., 0]
+    ty = np.arange(H, dtype=np.float64)[:, None] + flow[..., 1]
+    with np.errstate(invalid="ignore"):
+        return (tx >= 0) & (tx <= W - 1) & (ty >= 0) & (ty <= H - 1)
+
+
+def warp_backward(img: np.ndarray, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Backward warp: ``warped(x) = img(x + flow(x))``, bilinear, zero padding.
+
+    Typical use: ``warp_backward(I_t1, F_fw)`` reconstructs ``I_t``.
+
+    Args:
+        img: ``(H, W)`` or ``(H, W, C)`` image sampled (frame t+1 for a forward flow).
+        flow: ``(H, W, 2)`` flow defined on the output grid (frame t).
+
+    Returns:
+        ``(warped, inside)``: ``warped`` has ``img``'s shape (float32, or
+        float64 for a float64 image); ``inside (H, W)`` bool from
+        :func:`inside_image`.
+    """
+    flow = _check_flow(flow)
+    img = np.asarray(img)
+    if img.ndim not in (2, 3) or img.shape[:2] != flow.shape[:2]:
+        raise ValueError(
+            f"img must have shape (H, W) or (H, W, C) matching flow {flow.shape[:2]}, got {img.shape}"
+        )
+    H, W = flow.shape[:2]
+    tx = np.arange(W, dtype=np.float64)[None, :] + flow[..., 0]
+    ty = np.arange(H, dtype=np.float64)[:, None] + flow[..., 1]
+    warped = bilinear_sample(img, tx, ty)
+    return warped, inside_image(flow)
+
+
+def fb_consistency(
+    flow_fw: np.ndarray, flow_bw: np.ndarray, alpha1: float = 0.01, alpha2: float = 0.5
+) -> np.ndarray:
+    """Forward-backward occlusion check (DESIGN §3): the non-occluded mask of frame t.
+
+    With ``F̂_b = F_b(x + F_f)`` (backward flow sampled bilinearly at the
+    forward target)::
+
+        noc = |F_f + F̂_b|² < alpha1 · (|F_f|² + |F̂_b|²) + alpha2   and   x + F_f inside the image
+
+    Args:
+        flow_fw: ``(H, W, 2)`` flow t → t+1, on frame t's grid.
+        flow_bw: ``(H, W, 2)`` flow t+1 → t, on frame t+1's grid.
+
+    Returns:
+        ``(H, W)`` bool, True = consistent (non-occluded) pixel of frame t.
+    """
+    flow_fw = _check_flow(flow_fw, "flow_fw")
+    flow_bw = _check_flow(flow_bw, "flow_bw")
+    if flow_fw.shape != flow_bw.shape:
+        raise ValueError(f"flow_fw {flow_fw.shape} and flow_bw {flow_bw.shape} must have the same shape")
+    bw_w, inside = warp_backward(flow_bw, flow_fw)
+    f = flow_fw.astype(np.float64, copy=False)
+    b = bw_w.astype(np.float64, copy=False)
+    lhs = np.sum((f + b) ** 2, axis=-1)
+    rhs = alpha1 * (np.sum(f**2, axis=-1) + np.sum(b**2, axis=-1)) + alpha2
+    with np.errstate(invalid="ignore"):
+        return (lhs < rhs) & inside
