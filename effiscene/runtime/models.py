@@ -1,0 +1,259 @@
+"""The model registry: file names, tensor names and metadata of the ONNX models (no torch).
+
+This module is THE single definition of what a models folder contains; the
+exporter (``effiscene.export``) imports these constants to write the files and
+the runtime reads them back with :func:`load_model`.
+
+A models folder holds::
+
+    flow.onnx           FlowCNN        image1, image2 (B,3,H,W) RGB [0,1] -> flow (B,2,H,W)
+    depth.onnx          DepthCNN       left, right    (B,3,H,W) RGB [0,1] -> disp (B,1,H,W)
+    rfm_boundary.onnx   RfM boundary   hist (B,100)                       -> g (B,1)
+    pose.onnx           PoseNet (opt.) image_t, image_t1 (B,3,H,W)        -> T_t1_t (B,4,4)
+    flow.int8.onnx ...  optional static-int8 twins of any of the above
+
+Images are float32 RGB in [0, 1]; any normalisation happens inside the graph.
+``flow`` is in pixels of the input (channel 0 = u to the right, 1 = v down),
+``disp`` in pixels of the left image, ``T_t1_t`` maps camera-t points into
+camera t+1 (metres).
+
+Every file carries ``metadata_props`` (keys prefixed ``effiscene.``):
+``kind`` (one of :data:`KINDS`), ``format_version`` (:data:`FORMAT_VERSION`),
+``version``, ``name``, ``train_size`` ("HxW"), ``size_divisor``, ``iters``,
+``params``, ``normalisation``, ``train_data``; ``rfm_boundary`` also carries
+``alpha``, ``residual_q``, ``floor_px`` (the RfM constants it was trained with).
+A missing file, a wrong kind, a missing/unknown ``format_version``, wrong
+tensor names, or a file that is not ONNX is a :class:`~effiscene.errors.ModelError`.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping, Sequence
+
+from effiscene.errors import ModelError
+from effiscene.runtime.session import make_session, session_providers
+
+__all__ = [
+    "FORMAT_VERSION",
+    "KINDS",
+    "REQUIRED_KINDS",
+    "MODEL_FILES",
+    "INT8_FILES",
+    "INPUT_NAMES",
+    "OUTPUT_NAMES",
+    "META_PREFIX",
+    "META_KEYS",
+    "RFM_META_KEYS",
+    "HIST_BINS",
+    "meta_key",
+    "model_path",
+    "ModelInfo",
+    "LoadedModel",
+    "parse_metadata",
+    "load_model",
+]
+
+#: Version of the file contract above; bump it when names or semantics change.
+FORMAT_VERSION = "1"
+#: Model kinds, in pipeline order.
+KINDS = ("flow", "depth", "rfm_boundary", "pose")
+#: Kinds a models folder must have for the default (PnP) variant.
+REQUIRED_KINDS = ("flow", "depth", "rfm_boundary")
+#: File name of each kind inside a models folder.
+MODEL_FILES = {k: f"{k}.onnx" for k in KINDS}
+#: File name of the optional static-int8 twin of each kind.
+INT8_FILES = {k: f"{k}.int8.onnx" for k in KINDS}
+#: Graph input names, in positional order.
+INPUT_NAMES: dict[str, tuple[str, ...]] = {
+    "flow": ("image1", "image2"),
+    "depth": ("left", "right"),
+    "rfm_boundary": ("hist",),
+    "pose": ("image_t", "image_t1"),
+}
+#: Graph output names.
+OUTPUT_NAMES: dict[str, tuple[str, ...]] = {
+    "flow": ("flow",),
+    "depth": ("disp",),
+    "rfm_boundary": ("g",),
+    "pose": ("T_t1_t",),
+}
+#: Prefix of every metadata key.
+META_PREFIX = "effiscene."
+#: Metadata keys (without prefix) every model carries.
+META_KEYS = (
+    "kind",
+    "format_version",
+    "version",
+    "name",
+    "train_size",
+    "size_divisor",
+    "iters",
+    "params",
+    "normalisation",
+    "train_data",
+)
+#: Extra metadata keys of the ``rfm_boundary`` model.
+RFM_META_KEYS = ("alpha", "residual_q", "floor_px")
+#: Length of the RfM histogram (``hist`` input).
+HIST_BINS = 100
+
+
+def meta_key(name: str) -> str:
+    """Full metadata key of ``name``: ``meta_key("kind") == "effiscene.kind"``."""
+    return name if name.startswith(META_PREFIX) else META_PREFIX + name
+
+
+def model_path(models_dir: str | os.PathLike[str], kind: str, int8: bool = False) -> Path:
+    """Path of the ``kind`` model inside ``models_dir`` (the int8 twin when ``int8``)."""
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    return Path(models_dir) / (INT8_FILES if int8 else MODEL_FILES)[kind]
+
+
+def _as_int(v: str | None, default: int) -> int:
+    try:
+        return int(float(v)) if v not in (None, "") else default
+    except ValueError:
+        return default
+
+
+def _as_float(v: str | None, default: float) -> float:
+    try:
+        return float(v) if v not in (None, "") else default
+    except ValueError:
+        return default
+
+
+@dataclass(frozen=True)
+class ModelInfo:
+    """What a model file declares about itself (parsed ``effiscene.*`` metadata).
+
+    Attributes:
+        path: the ``.onnx`` file.
+        kind: one of :data:`KINDS`.
+        meta: every ``effiscene.*`` key, prefix stripped, values as strings.
+        size_divisor: input sides must be multiples of it (1 if not declared).
+    """
+
+    path: Path
+    kind: str
+    meta: dict[str, str] = field(default_factory=dict)
+    size_divisor: int = 1
+
+    @property
+    def name(self) -> str:
+        return self.meta.get("name", self.kind)
+
+    @property
+    def version(self) -> str:
+        return self.meta.get("version", "unknown")
+
+    @property
+    def alpha(self) -> float:
+        """RfM hardness α (``rfm_boundary`` only; 20 if not declared)."""
+        return _as_float(self.meta.get("alpha"), 20.0)
+
+    @property
+    def residual_q(self) -> float:
+        """Percentile (as a fraction) normalising the RfM residual (0.99 if not declared)."""
+        return _as_float(self.meta.get("residual_q"), 0.99)
+
+    @property
+    def floor_px(self) -> float:
+        """Floor (pixels) of the RfM residual normaliser (1.0 if not declared)."""
+        return _as_float(self.meta.get("floor_px"), 1.0)
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-ready summary (for ``report.json``)."""
+        return {"file": self.path.name, "kind": self.kind, **self.meta}
+
+
+def parse_metadata(
+    path: str | os.PathLike[str], props: Mapping[str, str], expected_kind: str | None = None
+) -> ModelInfo:
+    """Validate a model's ``metadata_props`` and return its :class:`ModelInfo`.
+
+    Args:
+        path: the file (for messages).
+        props: the raw metadata map (keys with the ``effiscene.`` prefix).
+        expected_kind: the kind the caller needs, or ``None`` to accept any.
+
+    Raises:
+        ModelError: ``kind`` missing/unknown/not the expected one, or
+            ``format_version`` missing or not :data:`FORMAT_VERSION`.
+    """
+    path = Path(path)
+    meta = {k[len(META_PREFIX):]: str(v) for k, v in props.items() if k.startswith(META_PREFIX)}
+    kind = meta.get("kind")
+    if kind is None:
+        raise ModelError(path, f"not an effiscene model (no {meta_key('kind')} metadata)")
+    if kind not in KINDS:
+        raise ModelError(path, f"unknown model kind {kind!r} (expected one of {', '.join(KINDS)})")
+    if expected_kind is not None and kind != expected_kind:
+        raise ModelError(path, f"is a {kind!r} model, expected a {expected_kind!r} model")
+    fv = meta.get("format_version")
+    if fv is None:
+        raise ModelError(path, f"missing {meta_key('format_version')} metadata")
+    if fv != FORMAT_VERSION:
+        raise ModelError(
+            path, f"unsupported format_version {fv!r} (this effiscene reads {FORMAT_VERSION!r})"
+        )
+    return ModelInfo(path=path, kind=kind, meta=meta, size_divisor=max(1, _as_int(meta.get("size_divisor"), 1)))
+
+
+@dataclass
+class LoadedModel:
+    """An open onnxruntime session together with its :class:`ModelInfo`."""
+
+    session: Any
+    info: ModelInfo
+
+    @property
+    def providers(self) -> list[str]:
+        return session_providers(self.session)
+
+    def run(self, *inputs: Any) -> list[Any]:
+        """Run the graph with positional inputs in :data:`INPUT_NAMES` order."""
+        names = INPUT_NAMES[self.info.kind]
+        if len(inputs) != len(names):
+            raise ValueError(f"{self.info.kind} model takes {len(names)} inputs, got {len(inputs)}")
+        return self.session.run(list(OUTPUT_NAMES[self.info.kind]), dict(zip(names, inputs)))
+
+
+def load_model(
+    path: str | os.PathLike[str],
+    kind: str,
+    threads: int | None = None,
+    providers: Sequence[str] | None = None,
+) -> LoadedModel:
+    """Open and validate one model file.
+
+    Checks, in order: the file exists; onnxruntime can load it; its metadata
+    (:func:`parse_metadata`) says ``kind`` and format :data:`FORMAT_VERSION`;
+    its graph inputs/outputs include the names of :data:`INPUT_NAMES` /
+    :data:`OUTPUT_NAMES`.
+
+    Raises:
+        ModelError: any check fails (one-line message naming the file).
+    """
+    if kind not in KINDS:
+        raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(path, f"no such model file (the {kind!r} model)")
+    sess = make_session(path, threads=threads, providers=providers)
+    info = parse_metadata(path, sess.get_modelmeta().custom_metadata_map, expected_kind=kind)
+    ins = {i.name for i in sess.get_inputs()}
+    outs = {o.name for o in sess.get_outputs()}
+    missing_in = [n for n in INPUT_NAMES[kind] if n not in ins]
+    missing_out = [n for n in OUTPUT_NAMES[kind] if n not in outs]
+    if missing_in or missing_out:
+        raise ModelError(
+            path,
+            f"graph lacks {kind} tensors {missing_in + missing_out} "
+            f"(has inputs {sorted(ins)}, outputs {sorted(outs)})",
+        )
+    return LoadedModel(session=sess, info=info)
