@@ -1,0 +1,269 @@
+"""Unsupervised losses: zero on consistent pairs, growth under perturbation, hand values."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from effiscene.geometry.torch_ops import warp
+from effiscene.losses import (
+    Energy,
+    LossWeights,
+    boundary_loss,
+    census_error,
+    depth_losses,
+    edge_aware_smoothness,
+    flow_losses,
+    flow_photometric_loss,
+    masked_mean,
+    photometric_error,
+    rigid_photometric_loss,
+    ssim,
+    uncover_loss,
+    uncover_region,
+)
+
+H, W = 24, 40  # H != W so a transposed index fails
+
+
+def texture(b: int = 1, h: int = H, w: int = W, seed: int = 0) -> torch.Tensor:
+    """Smooth random RGB texture in [0, 1], (b, 3, h, w)."""
+    g = torch.Generator().manual_seed(seed)
+    coarse = torch.rand(b, 3, h // 4 + 1, w // 4 + 1, generator=g)
+    img = F.interpolate(coarse, size=(h, w), mode="bilinear", align_corners=True)
+    return img.clamp(0, 1)
+
+
+def const_flow(u: float, v: float, b: int = 1, h: int = H, w: int = W) -> torch.Tensor:
+    f = torch.zeros(b, 2, h, w)
+    f[:, 0] = u
+    f[:, 1] = v
+    return f
+
+
+# ---------------------------------------------------------------- photometric
+
+
+def test_rho_hand_values():
+    a = torch.zeros(1, 3, 5, 6)
+    b = torch.full((1, 3, 5, 6), 0.5)
+    # pure L1: |0 - 0.5| = 0.5 everywhere
+    assert torch.allclose(photometric_error(a, b, lambda_rho=1.0), torch.full((1, 1, 5, 6), 0.5))
+    # constant images: sigma terms vanish, SSIM = C1 / (0.25 + C1)
+    c1 = 0.01**2
+    s = c1 / (0.25 + c1)
+    assert torch.allclose(ssim(a, b), torch.full_like(a, s), atol=1e-6)
+    rho = photometric_error(a, b, lambda_rho=0.003)
+    assert torch.allclose(rho, torch.full((1, 1, 5, 6), 0.003 * 0.5 + 0.997 * (1 - s) / 2), atol=1e-6)
+
+
+def test_rho_zero_on_equal_and_grows_with_noise():
+    img = texture()
+    assert photometric_error(img, img).abs().max() < 1e-6
+    assert torch.allclose(ssim(img, img), torch.ones_like(img), atol=1e-5)
+    g = torch.Generator().manual_seed(1)
+    e1 = photometric_error(img, (img + 0.02 * torch.randn(img.shape, generator=g)).clamp(0, 1)).mean()
+    e2 = photometric_error(img, (img + 0.10 * torch.randn(img.shape, generator=g)).clamp(0, 1)).mean()
+    assert 0 < e1 < e2
+    assert census_error(img, img).max() < 1e-6
+    assert census_error(img, img.roll(2, dims=3)).mean() > 0.01
+
+
+def test_rho_rejects_bad_shapes():
+    with pytest.raises(ValueError, match=r"\(1, 3, 4, 5\)"):
+        photometric_error(torch.zeros(1, 3, 4, 5), torch.zeros(1, 3, 5, 4))
+    with pytest.raises(ValueError, match="lambda_rho"):
+        photometric_error(torch.zeros(1, 3, 4, 5), torch.zeros(1, 3, 4, 5), lambda_rho=1.5)
+
+
+def test_masked_mean_hand():
+    x = torch.arange(6.0).view(1, 1, 2, 3)
+    m = torch.tensor([[[[1.0, 0, 1], [0, 0, 1]]]])
+    assert math.isclose(float(masked_mean(x, m)), (0 + 2 + 5) / 3, rel_tol=1e-5)
+    assert float(masked_mean(x, torch.zeros_like(m))) == 0.0
+
+
+# ----------------------------------------------------------------- smoothness
+
+
+def test_smoothness_zero_on_affine_flow_second_order():
+    img = texture()
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float32), torch.arange(W, dtype=torch.float32), indexing="ij")
+    affine = torch.stack([0.1 * xs - 0.05 * ys + 1.0, 0.02 * xs + 0.3 * ys], 0)[None]
+    assert float(edge_aware_smoothness(affine, img, order=2)) < 1e-5
+    assert float(edge_aware_smoothness(affine, img, order=1)) > 0.01  # first order sees the slope
+    noisy = affine + 0.5 * torch.randn(affine.shape, generator=torch.Generator().manual_seed(0))
+    assert float(edge_aware_smoothness(noisy, img, order=2)) > 0.1
+
+
+def test_smoothness_edge_weight_hand():
+    # flow with one jump at column 3, image with an edge at the same place
+    flow = torch.zeros(1, 1, 2, 6)
+    flow[..., 3:] = 1.0
+    flat = torch.zeros(1, 3, 2, 6)
+    edge = flat.clone()
+    edge[..., 3:] = 1.0
+    # first order, flat image: one step of 1 per row along x over 5 x-gradients → mean 1/5
+    assert math.isclose(float(edge_aware_smoothness(flow, flat, order=1, beta=10.0)), 1 / 5, rel_tol=1e-5)
+    # an image edge at the jump down-weights it by exp(-10)
+    assert math.isclose(float(edge_aware_smoothness(flow, edge, order=1, beta=10.0)), math.exp(-10) / 5, rel_tol=1e-4)
+
+
+# ------------------------------------------------------------------- flow (L_f)
+
+
+def consistent_flow_pair(u: float = 3.0, v: float = -2.0):
+    """I_t made from I_t+1 by warping with an integer flow: exact correspondence."""
+    img2 = texture(b=2, seed=3)
+    fw = const_flow(u, v, b=2)
+    img1, _ = warp(img2, fw)
+    return img1, img2, fw, -fw
+
+
+def test_flow_loss_zero_on_consistent_pair_and_grows():
+    img1, img2, fw, bw = consistent_flow_pair()
+    out = flow_losses(img1, img2, [fw], [bw])
+    assert float(out["L_f"]) < 1e-5
+    assert float(out["L_s"]) < 1e-6
+    # the occluded border (targets leaving the frame) is masked out, the rest kept
+    noc = out["noc"]
+    assert noc.shape == (2, 1, H, W)
+    assert float(noc[:, :, :, W - 3 :].sum()) == 0 and float(noc[:, :, 0:2, :].sum()) == 0
+    assert float(noc[:, :, 2:, : W - 3].mean()) == 1.0
+    # perturb both directions consistently, so the forward-backward check still passes
+    worse = [
+        flow_losses(img1, img2, [fw + const_flow(d, 0.0, b=2)], [bw - const_flow(d, 0.0, b=2)])["L_f"] for d in (0.5, 1.5)
+    ]
+    assert 1e-4 < float(worse[0]) < float(worse[1])
+
+
+def test_flow_loss_sequence_weights_favour_last():
+    img1, img2, fw, bw = consistent_flow_pair()
+    d = const_flow(1.0, 0.5, b=2)
+    early_bad = flow_losses(img1, img2, [fw + d, fw], [bw - d, bw])["L_f"]
+    late_bad = flow_losses(img1, img2, [fw, fw + d], [bw, bw - d])["L_f"]
+    assert float(late_bad) > float(early_bad) > 0
+
+
+def test_flow_photometric_gradient_points_to_true_flow():
+    img1, img2, fw, _ = consistent_flow_pair()
+    est = (fw + const_flow(0.4, -0.3, b=2)).requires_grad_(True)
+    loss = flow_photometric_loss(img1, img2, est)
+    loss.backward()
+    gu, gv = est.grad[:, 0].sum(), est.grad[:, 1].sum()
+    assert gu > 0 and gv < 0  # descending moves u down, v up: towards the true flow
+
+
+# ------------------------------------------------------------------ depth (L_d)
+
+
+def stereo_pair(d: float = 3.0):
+    right = texture(b=2, seed=5)
+    disp = torch.full((2, 1, H, W), d)
+    left, _ = warp(right, torch.cat([-disp, torch.zeros_like(disp)], 1))  # left(x) = right(x - d)
+    return left, right, disp
+
+
+def test_depth_loss_zero_on_consistent_stereo_and_grows():
+    left, right, disp = stereo_pair(3.0)
+    out = depth_losses(left, right, disp, disp.clone())
+    for k in ("L_d", "L_d_photo", "L_d_smooth", "L_d_lr"):
+        assert float(out[k]) < 1e-5, k
+    wrong = depth_losses(left, right, disp + 1.0, disp.clone())
+    assert float(wrong["L_d_photo"]) > 1e-3
+    assert float(wrong["L_d_lr"]) > 0.5 / W  # |4 - 3| / W on the overlap
+    assert float(wrong["L_d"]) > float(out["L_d"])
+
+
+def test_depth_loss_sign_convention():
+    # evaluating with the wrong sign of the disparity must not be consistent
+    left, right, disp = stereo_pair(3.0)
+    swapped = depth_losses(right, left, disp, disp.clone())
+    assert float(swapped["L_d_photo"]) > 1e-3
+
+
+def test_depth_loss_rejects_bad_disp_shape():
+    left, right, disp = stereo_pair()
+    with pytest.raises(ValueError, match=r"\(2, 1, 40, 24\)"):
+        depth_losses(left, right, disp.transpose(2, 3))
+
+
+# ------------------------------------------------------------- rigid, bnd, unc
+
+
+def test_rigid_loss_zero_consistent_weighted_and_grows():
+    img1, img2, fw, _ = consistent_flow_pair()
+    valid = torch.ones(2, 1, H, W)
+    ones = torch.ones(2, 1, H, W)
+    assert float(rigid_photometric_loss(img1, img2, fw, ones, valid)) < 1e-5
+    bad = fw + const_flow(1.0, 1.0, b=2)
+    l1 = rigid_photometric_loss(img1, img2, bad, ones, valid)
+    assert float(l1) > 1e-3
+    # halving M_R halves L_r (normalised by valid pixels, not by ΣM_R); M_R = 0 gives 0
+    assert math.isclose(float(rigid_photometric_loss(img1, img2, bad, 0.5 * ones, valid)), 0.5 * float(l1), rel_tol=1e-4)
+    assert float(rigid_photometric_loss(img1, img2, bad, 0 * ones, valid)) == 0.0
+    # invalid rigid pixels do not count
+    assert float(rigid_photometric_loss(img1, img2, bad, ones, torch.zeros_like(valid))) == 0.0
+
+
+def test_boundary_loss_hand_values():
+    m = torch.ones(2, 1, 3, 5)
+    assert float(boundary_loss(m)) == 0.0
+    # M_R = 0.5 everywhere: Σ(1-M)/ (ΣM + 1) = 7.5 / 8.5
+    assert math.isclose(float(boundary_loss(0.5 * m)), 7.5 / 8.5, rel_tol=1e-6)
+    # all zero: 15 / 1
+    assert math.isclose(float(boundary_loss(0 * m)), 15.0, rel_tol=1e-6)
+    # a valid mask restricts the count: first image 2 valid pixels at M=0.25
+    valid = torch.zeros_like(m)
+    valid[:, :, 0, :2] = 1
+    assert math.isclose(float(boundary_loss(0.25 * m, valid)), 1.5 / 1.5, rel_tol=1e-6)
+
+
+def test_uncover_region_and_loss():
+    B = 1
+    flow_o = const_flow(2.0, 0.0, b=B)
+    flow_r = flow_o.clone()
+    noc = torch.ones(B, 1, H, W)
+    noc[:, :, 5:10, 7:12] = 0  # an occluded block
+    valid_r = torch.ones(B, 1, H, W)
+    valid_r[:, :, 5:7, 7:12] = 0  # rigid flow invalid on part of it
+    region = uncover_region(noc, flow_o, valid_r, flow_r)
+    expect = torch.zeros(B, 1, H, W)
+    expect[:, :, 7:10, 7:12] = 1  # occluded and rigid valid
+    # the last 2 columns leave the frame with u = 2 for both flows: rigid target outside too
+    assert torch.equal(region, expect)
+    m_r = torch.full((B, 1, H, W), 0.8)
+    assert float(uncover_loss(flow_o, flow_r, m_r, region)) == 0.0
+    fo = (flow_o + const_flow(1.0, -0.5, b=B)).requires_grad_(True)
+    fr = flow_r.clone().requires_grad_(True)
+    loss = uncover_loss(fo, fr, m_r, region)
+    assert math.isclose(float(loss.detach()), 0.8 * 1.5, rel_tol=1e-5)
+    loss.backward()
+    assert fo.grad.abs().sum() > 0 and fr.grad is None  # rigid flow is the teacher
+    assert float(fo.grad[region.expand_as(fo) == 0].abs().sum()) == 0.0
+
+
+def test_uncover_region_counts_pixels_leaving_the_frame():
+    flow_o = const_flow(5.0, 0.0, b=1)  # optical target leaves the frame in the last 5 columns
+    flow_r = const_flow(0.0, 0.0, b=1)  # rigid flow stays inside
+    region = uncover_region(torch.ones(1, 1, H, W), flow_o, torch.ones(1, 1, H, W), flow_r)
+    assert float(region[..., W - 5 :].mean()) == 1.0 and float(region[..., : W - 5].sum()) == 0.0
+
+
+# ---------------------------------------------------------------------- energy
+
+
+def test_energy_weights_and_stage_defaults():
+    terms = {k: torch.tensor(v) for k, v in {"L_f": 0.2, "L_s": 0.4, "L_d": 0.3}.items()}
+    out = Energy.for_stage(1)(terms)
+    assert math.isclose(float(out["loss"]), 0.2 + 0.5 * 0.4 + 0.3, rel_tol=1e-6)
+    e3 = Energy.for_stage(3)
+    assert e3.weights == LossWeights(lambda_r=1, lambda_d=1, lambda_bnd=0.023, lambda_unc=1)
+    t3 = {"L_r": torch.tensor(0.1), "L_d": torch.tensor(0.2), "L_bnd": torch.tensor(2.0), "L_unc": torch.tensor(0.5)}
+    assert math.isclose(float(e3(t3)["loss"]), 0.1 + 0.2 + 0.046 + 0.5, rel_tol=1e-6)
+    with pytest.raises(ValueError, match="L_bnd"):
+        Energy.for_stage(2)({"L_r": torch.tensor(0.1)})
+    assert Energy.for_stage(2, lambda_bnd=0.0).active_terms() == ("L_r",)
