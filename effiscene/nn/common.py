@@ -1,0 +1,324 @@
+"""Building blocks shared by effiscene's networks.
+
+Everything here is written for a fast onnxruntime export as well as for
+training (see ``../shared/CPU_NOTES.md``):
+
+- convolutions are plain ``Conv2d`` + ``ReLU``/``LeakyReLU`` (fused by
+  onnxruntime, friendly to static int8 quantisation);
+- pixel-coordinate grids are built from the tensors themselves
+  (``cumsum`` of ones), so no size is frozen into a traced graph;
+- sampling is done by ``gather`` with hand-computed bilinear weights instead of
+  ``grid_sample`` (onnxruntime's ``GridSample`` is several times slower);
+- nothing does elementwise work on big tensors whose last dimension is 1.
+
+Conventions: tensors ``(B, C, H, W)``; pixel centres at integer coordinates;
+flow channel 0 = u (x, right), 1 = v (y, down), in pixels. Sampling outside
+the image returns 0 (``grid_sample(..., padding_mode="zeros",
+align_corners=True)`` semantics).
+
+Public names: :func:`conv`, :class:`ResidualBlock`, :func:`make_norm`,
+:func:`pad_to`, :func:`unpad`, :func:`check_divisible`, :func:`check_pair`,
+:func:`coords_x`, :func:`coords_y`, :func:`coords_grid`,
+:func:`bilinear_sample`, :func:`linear_sample_x`, :func:`shift_stack`,
+:func:`upsample_bilinear`, :func:`count_parameters`.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+__all__ = [
+    "conv",
+    "make_norm",
+    "ResidualBlock",
+    "pad_to",
+    "unpad",
+    "check_divisible",
+    "check_pair",
+    "coords_x",
+    "coords_y",
+    "coords_grid",
+    "bilinear_sample",
+    "linear_sample_x",
+    "shift_stack",
+    "upsample_bilinear",
+    "count_parameters",
+    "FlowNetBase",
+]
+
+
+# --------------------------------------------------------------------------- blocks
+
+
+def make_norm(kind: str, channels: int) -> nn.Module:
+    """Normalisation layer by name: ``"none"`` (Identity), ``"batch"``, ``"instance"``.
+
+    ``"batch"`` folds into the preceding convolution at export (no run-time
+    cost in onnxruntime); ``"instance"`` stays a separate op.
+    """
+    if kind == "none":
+        return nn.Identity()
+    if kind == "batch":
+        return nn.BatchNorm2d(channels)
+    if kind == "instance":
+        return nn.InstanceNorm2d(channels, affine=False)
+    raise ValueError(f"unknown norm {kind!r}; expected 'none', 'batch' or 'instance'")
+
+
+def conv(
+    c_in: int,
+    c_out: int,
+    k: int = 3,
+    stride: int = 1,
+    dilation: int = 1,
+    act: str | None = "relu",
+    norm: str = "none",
+) -> nn.Sequential:
+    """``Conv2d(k, stride, 'same' padding, dilation)`` [+ norm] [+ activation].
+
+    ``act``: ``"relu"``, ``"leaky"`` (slope 0.1, PWC-Net's) or ``None``.
+    Output size: ``ceil(H / stride) × ceil(W / stride)``.
+    """
+    pad = dilation * (k - 1) // 2
+    layers: list[nn.Module] = [
+        nn.Conv2d(c_in, c_out, k, stride=stride, padding=pad, dilation=dilation, bias=norm != "batch")
+    ]
+    if norm != "none":
+        layers.append(make_norm(norm, c_out))
+    if act == "relu":
+        layers.append(nn.ReLU(inplace=True))
+    elif act == "leaky":
+        layers.append(nn.LeakyReLU(0.1, inplace=True))
+    elif act is not None:
+        raise ValueError(f"unknown activation {act!r}")
+    return nn.Sequential(*layers)
+
+
+class ResidualBlock(nn.Module):
+    """Two 3×3 convolutions with a skip: ``relu(x' + conv(relu(conv(x))))``.
+
+    ``x'`` is ``x`` or a 1×1 projection when the stride or width changes.
+    ``(B, c_in, H, W) -> (B, c_out, ceil(H/stride), ceil(W/stride))``.
+    """
+
+    def __init__(self, c_in: int, c_out: int, stride: int = 1, norm: str = "none") -> None:
+        super().__init__()
+        self.conv1 = conv(c_in, c_out, 3, stride, norm=norm)
+        self.conv2 = conv(c_out, c_out, 3, 1, act=None, norm=norm)
+        self.skip: nn.Module
+        if stride != 1 or c_in != c_out:
+            self.skip = conv(c_in, c_out, 1, stride, act=None, norm=norm)
+        else:
+            self.skip = nn.Identity()
+        self.act = nn.ReLU(inplace=True)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.act(self.skip(x) + self.conv2(self.conv1(x)))
+
+
+def count_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    """Number of parameters of ``module`` (all, or only ``requires_grad`` ones)."""
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+# --------------------------------------------------------------------------- shapes
+
+
+def check_pair(name: str, a: Tensor, b: Tensor) -> None:
+    """Raise ``ValueError`` unless ``a`` and ``b`` are equal-shaped ``(B, 3, H, W)`` images."""
+    if a.dim() != 4 or a.shape[1] != 3:
+        raise ValueError(f"{name}: expected images (B, 3, H, W), got {tuple(a.shape)}")
+    if a.shape != b.shape:
+        raise ValueError(f"{name}: the two images differ in shape: {tuple(a.shape)} vs {tuple(b.shape)}")
+
+
+def check_divisible(name: str, x: Tensor, divisor: int) -> None:
+    """Raise ``ValueError`` naming the shape unless H and W of ``x`` divide by ``divisor``.
+
+    Under ONNX tracing the check is skipped (shapes are symbolic there).
+    """
+    if torch.jit.is_tracing() or torch.onnx.is_in_onnx_export():
+        return
+    h, w = int(x.shape[-2]), int(x.shape[-1])
+    if h % divisor or w % divisor:
+        raise ValueError(
+            f"{name}: input of shape {tuple(x.shape)} has H={h}, W={w}, which must be divisible "
+            f"by {divisor}; pad with effiscene.nn.common.pad_to(x, {divisor}) and crop back with unpad()"
+        )
+
+
+def pad_to(x: Tensor, divisor: int, mode: str = "replicate") -> tuple[Tensor, tuple[int, int, int, int]]:
+    """Pad ``x (B, C, H, W)`` so H and W are multiples of ``divisor``.
+
+    The padding is split between the two sides (extra pixel at the right /
+    bottom). Returns ``(x_padded, pad)`` with ``pad = (left, right, top,
+    bottom)`` in pixels, the order ``F.pad`` uses; :func:`unpad` crops back.
+    Flow and disparity are displacements, so padding on the left/top does not
+    change their values, only where they sit.
+    """
+    if x.dim() != 4:
+        raise ValueError(f"pad_to: expected (B, C, H, W), got {tuple(x.shape)}")
+    if divisor < 1:
+        raise ValueError(f"pad_to: divisor must be >= 1, got {divisor}")
+    h, w = int(x.shape[-2]), int(x.shape[-1])
+    ph = (-h) % divisor
+    pw = (-w) % divisor
+    pad = (pw // 2, pw - pw // 2, ph // 2, ph - ph // 2)
+    if ph == 0 and pw == 0:
+        return x, pad
+    return F.pad(x, pad, mode=mode), pad
+
+
+def unpad(x: Tensor, pad: tuple[int, int, int, int]) -> Tensor:
+    """Crop ``x (B, C, H + top + bottom, W + left + right)`` back by ``pad`` from :func:`pad_to`."""
+    if x.dim() != 4:
+        raise ValueError(f"unpad: expected (B, C, H, W), got {tuple(x.shape)}")
+    left, right, top, bottom = pad
+    h, w = int(x.shape[-2]), int(x.shape[-1])
+    return x[:, :, top : h - bottom, left : w - right]
+
+
+# --------------------------------------------------------------------------- coordinates
+
+
+def coords_x(x: Tensor) -> Tensor:
+    """Column index of every pixel, ``(1, 1, 1, W)`` float, from ``x (B, C, H, W)``.
+
+    Built as ``cumsum(ones) - 1`` so the width stays symbolic in ONNX.
+    """
+    return torch.ones_like(x[:1, :1, :1, :]).cumsum(-1) - 1.0
+
+
+def coords_y(x: Tensor) -> Tensor:
+    """Row index of every pixel, ``(1, 1, H, 1)`` float, from ``x (B, C, H, W)``."""
+    return torch.ones_like(x[:1, :1, :, :1]).cumsum(-2) - 1.0
+
+
+def coords_grid(x: Tensor) -> Tensor:
+    """Pixel coordinates ``(B, 2, H, W)`` (channel 0 = x, 1 = y) for ``x (B, C, H, W)``."""
+    ones = torch.ones_like(x[:, :1])
+    gx = ones.cumsum(-1) - 1.0
+    gy = ones.cumsum(-2) - 1.0
+    return torch.cat([gx, gy], dim=1)
+
+
+# --------------------------------------------------------------------------- sampling
+
+
+def bilinear_sample(img: Tensor, x: Tensor, y: Tensor) -> Tensor:
+    """Sample ``img (B, C, H, W)`` at pixel positions ``x, y (B, 1, H', W')``.
+
+    Bilinear, zeros outside (``grid_sample(..., align_corners=True,
+    padding_mode="zeros")`` with ``2·x/(W−1) − 1``), implemented as one
+    ``gather`` of the four corners on the flattened image — exact to float
+    rounding and much faster than onnxruntime's ``GridSample``.
+    Returns ``(B, C, H', W')``.
+    """
+    if img.dim() != 4 or x.dim() != 4 or x.shape[1] != 1 or x.shape != y.shape:
+        raise ValueError(
+            f"bilinear_sample: expected img (B, C, H, W) and x, y (B, 1, H', W'), got "
+            f"{tuple(img.shape)}, {tuple(x.shape)}, {tuple(y.shape)}"
+        )
+    b, c = img.shape[0], img.shape[1]
+    hf = coords_y(img).amax(dim=-2, keepdim=True) + 1.0  # (1,1,1,1) = H
+    wf = coords_x(img).amax(dim=-1, keepdim=True) + 1.0  # (1,1,1,1) = W
+    x0 = torch.floor(x)
+    y0 = torch.floor(y)
+    fx = x - x0
+    fy = y - y0
+    # corners in order (y0,x0), (y0,x1), (y1,x0), (y1,x1), stacked on dim 1
+    xs = torch.cat([x0, x0 + 1.0, x0, x0 + 1.0], dim=1)
+    ys = torch.cat([y0, y0, y0 + 1.0, y0 + 1.0], dim=1)
+    wx = torch.cat([1.0 - fx, fx, 1.0 - fx, fx], dim=1)
+    wy = torch.cat([1.0 - fy, 1.0 - fy, fy, fy], dim=1)
+    inside = (xs >= 0) & (xs <= wf - 1.0) & (ys >= 0) & (ys <= hf - 1.0)
+    w = wx * wy * inside.to(img.dtype)  # (B, 4, H', W')
+    xc = torch.minimum(torch.clamp(xs, min=0.0), wf - 1.0)
+    yc = torch.minimum(torch.clamp(ys, min=0.0), hf - 1.0)
+    idx = (yc * wf + xc).to(torch.int64)  # (B, 4, H', W')
+    flat = img.reshape(b, c, -1)
+    gathered = torch.gather(flat, 2, idx.reshape(b, 1, -1).expand(b, c, -1))  # (B, C, 4·H'W')
+    gathered = gathered.reshape(b, c, 4, -1)
+    out = (gathered * w.reshape(b, 1, 4, -1)).sum(dim=2)
+    return out.reshape(b, c, x.shape[-2], x.shape[-1])
+
+
+def linear_sample_x(img: Tensor, x: Tensor) -> Tensor:
+    """Sample ``img (B, C, H, W)`` at column positions ``x (B, 1, H, W)`` on each pixel's own row.
+
+    1-D linear interpolation along x (stereo warping), zeros outside the
+    image, one ``gather`` along the last axis. Returns ``(B, C, H, W)``.
+    """
+    if img.dim() != 4 or x.dim() != 4 or x.shape[1] != 1 or x.shape[-2:] != img.shape[-2:]:
+        raise ValueError(
+            f"linear_sample_x: expected img (B, C, H, W) and x (B, 1, H, W), got "
+            f"{tuple(img.shape)}, {tuple(x.shape)}"
+        )
+    b, c = img.shape[0], img.shape[1]
+    wf = coords_x(img).amax(dim=-1, keepdim=True) + 1.0
+    x0 = torch.floor(x)
+    fx = x - x0
+    xs = torch.cat([x0, x0 + 1.0], dim=1)  # (B, 2, H, W)
+    w = torch.cat([1.0 - fx, fx], dim=1) * ((xs >= 0) & (xs <= wf - 1.0)).to(img.dtype)
+    xc = torch.minimum(torch.clamp(xs, min=0.0), wf - 1.0).to(torch.int64)
+    # (B, 2, H, W) -> (B, 1, H, 2W): both corners side by side along the last axis
+    idx = torch.cat([xc[:, :1], xc[:, 1:]], dim=3)
+    g = torch.gather(img, 3, idx.expand(b, c, -1, -1))  # (B, C, H, 2W)
+    w2 = torch.cat([w[:, :1], w[:, 1:]], dim=3)
+    gw = g * w2
+    return gw[..., : x.shape[-1]] + gw[..., x.shape[-1] :]
+
+
+def shift_stack(x: Tensor, offsets_x: list[int], offset_y: int = 0, pad: int | None = None) -> Tensor:
+    """Stack shifted copies of ``x (B, C, H, W)``: out[:, :, k, i, j] = x[:, :, i + dy, j + dx_k].
+
+    Zeros outside. ``offsets_x`` are fixed Python ints (the graph is unrolled
+    over them: slices only, no arithmetic). Returns ``(B, C, K, H, W)``.
+    """
+    m = pad if pad is not None else max(max(abs(o) for o in offsets_x), abs(offset_y))
+    xp = F.pad(x, (m, m, m, m))
+    y_lo = m + offset_y
+    y_hi = -m + offset_y
+    rows = xp[:, :, y_lo : (y_hi if y_hi != 0 else None), :]
+    views = []
+    for o in offsets_x:
+        lo = m + o
+        hi = -m + o
+        views.append(rows[..., lo : (hi if hi != 0 else None)])
+    return torch.stack(views, dim=2)
+
+
+def upsample_bilinear(x: Tensor, factor: int, scale_values: bool = True) -> Tensor:
+    """Bilinear upsampling by an integer ``factor`` (``align_corners=True``).
+
+    With ``scale_values`` the values are multiplied by ``factor`` (flow and
+    disparity are in pixels of the grid they live on).
+    ``(B, C, H, W) -> (B, C, factor·H, factor·W)``.
+    """
+    up = F.interpolate(x, scale_factor=float(factor), mode="bilinear", align_corners=True)
+    return up * float(factor) if scale_values else up
+
+
+class FlowNetBase(nn.Module):
+    """Interface every FlowCNN implements (RAFT-style and PWC-style).
+
+    - ``size_divisor``: H and W of the inputs must be multiples of it.
+    - ``forward(image1, image2) -> flow (B, 2, H, W)``: final flow from image1
+      to image2 at full resolution, pixels; the ONNX export path.
+    - ``forward_train(image1, image2, iters=None) -> list[Tensor]``: every
+      prediction, each ``(B, 2, H, W)`` at full resolution, coarse / early
+      first, for a sequence (or multi-scale) loss.
+
+    Inputs are RGB float32 in [0, 1], ``(B, 3, H, W)``; normalisation is done
+    inside the network.
+    """
+
+    size_divisor: int = 8
+
+    def forward_train(self, image1: Tensor, image2: Tensor, iters: int | None = None) -> list[Tensor]:
+        raise NotImplementedError
+
+    def forward(self, image1: Tensor, image2: Tensor) -> Tensor:  # pragma: no cover - abstract
+        raise NotImplementedError

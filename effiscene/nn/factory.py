@@ -1,0 +1,64 @@
+"""Constructors by name, used by the trainer, the exporter and the benchmarks.
+
+- ``build_flow_net(kind="raft"|"pwc", preset="small"|"full", **kw) -> FlowNetBase``
+  (``kw`` overrides fields of :class:`~effiscene.nn.flow_raft.RAFTConfig` /
+  :class:`~effiscene.nn.flow_pwc.PWCConfig`, e.g. ``iters=6``).
+- ``build_depth_net(preset="small"|"full", **kw) -> DepthCNN``
+- ``build_pose_net(**kw) -> PoseNet``
+- ``build_rfm(alpha=20.0, **kw) -> RfMLayer``
+- ``flow_config(kind, preset, **kw)`` returns the config dataclass alone.
+"""
+
+from __future__ import annotations
+
+from torch import nn
+
+__all__ = ["build_flow_net", "build_depth_net", "build_pose_net", "build_rfm", "flow_config"]
+
+
+def flow_config(kind: str = "raft", preset: str = "small", **kw):
+    """The config dataclass of a FlowCNN ``kind`` at ``preset``, with ``kw`` overrides."""
+    if kind == "raft":
+        from .flow_raft import PRESETS
+    elif kind == "pwc":
+        from .flow_pwc import PRESETS
+    else:
+        raise ValueError(f"unknown flow network kind {kind!r}; expected 'raft' or 'pwc'")
+    if preset not in PRESETS:
+        raise ValueError(f"unknown {kind} preset {preset!r}; expected one of {sorted(PRESETS)}")
+    return PRESETS[preset](**kw)
+
+
+def build_flow_net(kind: str = "raft", preset: str = "small", **kw) -> nn.Module:
+    """A FlowCNN: ``kind="raft"`` → :class:`FlowCNN`, ``"pwc"`` → :class:`PWCFlowCNN`."""
+    cfg = flow_config(kind, preset, **kw)
+    if kind == "raft":
+        from .flow_raft import FlowCNN
+
+        return FlowCNN(cfg)
+    from .flow_pwc import PWCFlowCNN
+
+    return PWCFlowCNN(cfg)
+
+
+def build_depth_net(preset: str = "small", **kw) -> nn.Module:
+    """A :class:`~effiscene.nn.depth_pwc.DepthCNN` at ``preset`` with config overrides ``kw``."""
+    from .depth_pwc import PRESETS, DepthCNN
+
+    if preset not in PRESETS:
+        raise ValueError(f"unknown depth preset {preset!r}; expected one of {sorted(PRESETS)}")
+    return DepthCNN(PRESETS[preset](**kw))
+
+
+def build_pose_net(**kw) -> nn.Module:
+    """A :class:`~effiscene.nn.posenet.PoseNet` (the −dnn variant)."""
+    from .posenet import PoseNet
+
+    return PoseNet(**kw)
+
+
+def build_rfm(alpha: float = 20.0, **kw) -> nn.Module:
+    """An :class:`~effiscene.nn.rfm.RfMLayer`."""
+    from .rfm import RfMLayer
+
+    return RfMLayer(alpha=alpha, **kw)
