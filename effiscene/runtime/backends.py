@@ -1,0 +1,378 @@
+"""Pluggable backends for the learned stages of the pipeline (no torch).
+
+A backend provides, at the *working* resolution:
+
+- ``flow(img1, img2) -> (H, W, 2)`` float32 optical flow img1 → img2 (pixels);
+- ``disparity(left, right) -> (H, W)`` float32 disparity of ``left`` (pixels, 0 = invalid);
+- ``pose(img_t, img_t1) -> (4, 4)`` float64 ``T_t1_t`` (only when ``has_pose``; the
+  −dnn variant);
+- ``boundary(hist (100,)) -> g`` the RfM boundary value in [0, 1];
+- ``size_divisor``: the working sides must be multiples of it;
+- ``rfm_alpha``, ``rfm_q``, ``rfm_floor_px``: the RfM constants (from the
+  rfm_boundary model's metadata when there is one);
+- ``providers`` and ``models`` (metadata per kind) for the report.
+
+Images are ``(H, W, 3)`` float32 RGB in [0, 1]. Three backends exist:
+:class:`OnnxBackend` (the exported networks through onnxruntime),
+``ClassicalBackend`` (OpenCV DIS + SGBM, in :mod:`effiscene.runtime.classical`)
+and :class:`GroundTruthBackend` (returns given arrays; for tests).
+
+This module also holds the resizing helpers shared by the pipeline: an
+image resized from (H, W) to (H', W') with ``cv2.resize`` has
+``sx = W'/W, sy = H'/H``; flow *values* scale by (sx, sy), disparity by sx
+(ARCHITECTURE.md "Array conventions").
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from effiscene.errors import ModelError
+from effiscene.runtime.models import (
+    HIST_BINS,
+    LoadedModel,
+    REQUIRED_KINDS,
+    load_model,
+    model_path,
+)
+
+__all__ = [
+    "DEFAULT_ALPHA",
+    "DEFAULT_RESIDUAL_Q",
+    "DEFAULT_FLOOR_PX",
+    "FIXED_G",
+    "Backend",
+    "OnnxBackend",
+    "GroundTruthBackend",
+    "resize_image",
+    "resize_flow",
+    "resize_disp",
+    "resize_scalar",
+    "lcm",
+]
+
+#: RfM constants used when no rfm_boundary model declares its own (DESIGN §3).
+DEFAULT_ALPHA = 20.0
+DEFAULT_RESIDUAL_Q = 0.99
+DEFAULT_FLOOR_PX = 1.0
+#: The boundary g used when a backend has no learned boundary model. C_F is the
+#: residual divided by its 99th percentile (at least 1 px) and clipped to 1, so
+#: g = 0.5 calls a pixel moving when its residual exceeds half of that scale.
+FIXED_G = 0.5
+
+
+def lcm(values: Sequence[int]) -> int:
+    """Least common multiple of positive integers (1 for an empty sequence)."""
+    out = 1
+    for v in values:
+        v = int(v)
+        if v < 1:
+            raise ValueError(f"divisors must be positive integers, got {v}")
+        out = out * v // math.gcd(out, v)
+    return out
+
+
+# ----------------------------------------------------------------------------- resizing
+
+
+def _interp(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> int:
+    import cv2
+
+    shrink = dst_hw[0] < src_hw[0] and dst_hw[1] < src_hw[1]
+    return cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+
+
+def resize_image(img: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Resize ``(H, W, C)`` or ``(H, W)`` to ``hw = (H', W')`` with cv2 (area when shrinking).
+
+    Returns float32 (values are not rescaled); a no-op copy when the size already matches.
+    """
+    import cv2
+
+    img = np.asarray(img)
+    if img.ndim not in (2, 3):
+        raise ValueError(f"image must have shape (H, W) or (H, W, C), got {img.shape}")
+    h, w = int(hw[0]), int(hw[1])
+    if img.shape[:2] == (h, w):
+        return np.ascontiguousarray(img, dtype=np.float32)
+    out = cv2.resize(img.astype(np.float32, copy=False), (w, h), interpolation=_interp(img.shape[:2], (h, w)))
+    return out.reshape((h, w) + img.shape[2:]).astype(np.float32, copy=False)
+
+
+def resize_flow(flow: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Resize a flow field ``(H, W, 2)`` to ``hw`` and rescale its values by ``(W'/W, H'/H)``.
+
+    Returns ``(H', W', 2)`` float32.
+    """
+    flow = np.asarray(flow)
+    if flow.ndim != 3 or flow.shape[2] != 2:
+        raise ValueError(f"flow must have shape (H, W, 2), got {flow.shape}")
+    H, W = flow.shape[:2]
+    h, w = int(hw[0]), int(hw[1])
+    out = resize_image(flow, (h, w))
+    if (h, w) != (H, W):
+        out = out * np.array([w / W, h / H], dtype=np.float32)
+    return out.astype(np.float32, copy=False)
+
+
+def resize_disp(disp: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Resize a disparity map ``(H, W)`` to ``hw`` and scale its values by ``W'/W``.
+
+    Invalid pixels (``<= 0`` or non-finite) do not bleed into valid ones: the
+    map is resized as a normalised convolution, ``resize(d·v) / resize(v)``,
+    and output pixels with less than half valid support are 0 (invalid).
+    Returns ``(H', W')`` float32.
+    """
+    disp = np.asarray(disp)
+    if disp.ndim != 2:
+        raise ValueError(f"disparity must have shape (H, W), got {disp.shape}")
+    H, W = disp.shape
+    h, w = int(hw[0]), int(hw[1])
+    if (h, w) == (H, W):
+        return np.ascontiguousarray(disp, dtype=np.float32)
+    with np.errstate(invalid="ignore"):
+        v = (np.isfinite(disp) & (disp > 0)).astype(np.float32)
+    d = np.where(v > 0, disp, 0).astype(np.float32)
+    num = resize_image(d, (h, w))
+    den = resize_image(v, (h, w))
+    ok = den > 0.5
+    out = np.zeros((h, w), dtype=np.float32)
+    out[ok] = num[ok] / den[ok] * np.float32(w / W)
+    return out
+
+
+def resize_scalar(x: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Resize a scalar map ``(H, W)`` (e.g. the rigid map) bilinearly; values unchanged."""
+    x = np.asarray(x)
+    if x.ndim != 2:
+        raise ValueError(f"map must have shape (H, W), got {x.shape}")
+    return resize_image(x, hw)
+
+
+def _pad_to(img: np.ndarray, divisor: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """Pad ``(H, W, C)`` at the bottom/right (edge replicate) to multiples of ``divisor``."""
+    H, W = img.shape[:2]
+    ph = (-H) % divisor
+    pw = (-W) % divisor
+    if ph == 0 and pw == 0:
+        return img, (H, W)
+    return np.pad(img, ((0, ph), (0, pw), (0, 0)), mode="edge"), (H, W)
+
+
+def _to_nchw(img: np.ndarray) -> np.ndarray:
+    img = np.asarray(img, dtype=np.float32)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"image must have shape (H, W, 3), got {img.shape}")
+    return np.ascontiguousarray(img.transpose(2, 0, 1)[None])
+
+
+# ----------------------------------------------------------------------------- base class
+
+
+class Backend:
+    """Base class: defaults shared by every backend (see the module docstring for the API)."""
+
+    name = "backend"
+    size_divisor = 1
+    has_pose = False
+
+    def __init__(self) -> None:
+        self.providers: list[str] = []
+        self.models: dict[str, dict[str, Any]] = {}
+        self.rfm_alpha = DEFAULT_ALPHA
+        self.rfm_q = DEFAULT_RESIDUAL_Q
+        self.rfm_floor_px = DEFAULT_FLOOR_PX
+        self.fixed_g = FIXED_G
+
+    def flow(self, img1: np.ndarray, img2: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def flow_fb(self, img1: np.ndarray, img2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Forward (img1 → img2) and backward (img2 → img1) flow, each ``(H, W, 2)``."""
+        return self.flow(img1, img2), self.flow(img2, img1)
+
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:  # pragma: no cover
+        raise NotImplementedError
+
+    def pose(self, img_t: np.ndarray, img_t1: np.ndarray) -> np.ndarray:
+        raise NotImplementedError(f"the {self.name} backend has no pose network (use variant='pnp')")
+
+    def boundary(self, hist: np.ndarray) -> float:
+        """The RfM boundary g for a ``(100,)`` histogram: :data:`FIXED_G` unless overridden."""
+        return float(self.fixed_g)
+
+
+# ----------------------------------------------------------------------------- ONNX
+
+
+class OnnxBackend(Backend):
+    """The exported networks run by onnxruntime.
+
+    Args:
+        flow, depth: loaded ``flow`` / ``depth`` models (:func:`~effiscene.runtime.models.load_model`).
+        rfm_boundary: the loaded boundary model, or ``None`` for :data:`FIXED_G`.
+        pose: the loaded PoseNet (−dnn variant) or ``None``.
+    """
+
+    name = "onnxruntime"
+
+    def __init__(
+        self,
+        flow: LoadedModel,
+        depth: LoadedModel,
+        rfm_boundary: LoadedModel | None = None,
+        pose: LoadedModel | None = None,
+    ) -> None:
+        super().__init__()
+        self.flow_model = flow
+        self.depth_model = depth
+        self.rfm_model = rfm_boundary
+        self.pose_model = pose
+        loaded = [m for m in (flow, depth, rfm_boundary, pose) if m is not None]
+        self.size_divisor = lcm([m.info.size_divisor for m in loaded if m.info.kind != "rfm_boundary"])
+        self.has_pose = pose is not None
+        provs: list[str] = []
+        for m in loaded:
+            for p in m.providers:
+                if p not in provs:
+                    provs.append(p)
+        self.providers = provs
+        self.models = {m.info.kind: m.info.as_dict() for m in loaded}
+        if rfm_boundary is not None:
+            self.rfm_alpha = rfm_boundary.info.alpha
+            self.rfm_q = rfm_boundary.info.residual_q
+            self.rfm_floor_px = rfm_boundary.info.floor_px
+
+    @classmethod
+    def from_dir(
+        cls,
+        models_dir: str | os.PathLike[str],
+        threads: int | None = None,
+        need_pose: bool = False,
+        int8: bool = False,
+        providers: Sequence[str] | None = None,
+    ) -> "OnnxBackend":
+        """Load ``flow``, ``depth``, ``rfm_boundary`` (and ``pose`` if ``need_pose``) from a folder.
+
+        With ``int8`` the ``*.int8.onnx`` twin of each model is used where it exists.
+
+        Raises:
+            ModelError: the folder or a required model is missing or invalid.
+        """
+        d = Path(models_dir)
+        if not d.is_dir():
+            raise ModelError(d, "no such models folder (pass --models DIR or set EFFISCENE_MODELS)")
+
+        def _load(kind: str) -> LoadedModel:
+            p = model_path(d, kind, int8=True) if int8 else None
+            if p is None or not p.is_file():
+                p = model_path(d, kind)
+            return load_model(p, kind, threads=threads, providers=providers)
+
+        loaded = {k: _load(k) for k in REQUIRED_KINDS}
+        pose = _load("pose") if need_pose else None
+        return cls(loaded["flow"], loaded["depth"], loaded["rfm_boundary"], pose)
+
+    def _run_pair(self, model: LoadedModel, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
+        div = max(1, model.info.size_divisor)
+        pa, hw = _pad_to(np.asarray(a, dtype=np.float32), div)
+        pb, _ = _pad_to(np.asarray(b, dtype=np.float32), div)
+        (out,) = model.run(_to_nchw(pa), _to_nchw(pb))
+        return np.asarray(out), hw
+
+    def flow(self, img1: np.ndarray, img2: np.ndarray) -> np.ndarray:
+        out, (h, w) = self._run_pair(self.flow_model, img1, img2)
+        if out.ndim != 4 or out.shape[:2] != (1, 2):
+            raise ModelError(self.flow_model.info.path, f"flow output has shape {out.shape}, expected (1, 2, H, W)")
+        return np.ascontiguousarray(out[0, :, :h, :w].transpose(1, 2, 0), dtype=np.float32)
+
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        out, (h, w) = self._run_pair(self.depth_model, left, right)
+        if out.ndim != 4 or out.shape[:2] != (1, 1):
+            raise ModelError(self.depth_model.info.path, f"disp output has shape {out.shape}, expected (1, 1, H, W)")
+        return np.ascontiguousarray(out[0, 0, :h, :w], dtype=np.float32)
+
+    def pose(self, img_t: np.ndarray, img_t1: np.ndarray) -> np.ndarray:
+        if self.pose_model is None:
+            return super().pose(img_t, img_t1)
+        out, _ = self._run_pair(self.pose_model, img_t, img_t1)
+        if out.shape != (1, 4, 4):
+            raise ModelError(self.pose_model.info.path, f"T_t1_t output has shape {out.shape}, expected (1, 4, 4)")
+        return np.asarray(out[0], dtype=np.float64)
+
+    def boundary(self, hist: np.ndarray) -> float:
+        if self.rfm_model is None:
+            return super().boundary(hist)
+        h = np.asarray(hist, dtype=np.float32).reshape(1, -1)
+        if h.shape[1] != HIST_BINS:
+            raise ValueError(f"hist must have {HIST_BINS} bins, got shape {np.asarray(hist).shape}")
+        (g,) = self.rfm_model.run(h)
+        return float(np.asarray(g).reshape(-1)[0])
+
+
+# ----------------------------------------------------------------------------- ground truth
+
+
+class GroundTruthBackend(Backend):
+    """Returns given arrays (defined at the *input* resolution), resized to the working size.
+
+    For tests: feeding ground truth through the pipeline must reproduce it.
+
+    Args:
+        flow: ``(H, W, 2)`` forward flow t → t+1 at the input resolution.
+        disp: ``(H, W)`` disparity of left t at the input resolution (pixels, 0 invalid).
+        T_t1_t: optional ``(4, 4)`` pose returned by :meth:`pose` (enables the −dnn variant).
+        g: the boundary value (default :data:`FIXED_G`).
+        flow_bw: optional ``(H, W, 2)`` backward flow t+1 → t (for the forward-backward mask).
+    """
+
+    name = "ground-truth"
+
+    def __init__(
+        self,
+        flow: np.ndarray,
+        disp: np.ndarray,
+        T_t1_t: np.ndarray | None = None,
+        g: float | None = None,
+        flow_bw: np.ndarray | None = None,
+    ) -> None:
+        super().__init__()
+        flow = np.asarray(flow, dtype=np.float32)
+        disp = np.asarray(disp, dtype=np.float32)
+        if flow.ndim != 3 or flow.shape[2] != 2:
+            raise ValueError(f"flow must have shape (H, W, 2), got {flow.shape}")
+        if disp.shape != flow.shape[:2]:
+            raise ValueError(f"disp must have shape {flow.shape[:2]}, got {disp.shape}")
+        self._flow = flow
+        self._disp = disp
+        self._flow_bw = None if flow_bw is None else np.asarray(flow_bw, dtype=np.float32)
+        if self._flow_bw is not None and self._flow_bw.shape != flow.shape:
+            raise ValueError(f"flow_bw must have shape {flow.shape}, got {self._flow_bw.shape}")
+        self._T = None if T_t1_t is None else np.asarray(T_t1_t, dtype=np.float64)
+        if self._T is not None and self._T.shape != (4, 4):
+            raise ValueError(f"T_t1_t must have shape (4, 4), got {self._T.shape}")
+        self.has_pose = self._T is not None
+        if g is not None:
+            self.fixed_g = float(g)
+
+    def flow(self, img1: np.ndarray, img2: np.ndarray) -> np.ndarray:
+        return resize_flow(self._flow, np.asarray(img1).shape[:2])
+
+    def flow_fb(self, img1: np.ndarray, img2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._flow_bw is None:
+            raise ValueError("GroundTruthBackend needs flow_bw for the forward-backward mask")
+        hw = np.asarray(img1).shape[:2]
+        return resize_flow(self._flow, hw), resize_flow(self._flow_bw, hw)
+
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        return resize_disp(self._disp, np.asarray(left).shape[:2])
+
+    def pose(self, img_t: np.ndarray, img_t1: np.ndarray) -> np.ndarray:
+        if self._T is None:
+            return super().pose(img_t, img_t1)
+        return self._T.copy()

@@ -1,0 +1,163 @@
+"""The OpenCV classical peer: DIS optical flow + SGBM stereo with the same PnP / RfM / fusion (no torch).
+
+It needs no trained weights, so ``effiscene infer --classical`` works before
+any model exists, and it is the peer row of ``effiscene bench``.
+
+- Flow: ``cv2.DISOpticalFlow`` (preset MEDIUM by default) on the grayscale images.
+- Stereo: ``cv2.StereoSGBM`` in 3-way mode, ``numDisparities`` = the multiple of
+  16 nearest to 15 % of the working width (128 at 832 px; KITTI's disparities
+  reach ~0.19·W for the nearest cars), block size 5, P1 = 8·3·5², P2 = 32·3·5²,
+  uniqueness 10, speckle filter 100 px / 2 disparities. Invalid pixels
+  (no match, the left band without a full disparity range) are 0.
+- RfM boundary: the ``rfm_boundary`` ONNX model when one is given (``models_dir``
+  containing ``rfm_boundary.onnx``), else the fixed g = 0.5
+  (:data:`~effiscene.runtime.backends.FIXED_G`).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from effiscene.runtime.backends import Backend
+from effiscene.runtime.models import LoadedModel, load_model, model_path
+from effiscene.runtime.pipeline import Pipeline
+
+__all__ = ["ClassicalBackend", "ClassicalPipeline", "DIS_PRESETS", "sgbm_num_disparities"]
+
+DIS_PRESETS = ("ultrafast", "fast", "medium")
+
+
+def sgbm_num_disparities(width: int, fraction: float = 0.15) -> int:
+    """SGBM disparity range for an image ``width`` pixels wide: a multiple of 16, 16..256."""
+    n = int(round(width * fraction / 16.0)) * 16
+    return int(min(256, max(16, n)))
+
+
+def _gray_u8(img: np.ndarray) -> np.ndarray:
+    import cv2
+
+    u8 = np.round(np.clip(np.asarray(img, dtype=np.float32), 0, 1) * 255).astype(np.uint8)
+    return cv2.cvtColor(u8, cv2.COLOR_RGB2GRAY)
+
+
+class ClassicalBackend(Backend):
+    """OpenCV DIS flow + SGBM disparity (see the module docstring for the settings).
+
+    Args:
+        dis_preset: ``"ultrafast"``, ``"fast"`` or ``"medium"``.
+        threads: OpenCV threads (``cv2.setNumThreads``); ``None`` leaves OpenCV's default.
+        rfm_boundary: optional loaded ``rfm_boundary`` model for g (else the fixed g).
+    """
+
+    name = "opencv-classical"
+    size_divisor = 1
+
+    def __init__(
+        self, dis_preset: str = "medium", threads: int | None = None, rfm_boundary: LoadedModel | None = None
+    ) -> None:
+        import cv2
+
+        super().__init__()
+        if dis_preset not in DIS_PRESETS:
+            raise ValueError(f"dis_preset must be one of {DIS_PRESETS}, got {dis_preset!r}")
+        if threads is not None:
+            cv2.setNumThreads(int(threads))
+        preset = {
+            "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+            "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+            "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+        }[dis_preset]
+        self.dis_preset = dis_preset
+        self._dis = cv2.DISOpticalFlow_create(preset)
+        self._sgbm: dict[int, Any] = {}
+        self.rfm_model = rfm_boundary
+        self.models = {
+            "flow": {"name": f"OpenCV DIS ({dis_preset})", "version": cv2.__version__},
+            "depth": {"name": "OpenCV StereoSGBM (3-way)", "version": cv2.__version__},
+        }
+        if rfm_boundary is not None:
+            self.models["rfm_boundary"] = rfm_boundary.info.as_dict()
+            self.providers = rfm_boundary.providers
+            self.rfm_alpha = rfm_boundary.info.alpha
+            self.rfm_q = rfm_boundary.info.residual_q
+            self.rfm_floor_px = rfm_boundary.info.floor_px
+        else:
+            self.models["rfm_boundary"] = {"name": "fixed g", "g": self.fixed_g}
+
+    def flow(self, img1: np.ndarray, img2: np.ndarray) -> np.ndarray:
+        """DIS flow ``(H, W, 2)`` float32 from ``img1`` to ``img2`` (``(H, W, 3)`` RGB in [0, 1])."""
+        f = self._dis.calc(_gray_u8(img1), _gray_u8(img2), None)
+        return np.ascontiguousarray(f, dtype=np.float32)
+
+    def _matcher(self, width: int) -> Any:
+        import cv2
+
+        nd = sgbm_num_disparities(width)
+        if nd not in self._sgbm:
+            bs = 5
+            self._sgbm[nd] = cv2.StereoSGBM_create(
+                minDisparity=0,
+                numDisparities=nd,
+                blockSize=bs,
+                P1=8 * 3 * bs * bs,
+                P2=32 * 3 * bs * bs,
+                disp12MaxDiff=1,
+                uniquenessRatio=10,
+                speckleWindowSize=100,
+                speckleRange=2,
+                mode=cv2.STEREO_SGBM_MODE_SGBM_3WAY,
+            )
+        return self._sgbm[nd]
+
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """SGBM disparity ``(H, W)`` float32 of ``left`` in pixels; 0 where SGBM found none."""
+        import cv2
+
+        L = np.round(np.clip(np.asarray(left, dtype=np.float32), 0, 1) * 255).astype(np.uint8)
+        R = np.round(np.clip(np.asarray(right, dtype=np.float32), 0, 1) * 255).astype(np.uint8)
+        L = cv2.cvtColor(L, cv2.COLOR_RGB2BGR)
+        R = cv2.cvtColor(R, cv2.COLOR_RGB2BGR)
+        d = self._matcher(L.shape[1]).compute(L, R).astype(np.float32) / np.float32(16.0)
+        d[d <= 0] = 0.0
+        return d
+
+    def boundary(self, hist: np.ndarray) -> float:
+        if self.rfm_model is None:
+            return super().boundary(hist)
+        (g,) = self.rfm_model.run(np.asarray(hist, dtype=np.float32).reshape(1, -1))
+        return float(np.asarray(g).reshape(-1)[0])
+
+
+class ClassicalPipeline(Pipeline):
+    """:class:`~effiscene.runtime.pipeline.Pipeline` over :class:`ClassicalBackend`.
+
+    Args:
+        threads: OpenCV threads (default 2, or ``$EFFISCENE_THREADS``).
+        dis_preset: DIS preset.
+        models_dir: optional folder; its ``rfm_boundary.onnx`` is used for g when present.
+        working_size: target working size (H, W), default 256×832.
+        **kwargs: passed to :class:`Pipeline` (``pnp_mask``, ``pnp_kwargs``, …).
+    """
+
+    def __init__(
+        self,
+        threads: int | None = 2,
+        dis_preset: str = "medium",
+        models_dir: str | os.PathLike[str] | None = None,
+        working_size: tuple[int, int] | None = None,
+        **kwargs: Any,
+    ) -> None:
+        from effiscene.runtime.session import resolve_threads
+
+        threads = resolve_threads(threads)
+        rfm = None
+        if models_dir is not None:
+            p = model_path(Path(models_dir), "rfm_boundary")
+            if p.is_file():
+                rfm = load_model(p, "rfm_boundary", threads=threads)
+        backend = ClassicalBackend(dis_preset=dis_preset, threads=threads, rfm_boundary=rfm)
+        super().__init__(backend, variant="pnp", working_size=working_size, **kwargs)

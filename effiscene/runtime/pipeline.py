@@ -1,0 +1,342 @@
+"""The per-frame-pair pipeline: networks → depth → PnP → rigid flow → RfM → fusion (no torch).
+
+``Pipeline.from_dir("models/")(left_t, left_t1, right_t, K, baseline)`` returns a
+:class:`~effiscene.runtime.result.SceneResult` at the input resolution.
+
+Steps (DESIGN §1), with the stage names of ``timings_ms``:
+
+1. validate (same size for the three images, K ``(3, 3)``, baseline > 0);
+2. ``resize``: choose the working size keeping the aspect ratio
+   (``effiscene.data.transforms.fit_size`` towards 256×832, sides multiples of
+   the lcm of the models' ``size_divisor``), resize the images with cv2 and K
+   with ``resize_intrinsics`` (cv2's half-pixel alignment);
+3. ``flow``: F^o = FlowCNN(I_t, I_t+1);
+4. ``depth``: disparity = DepthCNN(I_t, I^R_t); depth = fx_work·B / disp;
+5. ``pose``: PnP-RANSAC + LM on (depth, F^o) (``pnp_from_flow``), or PoseNet for
+   variant ``"dnn"``. The PnP points are restricted by ``pnp_mask``:
+
+   - ``"photometric"`` (default): pixels whose flow target in I_t+1 matches
+     I_t photometrically (mean |ΔRGB| < ``photo_thresh``) — costs ~1 ms;
+   - ``"fb"``: the forward-backward check of DESIGN §3 — needs a second flow
+     pass (the backward flow), which doubles the flow stage, the most costly
+     one (~0.3–0.5 s at 256×832 on 2 CPU cores), so it is opt-in;
+   - ``"none"``: every pixel with valid depth (RANSAC alone rejects outliers).
+6. ``rigid``: F^r from depth, pose and K (eq. 2);
+7. ``rfm``: C_F = residual_map(F^o, F^r), h = soft_histogram(C_F), g = boundary(h),
+   M_R = rigid_map(C_F, g, α) with the boundary model's α, q and floor;
+8. ``fusion``: F = M_R·F^r + (1 − M_R)·F^o. Where F^r is undefined (no depth, or
+   the point would be behind camera t+1) F = F^o and M_R is reported as 1
+   (no evidence of motion);
+9. ``resize`` back to the input size: flow values × (1/sx, 1/sy), disparity × 1/sx,
+   depth recomputed as fx_in·B / disp_in (so depth and disparity agree exactly),
+   M_R bilinearly; S = 1 − M_R.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any
+
+import numpy as np
+
+from effiscene.errors import InputError
+from effiscene.runtime.backends import (
+    Backend,
+    OnnxBackend,
+    resize_disp,
+    resize_flow,
+    resize_image,
+    resize_scalar,
+)
+from effiscene.runtime.result import TIMING_KEYS, SceneResult
+
+__all__ = ["Pipeline", "DEFAULT_WORKING_SIZE", "VARIANTS", "PNP_MASKS", "as_rgb_float"]
+
+#: The working resolution (H, W) the networks were trained at (DESIGN §2).
+DEFAULT_WORKING_SIZE = (256, 832)
+VARIANTS = ("pnp", "dnn")
+PNP_MASKS = ("photometric", "fb", "none")
+
+
+def as_rgb_float(img: np.ndarray, name: str) -> np.ndarray:
+    """Check an ``(H, W, 3)`` RGB image and return it as float32 in [0, 1] (uint8 is divided by 255)."""
+    a = np.asarray(img)
+    if a.ndim != 3 or a.shape[2] != 3:
+        raise ValueError(f"{name} must be an (H, W, 3) RGB image, got shape {a.shape}")
+    if a.dtype == np.uint8:
+        return a.astype(np.float32) / np.float32(255.0)
+    if a.dtype == np.uint16:
+        return a.astype(np.float32) / np.float32(65535.0)
+    return np.ascontiguousarray(a, dtype=np.float32)
+
+
+def _fit_size(h: int, w: int, target_hw: tuple[int, int], divisor: int) -> tuple[int, int]:
+    from effiscene.data.transforms import fit_size
+
+    out = fit_size(h, w, target_hw=tuple(target_hw), divisor=divisor)
+    return int(out[0]), int(out[1])
+
+
+def _photometric_mask(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, thresh: float) -> np.ndarray:
+    """``(H, W)`` bool: I_t+1 sampled at x + F (cv2.remap, bilinear) is within ``thresh`` of I_t."""
+    import cv2
+
+    H, W = flow.shape[:2]
+    gx = np.arange(W, dtype=np.float32)[None, :] + flow[..., 0]
+    gy = np.arange(H, dtype=np.float32)[:, None] + flow[..., 1]
+    warped = cv2.remap(img_t1, gx, gy, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    inside = (gx >= 0) & (gx <= W - 1) & (gy >= 0) & (gy <= H - 1)
+    err = np.mean(np.abs(warped - img_t), axis=2)
+    return inside & (err < thresh)
+
+
+class Pipeline:
+    """Flow, depth, pose and motion segmentation of one stereo frame pair.
+
+    Args:
+        backend: provides the learned stages (:class:`~effiscene.runtime.backends.OnnxBackend`,
+            ``ClassicalBackend``, ``GroundTruthBackend``).
+        variant: ``"pnp"`` (pose by PnP from flow and depth) or ``"dnn"`` (the backend's PoseNet).
+        working_size: ``(H, W)`` the working size aims at (aspect ratio kept); default 256×832.
+        pnp_mask: which pixels feed PnP: ``"photometric"``, ``"fb"`` or ``"none"`` (module docstring).
+        photo_thresh: mean absolute RGB difference accepted by the photometric mask.
+        pnp_kwargs: extra keyword arguments of ``effiscene.geometry.pnp.pnp_from_flow``
+            (``step``, ``reproj_px``, ``iterations``, ``min_inliers``, ``max_depth``, ``seed``).
+    """
+
+    def __init__(
+        self,
+        backend: Backend,
+        variant: str = "pnp",
+        working_size: tuple[int, int] | None = None,
+        pnp_mask: str = "photometric",
+        photo_thresh: float = 0.1,
+        pnp_kwargs: dict[str, Any] | None = None,
+    ) -> None:
+        if variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+        if variant == "dnn" and not getattr(backend, "has_pose", False):
+            raise ValueError(f"variant 'dnn' needs a pose network, and the {backend.name} backend has none")
+        if pnp_mask not in PNP_MASKS:
+            raise ValueError(f"pnp_mask must be one of {PNP_MASKS}, got {pnp_mask!r}")
+        ws = DEFAULT_WORKING_SIZE if working_size is None else tuple(int(v) for v in working_size)
+        if len(ws) != 2 or min(ws) < 1:
+            raise ValueError(f"working_size must be (H, W) with positive sides, got {working_size!r}")
+        self.backend = backend
+        self.variant = variant
+        self.working_size = ws
+        self.pnp_mask = pnp_mask
+        self.photo_thresh = float(photo_thresh)
+        self.pnp_kwargs = dict(pnp_kwargs or {})
+
+    # ------------------------------------------------------------------ construction
+
+    @classmethod
+    def from_dir(
+        cls,
+        models_dir: str | os.PathLike[str],
+        threads: int | None = 2,
+        variant: str = "pnp",
+        working_size: tuple[int, int] | None = None,
+        int8: bool = False,
+        providers: list[str] | None = None,
+        **kwargs: Any,
+    ) -> "Pipeline":
+        """Load the ONNX models of a folder (see :mod:`effiscene.runtime.models`).
+
+        Args:
+            models_dir: folder with ``flow.onnx``, ``depth.onnx``, ``rfm_boundary.onnx``
+                (and ``pose.onnx`` for ``variant="dnn"``).
+            threads: onnxruntime intra-op threads (``None``: ``$EFFISCENE_THREADS`` or 2).
+            variant: ``"pnp"`` or ``"dnn"``.
+            working_size: target working size (H, W), default 256×832.
+            int8: use the ``*.int8.onnx`` twins where they exist.
+            providers: onnxruntime providers (default CPU).
+            **kwargs: passed to :class:`Pipeline` (``pnp_mask``, ``pnp_kwargs``, …).
+
+        Raises:
+            ModelError: a model is missing, not ONNX, of the wrong kind or format version.
+        """
+        if variant not in VARIANTS:
+            raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
+        backend = OnnxBackend.from_dir(
+            models_dir, threads=threads, need_pose=variant == "dnn", int8=int8, providers=providers
+        )
+        return cls(backend, variant=variant, working_size=working_size, **kwargs)
+
+    # ------------------------------------------------------------------ properties
+
+    @property
+    def providers(self) -> list[str]:
+        """Execution providers actually obtained (empty for non-ONNX backends)."""
+        return list(self.backend.providers)
+
+    @property
+    def models(self) -> dict[str, dict[str, Any]]:
+        """Metadata of each loaded model, by kind."""
+        return dict(self.backend.models)
+
+    def working_size_for(self, h: int, w: int) -> tuple[int, int]:
+        """Working size for an ``h × w`` input: aspect kept, sides multiples of the backend's divisor."""
+        return _fit_size(int(h), int(w), self.working_size, max(1, int(self.backend.size_divisor)))
+
+    # ------------------------------------------------------------------ the call
+
+    def __call__(
+        self,
+        left_t: np.ndarray,
+        left_t1: np.ndarray,
+        right_t: np.ndarray,
+        K: np.ndarray,
+        baseline: float,
+    ) -> SceneResult:
+        """Run the pipeline on one stereo frame pair.
+
+        Args:
+            left_t, left_t1, right_t: ``(H, W, 3)`` RGB images (float32 in [0, 1], or uint8),
+                all the same size; ``right_t`` is the rectified right image of time t.
+            K: ``(3, 3)`` intrinsics of the left camera at the *input* resolution.
+            baseline: stereo baseline in metres (> 0).
+
+        Returns:
+            :class:`SceneResult` at the input resolution.
+
+        Raises:
+            InputError: the images differ in size, or K / baseline are invalid.
+        """
+        from effiscene.geometry.camera import check_K, disp_to_depth, resize_intrinsics
+        from effiscene.geometry.flow import fb_consistency, rigid_flow
+        from effiscene.geometry.pnp import pnp_from_flow
+        from effiscene.rfm import numpy_ops as rfm
+
+        t_start = time.perf_counter()
+        tm = {k: 0.0 for k in TIMING_KEYS}
+
+        def lap(key: str, t0: float) -> float:
+            t1 = time.perf_counter()
+            tm[key] += (t1 - t0) * 1000.0
+            return t1
+
+        # 1. validate
+        imgs = {
+            "left_t": as_rgb_float(left_t, "left_t"),
+            "left_t1": as_rgb_float(left_t1, "left_t1"),
+            "right_t": as_rgb_float(right_t, "right_t"),
+        }
+        H, W = imgs["left_t"].shape[:2]
+        for name in ("left_t1", "right_t"):
+            h, w = imgs[name].shape[:2]
+            if (h, w) != (H, W):
+                raise InputError(None, f"{name} is {w}x{h} (WxH) but left_t is {W}x{H}: the three images must have one size")
+        try:
+            K = check_K(K)
+        except ValueError as exc:
+            raise InputError(None, str(exc)) from None
+        if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
+            raise InputError(None, f"K must be finite with fx, fy > 0, got fx={K[0, 0]}, fy={K[1, 1]}")
+        baseline = float(baseline)
+        if not (np.isfinite(baseline) and baseline > 0):
+            raise InputError(None, f"baseline must be a positive number of metres, got {baseline}")
+
+        # 2. working size and resizing
+        t0 = time.perf_counter()
+        wh, ww = self.working_size_for(H, W)
+        Kw = resize_intrinsics(K, (H, W), (wh, ww))
+        I_t = resize_image(imgs["left_t"], (wh, ww))
+        I_t1 = resize_image(imgs["left_t1"], (wh, ww))
+        I_r = resize_image(imgs["right_t"], (wh, ww))
+        t0 = lap("resize", t0)
+
+        # 3. flow
+        flow_bw = None
+        if self.variant == "pnp" and self.pnp_mask == "fb":
+            flow_o, flow_bw = self.backend.flow_fb(I_t, I_t1)
+        else:
+            flow_o = self.backend.flow(I_t, I_t1)
+        flow_o = np.asarray(flow_o, dtype=np.float32)
+        t0 = lap("flow", t0)
+
+        # 4. depth
+        disp_w = np.asarray(self.backend.disparity(I_t, I_r), dtype=np.float32)
+        depth_w = disp_to_depth(disp_w, Kw[0, 0], baseline).astype(np.float32)
+        t0 = lap("depth", t0)
+
+        # 5. pose
+        if self.variant == "dnn":
+            T = np.asarray(self.backend.pose(I_t, I_t1), dtype=np.float64)
+            pose_valid, inliers = bool(np.all(np.isfinite(T))), 0
+            if not pose_valid:
+                T = np.eye(4)
+        else:
+            if self.pnp_mask == "fb":
+                mask = fb_consistency(flow_o, flow_bw)
+            elif self.pnp_mask == "photometric":
+                mask = _photometric_mask(I_t, I_t1, flow_o, self.photo_thresh)
+            else:
+                mask = None
+            res = pnp_from_flow(flow_o, depth_w, Kw, mask=mask, **self.pnp_kwargs)
+            T = np.asarray(res.T_t1_t, dtype=np.float64)
+            pose_valid, inliers = bool(res.valid), int(res.inliers)
+        t0 = lap("pose", t0)
+
+        # 6. rigid flow
+        flow_r, valid_r = rigid_flow(depth_w, T, Kw)
+        flow_r = np.asarray(flow_r, dtype=np.float32)
+        valid_r = np.asarray(valid_r, dtype=bool)
+        t0 = lap("rigid", t0)
+
+        # 7. RfM
+        b = self.backend
+        C = rfm.residual_map(flow_o, flow_r, valid=valid_r, q=b.rfm_q, floor_px=b.rfm_floor_px)
+        hist = rfm.soft_histogram(C, valid=valid_r)
+        g = float(b.boundary(hist))
+        M_R = np.asarray(rfm.rigid_map(C, g, alpha=b.rfm_alpha), dtype=np.float32)
+        t0 = lap("rfm", t0)
+
+        # 8. fusion (F^o where F^r is undefined; M_R reported 1 there)
+        fused = np.asarray(rfm.fuse(M_R, flow_r, flow_o), dtype=np.float32)
+        fused = np.where(valid_r[..., None], fused, flow_o).astype(np.float32)
+        M_R = np.where(valid_r, M_R, np.float32(1.0)).astype(np.float32)
+        t0 = lap("fusion", t0)
+
+        # 9. back to the input size
+        hw = (H, W)
+        flow_in = resize_flow(fused, hw)
+        flow_o_in = resize_flow(flow_o, hw)
+        flow_r_in = resize_flow(flow_r, hw)
+        if (wh, ww) == (H, W):
+            valid_r_in = valid_r.copy()
+        else:
+            valid_r_in = resize_scalar(valid_r.astype(np.float32), hw) > 0.5
+        flow_r_in[~valid_r_in] = 0.0
+        disp_in = resize_disp(disp_w, hw)
+        depth_in = disp_to_depth(disp_in, K[0, 0], baseline).astype(np.float32)
+        rig_in = np.clip(resize_scalar(M_R, hw), 0.0, 1.0).astype(np.float32)
+        lap("resize", t0)
+        tm["total"] = (time.perf_counter() - t_start) * 1000.0
+
+        return SceneResult(
+            flow=flow_in,
+            flow_optical=flow_o_in,
+            flow_rigid=flow_r_in,
+            rigid_valid=valid_r_in,
+            disp=disp_in,
+            depth=depth_in,
+            T_t1_t=T,
+            pose_valid=pose_valid,
+            pnp_inliers=inliers,
+            rigidity=rig_in,
+            motion=(1.0 - rig_in).astype(np.float32),
+            g=g,
+            timings_ms=tm,
+            providers=self.providers,
+            models=self.models,
+            input_size=(H, W),
+            working_size=(wh, ww),
+            K=K,
+            K_work=Kw,
+            baseline=baseline,
+            variant=self.variant,
+            backend=b.name,
+        )
