@@ -1,0 +1,223 @@
+"""Rigidity-from-Motion math: hand values, numpy == torch, MLP parity, moving-object separation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from effiscene.geometry import exp_so3, from_rt, rigid_flow
+from effiscene.rfm import BoundaryMLP, fuse, residual_map, rigid_map, soft_histogram
+
+torch = pytest.importorskip("torch")
+from effiscene.rfm import torch_ops as RT  # noqa: E402
+
+H, W = 24, 40
+
+
+def to_t(a, chw=True):
+    a = np.asarray(a, np.float64)
+    if a.ndim == 3 and chw:
+        a = a.transpose(2, 0, 1)
+    elif a.ndim == 2:
+        a = a[None]
+    return torch.from_numpy(np.ascontiguousarray(a))[None]
+
+
+# ---------------------------------------------------------------- residual map
+
+
+def test_residual_map_hand_values():
+    fo = np.zeros((2, 3, 2), np.float32)
+    fr = np.zeros_like(fo)
+    fo[0, 0] = [3.0, 4.0]  # residual 5
+    fo[0, 1] = [0.0, 2.0]  # residual 2
+    fo[1, 2] = [0.3, 0.4]  # residual 0.5
+    c = residual_map(fo, fr, q=1.0)  # normaliser = max = 5
+    np.testing.assert_allclose(c, [[1.0, 0.4, 0.0], [0.0, 0.0, 0.1]], rtol=1e-6)
+    valid = np.ones((2, 3), bool)
+    valid[0, 0] = False  # max among valid is now 2
+    c = residual_map(fo, fr, valid, q=1.0)
+    np.testing.assert_allclose(c, [[0.0, 1.0, 0.0], [0.0, 0.0, 0.25]], rtol=1e-6)
+    # All residuals below the floor: divide by floor_px, not by the tiny max.
+    c = residual_map(fo * 0.1, fr, q=1.0, floor_px=1.0)
+    np.testing.assert_allclose(c[0, 0], 0.5, rtol=1e-6)
+
+
+def test_residual_map_robust_to_one_huge_residual():
+    rng = np.random.default_rng(0)
+    fr = np.zeros((H, W, 2), np.float32)
+    fo = np.zeros_like(fr)
+    fo[..., 0] = rng.uniform(0, 4, (H, W))
+    fo[0, 0, 0] = 1e4
+    c = residual_map(fo, fr, q=0.99)
+    assert c[0, 0] == 1.0
+    assert np.median(c) > 0.4  # not squashed to ~0 by the outlier
+
+
+def test_residual_map_torch_matches_numpy_and_has_finite_grad():
+    rng = np.random.default_rng(1)
+    fo = rng.normal(0, 3, (H, W, 2))
+    fr = fo.copy()
+    fr[5:15, 10:30] += rng.normal(0, 5, (10, 20, 2))  # residual exactly 0 elsewhere
+    valid = rng.random((H, W)) > 0.2
+    cn = residual_map(fo, fr, valid, q=0.9)
+    fo_t = to_t(fo).requires_grad_()
+    ct = RT.residual_map(fo_t, to_t(fr), to_t(valid.astype(float)), q=0.9)
+    assert ct.shape == (1, 1, H, W)
+    np.testing.assert_allclose(ct[0, 0].detach().numpy(), cn, atol=1e-6)
+    ct.sum().backward()
+    assert torch.isfinite(fo_t.grad).all() and fo_t.grad.abs().sum() > 0
+
+
+# ---------------------------------------------------------------- histogram
+
+
+def test_soft_histogram_linear_kernel():
+    C = np.array([[0.0, 1.0, 3 / 99, 10.5 / 99]])
+    h = soft_histogram(C)
+    assert h.shape == (100,)
+    expect = np.zeros(100)
+    expect[[0, 99, 3]] = 0.25
+    expect[10] += 0.125
+    expect[11] += 0.125
+    np.testing.assert_allclose(h, expect, atol=1e-6)
+    assert h.sum() == pytest.approx(1.0)
+
+
+def test_soft_histogram_valid_and_empty():
+    C = np.array([[0.5, 0.9, 0.2]])
+    h = soft_histogram(C, np.array([[False, True, False]]))
+    assert h.sum() == pytest.approx(1.0)
+    # only 0.9 counted: 0.9·99 = 89.1 → 0.9 to bin 89, 0.1 to bin 90
+    assert h[89] == pytest.approx(0.9, abs=1e-6) and h[90] == pytest.approx(0.1, abs=1e-6)
+    assert h[:89].sum() == 0 and h[91:].sum() == 0
+    h0 = soft_histogram(C, np.zeros((1, 3), bool))
+    assert h0[0] == 1.0 and h0.sum() == 1.0
+    with pytest.raises(ValueError, match=r"\(3, 1\)"):
+        soft_histogram(C, np.zeros((3, 1), bool))
+
+
+def test_soft_histogram_torch_matches_numpy_batched_and_is_differentiable():
+    rng = np.random.default_rng(2)
+    C = rng.random((3, 1, H, W))
+    valid = rng.random((3, 1, H, W)) > 0.3
+    valid[2] = False
+    ht = RT.soft_histogram(torch.from_numpy(C), torch.from_numpy(valid))
+    assert ht.shape == (3, 100)
+    for b in range(3):
+        np.testing.assert_allclose(ht[b].numpy(), soft_histogram(C[b, 0], valid[b, 0]), atol=1e-6)
+    assert torch.allclose(ht.sum(1), torch.ones(3, dtype=torch.float64))
+    # gradcheck on a tiny input away from the bin centres (kinks of the kernel)
+    x = torch.tensor([[[[0.123, 0.456], [0.777, 0.301]]]], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda c: RT.soft_histogram(c, bins=10), (x,))
+
+
+# ---------------------------------------------------------------- rigid map / fusion
+
+
+def test_rigid_map_values_and_broadcast():
+    C = np.array([[0.0, 0.3, 0.5, 1.0]])
+    m = rigid_map(C, 0.3, alpha=10.0)
+    np.testing.assert_allclose(m, 1 - 1 / (1 + np.exp(-10 * (C - 0.3))), atol=1e-7)
+    assert m[0, 1] == pytest.approx(0.5)
+    assert np.all(np.diff(m[0]) < 0)
+    assert rigid_map(np.array([[-1e5, 1e5]]), 0.5).tolist() == [[1.0, 0.0]]  # no overflow
+    Ct = torch.tensor(C).view(1, 1, 1, 4).repeat(2, 1, 1, 1)
+    for g in (torch.tensor([0.3, 0.8]), torch.tensor([[0.3], [0.8]])):
+        mt = RT.rigid_map(Ct, g, alpha=10.0)
+        np.testing.assert_allclose(mt[0, 0, 0].numpy(), m[0], atol=1e-7)
+        np.testing.assert_allclose(mt[1, 0, 0].numpy(), rigid_map(C, 0.8, 10.0)[0], atol=1e-7)
+    np.testing.assert_allclose(RT.rigid_map(Ct, 0.3, 10.0)[1, 0, 0].numpy(), m[0], atol=1e-7)
+    with pytest.raises(ValueError, match=r"\(3,\)"):
+        RT.rigid_map(Ct, torch.ones(3))
+
+
+def test_fuse():
+    fr = np.zeros((2, 3, 2), np.float32)
+    fr[...] = [1.0, -1.0]
+    fo = np.zeros_like(fr)
+    fo[...] = [5.0, 3.0]
+    M = np.array([[1.0, 0.0, 0.25], [0.5, 1.0, 0.0]], np.float32)
+    F = fuse(M, fr, fo)
+    np.testing.assert_allclose(F[0, 2], [0.25 * 1 + 0.75 * 5, 0.25 * -1 + 0.75 * 3])
+    np.testing.assert_allclose(F[0, 0], [1, -1])
+    np.testing.assert_allclose(F[0, 1], [5, 3])
+    Ft = RT.fuse(to_t(M), to_t(fr), to_t(fo))
+    np.testing.assert_allclose(Ft[0].permute(1, 2, 0).numpy(), F, atol=1e-6)
+    with pytest.raises(ValueError, match=r"\(3, 2\)"):
+        fuse(np.ones((3, 2)), fr, fo)
+
+
+# ---------------------------------------------------------------- boundary MLP
+
+
+def test_boundary_mlp_matches_torch_sequential():
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(
+        torch.nn.Linear(100, 32), torch.nn.ReLU(), torch.nn.Linear(32, 1), torch.nn.Sigmoid()
+    ).double()
+    assert sum(p.numel() for p in net.parameters()) == 3265
+    sd = net.state_dict()
+    mlp = BoundaryMLP(sd["0.weight"], sd["0.bias"], sd["2.weight"], sd["2.bias"])
+    mlp2 = BoundaryMLP({"rfm.mlp." + k: v for k, v in sd.items()})
+    assert mlp.n_params == 3265
+    rng = np.random.default_rng(3)
+    hs = rng.dirichlet(np.ones(100), size=5) * 3
+    ref = net(torch.from_numpy(hs)).detach().numpy()[:, 0]
+    np.testing.assert_allclose(mlp(hs), ref, atol=1e-12)
+    np.testing.assert_allclose(mlp2(hs), ref, atol=1e-12)
+    g = mlp(hs[0])
+    assert isinstance(g, float) and g == pytest.approx(ref[0], abs=1e-12)
+    with pytest.raises(ValueError, match=r"\(99,\)"):
+        mlp(np.zeros(99))
+    with pytest.raises(ValueError, match="w1"):
+        BoundaryMLP(np.zeros((32, 100)), np.zeros(31), np.zeros((1, 32)), np.zeros(1))
+
+
+def test_boundary_mlp_npz_round_trip(tmp_path):
+    rng = np.random.default_rng(4)
+    m = BoundaryMLP(rng.normal(size=(32, 100)), rng.normal(size=32), rng.normal(size=(1, 32)), rng.normal(size=1))
+    m.save_npz(tmp_path / "g.npz")
+    m2 = BoundaryMLP.from_npz(tmp_path / "g.npz")
+    h = rng.random(100)
+    assert m2(h) == m(h)
+
+
+# ---------------------------------------------------------------- end to end
+
+
+def test_rigid_map_separates_moving_rectangle():
+    # A static street seen from a moving camera: F^o = F^r (+ 0.2 px noise)
+    # except inside one independently moving rectangle.
+    Hs, Ws = 60, 100
+    K = np.array([[90.0, 0, 48.7], [0, 80.0, 27.4], [0, 0, 1]])
+    ys, xs = np.mgrid[0:Hs, 0:Ws].astype(np.float64)
+    yn = (ys - K[1, 2]) / K[1, 1]
+    depth = np.where(yn > 0, np.minimum(1.6 / np.maximum(yn, 1e-9), 30.0), 30.0).astype(np.float32)
+    T = from_rt(exp_so3(np.deg2rad([0.0, 1.0, 0.0])), [0.0, 0.0, 1.0])
+    fr, valid = rigid_flow(depth, T, K)
+    rng = np.random.default_rng(5)
+    fo = fr + rng.normal(0, 0.2, fr.shape).astype(np.float32)
+    moving = np.zeros((Hs, Ws), bool)
+    moving[20:45, 55:85] = True
+    fo[moving] += np.array([4.0, -1.5], np.float32)
+    C = residual_map(fo, fr, valid)
+    M = rigid_map(C, 0.5)
+    pred = M < 0.5
+    iou = (pred & moving).sum() / (pred | moving).sum()
+    assert iou > 0.9, iou
+    fused = fuse(M, fr, fo)
+    np.testing.assert_allclose(fused[moving], fo[moving], atol=0.02)  # moving: optical flow kept
+    assert np.abs(fused[~moving] - fr[~moving]).mean() < 0.01  # static: rigid flow
+    # torch gives the same mask
+    Mt = RT.rigid_map(RT.residual_map(to_t(fo), to_t(fr), to_t(valid.astype(float))), 0.5)
+    np.testing.assert_allclose(Mt[0, 0].numpy(), M, atol=1e-5)
+
+
+def test_shape_errors():
+    with pytest.raises(ValueError, match=r"\(24, 40, 3\)"):
+        residual_map(np.zeros((H, W, 3)), np.zeros((H, W, 2)))
+    with pytest.raises(ValueError, match=r"\(1, 3, 24, 40\)"):
+        RT.residual_map(torch.zeros(1, 3, H, W), torch.zeros(1, 2, H, W))
+    with pytest.raises(ValueError, match=r"\(2, 2, 24, 40\)"):
+        RT.soft_histogram(torch.zeros(2, 2, H, W))
