@@ -9,7 +9,7 @@ import numpy as np
 __all__ = ["FrameSample"]
 
 
-@dataclass
+@dataclass(eq=False)
 class FrameSample:
     """A frame pair (left t, left t+1, right t) at one resolution ``(H, W)``.
 
@@ -24,6 +24,9 @@ class FrameSample:
         valid_disp: ``(H, W)`` bool, or None.
         obj_map: ``(H, W)`` integer labels, 0 = background / static, or None.
         T_t1_t: ``(4, 4)`` float64 pose mapping camera-t points into camera t+1, or None.
+
+    Equality is identity (the fields are arrays); build modified copies with
+    ``dataclasses.replace``.
     """
 
     name: str

@@ -100,18 +100,20 @@ def resize_sparse(values: np.ndarray, valid: np.ndarray, hw: tuple[int, int]) ->
         ((dy, dx) for dy in range(-ry, ry + 1) for dx in range(-rx, rx + 1)),
         key=lambda o: (o[0] ** 2 + o[1] ** 2, o),
     )
-    out = np.zeros((h2, w2) + v.shape[2:], dtype=v.dtype)
+    choice = np.zeros((h2, w2), np.int64)  # flat source index per output pixel
     filled = np.zeros((h2, w2), bool)
+    flat_valid = m.ravel()
     for dy, dx in offsets:
         iy, ay = cy[dy + ry]
         ix, ax = cx[dx + rx]
-        take = m[iy[:, None], ix[None, :]] & ay[:, None] & ax[None, :] & ~filled
-        if take.any():
-            src = v[iy[:, None], ix[None, :]]
-            out[take] = src[take]
-            filled |= take
+        idx = iy[:, None] * w + ix[None, :]
+        take = flat_valid[idx] & ay[:, None] & ax[None, :] & ~filled
+        choice[take] = idx[take]
+        filled |= take
         if filled.all():
             break
+    out = v.reshape((h * w,) + v.shape[2:])[choice]
+    out[~filled] = 0
     return out, filled
 
 

@@ -33,7 +33,7 @@ __all__ = [
 ]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class StereoCalib:
     """A rectified stereo pair: left camera 2, right camera 3.
 
@@ -64,6 +64,18 @@ class StereoCalib:
         object.__setattr__(self, "P2", P2)
         object.__setattr__(self, "P3", P3)
         object.__setattr__(self, "baseline", float(self.baseline))
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, StereoCalib):
+            return NotImplemented
+        return (
+            self.baseline == other.baseline
+            and np.array_equal(self.K, other.K)
+            and np.array_equal(self.P2, other.P2)
+            and np.array_equal(self.P3, other.P3)
+        )
+
+    __hash__ = None  # type: ignore[assignment]  # holds arrays
 
     @property
     def fx(self) -> float:
@@ -178,7 +190,8 @@ def write_calib_cam_to_cam(
 
     Writes the keys a KITTI reader expects for cameras 00–03: ``S_xx`` (image
     size, width height), ``K_xx``, ``D_xx`` (zero distortion), ``R_xx``
-    (identity), ``T_xx`` (camera position relative to camera 0), ``S_rect_xx``,
+    (identity), ``T_xx`` (translation from camera-0 to camera-xx coordinates,
+    ``K⁻¹·P_rect_xx[:, 3]``, KITTI's sign), ``S_rect_xx``,
     ``R_rect_xx`` (identity) and ``P_rect_xx``, plus ``calib_time`` and
     ``corner_dist``. ``P0``/``P1`` default to the reference camera
     ``[K | 0]`` (a grayscale pair is not simulated). ``image_hw`` (H, W)
