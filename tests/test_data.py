@@ -321,3 +321,19 @@ def test_fit_size_and_sample_shape_errors():
         FrameSample("x", *[np.zeros((H, W, 3), np.float32)] * 3, K=np.zeros((3, 4)), baseline=1.0)
     with pytest.raises(ValueError, match="hw"):
         resize_sample(_sample(), (0, 5))
+
+
+def test_image_2_naming_with_calib_txt_and_no_torch(tmp_path):
+    base = tmp_path / "training"
+    write_image(base / "image_2" / "000003_10.png", _img(0))
+    write_image(base / "image_2" / "000003_11.png", _img(1))
+    write_image(base / "image_3" / "000003_10.png", _img(2))
+    write_calib_txt(base / "calib" / "000003.txt", P2, P2, P2, P3)
+    s = Kitti2015(tmp_path)[0]
+    assert s.name == "000003" and s.baseline == pytest.approx(B)
+
+    import subprocess
+    import sys
+
+    code = "import sys, effiscene.io, effiscene.data; sys.exit('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0

@@ -403,3 +403,16 @@ def test_pfm_corrupt(tmp_path):
     (tmp_path / "zero.pfm").write_bytes(b"Pf\n1 1\n0\n" + b"\x00" * 4)
     with pytest.raises(FormatError, match="zero.pfm.*scale"):
         read_pfm(tmp_path / "zero.pfm")
+
+
+def test_stereo_calib_equality_and_rgba(tmp_path):
+    a = StereoCalib(K=_P(700, 690, 400.5, 120.25, 0)[:, :3], baseline=0.5,
+                    P2=_P(700, 690, 400.5, 120.25, 0), P3=_P(700, 690, 400.5, 120.25, 0.5))
+    b = StereoCalib(K=a.K.copy(), baseline=0.5, P2=a.P2.copy(), P3=a.P3.copy())
+    assert a == b and a != a.scaled((240, 800), (120, 400))
+    with pytest.raises(ValueError):
+        a.K[0, 0] = 1.0  # read-only arrays in a frozen dataclass
+    bgra = np.zeros((H, W, 4), np.uint8)
+    bgra[2, 3] = (255, 0, 0, 7)  # pure blue, almost transparent
+    cv2.imwrite(str(tmp_path / "a.png"), bgra)
+    np.testing.assert_array_equal(read_image(tmp_path / "a.png")[2, 3], [0, 0, 1])
