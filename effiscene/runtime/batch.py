@@ -15,7 +15,8 @@
   poses of the left camera, chained from the pairwise ``T_t1_t``:
   ``T_w_t1 = T_w_t @ inv(T_t1_t)``, the first pose the identity.
 
-``progress`` is an optional callable ``progress(done, total, name)`` called
+``progress`` is optional: a ``rich.progress.Progress`` (a task is added to it
+and advanced per item) or a callable ``progress(done, total, name)`` called
 once before the first item (``done = 0``) and after each item.
 """
 
@@ -23,7 +24,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Any, Callable, Optional
 
 import numpy as np
 
@@ -34,7 +35,19 @@ __all__ = ["SUBMISSION_DIRS", "predict_kitti", "predict_odometry", "chain_poses"
 #: Folders of the submission layout.
 SUBMISSION_DIRS = ("flow", "disp_0", "flow_optical", "flow_rigid", "motion", "pose")
 
-Progress = Optional[Callable[[int, int, str], None]]
+Progress = Optional[Any]
+
+
+def _reporter(progress: Progress, description: str, total: int) -> Callable[[int, int, str], None]:
+    """A ``(done, total, name)`` callable over a rich Progress, a callable, or None."""
+    if progress is None:
+        return lambda done, n, name: None
+    if hasattr(progress, "add_task"):
+        task = progress.add_task(description, total=total, status="")
+        return lambda done, n, name: progress.update(task, completed=done, total=n, status=name)
+    if callable(progress):
+        return progress
+    raise TypeError(f"progress must be a rich Progress, a callable or None, got {type(progress).__name__}")
 
 
 def _stem(name: str) -> str:
@@ -52,24 +65,25 @@ def predict_kitti(
         root: dataset root (with ``training/``).
         out_dir: destination folder (created; existing files are overwritten).
         pipeline: a :class:`~effiscene.runtime.pipeline.Pipeline` (or anything with the same call).
-        progress: optional ``progress(done, total, name)``.
+        progress: optional rich Progress or ``progress(done, total, name)``.
 
     Returns:
-        The frame names written (``"NNNNNN"``), in dataset order.
+        One record per frame, in dataset order: ``{"name": "NNNNNN", "pose_valid",
+        "pnp_inliers", "timings_ms"}``.
     """
     from effiscene.data import Kitti2015
     from effiscene.io import write_disp_png, write_flow_png, write_image, write_pose_3x4
 
-    ds = Kitti2015(root)
+    ds = Kitti2015(root, load_gt=False)
     n = len(ds)
     if n == 0:
         raise InputError(root, "no frame pairs found (expected training/image_2/NNNNNN_10.png …)")
     out = Path(out_dir)
     for d in SUBMISSION_DIRS:
         (out / d).mkdir(parents=True, exist_ok=True)
-    names: list[str] = []
-    if progress:
-        progress(0, n, "")
+    records: list[dict[str, Any]] = []
+    report = _reporter(progress, "infer", n)
+    report(0, n, "")
     for i in range(n):
         s = ds[i]
         stem = _stem(s.name)
@@ -81,10 +95,12 @@ def predict_kitti(
         write_flow_png(out / "flow_rigid" / f, r.flow_rigid, valid=r.rigid_valid)
         write_image(out / "motion" / f, r.moving.astype(np.uint8) * 255)
         write_pose_3x4(out / "pose" / f"{stem}.txt", r.T_t1_t)
-        names.append(stem)
-        if progress:
-            progress(i + 1, n, stem)
-    return names
+        records.append(
+            {"name": stem, "pose_valid": bool(r.pose_valid), "pnp_inliers": int(r.pnp_inliers),
+             "timings_ms": dict(r.timings_ms)}
+        )
+        report(i + 1, n, stem)
+    return records
 
 
 def chain_poses(rel: np.ndarray | list[np.ndarray]) -> np.ndarray:
@@ -134,7 +150,7 @@ def predict_odometry(seq_dir: str | os.PathLike[str], pipeline, progress: Progre
     Args:
         seq_dir: ``ROOT/sequences/SS`` with ``image_2/``, ``image_3/`` and ``calib.txt``.
         pipeline: a :class:`~effiscene.runtime.pipeline.Pipeline`.
-        progress: optional ``progress(done, total, name)`` over the N−1 pairs.
+        progress: optional rich Progress or ``progress(done, total, name)`` over the N−1 pairs.
 
     Returns:
         ``(N, 4, 4)`` float64 camera-to-world poses of the left camera (first = identity).
@@ -145,8 +161,8 @@ def predict_odometry(seq_dir: str | os.PathLike[str], pipeline, progress: Progre
     calib = read_calib(calib_path)
     n = len(lefts) - 1
     rel = []
-    if progress:
-        progress(0, n, "")
+    report = _reporter(progress, "odometry", n)
+    report(0, n, "")
     prev = read_image(lefts[0])
     shape = prev.shape
     for i in range(n):
@@ -158,6 +174,5 @@ def predict_odometry(seq_dir: str | os.PathLike[str], pipeline, progress: Progre
         r = pipeline(prev, cur, right, calib.K, calib.baseline)
         rel.append(r.T_t1_t)
         prev = cur
-        if progress:
-            progress(i + 1, n, lefts[i + 1].stem)
+        report(i + 1, n, lefts[i + 1].stem)
     return chain_poses(rel)

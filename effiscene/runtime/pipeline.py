@@ -295,9 +295,9 @@ class Pipeline:
         t0 = lap("rfm", t0)
 
         # 8. fusion (F^o where F^r is undefined; M_R reported 1 there)
-        fused = np.asarray(rfm.fuse(M_R, flow_r, flow_o), dtype=np.float32)
-        fused = np.where(valid_r[..., None], fused, flow_o).astype(np.float32)
-        M_R = np.where(valid_r, M_R, np.float32(1.0)).astype(np.float32)
+        # F^r is 0 where invalid, so fusing with M_R·valid gives F^o there in one pass.
+        fused = np.asarray(rfm.fuse(M_R * valid_r, flow_r, flow_o), dtype=np.float32)
+        M_R[~valid_r] = 1.0
         t0 = lap("fusion", t0)
 
         # 9. back to the input size

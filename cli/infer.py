@@ -1,0 +1,262 @@
+"""``effiscene infer``: flow, depth, pose and motion of one stereo frame pair, or of a whole KITTI layout.
+
+One pair::
+
+    effiscene infer LEFT_T LEFT_T1 RIGHT_T -o OUT [--calib FILE | --fx --fy --cx --cy --baseline]
+
+writes the files of DESIGN §6 into OUT (``effiscene.runtime.writer``). A dataset::
+
+    effiscene infer --kitti ROOT -o OUT
+
+writes the KITTI submission layout (``effiscene.runtime.batch.predict_kitti``).
+``--classical`` runs the OpenCV DIS + SGBM peer, which needs no models. All
+output goes through ``staged_output``: a failed run leaves no OUT behind.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Optional
+
+import typer
+
+from effiscene.cli._common import (
+    JsonOpt,
+    ModelsOpt,
+    ThreadsOpt,
+    console,
+    default_models_dir,
+    guarded,
+    make_progress,
+    staged_output,
+    write_json,
+)
+from effiscene.errors import InputError
+
+__all__ = ["register", "infer", "resolve_calibration", "build_pipeline", "parse_size"]
+
+_CALIB_FLAGS = ("fx", "fy", "cx", "cy", "baseline")
+
+
+def parse_size(text: str | None) -> tuple[int, int] | None:
+    """``"256x832"`` → ``(256, 832)`` (H×W); ``None`` stays ``None``."""
+    if text is None:
+        return None
+    try:
+        h, w = (int(v) for v in text.lower().replace("×", "x").split("x"))
+    except ValueError:
+        raise InputError(None, f"--size must be HxW (e.g. 256x832), got {text!r}") from None
+    if h < 1 or w < 1:
+        raise InputError(None, f"--size must have positive sides, got {text!r}")
+    return h, w
+
+
+def resolve_calibration(
+    calib: Path | None,
+    fx: float | None,
+    fy: float | None,
+    cx: float | None,
+    cy: float | None,
+    baseline: float | None,
+):
+    """K ``(3, 3)`` and the baseline (metres) from ``--calib FILE`` or the five flags.
+
+    Raises:
+        InputError: neither given, both given, some flags missing, or a non-positive value.
+    """
+    import numpy as np
+
+    flags = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "baseline": baseline}
+    given = [k for k, v in flags.items() if v is not None]
+    if calib is not None:
+        if given:
+            raise InputError(
+                None, f"give either --calib or the flags, not both (got --calib and --{', --'.join(given)})"
+            )
+        from effiscene.io import read_calib
+
+        c = read_calib(calib)
+        return np.array(c.K, dtype=np.float64), float(c.baseline)
+    if not given:
+        raise InputError(
+            None, "missing calibration: give --calib FILE (KITTI calib) or --fx --fy --cx --cy --baseline"
+        )
+    missing = [k for k in _CALIB_FLAGS if flags[k] is None]
+    if missing:
+        raise InputError(
+            None, f"incomplete calibration: missing --{', --'.join(missing)} (or give --calib FILE)"
+        )
+    for k in ("fx", "fy", "baseline"):
+        if not flags[k] > 0:  # type: ignore[operator]
+            raise InputError(None, f"--{k} must be positive, got {flags[k]}")
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+    return K, float(baseline)  # type: ignore[arg-type]
+
+
+def build_pipeline(
+    models: Path | None,
+    threads: int,
+    variant: str,
+    classical: bool,
+    int8: bool = False,
+    size: tuple[int, int] | None = None,
+    pnp_mask: str = "photometric",
+):
+    """The ONNX pipeline from ``models`` (default models folder), or the OpenCV classical one."""
+    if variant not in ("pnp", "dnn"):
+        raise InputError(None, f"--variant must be pnp or dnn, got {variant!r}")
+    if classical:
+        if variant == "dnn":
+            raise InputError(None, "--classical has no pose network: use --variant pnp")
+        from effiscene.runtime import ClassicalPipeline
+
+        return ClassicalPipeline(threads=threads, models_dir=models, working_size=size, pnp_mask=pnp_mask)
+    from effiscene.runtime import Pipeline
+
+    return Pipeline.from_dir(
+        models if models is not None else default_models_dir(),
+        threads=threads,
+        variant=variant,
+        working_size=size,
+        int8=int8,
+        pnp_mask=pnp_mask,
+    )
+
+
+def _read_pair(left_t: Path, left_t1: Path, right_t: Path):
+    from effiscene.io import read_image
+
+    imgs = [read_image(p) for p in (left_t, left_t1, right_t)]
+    H, W = imgs[0].shape[:2]
+    for p, a in zip((left_t1, right_t), imgs[1:]):
+        h, w = a.shape[:2]
+        if (h, w) != (H, W):
+            raise InputError(p, f"is {w}x{h} but {left_t.name} is {W}x{H} (the three images must have one size)")
+    return imgs
+
+
+def _summary(report: dict[str, Any]) -> None:
+    from rich.table import Table
+
+    t = Table(title="effiscene infer", show_header=True)
+    t.add_column("stage")
+    t.add_column("ms", justify="right")
+    for k, v in report["timings_ms"].items():
+        t.add_row(k, f"{v:.1f}")
+    console.print(t)
+    tr = report["pose"]["T_t1_t"]
+    console.print(
+        f"pose valid: {report['pose_valid']}  PnP inliers: {report['pnp_inliers']}  "
+        f"t = ({tr[0][3]:.3f}, {tr[1][3]:.3f}, {tr[2][3]:.3f}) m  "
+        f"moving: {100 * report['moving_fraction']:.1f} %  working size: "
+        f"{report['working_size'][0]}x{report['working_size'][1]}  providers: {', '.join(report['providers']) or '-'}",
+        highlight=False,
+    )
+
+
+@guarded
+def infer(
+    left_t: Annotated[Optional[Path], typer.Argument(help="Left image at time t.", show_default=False)] = None,
+    left_t1: Annotated[Optional[Path], typer.Argument(help="Left image at time t+1.", show_default=False)] = None,
+    right_t: Annotated[Optional[Path], typer.Argument(help="Right image at time t.", show_default=False)] = None,
+    out: Annotated[Path, typer.Option("-o", "--out", help="Output folder.")] = ...,  # type: ignore[assignment]
+    kitti: Annotated[
+        Optional[Path], typer.Option("--kitti", help="Run over a whole KITTI 2015/2012 (or synth) layout instead.")
+    ] = None,
+    calib: Annotated[
+        Optional[Path],
+        typer.Option("--calib", help="KITTI calibration (calib_cam_to_cam.txt, KITTI 2012 or odometry calib.txt)."),
+    ] = None,
+    fx: Annotated[Optional[float], typer.Option("--fx", help="Focal length x (px) at the input resolution.")] = None,
+    fy: Annotated[Optional[float], typer.Option("--fy", help="Focal length y (px).")] = None,
+    cx: Annotated[Optional[float], typer.Option("--cx", help="Principal point x (px).")] = None,
+    cy: Annotated[Optional[float], typer.Option("--cy", help="Principal point y (px).")] = None,
+    baseline: Annotated[Optional[float], typer.Option("--baseline", help="Stereo baseline (m).")] = None,
+    models: ModelsOpt = None,
+    threads: ThreadsOpt = 2,
+    variant: Annotated[str, typer.Option("--variant", help="Pose by 'pnp' (PnP from flow+depth) or 'dnn' (PoseNet).")] = "pnp",
+    classical: Annotated[
+        bool, typer.Option("--classical", help="OpenCV DIS flow + SGBM stereo instead of the networks (no models needed).")
+    ] = False,
+    int8: Annotated[bool, typer.Option("--int8", help="Use the *.int8.onnx models where they exist.")] = False,
+    size: Annotated[
+        Optional[str], typer.Option("--size", help="Working size to aim at, HxW (aspect ratio kept). Default 256x832.")
+    ] = None,
+    pnp_mask: Annotated[
+        str, typer.Option("--pnp-mask", help="PnP point filter: photometric, fb (2nd flow pass) or none.")
+    ] = "photometric",
+    json_path: JsonOpt = None,
+) -> None:
+    """Flow, depth, camera pose and motion segmentation of a stereo frame pair.
+
+    Writes flow.png, flow_optical.png, flow_rigid.png (KITTI flow PNGs), disp.png,
+    depth.npy, pose.txt, motion.png, rigidity.png, *_vis.png pictures and
+    report.json into OUT. With --kitti, writes the KITTI submission layout
+    (flow/, disp_0/, flow_optical/, flow_rigid/, motion/, pose/).
+
+    Example: effiscene infer examples/left_t.png examples/left_t1.png examples/right_t.png --calib examples/calib.txt -o out/
+
+    Example: effiscene infer --kitti data/kitti2015 -o submission/ --threads 2
+    """
+    from effiscene.runtime.pipeline import PNP_MASKS
+
+    if pnp_mask not in PNP_MASKS:
+        raise InputError(None, f"--pnp-mask must be one of {', '.join(PNP_MASKS)}, got {pnp_mask!r}")
+    work = parse_size(size)
+    if kitti is not None:
+        if any(p is not None for p in (left_t, left_t1, right_t)):
+            raise InputError(None, "give either LEFT_T LEFT_T1 RIGHT_T or --kitti ROOT, not both")
+        if calib is not None or any(v is not None for v in (fx, fy, cx, cy, baseline)):
+            raise InputError(None, "--kitti reads each frame's own calibration: drop --calib / --fx ...")
+        kitti = Path(kitti)
+        if not kitti.is_dir():
+            raise InputError(kitti, "no such dataset folder")
+        pipeline = build_pipeline(models, threads, variant, classical, int8, work, pnp_mask)
+        from effiscene.runtime import predict_kitti
+
+        with staged_output(out) as tmp:
+            with make_progress() as progress:
+                records = predict_kitti(kitti, tmp, pipeline, progress=progress)
+        import numpy as np
+
+        ms = [r["timings_ms"]["total"] for r in records]
+        summary = {
+            "n": len(records),
+            "out": str(out),
+            "pose_valid": int(sum(r["pose_valid"] for r in records)),
+            "total_ms_median": float(np.median(ms)),
+            "providers": pipeline.providers,
+            "frames": records,
+        }
+        console.print(
+            f"{len(records)} frames → {out} (median {summary['total_ms_median']:.0f} ms a pair, "
+            f"{summary['pose_valid']} valid poses)",
+            highlight=False,
+        )
+        if json_path is not None:
+            write_json(json_path, summary)
+        return
+
+    names = {"LEFT_T": left_t, "LEFT_T1": left_t1, "RIGHT_T": right_t}
+    missing = [k for k, v in names.items() if v is None]
+    if missing:
+        raise InputError(None, f"missing {' '.join(missing)}: give LEFT_T LEFT_T1 RIGHT_T, or --kitti ROOT")
+    K, B = resolve_calibration(calib, fx, fy, cx, cy, baseline)
+    imgs = _read_pair(left_t, left_t1, right_t)  # type: ignore[arg-type]
+    pipeline = build_pipeline(models, threads, variant, classical, int8, work, pnp_mask)
+    result = pipeline(imgs[0], imgs[1], imgs[2], K, B)
+    from effiscene.runtime.writer import build_report, write_result
+
+    inputs = {"left_t": left_t, "left_t1": left_t1, "right_t": right_t, "left_t_image": imgs[0]}
+    with staged_output(out) as tmp:
+        write_result(tmp, result, inputs=inputs)
+    report = build_report(result, inputs)
+    _summary(report)
+    console.print(f"wrote {out}", highlight=False)
+    if json_path is not None:
+        write_json(json_path, report)
+
+
+def register(app: typer.Typer) -> None:
+    """Add ``infer`` to the effiscene app."""
+    app.command("infer", no_args_is_help=True)(infer)
