@@ -72,5 +72,30 @@ def main() -> None:
               f"n={res.n_points} inl={res.inliers} rot={rot:.4f} deg trans={tr * 1e3:.2f} mm ({rel * 100:.2f} %)")
 
 
+    # The other numpy geometry/RfM stages of the runtime at the same size.
+    from effiscene import rfm
+    from effiscene.geometry import fb_consistency, warp_backward
+
+    img = rng.random((H, W, 3)).astype(np.float32)
+    fr, valid = rigid_flow(depth, T, K)
+    C = rfm.residual_map(flow, fr, valid)
+    stages = [
+        ("rigid_flow", lambda: rigid_flow(depth, T, K)),
+        ("warp_backward (H, W, 3)", lambda: warp_backward(img, flow)),
+        ("fb_consistency", lambda: fb_consistency(flow, -flow)),
+        ("rfm residual+hist+map+fuse", lambda: rfm.fuse(
+            rfm.rigid_map(rfm.residual_map(flow, fr, valid), 0.5), fr, flow)),
+        ("rfm soft_histogram", lambda: rfm.soft_histogram(C, valid)),
+    ]
+    for name, fn in stages:
+        fn()
+        ts = []
+        for _ in range(args.runs):
+            t0 = time.perf_counter()
+            fn()
+            ts.append((time.perf_counter() - t0) * 1e3)
+        print(f"{name:36s} median {np.median(ts):6.2f} ms  [min {min(ts):6.2f}, max {max(ts):6.2f}]")
+
+
 if __name__ == "__main__":
     main()

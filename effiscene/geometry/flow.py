@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import Z_EPS, backproject, check_K, project
+from .camera import Z_EPS, check_K
 from .pose import check_T
 
 __all__ = ["rigid_flow", "warp_backward", "fb_consistency", "inside_image", "bilinear_sample"]
@@ -54,16 +54,19 @@ def rigid_flow(
     d = depth.astype(np.float64, copy=False)
     finite = np.isfinite(d)
     d = np.where(finite, d, 0.0)
-    pts = backproject(d, K)
-    pts1 = pts @ T[:3, :3].T + T[:3, 3]
-    pix, z = project(pts1, K)
     H, W = d.shape
+    # K·(R·d·K⁻¹·p + t) = d·(K R K⁻¹)·p + K t: one 3x3 product, then broadcasts
+    # of a row vector x (1, W) and a column vector y (H, 1); no (H, W, 3) arrays.
+    M = K @ T[:3, :3] @ np.linalg.inv(K)
+    k = K @ T[:3, 3]
     xs = np.arange(W, dtype=np.float64)[None, :]
     ys = np.arange(H, dtype=np.float64)[:, None]
-    valid = finite & (d > 0) & (z > eps)
+    qz = d * (M[2, 0] * xs + M[2, 1] * ys + M[2, 2]) + k[2]
+    valid = finite & (d > 0) & (qz > eps)
+    zs = np.where(valid, qz, 1.0)
     flow = np.empty((H, W, 2), dtype=np.float32)
-    flow[..., 0] = np.where(valid, pix[..., 0] - xs, 0.0)
-    flow[..., 1] = np.where(valid, pix[..., 1] - ys, 0.0)
+    flow[..., 0] = np.where(valid, (d * (M[0, 0] * xs + M[0, 1] * ys + M[0, 2]) + k[0]) / zs - xs, 0.0)
+    flow[..., 1] = np.where(valid, (d * (M[1, 0] * xs + M[1, 1] * ys + M[1, 2]) + k[1]) / zs - ys, 0.0)
     return flow, valid
 
 
@@ -89,30 +92,37 @@ def bilinear_sample(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray
         raise ValueError(f"x and y must have the same shape, got {x.shape} and {y.shape}")
     H, W = img.shape[:2]
     dtype = np.float64 if img.dtype == np.float64 else np.float32
-    src = img.astype(dtype, copy=False)
     fin = np.isfinite(x) & np.isfinite(y)
-    # Far outside: every neighbour is out of bounds, so the sample is 0.
-    x = np.where(fin, np.clip(x, -2.0, W + 1.0), -2.0)
-    y = np.where(fin, np.clip(y, -2.0, H + 1.0), -2.0)
-    x0 = np.floor(x)
-    y0 = np.floor(y)
-    fx1 = (x - x0).astype(dtype)
-    fy1 = (y - y0).astype(dtype)
-    x0 = x0.astype(np.int64)
-    y0 = y0.astype(np.int64)
-    out = None
-    for dy, wy in ((0, 1 - fy1), (1, fy1)):
-        yi = y0 + dy
-        oky = (yi >= 0) & (yi < H)
-        yc = np.clip(yi, 0, H - 1)
-        for dx, wx in ((0, 1 - fx1), (1, fx1)):
-            xi = x0 + dx
-            ok = oky & (xi >= 0) & (xi < W)
-            w = np.where(ok, wx * wy, 0).astype(dtype)
-            v = src[yc, np.clip(xi, 0, W - 1)]
-            term = v * (w[..., None] if src.ndim == 3 else w)
-            out = term if out is None else out + term
-    return out
+    # Beyond [-1, W] every neighbour is padding (below), so clipping there is exact.
+    x = np.where(fin, np.clip(x, -1.0, float(W)), -1.0)
+    y = np.where(fin, np.clip(y, -1.0, float(H)), -1.0)
+    x0 = np.clip(np.floor(x), -1, W - 1)
+    y0 = np.clip(np.floor(y), -1, H - 1)
+    wx = (x - x0).astype(dtype).reshape(-1)
+    wy = (y - y0).astype(dtype).reshape(-1)
+    one = dtype(1)
+    w00 = (one - wx) * (one - wy)
+    w01 = wx * (one - wy)
+    w10 = (one - wx) * wy
+    w11 = wx * wy
+    Wp = W + 2
+    b00 = ((y0 + 1).astype(np.int64) * Wp + (x0 + 1).astype(np.int64)).reshape(-1)
+    b01, b10, b11 = b00 + 1, b00 + Wp, b00 + Wp + 1
+    planes = img[..., None] if img.ndim == 2 else img
+    C = planes.shape[2]
+    out = np.empty((C, b00.size), dtype=dtype)
+    plane = np.zeros((H + 2, Wp), dtype=dtype)
+    for c in range(C):
+        # Zero-pad by one pixel: a neighbour outside the image reads 0, which is
+        # grid_sample's padding_mode="zeros" without per-corner masks. Planar
+        # 1-D gathers are several times faster than gathering (N, C) rows.
+        plane[1:-1, 1:-1] = planes[..., c]
+        p = plane.reshape(-1)
+        out[c] = w00 * p[b00] + w01 * p[b01] + w10 * p[b10] + w11 * p[b11]
+    shape = x.shape
+    if img.ndim == 2:
+        return out[0].reshape(shape)
+    return np.ascontiguousarray(out.T).reshape(shape + (C,))
 
 
 def inside_image(flow: np.ndarray) -> np.ndarray:
@@ -174,9 +184,10 @@ def fb_consistency(
     if flow_fw.shape != flow_bw.shape:
         raise ValueError(f"flow_fw {flow_fw.shape} and flow_bw {flow_bw.shape} must have the same shape")
     bw_w, inside = warp_backward(flow_bw, flow_fw)
-    f = flow_fw.astype(np.float64, copy=False)
-    b = bw_w.astype(np.float64, copy=False)
-    lhs = np.sum((f + b) ** 2, axis=-1)
-    rhs = alpha1 * (np.sum(f**2, axis=-1) + np.sum(b**2, axis=-1)) + alpha2
+    f = flow_fw.astype(bw_w.dtype, copy=False)
+    fu, fv, bu, bv = f[..., 0], f[..., 1], bw_w[..., 0], bw_w[..., 1]
+    su, sv = fu + bu, fv + bv
+    lhs = su * su + sv * sv
+    rhs = alpha1 * (fu * fu + fv * fv + bu * bu + bv * bv) + alpha2
     with np.errstate(invalid="ignore"):
         return (lhs < rhs) & inside
