@@ -1,0 +1,290 @@
+"""Natural-image textures for the synthetic scenes, with mip-mapped trilinear sampling.
+
+The photographs are the sample images that ship inside the scikit-image wheel
+(``skimage/data/*.png|jpg``), read straight from the installed package folder
+with OpenCV (scikit-image itself is never imported). The motorcycle stereo pair
+is reserved for evaluation and is never used as a texture. When scikit-image is
+not installed, a deterministic procedural bank (band-limited noise) is used
+instead and :attr:`TextureBank.natural` is ``False``.
+
+Every texture is normalised (mean ~0.5, std ~0.2 per channel before tinting),
+resized to power-of-two sides (128–512) and mip-mapped by exact 2×2 box
+halving, so a texel of level L covers 2**L texels of level 0 with centres
+aligned (``s_L = (s_0 + 0.5) / 2**L - 0.5``). All levels of all textures are
+packed into one flat ``(N, 3)`` float32 array; sampling gathers from it with
+mirrored repetition (period 2·w), so textures tile without seams.
+
+Texture coordinates (s, t) are in level-0 texels: s along the texture's
+columns, t along its rows.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "TextureBank",
+    "load_bank",
+    "TEXTURE_FILES",
+    "GROUP_ROAD",
+    "GROUP_SIDEWALK",
+    "GROUP_FACADE",
+    "GROUP_OBJECT",
+]
+
+# file name -> is_colour. page.png is left out (its ICC profile makes libpng warn).
+TEXTURE_FILES: tuple[str, ...] = (
+    "astronaut.png",
+    "brick.png",
+    "camera.png",
+    "cell.png",
+    "chelsea.png",
+    "coffee.png",
+    "coins.png",
+    "grass.png",
+    "gravel.png",
+    "hubble_deep_field.jpg",
+    "ihc.png",
+    "moon.png",
+    "retina.jpg",
+    "rocket.jpg",
+    "text.png",
+)
+_RESERVED = ("motorcycle_left.png", "motorcycle_right.png")
+
+# Which textures suit which surface (indices into TEXTURE_FILES, by name).
+GROUP_ROAD = ("gravel.png", "moon.png", "grass.png")
+GROUP_SIDEWALK = ("brick.png", "gravel.png", "coins.png", "grass.png", "cell.png")
+GROUP_FACADE = (
+    "astronaut.png", "brick.png", "camera.png", "chelsea.png", "coffee.png", "ihc.png",
+    "retina.jpg", "rocket.jpg", "text.png", "coins.png", "hubble_deep_field.jpg",
+    "cell.png",
+)
+GROUP_OBJECT = (
+    "astronaut.png", "chelsea.png", "coffee.png", "rocket.jpg", "ihc.png", "retina.jpg",
+    "camera.png", "coins.png", "brick.png",
+)
+
+_LEVELS = 6  # level 5 is 1/32 of the base: sides must be divisible by 32
+
+
+@dataclass(frozen=True)
+class TextureBank:
+    """All textures, all mip levels, packed for vectorised sampling.
+
+    Attributes:
+        names: texture names, index = texture id.
+        flat: ``(N, 3)`` float32 RGB texels of every level of every texture
+            (``packed`` holds the same as RGBA8 in one uint32 per texel, used for sampling).
+        offset: ``(T, L)`` int64 start row of (texture, level) in ``flat``.
+        width, height: ``(T, L)`` int64 size of each level.
+        levels: number of mip levels L.
+        natural: ``True`` when the scikit-image photographs were found.
+    """
+
+    names: tuple[str, ...]
+    flat: np.ndarray
+    offset: np.ndarray
+    width: np.ndarray
+    height: np.ndarray
+    levels: int
+    natural: bool
+    packed: np.ndarray = field(init=False, repr=False)
+    log2w: np.ndarray = field(init=False, repr=False)
+    log2h: np.ndarray = field(init=False, repr=False)
+    offset32: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.flat.shape[0] >= 2**31:
+            raise ValueError(f"texture bank too large for int32 indices: {self.flat.shape}")
+        rgba = np.zeros((self.flat.shape[0], 4), np.uint8)
+        rgba[:, :3] = np.round(np.clip(self.flat, 0.0, 1.0) * 255.0)
+        object.__setattr__(self, "packed", rgba.view(np.uint32).ravel())
+        object.__setattr__(self, "log2w", np.log2(self.width).astype(np.int32))
+        object.__setattr__(self, "log2h", np.log2(self.height).astype(np.int32))
+        object.__setattr__(self, "offset32", self.offset.astype(np.int32))
+
+    def ids(self, group: tuple[str, ...]) -> np.ndarray:
+        """Texture ids of the names in ``group`` that the bank holds (all ids if none)."""
+        ids = [self.names.index(n) for n in group if n in self.names]
+        return np.asarray(ids if ids else range(len(self.names)), dtype=np.int64)
+
+    def sample(
+        self, tex: np.ndarray, s: np.ndarray, t: np.ndarray, footprint: np.ndarray
+    ) -> np.ndarray:
+        """Trilinear, mirror-repeated lookup.
+
+        Args:
+            tex: ``(n,)`` integer texture ids.
+            s, t: ``(n,)`` float32 texture coordinates in level-0 texels (column, row).
+            footprint: ``(n,)`` size of the screen pixel in level-0 texels; selects
+                the mip level ``log2(footprint)`` (blend of the two nearest).
+
+        Returns:
+            ``(n, 3)`` float32 RGB in [0, 1].
+        """
+        tex = np.asarray(tex)
+        if not (tex.shape == s.shape == t.shape == footprint.shape) or tex.ndim != 1:
+            raise ValueError(
+                f"tex, s, t, footprint must be 1-D of one length, got {tex.shape}, "
+                f"{s.shape}, {t.shape}, {footprint.shape}"
+            )
+        tex = tex.astype(np.int32, copy=False)
+        lev = np.log2(np.maximum(footprint, np.float32(1e-6)).astype(np.float32))
+        np.clip(lev, 0.0, self.levels - 1.0, out=lev)
+        l0 = np.minimum(lev.astype(np.int32), np.int32(self.levels - 2))
+        frac = (lev - l0)[:, None]
+        s = s.astype(np.float32, copy=False)
+        t = t.astype(np.float32, copy=False)
+        a = self._bilinear(tex, l0, s, t)
+        b = self._bilinear(tex, l0 + np.int32(1), s, t)
+        b -= a
+        b *= frac
+        a += b
+        return a[:, :3] * np.float32(1.0 / 255.0)
+
+    def _bilinear(self, tex: np.ndarray, lev: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Bilinear lookup at one level per sample: ``(n, 4)`` float32 in [0, 255]."""
+        # Level sizes are powers of two: mirrored repetition is bit arithmetic.
+        # Texels are packed RGBA8 in one uint32, so a tap is a single 4-byte gather.
+        k = tex * np.int32(self.levels) + lev
+        lw = self.log2w.ravel()[k]
+        lh = self.log2h.ravel()[k]
+        off = self.offset32.ravel()[k]
+        scale = np.ldexp(np.float32(1.0), -lev).astype(np.float32)
+        sl = (s + np.float32(0.5)) * scale - np.float32(0.5)
+        tl = (t + np.float32(0.5)) * scale - np.float32(0.5)
+        s0f = np.floor(sl)
+        t0f = np.floor(tl)
+        fs = (sl - s0f)[:, None]
+        ft = (tl - t0f)[:, None]
+        s0 = s0f.astype(np.int32)
+        t0 = t0f.astype(np.int32)
+        c0 = _mirror_pow2(s0, lw)
+        c1 = _mirror_pow2(s0 + np.int32(1), lw)
+        r0 = (_mirror_pow2(t0, lh) << lw) + off
+        r1 = (_mirror_pow2(t0 + np.int32(1), lh) << lw) + off
+        f = self.packed
+
+        def tap(i: np.ndarray) -> np.ndarray:
+            return f[i].view(np.uint8).reshape(-1, 4).astype(np.float32)
+
+        top = tap(r0 + c0)
+        x = tap(r0 + c1)
+        x -= top
+        x *= fs
+        top += x
+        bot = tap(r1 + c0)
+        x = tap(r1 + c1)
+        x -= bot
+        x *= fs
+        bot += x
+        bot -= top
+        bot *= ft
+        top += bot
+        return top
+
+
+def _mirror_pow2(i: np.ndarray, log2n: np.ndarray) -> np.ndarray:
+    """Mirrored repetition of int32 index ``i`` into ``[0, 2**log2n)`` (period 2·n).
+
+    With n a power of two: m = i mod 2n (bit mask, also right for negative i in
+    two's complement); where m >= n the mirror 2n − 1 − m equals m XOR (2n − 1).
+    """
+    mask = (np.int32(2) << log2n) - np.int32(1)
+    m = i & mask
+    flip = -((m >> log2n) & np.int32(1)) & mask
+    return m ^ flip
+
+
+def _skimage_data_dir() -> str | None:
+    spec = importlib.util.find_spec("skimage")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    d = os.path.join(list(spec.submodule_search_locations)[0], "data")
+    return d if os.path.isdir(d) else None
+
+
+def _prepare(img: np.ndarray) -> np.ndarray:
+    """uint8/uint16 gray/RGB(A) BGR image -> normalised float32 RGB, power-of-two sides."""
+    if img.dtype == np.uint16:
+        img = (img / 257.0).astype(np.uint8)
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    img = np.ascontiguousarray(img[:, :, :3][:, :, ::-1])  # BGR(A) -> RGB
+    h, w = img.shape[:2]
+    # Power-of-two sides in [128, 512] (slight aspect change at most ×1.4).
+    ph = int(2 ** np.clip(np.round(np.log2(h)), 7, 9))
+    pw = int(2 ** np.clip(np.round(np.log2(w)), 7, 9))
+    interp = cv2.INTER_AREA if ph * pw < h * w else cv2.INTER_CUBIC
+    x = cv2.resize(img, (pw, ph), interpolation=interp).astype(np.float32) / 255.0
+    # Contrast normalisation: same mean / spread for every photograph, so dark
+    # ones (hubble, moon) are as textured as bright ones.
+    mean = x.mean(axis=(0, 1), keepdims=True)
+    std = x.reshape(-1, 3).std(axis=0).mean()
+    x = 0.5 + (x - mean) * (0.2 / max(float(std), 1e-3))
+    return np.clip(x, 0.02, 0.98).astype(np.float32)
+
+
+def _procedural(seed: int) -> np.ndarray:
+    """Band-limited colour noise, 256×256, used when scikit-image is absent."""
+    rng = np.random.default_rng([7, seed])
+    acc = np.zeros((256, 256, 3), np.float32)
+    for octave in range(1, 7):
+        n = 2**octave
+        small = rng.random((n, n, 3), dtype=np.float32)
+        acc += cv2.resize(small, (256, 256), interpolation=cv2.INTER_CUBIC) / octave
+    acc -= acc.mean(axis=(0, 1), keepdims=True)
+    acc *= 0.2 / max(float(acc.std()), 1e-3)
+    return np.clip(acc + 0.5, 0.02, 0.98)
+
+
+_BANK: TextureBank | None = None
+
+
+def load_bank() -> TextureBank:
+    """Load (once per process) and return the texture bank."""
+    global _BANK
+    if _BANK is not None:
+        return _BANK
+    d = _skimage_data_dir()
+    imgs: list[np.ndarray] = []
+    names: list[str] = []
+    if d is not None:
+        for name in TEXTURE_FILES:
+            assert name not in _RESERVED
+            p = os.path.join(d, name)
+            im = cv2.imread(p, cv2.IMREAD_UNCHANGED) if os.path.isfile(p) else None
+            if im is None:
+                continue
+            imgs.append(_prepare(im))
+            names.append(name)
+    natural = bool(imgs)
+    if not natural:
+        for i in range(12):
+            imgs.append(_procedural(i))
+            names.append(f"procedural_{i}")
+    chunks: list[np.ndarray] = []
+    T = len(imgs)
+    offset = np.zeros((T, _LEVELS), np.int64)
+    width = np.zeros((T, _LEVELS), np.int64)
+    height = np.zeros((T, _LEVELS), np.int64)
+    pos = 0
+    for i, im in enumerate(imgs):
+        lev = im
+        for L in range(_LEVELS):
+            if L:
+                h, w = lev.shape[:2]
+                lev = lev.reshape(h // 2, 2, w // 2, 2, 3).mean(axis=(1, 3))
+            h, w = lev.shape[:2]
+            offset[i, L], width[i, L], height[i, L] = pos, w, h
+            chunks.append(lev.reshape(-1, 3))
+            pos += h * w
+    flat = np.ascontiguousarray(np.concatenate(chunks, axis=0), dtype=np.float32)
+    _BANK = TextureBank(tuple(names), flat, offset, width, height, _LEVELS, natural)
+    return _BANK
