@@ -202,7 +202,8 @@ def odometry(
             from effiscene.runtime import predict_odometry
         except ImportError as exc:
             raise ModelError(None, f"the runtime has no odometry ({exc}); use --pred") from None
-        poses = predict_odometry(seq_dir, pipeline, progress=None)
+        with make_progress(transient=True) as progress:
+            poses = predict_odometry(seq_dir, pipeline, progress=progress)
         result = score_odometry(root, seq, pred_poses=poses)
     t = Table(title=f"Odometry, sequence {seq} ({result['frames']} frames, 5-frame snippets)")
     t.add_column("ATE mean (m)", justify="right")

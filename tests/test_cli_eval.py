@@ -252,3 +252,54 @@ def test_eval_help_has_examples():
     for cmd in ("kitti2015", "odometry"):
         res = _run("eval", cmd, "--help")
         assert res.exit_code == 0 and "Example: effiscene eval" in res.output
+
+
+def test_eval_kitti2015_without_pred_runs_the_runtime(dataset, tmp_path, monkeypatch):
+    """Without --pred: Pipeline.from_dir(models, threads) → predict_kitti into a temp folder → score."""
+    import effiscene.runtime as rt
+
+    calls = {}
+
+    def from_dir(models_dir, threads=2, **kw):
+        calls["models"] = Path(models_dir)
+        calls["threads"] = threads
+        return "pipeline"
+
+    def predict_kitti(root, out_dir, pipeline, progress=None):
+        calls["pipeline"] = pipeline
+        calls["out"] = Path(out_dir)
+        _write_pred(Path(out_dir), perturbed=True)
+        return []
+
+    monkeypatch.setattr(rt.Pipeline, "from_dir", staticmethod(from_dir))
+    monkeypatch.setattr(rt, "predict_kitti", predict_kitti)
+    models = tmp_path / "models"
+    models.mkdir()
+    out = tmp_path / "s.json"
+    res = _run("eval", "kitti2015", dataset, "--models", models, "--threads", "1", "--json", out)
+    assert res.exit_code == 0, res.output
+    assert calls["models"] == models and calls["threads"] == 1 and calls["pipeline"] == "pipeline"
+    assert not calls["out"].exists()  # the temporary folder is cleaned up
+    r = json.loads(out.read_text())
+    assert r["flow_rigid"]["fl_all"] == pytest.approx(50.0) and r["flow_optical"]["epe_all"] == 0.0
+
+
+def test_eval_odometry_without_pred_runs_the_runtime(tmp_path, monkeypatch):
+    import effiscene.runtime as rt
+
+    root = tmp_path / "odo"
+    gt = _odometry_tree(root, n=5)
+    seen = {}
+
+    def predict_odometry(seq_dir, pipeline, progress=None):
+        seen["seq_dir"] = Path(seq_dir)
+        return gt
+
+    monkeypatch.setattr(rt.Pipeline, "from_dir", staticmethod(lambda models_dir, threads=2, **kw: "p"))
+    monkeypatch.setattr(rt, "predict_odometry", predict_odometry)
+    (tmp_path / "models").mkdir()
+    out = tmp_path / "ate.json"
+    res = _run("eval", "odometry", root, "--seq", "09", "--models", tmp_path / "models", "--json", out)
+    assert res.exit_code == 0, res.output
+    assert seen["seq_dir"] == root / "sequences" / "09"
+    assert json.loads(out.read_text()) == {"frames": 5, "ate_mean": 0.0, "ate_std": 0.0}
