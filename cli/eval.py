@@ -41,7 +41,7 @@ eval_app = typer.Typer(
     no_args_is_help=True,
 )
 
-_FLOW_LABELS = {"flow_optical": "F^o (optical)", "flow_rigid": "F^r (rigid)", "flow": "F (fused)"}
+_FLOW_LABELS = {"flow_optical": "F^o", "flow_rigid": "F^r", "flow": "F"}
 
 
 def _fmt(v: Any, digits: int = 3) -> str:
@@ -53,9 +53,12 @@ def flow_table(result: dict[str, Any]) -> Table | None:
     kinds = [k for k in ("flow_optical", "flow_rigid", "flow") if k in result]
     if not kinds:
         return None
-    t = Table(title=f"Optical flow ({result['n']} frames; EPE in px, Fl in %)")
+    t = Table(
+        title=f"Optical flow, {result['n']} frames (EPE px; Fl %, pooled and per-image mean)",
+        caption="F^o optical, F^r rigid, F fused",
+    )
     t.add_column("flow")
-    for col in ("EPE all", "EPE noc", "EPE occ", "EPE move", "EPE static", "Fl-all", "Fl-all (per-image mean)"):
+    for col in ("EPE-all", "EPE-noc", "EPE-occ", "EPE-move", "EPE-static", "Fl-all", "Fl/img"):
         t.add_column(col, justify="right")
     for k in kinds:
         r = result[k]
@@ -73,10 +76,10 @@ def depth_table(result: dict[str, Any]) -> Table | None:
     r = result.get("depth")
     if r is None:
         return None
-    t = Table(title="Depth (metric, clamped to [1e-3, 80] m, no median scaling)")
-    cols = [("Abs Rel", "abs_rel", 4), ("Sq Rel", "sq_rel", 4), ("RMSE (m)", "rmse", 3),
+    t = Table(title="Depth (metric, no median scaling; RMSE in m, D1-all in %)")
+    cols = [("Abs Rel", "abs_rel", 4), ("Sq Rel", "sq_rel", 4), ("RMSE", "rmse", 3),
             ("RMSE log", "rmse_log", 4), ("δ<1.25", "a1", 4), ("δ<1.25²", "a2", 4),
-            ("δ<1.25³", "a3", 4), ("D1-all (%)", "d1_all", 2)]
+            ("δ<1.25³", "a3", 4), ("D1-all", "d1_all", 2)]
     for name, _, _ in cols:
         t.add_column(name, justify="right")
     t.add_row(*(_fmt(r[k], d) for _, k, d in cols))
