@@ -282,3 +282,20 @@ def test_fb_consistency():
     noc2 = fb_consistency(fw, bw2)
     assert not noc2[10 - 1 : 20 - 1, 30 - 4 : 40 - 4].any()
     assert noc2[25 : H - 1, : W - 4].all()
+
+
+# ---------------------------------------------------------------- against the synthetic renderer
+
+
+def test_rigid_flow_matches_synthetic_ground_truth():
+    # The renderer computes its flow independently (moving each surface point
+    # with its object); on static, non-occluded pixels eq. 2 must reproduce it.
+    render = pytest.importorskip("effiscene.synth.render")
+    epes = []
+    for idx in range(3):
+        p = render.render_pair(idx, 0, size=(96, 320))
+        fr, valid = rigid_flow(p.depth_t, p.T_t1_t, p.K)
+        static = (p.obj_map == 0) & p.valid_noc & valid
+        assert static.mean() > 0.5
+        epes.append(np.linalg.norm(fr - p.flow, axis=-1)[static].mean())
+    assert max(epes) < 0.05, epes

@@ -132,3 +132,14 @@ def test_shape_errors():
         pnp_from_flow(np.zeros((H, W, 2)), np.ones((W, H)), K)
     with pytest.raises(ValueError, match=r"\(10, 10\)"):
         pnp_from_flow(np.zeros((H, W, 2)), np.ones((H, W)), K, mask=np.ones((10, 10), bool))
+
+
+def test_pnp_on_synthetic_ground_truth():
+    render = pytest.importorskip("effiscene.synth.render")
+    for idx in range(3):
+        p = render.render_pair(idx, 0, size=(96, 320))
+        static = (p.obj_map == 0) & p.valid_occ
+        res = pnp_from_flow(p.flow, p.depth_t, p.K, mask=static, step=2)
+        assert res.valid
+        rot, tr, _ = pose_error(res.T_t1_t, p.T_t1_t)
+        assert rot < 0.01 and tr < 1e-3, (idx, rot, tr)

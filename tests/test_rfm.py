@@ -221,3 +221,23 @@ def test_shape_errors():
         RT.residual_map(torch.zeros(1, 3, H, W), torch.zeros(1, 2, H, W))
     with pytest.raises(ValueError, match=r"\(2, 2, 24, 40\)"):
         RT.soft_histogram(torch.zeros(2, 2, H, W))
+
+
+def test_rigid_map_on_synthetic_ground_truth_flows():
+    # F^o = ground-truth flow, F^r = rigid flow from ground-truth depth + pose:
+    # moving objects (obj_map > 0) are exactly where they differ. With a fixed
+    # boundary g = 0.05 the pooled IoU is ~0.98 on these scenes (g = 0.5 gives
+    # only ~0.63: slow objects have residuals far below the q99 normaliser, so a
+    # learned g must end up well below 0.5 for clean flows).
+    render = pytest.importorskip("effiscene.synth.render")
+    inter = union = 0
+    for idx in range(4):
+        p = render.render_pair(idx, 0, size=(96, 320))
+        fr, valid = rigid_flow(p.depth_t, p.T_t1_t, p.K)
+        val = valid & p.valid_occ
+        C = residual_map(p.flow, fr, val)
+        pred = (rigid_map(C, 0.05) < 0.5) & val
+        gt = (p.obj_map > 0) & val
+        inter += (pred & gt).sum()
+        union += (pred | gt).sum()
+    assert union > 0 and inter / union > 0.9, inter / union
