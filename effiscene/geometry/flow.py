@@ -37,7 +37,7 @@ def rigid_flow(
     Args:
         depth: ``(H, W)`` z-depth of frame t in metres (``<= 0`` = unknown).
         T_t1_t: ``(4, 4)`` pose mapping camera-t points into camera t+1.
-        K: ``(3, 3)`` intrinsics at the depth map's resolution.
+        K: ``(3, 3)`` intrinsics at the depth map's resolution (last row ``(0, 0, 1)``).
         eps: smallest target z (metres) accepted as in front of camera t+1.
 
     Returns:
