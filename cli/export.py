@@ -1,0 +1,126 @@
+"""``effiscene export``: write the trained networks as verified ONNX models."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from ._common import JsonOpt, console, err_console, guarded, make_progress, staged_output, write_json
+
+__all__ = ["register", "export_cmd"]
+
+
+def _hw(text: str | None, option: str) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    from effiscene.export.metadata import parse_hw
+
+    try:
+        return parse_hw(text)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint=option) from None
+
+
+@guarded
+def export_cmd(
+    ckpt: Annotated[Path, typer.Option("--ckpt", help="Trainer checkpoint (or an exported weights.pt).")],
+    out: Annotated[Path, typer.Option("-o", "--out", help="Models folder to write.")],
+    size: Annotated[
+        str, typer.Option("--size", help="HxW the graphs are traced at (and the int8 graphs fixed to).")
+    ] = "256x832",
+    verify_size: Annotated[
+        Optional[str],
+        typer.Option("--verify-size", help="Second HxW for the ONNX-vs-torch check (default: per network)."),
+    ] = None,
+    int8: Annotated[bool, typer.Option("--int8", help="Also write static-int8 twins (*.int8.onnx).")] = False,
+    calib_data: Annotated[
+        Optional[Path],
+        typer.Option("--calib-data", help="KITTI-layout folder (e.g. from `effiscene synth`) for int8 calibration."),
+    ] = None,
+    calib_frames: Annotated[int, typer.Option("--calib-frames", min=2, help="Frames for int8 calibration + check.")] = 8,
+    json_out: JsonOpt = None,
+) -> None:
+    """Export FlowCNN, DepthCNN, the RfM boundary MLP (and PoseNet) to ONNX, verified.
+
+    Each model is checked with onnxruntime against torch on a second input
+    size (flow and disparity: max |Δ| ≤ 1e-2 px, mean ≤ 1e-3 px; g ≤ 1e-5;
+    pose ≤ 1e-4); a model that disagrees is refused and nothing is written.
+
+    Example: effiscene export --ckpt runs/stage3/last.pt -o models/ --int8 --calib-data data/synth
+    """
+    hw = _hw(size, "--size")
+    vhw = _hw(verify_size, "--verify-size")
+    assert hw is not None
+    from effiscene.export.onnx_export import export_all, load_networks_from_checkpoint
+
+    nets = load_networks_from_checkpoint(ckpt)
+    cfg = nets.pop("_config", {})
+    frames = None
+    if int8 and calib_data is not None:
+        from effiscene.export.quantize import calibration_frames
+
+        frames = calibration_frames(calib_data, hw, n=calib_frames)
+    steps = 3 + (1 if nets.get("pose") is not None else 0)
+    if int8:
+        steps += 2 + (1 if nets.get("pose") is not None else 0)
+    with staged_output(out) as tmp, make_progress(transient=True) as progress:
+        task = progress.add_task("export", total=steps, status="")
+
+        done = {"n": 0}
+
+        def step(label: str) -> None:
+            if done["n"]:
+                progress.advance(task)
+            done["n"] += 1
+            progress.update(task, description=label)
+
+        if int8 and frames is None:
+            from effiscene.export.quantize import calibration_frames
+
+            frames = calibration_frames(None, hw, n=calib_frames)
+        report = export_all(
+            nets,
+            tmp,
+            size=hw,
+            verify_size=vhw,
+            config=cfg,
+            int8=int8,
+            calib_frames=frames,
+            on_step=step,
+        )
+        progress.advance(task)
+    report.out_dir = Path(out)
+    info = report.as_dict()
+    _print_report(info)
+    if json_out is not None:
+        write_json(json_out, info)
+
+
+def _print_report(info: dict) -> None:
+    from rich.table import Table
+
+    table = Table(title=f"exported to {info['out_dir']} (traced at {info['size'][0]}x{info['size'][1]})")
+    for col in ("model", "file", "params", "verified at", "max |Δ|", "mean |Δ|", "int8 error"):
+        table.add_column(col)
+    for kind, v in info["verify"].items():
+        q = info["int8"].get(kind)
+        qtxt = "-" if q is None else f"{q['error']:.4g}" + ("" if q["file"] else " (not written)")
+        table.add_row(
+            kind,
+            info["files"][kind],
+            f"{info['params'][kind]:,}",
+            "x".join(str(s) for s in v["size"]),
+            f"{v['max_abs']:.2g} {v['unit']}",
+            f"{v['mean_abs']:.2g}",
+            qtxt,
+        )
+    console.print(table)
+    for note in info["notes"]:
+        err_console.print(f"[yellow]note:[/] {note}")
+
+
+def register(app: typer.Typer) -> None:
+    """Add the ``export`` command to the ``effiscene`` app."""
+    app.command("export", help=export_cmd.__doc__, no_args_is_help=True)(export_cmd)

@@ -1,0 +1,647 @@
+"""Export the effiscene networks to ONNX (opset 17), verified against torch.
+
+Each network is wrapped so that its ONNX graph has exactly the runtime's
+tensors (``effiscene.runtime.models``):
+
+=============  ==========================================  ===================
+file           inputs                                      output
+=============  ==========================================  ===================
+flow.onnx      image1, image2 (B, 3, H, W) RGB [0, 1]      flow (B, 2, H, W) px
+depth.onnx     left, right (B, 3, H, W) RGB [0, 1]         disp (B, 1, H, W) px
+rfm_boundary   hist (B, 100), sums to 1                    g (B, 1) in [0, 1]
+pose.onnx      image_t, image_t1 (B, 3, H, W) RGB [0, 1]   T_t1_t (B, 4, 4)
+=============  ==========================================  ===================
+
+Batch, height and width are dynamic axes (H, W must stay multiples of the
+file's ``effiscene.size_divisor``). The legacy TorchScript exporter is used
+(``dynamo=False``: seconds instead of minutes, CPU_NOTES.md) with constant
+folding. Every file is verified with onnxruntime against torch on a second
+input size before it is written (``export.verify``), and written through a
+temporary file renamed into place, so a refused or interrupted export leaves
+no file behind.
+
+Torch weights for the benchmark's torch-eager rows are written beside the
+ONNX files as ``weights.pt`` (the checkpoint's network state dicts and
+config, no optimiser), readable by :func:`load_networks_from_checkpoint`.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import tempfile
+import warnings
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from os import PathLike
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from effiscene.errors import InputError, ModelError
+
+from .metadata import INPUT_NAMES, KINDS, MODEL_FILES, OUTPUT_NAMES, build_metadata, format_hw, set_metadata
+from .verify import VerifyResult, make_inputs, verify_export, verify_size_for
+
+__all__ = [
+    "OPSET",
+    "WEIGHTS_FILE",
+    "FlowExport",
+    "DepthExport",
+    "BoundaryExport",
+    "PoseExport",
+    "wrap_network",
+    "count_params",
+    "size_divisor_of",
+    "export_to_model",
+    "save_model_atomic",
+    "export_network",
+    "load_checkpoint",
+    "load_networks_from_checkpoint",
+    "save_weights",
+    "ExportReport",
+    "export_all",
+]
+
+OPSET = 17
+WEIGHTS_FILE = "weights.pt"
+_NET_KEYS = {
+    # kind -> keys a checkpoint may use for that network's state dict
+    "flow": ("flow", "flow_net", "flownet", "flow_cnn"),
+    "depth": ("depth", "depth_net", "depthnet", "depth_cnn"),
+    "rfm": ("rfm", "rfm_layer", "rfm_net"),
+    "pose": ("pose", "pose_net", "posenet"),
+}
+_DEFAULT_DIVISOR = {"flow": 8, "depth": 32, "rfm_boundary": 1, "pose": 32}
+
+
+class FlowExport(nn.Module):
+    """``(image1, image2) (B,3,H,W) -> flow (B,2,H,W)`` from a FlowCNN's ``forward``."""
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, image1: torch.Tensor, image2: torch.Tensor) -> torch.Tensor:
+        out = self.net(image1, image2)
+        if isinstance(out, (list, tuple)):  # a network returning every iteration
+            out = out[-1]
+        return out
+
+
+class DepthExport(nn.Module):
+    """``(left, right) (B,3,H,W) -> disp (B,1,H,W)`` (left-image disparity, px)."""
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        out = self.net(left, right)
+        if isinstance(out, dict):
+            out = out.get("disp", out.get("disp_left"))
+        if isinstance(out, (list, tuple)):  # (disp_left, disp_right) or scales, finest first
+            out = out[0]
+        return out
+
+
+class BoundaryExport(nn.Module):
+    """``hist (B,100) -> g (B,1)``: the RfM boundary MLP."""
+
+    def __init__(self, net: nn.Module) -> None:
+        super().__init__()
+        self.net = net
+
+    def forward(self, hist: torch.Tensor) -> torch.Tensor:
+        return self.net(hist)
+
+
+class PoseExport(nn.Module):
+    """``(image_t, image_t1) -> T_t1_t (B,4,4)`` from PoseNet + ``pose_vec_to_mat``."""
+
+    def __init__(self, net: nn.Module, to_mat: Callable[[torch.Tensor], torch.Tensor]) -> None:
+        super().__init__()
+        self.net = net
+        self._to_mat = to_mat
+
+    def forward(self, image_t: torch.Tensor, image_t1: torch.Tensor) -> torch.Tensor:
+        out = self.net(image_t, image_t1)
+        if out.dim() == 3 and out.shape[-2:] == (4, 4):
+            return out
+        return self._to_mat(out.reshape(out.shape[0], 6))
+
+
+def _boundary_of(rfm: Any) -> Any:
+    for attr in ("boundary", "boundary_net", "g", "mlp"):
+        sub = getattr(rfm, attr, None)
+        if sub is not None and callable(sub):
+            return sub
+    return rfm  # already the BoundaryNet
+
+
+def wrap_network(kind: str, net: Any) -> Any:
+    """The export wrapper of ``net`` for model ``kind`` (see the module table).
+
+    ``kind="rfm_boundary"`` accepts an ``RfMLayer`` (its ``.boundary`` is used)
+    or a ``BoundaryNet``. ``kind="pose"`` uses ``effiscene.nn.pose_vec_to_mat``
+    when the PoseNet returns a 6-vector.
+    """
+    if kind == "flow":
+        return FlowExport(net)
+    if kind == "depth":
+        return DepthExport(net)
+    if kind == "rfm_boundary":
+        return BoundaryExport(_boundary_of(net))
+    if kind == "pose":
+        to_mat = getattr(net, "pose_vec_to_mat", None)
+        if to_mat is None:
+            from effiscene.nn import pose_vec_to_mat as to_mat  # type: ignore[attr-defined]
+        return PoseExport(net, to_mat)
+    raise ValueError(f"unknown model kind {kind!r}; expected one of {KINDS}")
+
+
+def count_params(module: Any) -> int:
+    """Number of parameters of a torch module."""
+    return int(sum(p.numel() for p in module.parameters()))
+
+
+def size_divisor_of(kind: str, net: Any) -> int:
+    """The network's declared ``size_divisor`` (default per kind: flow 8, depth 32, pose 32)."""
+    return int(getattr(net, "size_divisor", None) or _DEFAULT_DIVISOR[kind])
+
+
+def _dynamic_axes(kind: str, dynamic: bool) -> dict[str, dict[int, str]] | None:
+    if not dynamic:
+        return None
+    out = OUTPUT_NAMES[kind]
+    if kind == "rfm_boundary":
+        return {"hist": {0: "batch"}, out: {0: "batch"}}
+    axes = {0: "batch", 2: "height", 3: "width"}
+    d = {n: dict(axes) for n in INPUT_NAMES[kind]}
+    d[out] = {0: "batch"} if kind == "pose" else dict(axes)
+    return d
+
+
+def _postprocess(model: Any, meta: Mapping[str, str]) -> Any:
+    """Set metadata / producer on a freshly exported ``onnx.ModelProto`` (in place)."""
+    from effiscene import __version__
+
+    set_metadata(model, meta)
+    model.producer_name = "effiscene.export"
+    model.producer_version = __version__
+    model.doc_string = f"effiscene {meta.get('effiscene.kind', '')} model {meta.get('effiscene.name', '')}"
+    return model
+
+
+def export_to_model(
+    kind: str,
+    wrapper: Any,
+    size: tuple[int, int],
+    *,
+    dynamic: bool = True,
+    metadata: Mapping[str, str] | None = None,
+) -> Any:
+    """Trace ``wrapper`` at ``size`` (H, W) and return the ``onnx.ModelProto``.
+
+    Inputs of the trace are image-like textures (``verify.make_inputs``) so
+    data-dependent branches, if any, see realistic values.
+    """
+    import onnx
+
+    wrapper.eval()
+    feeds = make_inputs(kind, size, seed=0)
+    if kind == "rfm_boundary":
+        feeds = {k: v[:1] for k, v in feeds.items()}
+    args = tuple(torch.from_numpy(feeds[n]) for n in INPUT_NAMES[kind])
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with torch.no_grad():
+            torch.onnx.export(
+                wrapper,
+                args,
+                buf,
+                dynamo=False,
+                opset_version=OPSET,
+                input_names=list(INPUT_NAMES[kind]),
+                output_names=[OUTPUT_NAMES[kind]],
+                dynamic_axes=_dynamic_axes(kind, dynamic),
+                do_constant_folding=True,
+            )
+    model = onnx.load_from_string(buf.getvalue())
+    _postprocess(model, metadata or {})
+    onnx.checker.check_model(model)
+    return model
+
+
+def _public_mode(path: str) -> None:
+    """Give a ``mkstemp`` file (0600) the usual permissions (0666 minus umask)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
+def save_model_atomic(model: Any, path: str | PathLike[str]) -> Path:
+    """Write an ``onnx.ModelProto`` to ``path`` via a temporary file + rename."""
+    import onnx
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, part = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    os.close(fd)
+    _public_mode(part)
+    try:
+        onnx.save(model, part)
+        os.replace(part, path)
+    except BaseException:
+        Path(part).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def export_network(
+    kind: str,
+    net: Any,
+    out_path: str | PathLike[str],
+    *,
+    size: tuple[int, int],
+    verify_size: tuple[int, int] | None = None,
+    metadata: Mapping[str, str] | None = None,
+    dynamic: bool = True,
+) -> tuple[Path, VerifyResult]:
+    """Export one network, verify it on a second size, then write it.
+
+    Args:
+        kind: ``flow`` | ``depth`` | ``rfm_boundary`` | ``pose``.
+        net: the torch network (wrapped here with :func:`wrap_network`).
+        out_path: the ``.onnx`` file to write.
+        size: (H, W) the graph is traced at (multiples of the size divisor).
+        verify_size: (H, W) of the ONNX-vs-torch check; default
+            :func:`export.verify.verify_size_for` (different H and W).
+        metadata: ``effiscene.*`` metadata (see ``export.metadata``).
+
+    Raises:
+        ModelError: the ONNX graph disagrees with torch (nothing is written).
+        ValueError: a size is not a multiple of the network's size divisor.
+    """
+    div = size_divisor_of(kind, net)
+    vsize = verify_size or verify_size_for(size, div)
+    if kind != "rfm_boundary":
+        for label, hw in (("size", size), ("verify size", vsize)):
+            if hw[0] % div or hw[1] % div:
+                raise ValueError(f"{kind}: {label} {hw[0]}x{hw[1]} is not a multiple of {div}")
+        if tuple(vsize) == tuple(size) and dynamic:
+            raise ValueError(f"{kind}: verify size must differ from the export size {size}")
+    wrapper = wrap_network(kind, net)
+    model = export_to_model(kind, wrapper, size, dynamic=dynamic, metadata=metadata)
+    result = verify_export(
+        kind, wrapper, model.SerializeToString(), vsize if dynamic else size, name=Path(out_path).name
+    )
+    return save_model_atomic(model, out_path), result
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def load_checkpoint(path: str | PathLike[str]) -> dict[str, Any]:
+    """Read a checkpoint (``torch.save`` dict) on CPU; ``InputError`` if unreadable."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "no such checkpoint file")
+    try:
+        ckpt = torch.load(str(path), map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001
+        raise InputError(path, f"not a readable torch checkpoint ({type(exc).__name__})") from None
+    if not isinstance(ckpt, dict):
+        raise InputError(path, f"checkpoint is a {type(ckpt).__name__}, expected a dict")
+    return ckpt
+
+
+def _find_state(ckpt: Mapping[str, Any], net: str) -> Mapping[str, Any] | None:
+    pools = [ckpt]
+    for key in ("models", "model", "networks", "nets", "state_dicts", "state_dict"):
+        sub = ckpt.get(key)
+        if isinstance(sub, Mapping):
+            pools.append(sub)
+    for pool in pools:
+        for key in _NET_KEYS[net]:
+            sd = pool.get(key)
+            if isinstance(sd, Mapping) and sd and all(isinstance(k, str) for k in sd):
+                return sd
+    return None
+
+
+def _config_dict(cfg: Any) -> dict[str, Any]:
+    if cfg is None:
+        return {}
+    if isinstance(cfg, Mapping):
+        return dict(cfg)
+    import dataclasses
+
+    if dataclasses.is_dataclass(cfg):
+        return dataclasses.asdict(cfg)
+    return dict(vars(cfg))
+
+
+def _lookup(cfg: Mapping[str, Any], *paths: str, default: Any = None) -> Any:
+    """First value found at any dotted path of a nested config dict."""
+    for p in paths:
+        node: Any = cfg
+        for part in p.split("."):
+            if isinstance(node, Mapping) and part in node:
+                node = node[part]
+            else:
+                node = None
+                break
+        if node is not None:
+            return node
+    return default
+
+
+def _build_nets(cfg: Mapping[str, Any], present: set[str]) -> dict[str, Any]:
+    """Construct the networks a config describes (untrained), by the trainer's own builder
+    when it exists, else by ``effiscene.nn``'s constructors."""
+    try:  # the trainer's builder is the one definition of "config -> networks"
+        from effiscene.train import checkpoint as tc  # type: ignore[attr-defined]
+
+        builder = getattr(tc, "build_networks", None)
+    except Exception:  # noqa: BLE001
+        builder = None
+    if builder is not None:
+        nets = builder(cfg)
+        return {k: v for k, v in dict(nets).items() if v is not None}
+    import effiscene.nn as enn
+
+    nets: dict[str, Any] = {}
+    kind = _lookup(cfg, "model.flow_kind", "flow_kind", "flow.kind", "model.flow", default="raft")
+    preset = _lookup(cfg, "model.flow_preset", "flow_preset", "flow.preset", "model.preset", default="small")
+    nets["flow"] = enn.build_flow_net(kind, preset)
+    iters = _lookup(cfg, "model.iters", "iters", "flow.iters", "model.flow_iters")
+    if iters is not None and hasattr(nets["flow"], "iters"):
+        nets["flow"].iters = int(iters)
+    nets["depth"] = enn.DepthCNN()
+    alpha = _lookup(cfg, "model.alpha", "alpha", "rfm.alpha", default=20.0)
+    nets["rfm"] = enn.RfMLayer(alpha=float(alpha))
+    if "pose" in present:
+        nets["pose"] = enn.PoseNet()
+    return nets
+
+
+def load_networks_from_checkpoint(path: str | PathLike[str]) -> dict[str, Any]:
+    """Build the networks stored in a trainer checkpoint (or an exported ``weights.pt``).
+
+    Expected format (the trainer's ``torch.save`` dict): network state dicts
+    under ``ckpt["models"]`` (or at top level) keyed ``flow``, ``depth``,
+    ``rfm``, optionally ``pose``, and the run's config under ``ckpt["config"]``
+    (a dict or dataclass) from which the networks are constructed (via
+    ``effiscene.train.checkpoint.build_networks(config)`` when the trainer
+    provides it).
+
+    Returns:
+        ``{"flow": FlowCNN, "depth": DepthCNN, "rfm": RfMLayer, ["pose": PoseNet]}``
+        in eval mode, plus the key ``"_config"`` holding the config dict.
+
+    Raises:
+        InputError: the file is missing/unreadable or lacks flow/depth/rfm weights.
+    """
+    ckpt = load_checkpoint(path)
+    cfg = _config_dict(ckpt.get("config"))
+    states = {net: _find_state(ckpt, net) for net in _NET_KEYS}
+    missing = [n for n in ("flow", "depth", "rfm") if states[n] is None]
+    if missing:
+        raise InputError(path, f"checkpoint lacks weights for {', '.join(missing)} (keys: {sorted(ckpt)})")
+    present = {n for n, s in states.items() if s is not None}
+    nets = _build_nets(cfg, present)
+    for name in present:
+        if name not in nets:
+            continue
+        try:
+            nets[name].load_state_dict(states[name])
+        except Exception as exc:  # noqa: BLE001
+            first = str(exc).strip().splitlines()[0][:200]
+            raise InputError(path, f"{name} weights do not fit the configured network ({first})") from None
+        nets[name].eval()
+    out = {k: v for k, v in nets.items() if k in present}
+    out["_config"] = cfg  # type: ignore[assignment]
+    return out
+
+
+def save_weights(nets: Mapping[str, Any], config: Mapping[str, Any], path: str | PathLike[str]) -> Path:
+    """Write ``{"models": {name: state_dict}, "config": config}`` (no optimiser) atomically."""
+    path = Path(path)
+    fd, part = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
+    os.close(fd)
+    _public_mode(part)
+    try:
+        torch.save(
+            {
+                "format": "effiscene-weights",
+                "models": {k: v.state_dict() for k, v in nets.items() if not k.startswith("_")},
+                "config": dict(config),
+            },
+            part,
+        )
+        os.replace(part, path)
+    except BaseException:
+        Path(part).unlink(missing_ok=True)
+        raise
+    return path
+
+
+# --------------------------------------------------------------------------- everything
+
+
+@dataclass
+class ExportReport:
+    """What :func:`export_all` wrote and measured (``as_dict`` for ``--json``)."""
+
+    out_dir: Path
+    size: tuple[int, int]
+    files: dict[str, str] = field(default_factory=dict)
+    verify: dict[str, dict[str, Any]] = field(default_factory=dict)
+    params: dict[str, int] = field(default_factory=dict)
+    int8: dict[str, dict[str, Any]] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "out_dir": str(self.out_dir),
+            "size": list(self.size),
+            "files": self.files,
+            "params": self.params,
+            "verify": self.verify,
+            "int8": self.int8,
+            "notes": self.notes,
+        }
+
+
+def _metadata_for(kind: str, net: Any, cfg: Mapping[str, Any], train_size: tuple[int, int] | None) -> dict[str, str]:
+    module = _boundary_of(net) if kind == "rfm_boundary" else net
+    name = getattr(net, "name", None) or _lookup(cfg, f"model.{kind}_name") or type(net).__name__
+    if kind == "flow":
+        preset = _lookup(cfg, "model.flow_preset", "flow_preset", "flow.preset")
+        fkind = _lookup(cfg, "model.flow_kind", "flow_kind", "flow.kind")
+        if getattr(net, "name", None) is None and fkind:
+            name = f"{fkind}-{preset}" if preset else str(fkind)
+    iters = getattr(net, "iters", None) if kind == "flow" else None
+    train_data = _lookup(cfg, "data.name", "data_name", "train_data", "data.root", "data", default="unknown")
+    if isinstance(train_data, Mapping):
+        train_data = train_data.get("root") or train_data.get("name") or "unknown"
+    extra: dict[str, Any] = {}
+    if kind == "rfm_boundary":
+        extra = {
+            "alpha": float(getattr(net, "alpha", _lookup(cfg, "model.alpha", "rfm.alpha", "alpha", default=20.0))),
+            "residual_q": float(getattr(net, "q", getattr(net, "residual_q", _lookup(cfg, "rfm.q", "model.residual_q", default=0.99)))),
+            "floor_px": float(getattr(net, "floor_px", _lookup(cfg, "rfm.floor_px", "model.floor_px", default=1.0))),
+        }
+    return build_metadata(
+        kind,
+        name=str(name),
+        params=count_params(module),
+        train_size=train_size,
+        size_divisor=1 if kind == "rfm_boundary" else size_divisor_of(kind, net),
+        iters=iters,
+        normalisation=str(
+            getattr(net, "normalisation", None)
+            or ("none (hist sums to 1)" if kind == "rfm_boundary" else "inside the graph; input RGB in [0, 1]")
+        ),
+        train_data=str(train_data),
+        extra=extra,
+    )
+
+
+def _train_size(cfg: Mapping[str, Any]) -> tuple[int, int] | None:
+    s = _lookup(cfg, "size", "train.size", "data.size", "image_size", "train_size")
+    if isinstance(s, str):
+        from .metadata import parse_hw
+
+        try:
+            return parse_hw(s)
+        except ValueError:
+            return None
+    if isinstance(s, (list, tuple)) and len(s) == 2:
+        return int(s[0]), int(s[1])
+    return None
+
+
+def export_all(
+    nets: Mapping[str, Any],
+    out_dir: str | PathLike[str],
+    *,
+    size: tuple[int, int],
+    verify_size: tuple[int, int] | None = None,
+    config: Mapping[str, Any] | None = None,
+    int8: bool = False,
+    calib_frames: list | None = None,
+    int8_size: tuple[int, int] | None = None,
+    write_weights: bool = True,
+    on_step: Callable[[str], None] | None = None,
+) -> ExportReport:
+    """Export flow, depth, rfm_boundary (and pose when present) into ``out_dir``.
+
+    Args:
+        nets: ``{"flow", "depth", "rfm"[, "pose"]}`` torch networks.
+        size: (H, W) the graphs are traced at.
+        verify_size: second (H, W) for the parity check (default: per network).
+        config: the training config (metadata: train size, data, names).
+        int8: also write static-int8 twins of flow, depth (and pose) when
+            each meets its accuracy bar (``export.quantize.INT8_BARS``).
+        calib_frames: ``(left_t, left_t1, right_t)`` triples at ``int8_size``
+            (half for calibration, half for measuring int8 vs fp32).
+        int8_size: the size of the calibration frames (default ``size``).
+        on_step: called with a label before each step (progress bars).
+
+    Raises:
+        ModelError: a model disagrees with torch; nothing of that model is written.
+    """
+    cfg = dict(config or {})
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    report = ExportReport(out_dir=out_dir, size=tuple(size))  # type: ignore[arg-type]
+    train_size = _train_size(cfg)
+    plan = [("flow", "flow"), ("depth", "depth"), ("rfm_boundary", "rfm")]
+    if nets.get("pose") is not None:
+        plan.append(("pose", "pose"))
+    for kind, key in plan:
+        net = nets.get(key)
+        if net is None:
+            raise ModelError(key, "network missing from the checkpoint")
+        net.eval()
+        if on_step:
+            on_step(f"export {kind}")
+        meta = _metadata_for(kind, net, cfg, train_size)
+        vsize = verify_size
+        if vsize is not None and kind != "rfm_boundary":
+            div = size_divisor_of(kind, net)
+            if vsize[0] % div or vsize[1] % div:
+                vsize = verify_size_for(size, div)
+        path, res = export_network(
+            kind, net, out_dir / MODEL_FILES[kind], size=size, verify_size=vsize, metadata=meta
+        )
+        report.files[kind] = path.name
+        report.verify[kind] = res.as_dict()
+        report.params[kind] = int(meta["effiscene.params"])
+    if int8:
+        _export_int8(nets, report, cfg, train_size, calib_frames, int8_size or tuple(size), on_step)
+    if write_weights:
+        save_weights({k: v for k, v in nets.items() if not str(k).startswith("_")}, cfg, out_dir / WEIGHTS_FILE)
+        report.files["weights"] = WEIGHTS_FILE
+    return report
+
+
+def _export_int8(
+    nets: Mapping[str, Any],
+    report: ExportReport,
+    cfg: Mapping[str, Any],
+    train_size: tuple[int, int] | None,
+    frames: list | None,
+    size: tuple[int, int],
+    on_step: Callable[[str], None] | None,
+) -> None:
+    from .metadata import INT8_FILES
+    from .quantize import calibration_frames, default_flow_exclude, feeds_from_frames, quantize_model
+
+    if frames is None:
+        frames = calibration_frames(None, size, n=8)
+    if len(frames) < 2:
+        raise InputError(None, f"int8 needs at least 2 calibration frames, got {len(frames)}")
+    n_cal = max(1, (len(frames) * 3) // 4)
+    cal, ev = frames[:n_cal], frames[n_cal:]
+    kinds = [k for k in ("flow", "depth", "pose") if nets.get(k) is not None]
+    for kind in kinds:
+        if on_step:
+            on_step(f"int8 {kind}")
+        net = nets[kind]
+        div = size_divisor_of(kind, net)
+        if size[0] % div or size[1] % div:
+            raise ValueError(f"{kind}: int8 size {format_hw(size)} is not a multiple of {div}")
+        meta = _metadata_for(kind, net, cfg, train_size)
+        # Quantize the dynamic-shape graph: measured as fast as a static export
+        # at 256x832 (both ~280 ms for RAFT-small int8) and it keeps working at
+        # every size, so the runtime needs no special case for int8.
+        graph = export_to_model(kind, wrap_network(kind, net), size, dynamic=True, metadata=meta)
+        cfeeds, efeeds = feeds_from_frames(kind, cal), feeds_from_frames(kind, ev)
+        attempts: list[tuple[str, Any]] = [("all convs and matmuls", None)]
+        if kind == "flow":
+            attempts.append(("correlation kept in fp32", default_flow_exclude))
+        best = None
+        for label, excl in attempts:
+            res = quantize_model(
+                kind, graph, report.out_dir / INT8_FILES[kind], cfeeds, efeeds, exclude=excl, metadata=meta
+            )
+            entry = res.as_dict() | {"strategy": label}
+            if best is None or res.error < best["error"]:
+                best = entry
+            if res.ok:
+                break
+        assert best is not None
+        report.int8[kind] = best
+        if best["file"]:
+            report.files[f"{kind}_int8"] = best["file"]
+        else:
+            report.notes.append(
+                f"{kind}: int8 not written, error {best['error']:.4g} > bar {best['bar']:g} ({best['metric']})"
+            )
+
