@@ -20,6 +20,7 @@ Public names: :func:`conv`, :class:`ResidualBlock`, :func:`make_norm`,
 :func:`pad_to`, :func:`unpad`, :func:`check_divisible`, :func:`check_pair`,
 :func:`coords_x`, :func:`coords_y`, :func:`coords_grid`,
 :func:`bilinear_sample`, :func:`linear_sample_x`, :func:`shift_stack`,
+:func:`local_correlation`, :func:`correlation_1d`,
 :func:`upsample_bilinear`, :func:`count_parameters`.
 """
 
@@ -43,6 +44,8 @@ __all__ = [
     "bilinear_sample",
     "linear_sample_x",
     "shift_stack",
+    "local_correlation",
+    "correlation_1d",
     "upsample_bilinear",
     "count_parameters",
     "FlowNetBase",
@@ -288,6 +291,51 @@ def shift_stack(x: Tensor, offsets_x: list[int], offset_y: int = 0, pad: int | N
         hi = -m + o
         views.append(rows[..., lo : (hi if hi != 0 else None)])
     return torch.stack(views, dim=2)
+
+
+def local_correlation(f1: Tensor, f2: Tensor, radius: int) -> Tensor:
+    """PWC-Net's local cost volume: ``mean_c f1[c, y, x] · f2[c, y + dy, x + dx]``.
+
+    ``f1, f2 (B, C, H, W)`` → ``(B, (2r+1)², H, W)``, channel order (dy, dx),
+    dy, dx ∈ [−r, r], zeros outside. ``f2`` is padded once; each row offset is
+    one stacked view of ``2r+1`` column shifts and one multiply-reduce (no
+    loop over the ``(2r+1)²`` displacements doing arithmetic).
+    """
+    if f1.dim() != 4 or f1.shape != f2.shape:
+        raise ValueError(f"local_correlation: expected two equal (B, C, H, W), got {tuple(f1.shape)}, {tuple(f2.shape)}")
+    r = int(radius)
+    fp = F.pad(f2, (r, r, r, r))
+    a = f1.unsqueeze(2) * (1.0 / f1.shape[1])
+    out = []
+    for dy in range(2 * r + 1):
+        ye = dy - 2 * r
+        rows = fp[:, :, dy : (ye if ye != 0 else None)]
+        views = []
+        for dx in range(2 * r + 1):
+            xe = dx - 2 * r
+            views.append(rows[..., dx : (xe if xe != 0 else None)])
+        out.append((a * torch.stack(views, dim=2)).sum(dim=1))  # (B, 2r+1, H, W)
+    return torch.cat(out, dim=1)
+
+
+def correlation_1d(fl: Tensor, fr: Tensor, disparities: list[int]) -> Tensor:
+    """Horizontal (stereo) cost volume: ``mean_c fl[c, y, x] · fr[c, y, x − d]`` for each ``d``.
+
+    ``fl, fr (B, C, H, W)`` → ``(B, len(disparities), H, W)``; zeros where
+    ``x − d`` leaves the image. The shifted right maps are stacked views of one
+    padded copy, then one multiply and one reduction over channels.
+    """
+    if fl.dim() != 4 or fl.shape != fr.shape:
+        raise ValueError(f"correlation_1d: expected two equal (B, C, H, W), got {tuple(fl.shape)}, {tuple(fr.shape)}")
+    m = max(abs(d) for d in disparities)
+    fp = F.pad(fr, (m, m))
+    views = []
+    for d in disparities:
+        lo = m - d
+        hi = -m - d
+        views.append(fp[..., lo : (hi if hi != 0 else None)])
+    st = torch.stack(views, dim=2)  # (B, C, D, H, W)
+    return (fl.unsqueeze(2) * st).sum(dim=1) * (1.0 / fl.shape[1])
 
 
 def upsample_bilinear(x: Tensor, factor: int, scale_values: bool = True) -> Tensor:

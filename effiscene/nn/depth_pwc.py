@@ -1,0 +1,160 @@
+"""DepthCNN: PWC-Net-style stereo disparity network (EffiScene's D network, paper §4.1).
+
+Interface (the trainer, the exporter and the runtime call exactly these):
+
+- ``DepthCNN(config: DepthConfig | None = None)``; presets in :data:`PRESETS`.
+- ``size_divisor = 2 ** len(config.pyramid)`` (32 with the default 5 levels);
+  ``forward`` raises ``ValueError`` naming the shape otherwise.
+- ``forward(left, right) -> disp_left (B, 1, H, W)``: rectified RGB float32
+  in [0, 1] ``(B, 3, H, W)`` in; positive disparity of the left image in
+  pixels of the input out (left pixel x matches right pixel x − d;
+  depth = fx·B / d).
+- ``forward_both(left, right) -> (disp_left, disp_right)`` for the
+  left-right consistency loss: the right disparity comes from the
+  horizontal-flip trick ``disp_r = flip(net(flip(right), flip(left)))``
+  (right pixel x matches left pixel x + d), computed in the same batch.
+- ``forward_train(left, right) -> list[Tensor]``: the left disparity of
+  every level (coarsest first, last = final), each ``(B, 1, H, W)`` in input
+  pixels, for a multi-scale loss.
+
+Architecture: shared feature pyramid (stride-2 3×3 convs, LeakyReLU 0.1);
+at the coarsest level a 1-D horizontal cost volume over disparities
+``0..coarse_disp``; at each finer level the right features are warped by the
+upsampled disparity (1-D linear gather, :func:`effiscene.nn.common.linear_sample_x`)
+and a local 1-D cost volume of ±``search_radius`` is computed
+(:func:`effiscene.nn.common.correlation_1d`: stacked shifted views, one
+multiply-reduce, no loop doing arithmetic per displacement); a per-level
+estimator predicts a disparity residual; a dilated context network refines
+the finest estimate; the last layer has 1 channel; upsampling between levels
+and to full resolution is bilinear (no deconvolution). Disparities stay
+positive through a softplus after each update.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .common import (
+    check_divisible,
+    check_pair,
+    coords_x,
+    correlation_1d,
+    linear_sample_x,
+    upsample_bilinear,
+)
+from .flow_pwc import ContextNetwork, FeaturePyramid, FlowEstimator
+
+__all__ = ["DepthConfig", "PRESETS", "DepthCNN"]
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    """Hyper-parameters of :class:`DepthCNN`.
+
+    ``pyramid``: channels at levels 1..L; ``out_level``: finest level
+    estimated (2 = 1/4); ``coarse_disp``: largest disparity searched at the
+    coarsest level, in that level's pixels (8 at 1/32 = 256 input pixels);
+    ``search_radius``: ± residual search at finer levels.
+    """
+
+    pyramid: tuple[int, ...] = (16, 32, 48, 64, 96)
+    out_level: int = 2
+    coarse_disp: int = 8
+    search_radius: int = 4
+    estimator: tuple[int, ...] = (64, 48, 32)
+    context: tuple[int, ...] = (48, 48, 32)
+    context_dilations: tuple[int, ...] = (1, 2, 4)
+    preset: str = field(default="small", compare=False)
+
+    @staticmethod
+    def small(**kw) -> "DepthConfig":
+        return replace(DepthConfig(), **kw)
+
+    @staticmethod
+    def full(**kw) -> "DepthConfig":
+        base = DepthConfig(
+            pyramid=(16, 32, 64, 96, 128, 196),
+            coarse_disp=4,
+            estimator=(128, 96, 64, 32),
+            context=(96, 96, 64, 32),
+            context_dilations=(1, 2, 4, 8),
+            preset="full",
+        )
+        return replace(base, **kw)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS = {"small": DepthConfig.small, "full": DepthConfig.full}
+
+
+class DepthCNN(nn.Module):
+    """PWC-style stereo network; see the module docstring for the interface."""
+
+    def __init__(self, config: DepthConfig | None = None) -> None:
+        super().__init__()
+        cfg = config or DepthConfig.small()
+        self.config = cfg
+        n = len(cfg.pyramid)
+        if not 1 <= cfg.out_level <= n:
+            raise ValueError(f"DepthCNN: out_level {cfg.out_level} outside 1..{n}")
+        self.size_divisor = 2**n
+        self.pyramid = FeaturePyramid(cfg.pyramid)
+        self.levels = list(range(n, cfg.out_level - 1, -1))
+        self.coarse_disps = list(range(0, cfg.coarse_disp + 1))
+        self.fine_disps = list(range(-cfg.search_radius, cfg.search_radius + 1))
+        ests = []
+        for i, lvl in enumerate(self.levels):
+            nd = len(self.coarse_disps) if i == 0 else len(self.fine_disps)
+            ests.append(FlowEstimator(nd + cfg.pyramid[lvl - 1] + 1, cfg.estimator, out=1))
+        self.estimators = nn.ModuleList(ests)
+        self.context = ContextNetwork(self.estimators[-1].out_channels + 1, cfg.context, cfg.context_dilations, out=1)
+
+    def _levels(self, left: Tensor, right: Tensor) -> list[Tensor]:
+        check_pair("DepthCNN", left, right)
+        check_divisible("DepthCNN", left, self.size_divisor)
+        x = torch.cat([left, right], dim=0) * 2.0 - 1.0
+        feats = [torch.chunk(f, 2, dim=0) for f in self.pyramid(x)]
+        disps: list[Tensor] = []
+        disp = None
+        feat = None
+        for i, lvl in enumerate(self.levels):
+            fl, fr = feats[lvl - 1]
+            if disp is None:
+                cost = correlation_1d(fl, fr, self.coarse_disps)
+                disp_in = torch.zeros_like(fl[:, :1])
+            else:
+                disp_in = upsample_bilinear(disp, 2)
+                warped = linear_sample_x(fr, coords_x(fl) - disp_in)
+                cost = correlation_1d(fl, warped, self.fine_disps)
+            cost = F.leaky_relu(cost, 0.1)
+            feat, delta = self.estimators[i](torch.cat([cost, fl, disp_in], dim=1))
+            disp = F.softplus(disp_in + delta)
+            disps.append(disp)
+        disp = F.softplus(disp + self.context(torch.cat([feat, disp], dim=1)))
+        disps.append(disp)
+        return disps
+
+    def forward_train(self, left: Tensor, right: Tensor) -> list[Tensor]:
+        """Left disparity of every level (coarsest first, last = final), each ``(B, 1, H, W)``, input pixels."""
+        d = self._levels(left, right)
+        lv = self.levels + [self.config.out_level]
+        return [upsample_bilinear(x, 2**l) for x, l in zip(d, lv)]
+
+    def forward(self, left: Tensor, right: Tensor) -> Tensor:
+        """Left disparity ``(B, 1, H, W)`` in input pixels, > 0 (the export path)."""
+        return upsample_bilinear(self._levels(left, right)[-1], 2**self.config.out_level)
+
+    def forward_both(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
+        """``(disp_left, disp_right)``, each ``(B, 1, H, W)``; the right one by the flip trick, one batched pass."""
+        check_pair("DepthCNN", left, right)
+        b = left.shape[0]
+        a = torch.cat([left, torch.flip(right, dims=[3])], dim=0)
+        c = torch.cat([right, torch.flip(left, dims=[3])], dim=0)
+        d = self(a, c)
+        return d[:b], torch.flip(d[b:], dims=[3])

@@ -1,0 +1,69 @@
+"""RfM layer: Rigidity from Motion as an ``nn.Module`` (paper §3.2, DESIGN §3).
+
+Interface:
+
+- ``BoundaryNet()`` = ``nn.Sequential(Linear(100, 32), ReLU, Linear(32, 1), Sigmoid)``
+  (3,265 parameters): ``hist (B, 100) -> g (B, 1)`` in (0, 1). This MLP alone
+  is what gets exported to ONNX (input ``hist``, output ``g``); its state-dict
+  names (``0.weight`` …) are the ones :class:`effiscene.rfm.numpy_ops.BoundaryMLP`
+  reads.
+- ``RfMLayer(alpha=20.0, q=0.99, floor_px=1.0, bins=100)``;
+  ``forward(flow_o, flow_r, valid) -> (M_R (B, 1, H, W), g (B, 1), C_F (B, 1, H, W))``
+  with ``flow_o, flow_r (B, 2, H, W)`` (pixels) and ``valid (B, 1, H, W)``
+  (where the rigid flow is defined; ``None`` = everywhere):
+  ``C_F = residual_map(F^o, F^r, valid)``, ``h = soft_histogram(C_F, valid)``,
+  ``g = BoundaryNet(h)``, ``M_R = 1 − sigmoid(α (C_F − g))`` — the math of
+  :mod:`effiscene.rfm.torch_ops`. M_R = 1 means static.
+- ``fuse(M_R, flow_r, flow_o)``: the fused flow ``M_R·F^r + (1 − M_R)·F^o``.
+"""
+
+from __future__ import annotations
+
+from torch import Tensor, nn
+
+__all__ = ["BoundaryNet", "RfMLayer", "N_BINS"]
+
+N_BINS = 100
+
+
+class BoundaryNet(nn.Sequential):
+    """The learned boundary g: ``hist (B, 100) -> g (B, 1)``; 3,265 parameters."""
+
+    def __init__(self, bins: int = N_BINS, hidden: int = 32) -> None:
+        super().__init__(nn.Linear(bins, hidden), nn.ReLU(), nn.Linear(hidden, 1), nn.Sigmoid())
+        self.bins = bins
+
+    def forward(self, hist: Tensor) -> Tensor:  # noqa: D102 - shape check, then the Sequential
+        if hist.dim() != 2 or hist.shape[1] != self.bins:
+            raise ValueError(f"BoundaryNet: expected hist (B, {self.bins}), got {tuple(hist.shape)}")
+        return super().forward(hist)
+
+
+class RfMLayer(nn.Module):
+    """Residual map → soft histogram → learned boundary → rigid map; see the module docstring."""
+
+    def __init__(self, alpha: float = 20.0, q: float = 0.99, floor_px: float = 1.0, bins: int = N_BINS) -> None:
+        super().__init__()
+        if alpha <= 0:
+            raise ValueError(f"RfMLayer: alpha must be > 0, got {alpha}")
+        self.alpha = float(alpha)
+        self.q = float(q)
+        self.floor_px = float(floor_px)
+        self.bins = int(bins)
+        self.boundary = BoundaryNet(self.bins)
+
+    def forward(self, flow_o: Tensor, flow_r: Tensor, valid: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+        from effiscene.rfm import torch_ops
+
+        C = torch_ops.residual_map(flow_o, flow_r, valid, q=self.q, floor_px=self.floor_px)
+        h = torch_ops.soft_histogram(C, valid, bins=self.bins)
+        g = self.boundary(h)
+        M = torch_ops.rigid_map(C, g, alpha=self.alpha)
+        return M, g, C
+
+    @staticmethod
+    def fuse(M_R: Tensor, flow_r: Tensor, flow_o: Tensor) -> Tensor:
+        """``M_R·F^r + (1 − M_R)·F^o`` (``(B, 1, H, W)``, ``(B, 2, H, W)`` ×2 → ``(B, 2, H, W)``)."""
+        from effiscene.rfm import torch_ops
+
+        return torch_ops.fuse(M_R, flow_r, flow_o)
