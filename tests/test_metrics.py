@@ -244,3 +244,33 @@ def test_ate_hand_value():
     assert m6 == pytest.approx(e2 / 2) and s6 == pytest.approx(e2 / 2)
     with pytest.raises(ValueError, match=r"\(4, 4, 4\)"):
         ate_5frame(gt[:4], gt[:4])
+
+
+def test_interpolate_background_like_kitti_devkit():
+    from effiscene.metrics import interpolate_background
+
+    d = np.array(
+        [
+            [9, 9, 9, 9, 9, 9],  # all invalid: extrapolated from the row below
+            [0, 5, 0, 0, 3, 0],  # border copies, interior run = min(5, 3)
+            [9, 9, 9, 9, 9, 9],  # all invalid between rows: column min of neighbours
+            [2, 2, 2, 7, 7, 7],
+        ],
+        np.float32,
+    )
+    valid = np.array([[0] * 6, [0, 1, 0, 0, 1, 0], [0] * 6, [1] * 6], bool)
+    out = interpolate_background(d, valid)
+    assert out.dtype == np.float32
+    np.testing.assert_array_equal(out[0], [5, 5, 3, 3, 3, 3])
+    np.testing.assert_array_equal(out[1], [5, 5, 3, 3, 3, 3])
+    np.testing.assert_array_equal(out[2], [2, 2, 2, 3, 3, 3])
+    np.testing.assert_array_equal(out[3], d[3])
+    # flow: per-component minimum of the two neighbours of an interior run
+    f = np.zeros((1, 4, 2), np.float32)
+    f[0, 0] = (1.0, 5.0)
+    f[0, 3] = (4.0, 2.0)
+    fv = np.array([[1, 0, 0, 1]], bool)
+    np.testing.assert_array_equal(interpolate_background(f, fv)[0, 1:3], [[1.0, 2.0], [1.0, 2.0]])
+    assert not interpolate_background(d, np.zeros_like(valid)).any()
+    with pytest.raises(ValueError, match=r"\(6, 4\)"):
+        interpolate_background(d, valid.T)

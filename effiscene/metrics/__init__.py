@@ -6,7 +6,7 @@ exactly the keys of DESIGN.md §6; see each module for its protocol.
 """
 
 from effiscene.metrics.depth import DepthAccumulator, depth_errors
-from effiscene.metrics.flow import FlowAccumulator, flow_epe, flow_outliers
+from effiscene.metrics.flow import FlowAccumulator, flow_epe, flow_outliers, interpolate_background
 from effiscene.metrics.odometry import ate_5frame, snippet_ate
 from effiscene.metrics.pose import PoseAccumulator, relative_pose_error, rotation_angle_deg
 from effiscene.metrics.seg import SegAccumulator, seg_scores
@@ -20,6 +20,7 @@ __all__ = [
     "snippet_ate",
     "flow_epe",
     "flow_outliers",
+    "interpolate_background",
     "depth_errors",
     "seg_scores",
     "relative_pose_error",

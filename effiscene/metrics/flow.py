@@ -33,7 +33,14 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["FlowAccumulator", "flow_epe", "flow_outliers", "ABS_THRESH_PX", "REL_THRESH"]
+__all__ = [
+    "FlowAccumulator",
+    "flow_epe",
+    "flow_outliers",
+    "interpolate_background",
+    "ABS_THRESH_PX",
+    "REL_THRESH",
+]
 
 #: KITTI devkit thresholds for an outlier (flow Fl and disparity D1).
 ABS_THRESH_PX = 3.0
@@ -83,6 +90,58 @@ def flow_outliers(epe: np.ndarray, gt_mag: np.ndarray) -> np.ndarray:
     epe = np.asarray(epe, dtype=np.float64)
     gt_mag = np.asarray(gt_mag, dtype=np.float64)
     return (epe > ABS_THRESH_PX) & (epe > REL_THRESH * np.abs(gt_mag))
+
+
+def _fill_1d(values: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Fill invalid runs along axis 1 of ``values (H, W, C)``; returns (filled, valid).
+
+    A run between two valid pixels takes the per-channel minimum of its two
+    neighbours; a run touching the border copies the nearest valid pixel; a
+    line with no valid pixel stays invalid.
+    """
+    h, w = valid.shape
+    cols = np.arange(w)[None, :]
+    left = np.maximum.accumulate(np.where(valid, cols, -1), axis=1)
+    right = np.minimum.accumulate(np.where(valid, cols, w)[:, ::-1], axis=1)[:, ::-1]
+    has_l, has_r = left >= 0, right < w
+    vl = np.take_along_axis(values, np.clip(left, 0, w - 1)[..., None], axis=1)
+    vr = np.take_along_axis(values, np.clip(right, 0, w - 1)[..., None], axis=1)
+    fill = np.where((has_l & has_r)[..., None], np.minimum(vl, vr), np.where(has_l[..., None], vl, vr))
+    out = np.where(valid[..., None], values, fill)
+    return out, valid | has_l | has_r
+
+
+def interpolate_background(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Fill a prediction's invalid pixels the way the KITTI devkit does.
+
+    ``interpolateBackground()`` of the devkit (flow and disparity): along each
+    row, a run of invalid pixels between two valid ones takes the minimum of
+    its two neighbours (per flow component), and runs at the left / right
+    border copy the nearest valid pixel; then each column is extrapolated
+    likewise to the top and bottom. (Rows with no valid pixel *between* valid
+    rows, left invalid by the devkit, take the column minimum of their
+    neighbours here.) No valid pixel at all → zeros.
+
+    Args:
+        values: ``(H, W)`` disparity or ``(H, W, C)`` flow.
+        valid: ``(H, W)`` bool, True where the prediction is defined.
+
+    Returns:
+        Filled array of the same shape and dtype as ``values``.
+    """
+    v = np.asarray(values)
+    m = np.asarray(valid, dtype=bool)
+    if v.ndim not in (2, 3) or m.shape != v.shape[:2]:
+        raise ValueError(f"values must be (H, W) or (H, W, C) with valid (H, W), got {v.shape} and {m.shape}")
+    if m.all():
+        return v.copy()
+    if not m.any():
+        return np.zeros_like(v)
+    x = v[..., None] if v.ndim == 2 else v
+    x, m2 = _fill_1d(x, m)
+    x, _ = _fill_1d(x.transpose(1, 0, 2), m2.T)
+    x = x.transpose(1, 0, 2)
+    return (x[..., 0] if v.ndim == 2 else x).astype(v.dtype, copy=False)
 
 
 class FlowAccumulator:

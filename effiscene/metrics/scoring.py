@@ -14,9 +14,12 @@ PRED/pose/NNNNNN.txt             3×4 T_t1_t, metres
 
 Every kind whose folder exists is scored (a folder that exists must hold a
 file for every frame: a missing or malformed one raises ``InputError`` /
-``FormatError`` naming it). A flow PNG's own valid channel is ignored: the
-predicted flow is taken at every pixel. Predicted depth is
-``fx·B / disp`` with the frame's own calibration (0 → clamped to 1e-3 m);
+``FormatError`` naming it). Pixels a prediction marks invalid (flow PNG
+valid bit 0, disparity 0) are filled as the KITTI devkit does
+(``interpolate_background``: row-wise minimum of the neighbours, border
+extrapolation) before scoring, so sparse methods are scored densely, as on
+the KITTI server. Predicted depth is ``fx·B / disp`` of that dense disparity
+with the frame's own calibration;
 GT depth is ``fx·B / disp_occ_0`` on its valid pixels. Segmentation is
 scored on every pixel (``obj_map`` is dense: 0 = static). Pose is scored
 when the dataset carries ``pose/`` (synthetic scenes) and the prediction
@@ -37,7 +40,7 @@ import numpy as np
 
 from effiscene.errors import FormatError, InputError
 from effiscene.metrics.depth import DepthAccumulator
-from effiscene.metrics.flow import FlowAccumulator
+from effiscene.metrics.flow import FlowAccumulator, interpolate_background
 from effiscene.metrics.odometry import ate_5frame
 from effiscene.metrics.pose import PoseAccumulator
 from effiscene.metrics.seg import SegAccumulator
@@ -177,15 +180,17 @@ def score_kitti2015(
             valid_noc = s.valid_noc if s.valid_noc is not None else s.valid_occ
             for kind, folder in flow_kinds.items():
                 path = _require(folder / png)
-                pred, _ = read_flow_png(path)
+                pred, pvalid = read_flow_png(path)
                 _check_hw(path, pred, hw)
+                pred = interpolate_background(pred, pvalid)
                 flow_acc[kind].add(pred, s.flow_occ, s.valid_occ, gt_noc, valid_noc, s.obj_map)
         if do_depth:
             if s.disp is None or s.valid_disp is None:
                 raise InputError(root, f"frame {fid} has no disparity ground truth (disp_occ_0)")
             path = _require(disp_dir / png)
-            pred_disp, _ = read_disp_png(path)
+            pred_disp, pvalid = read_disp_png(path)
             _check_hw(path, pred_disp, s.disp.shape)
+            pred_disp = interpolate_background(pred_disp, pvalid)
             fx = float(s.K[0, 0])
             gt_depth = disp_to_depth(s.disp.astype(np.float64), fx, s.baseline)
             pred_depth = disp_to_depth(pred_disp.astype(np.float64), fx, s.baseline)
