@@ -1,0 +1,542 @@
+"""Tests of the torch-free runtime: sessions, model registry, backends, pipeline, writer, batch.
+
+Tiny ONNX models are built directly with ``onnx.helper`` (no torch), with the
+tensor names and metadata the exporter writes (``effiscene.runtime.models``).
+The helpers ``make_tiny_models`` / ``synth_scene`` are imported by the CLI tests.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from effiscene.errors import InputError, ModelError
+from effiscene.geometry.pose import exp_so3, from_rt, pose_error
+from effiscene.runtime import (
+    RESULT_FILES,
+    ClassicalPipeline,
+    GroundTruthBackend,
+    Pipeline,
+    SceneResult,
+    chain_poses,
+    load_model,
+    make_session,
+    predict_kitti,
+    write_result,
+)
+from effiscene.runtime.backends import lcm, resize_disp, resize_flow
+from effiscene.runtime.models import FORMAT_VERSION, INPUT_NAMES, MODEL_FILES, OUTPUT_NAMES, parse_metadata
+from effiscene.runtime.result import TIMING_KEYS
+from effiscene.runtime.session import resolve_threads
+
+# ----------------------------------------------------------------------------- tiny models
+
+FLOW_BIAS = (1.5, -0.5)  # the tiny flow net outputs ≈ this constant flow
+RFM_SEED = 3
+
+
+def _meta(kind: str, **extra: str) -> dict[str, str]:
+    m = {
+        "kind": kind,
+        "format_version": FORMAT_VERSION,
+        "version": "0.1.0",
+        "name": f"tiny-{kind}",
+        "train_size": "64x208",
+        "size_divisor": {"flow": "8", "depth": "16", "pose": "8", "rfm_boundary": "1"}[kind],
+        "iters": "1",
+        "params": "0",
+        "normalisation": "none",
+        "train_data": "random",
+    }
+    if kind == "rfm_boundary":
+        m.update(alpha="12.5", residual_q="0.95", floor_px="0.75")
+    m.update(extra)
+    return m
+
+
+def rfm_weights() -> dict[str, np.ndarray]:
+    """The boundary MLP weights of the tiny rfm_boundary model (100-32-1)."""
+    r = np.random.default_rng(RFM_SEED)
+    return {
+        "w1": r.normal(0, 0.3, (32, 100)).astype(np.float32),
+        "b1": r.normal(0, 0.1, (32,)).astype(np.float32),
+        "w2": r.normal(0, 0.3, (1, 32)).astype(np.float32),
+        "b2": np.array([0.2], np.float32),
+    }
+
+
+def build_tiny(kind: str, meta: dict[str, str] | None = None, input_names=None):
+    """A tiny ONNX ModelProto of ``kind`` with the runtime's tensor names and metadata."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    ins = list(input_names or INPUT_NAMES[kind])
+    (out,) = OUTPUT_NAMES[kind]
+    r = np.random.default_rng(0)
+    nodes, inits = [], []
+    img = lambda n: helper.make_tensor_value_info(n, TensorProto.FLOAT, ["B", 3, "H", "W"])  # noqa: E731
+    if kind in ("flow", "depth"):
+        co = 2 if kind == "flow" else 1
+        w = (r.normal(0, 0.004, (co, 6, 3, 3))).astype(np.float32)
+        b = np.array(FLOW_BIAS if kind == "flow" else [0.5], np.float32)
+        inits += [numpy_helper.from_array(w, "w"), numpy_helper.from_array(b, "b")]
+        nodes.append(helper.make_node("Concat", ins, ["x"], axis=1))
+        if kind == "flow":
+            nodes.append(helper.make_node("Conv", ["x", "w", "b"], [out], pads=[1, 1, 1, 1]))
+        else:
+            nodes.append(helper.make_node("Conv", ["x", "w", "b"], ["c"], pads=[1, 1, 1, 1]))
+            inits.append(numpy_helper.from_array(np.array([2.0], np.float32), "two"))
+            nodes += [helper.make_node("Softplus", ["c"], ["s"]), helper.make_node("Add", ["s", "two"], [out])]
+        inputs = [img(n) for n in ins]
+        outputs = [helper.make_tensor_value_info(out, TensorProto.FLOAT, ["B", co, "H", "W"])]
+    elif kind == "rfm_boundary":
+        wts = rfm_weights()
+        inits += [numpy_helper.from_array(v, k) for k, v in wts.items()]
+        nodes += [
+            helper.make_node("Gemm", [ins[0], "w1", "b1"], ["h1"], transB=1),
+            helper.make_node("Relu", ["h1"], ["a1"]),
+            helper.make_node("Gemm", ["a1", "w2", "b2"], ["z"], transB=1),
+            helper.make_node("Sigmoid", ["z"], [out]),
+        ]
+        inputs = [helper.make_tensor_value_info(ins[0], TensorProto.FLOAT, ["B", 100])]
+        outputs = [helper.make_tensor_value_info(out, TensorProto.FLOAT, ["B", 1])]
+    elif kind == "pose":
+        # T = I + mean(image_t1 - image_t) * E_23 : a translation tz equal to the mean difference.
+        E = np.zeros((1, 4, 4), np.float32)
+        E[0, 2, 3] = 1.0
+        inits += [
+            numpy_helper.from_array(E, "E"),
+            numpy_helper.from_array(np.eye(4, dtype=np.float32)[None], "I"),
+            numpy_helper.from_array(np.array([-1, 1, 1], np.int64), "shape"),
+        ]
+        nodes += [
+            helper.make_node("Sub", [ins[1], ins[0]], ["d"]),
+            helper.make_node("ReduceMean", ["d"], ["m"], axes=[1, 2, 3], keepdims=1),
+            helper.make_node("Reshape", ["m", "shape"], ["m3"]),
+            helper.make_node("Mul", ["m3", "E"], ["mt"]),
+            helper.make_node("Add", ["mt", "I"], [out]),
+        ]
+        inputs = [img(n) for n in ins]
+        outputs = [helper.make_tensor_value_info(out, TensorProto.FLOAT, ["B", 4, 4])]
+    else:  # pragma: no cover
+        raise ValueError(kind)
+    graph = helper.make_graph(nodes, f"tiny_{kind}", inputs, outputs, inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    for k, v in (meta if meta is not None else _meta(kind)).items():
+        p = model.metadata_props.add()
+        p.key, p.value = (k if k.startswith("effiscene.") else f"effiscene.{k}"), str(v)
+    onnx.checker.check_model(model)
+    return model
+
+
+def save_tiny(path: Path, kind: str, meta: dict[str, str] | None = None, input_names=None) -> Path:
+    import onnx
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    onnx.save(build_tiny(kind, meta, input_names), str(path))
+    return path
+
+
+def make_tiny_models(folder: Path, pose: bool = True) -> Path:
+    """Write flow/depth/rfm_boundary (and pose) tiny models into ``folder``."""
+    for kind in ("flow", "depth", "rfm_boundary") + (("pose",) if pose else ()):
+        save_tiny(folder / MODEL_FILES[kind], kind)
+    return folder
+
+
+# ----------------------------------------------------------------------------- scenes
+
+
+def synth_scene(index: int = 0, size=(120, 400)):
+    """A rendered synthetic pair (effiscene.synth), with ground truth."""
+    from effiscene.synth.render import render_pair
+
+    return render_pair(index, 0, size=size)
+
+
+def smooth_mask(p, win: int = 7) -> np.ndarray:
+    """Pixels away from depth / flow discontinuities (where resampling is exact up to rounding)."""
+    k = np.ones((win, win), np.uint8)
+    fl = np.linalg.norm(p.flow, axis=2).astype(np.float32)
+    m = (cv2.dilate(p.disp, k) - cv2.erode(p.disp, k)) < 0.5
+    m &= (cv2.dilate(fl, k) - cv2.erode(fl, k)) < 1.0
+    return m
+
+
+@pytest.fixture(scope="session")
+def models_dir(tmp_path_factory) -> Path:
+    return make_tiny_models(tmp_path_factory.mktemp("models"))
+
+
+@pytest.fixture(scope="session")
+def scene():
+    return synth_scene(0)
+
+
+# ----------------------------------------------------------------------------- torch-free
+
+
+def test_runtime_imports_no_torch(models_dir, tmp_path):
+    """The runtime, vis and the runtime CLI commands work with torch made unimportable."""
+    code = f"""
+import sys
+sys.modules['torch'] = None  # any 'import torch' now raises ImportError
+import numpy as np
+import effiscene.runtime, effiscene.vis, effiscene.cli.infer, effiscene.cli.odometry
+from effiscene.runtime import Pipeline, ClassicalPipeline, write_result
+rng = np.random.default_rng(0)
+img = rng.random((40, 72, 3)).astype(np.float32)
+K = np.array([[60.0, 0, 35.0], [0, 58.0, 20.0], [0, 0, 1]])
+r = Pipeline.from_dir({str(models_dir)!r}, working_size=(32, 64))(img, img, img, K, 0.5)
+write_result({str(tmp_path / 'out')!r}, r, img)
+ClassicalPipeline(working_size=(32, 64))(img, img, img, K, 0.5)
+assert sys.modules.get('torch') is None
+print('ok')
+"""
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip().endswith("ok")
+
+
+# ----------------------------------------------------------------------------- session / models
+
+
+def test_resolve_threads_env(monkeypatch):
+    monkeypatch.delenv("EFFISCENE_THREADS", raising=False)
+    assert resolve_threads(None) == 2
+    monkeypatch.setenv("EFFISCENE_THREADS", "3")
+    assert resolve_threads(None) == 3
+    assert resolve_threads(1) == 1  # the argument wins
+    monkeypatch.setenv("EFFISCENE_THREADS", "many")
+    with pytest.raises(ValueError, match="EFFISCENE_THREADS"):
+        resolve_threads(None)
+    with pytest.raises(ValueError, match="0"):
+        resolve_threads(0)
+
+
+def test_make_session_records_providers(models_dir):
+    s = make_session(models_dir / "flow.onnx", threads=1)
+    assert s.get_providers() == ["CPUExecutionProvider"]
+    assert s.effiscene_providers == ["CPUExecutionProvider"]
+
+
+def test_load_model_reads_metadata(models_dir):
+    m = load_model(models_dir / "rfm_boundary.onnx", "rfm_boundary", threads=1)
+    assert m.info.kind == "rfm_boundary"
+    assert m.info.name == "tiny-rfm_boundary"
+    assert (m.info.alpha, m.info.residual_q, m.info.floor_px) == (12.5, 0.95, 0.75)
+    f = load_model(models_dir / "flow.onnx", "flow", threads=1)
+    assert f.info.size_divisor == 8 and f.info.meta["train_size"] == "64x208"
+
+
+@pytest.mark.parametrize(
+    "case, pattern",
+    [
+        ("missing", "no such model file"),
+        ("garbage", "not a loadable ONNX model"),
+        ("wrong_kind", "is a 'depth' model, expected a 'flow' model"),
+        ("bad_version", "unsupported format_version '2'"),
+        ("no_version", "missing effiscene.format_version"),
+        ("no_kind", "not an effiscene model"),
+        ("wrong_names", "graph lacks flow tensors"),
+    ],
+)
+def test_load_model_errors(tmp_path, case, pattern):
+    p = tmp_path / "flow.onnx"
+    if case == "garbage":
+        p.write_bytes(b"this is not a protobuf\x00\x01")
+    elif case == "wrong_kind":
+        save_tiny(p, "depth")
+    elif case == "bad_version":
+        save_tiny(p, "flow", _meta("flow", format_version="2"))
+    elif case == "no_version":
+        m = _meta("flow")
+        del m["format_version"]
+        save_tiny(p, "flow", m)
+    elif case == "no_kind":
+        m = _meta("flow")
+        del m["kind"]
+        save_tiny(p, "flow", m)
+    elif case == "wrong_names":
+        save_tiny(p, "flow", input_names=("img_a", "img_b"))
+    with pytest.raises(ModelError, match=pattern) as ei:
+        load_model(p, "flow", threads=1)
+    msg = str(ei.value)
+    assert "\n" not in msg and msg.startswith(str(p))
+
+
+def test_parse_metadata_ignores_foreign_keys(tmp_path):
+    info = parse_metadata(tmp_path / "x.onnx", {"effiscene.kind": "pose", "effiscene.format_version": "1", "other": "x"})
+    assert info.kind == "pose" and "other" not in info.meta and info.size_divisor == 1
+
+
+def test_from_dir_missing_folder_and_model(tmp_path, models_dir):
+    with pytest.raises(ModelError, match="no such models folder"):
+        Pipeline.from_dir(tmp_path / "nope")
+    d = tmp_path / "partial"
+    save_tiny(d / "flow.onnx", "flow")
+    save_tiny(d / "depth.onnx", "depth")
+    with pytest.raises(ModelError, match="rfm_boundary"):
+        Pipeline.from_dir(d)
+    # the pnp variant does not need pose.onnx, the dnn variant does
+    save_tiny(d / "rfm_boundary.onnx", "rfm_boundary")
+    Pipeline.from_dir(d, threads=1)
+    with pytest.raises(ModelError, match="pose"):
+        Pipeline.from_dir(d, threads=1, variant="dnn")
+
+
+# ----------------------------------------------------------------------------- helpers
+
+
+def test_lcm():
+    assert lcm([8, 16, 32]) == 32 and lcm([8, 12]) == 24 and lcm([]) == 1
+    with pytest.raises(ValueError):
+        lcm([0])
+
+
+def test_resize_flow_scales_values_per_axis():
+    f = np.zeros((10, 20, 2), np.float32)
+    f[..., 0], f[..., 1] = 2.0, 3.0
+    g = resize_flow(f, (20, 60))  # sy = 2, sx = 3
+    assert g.shape == (20, 60, 2)
+    np.testing.assert_allclose(g[..., 0], 6.0, atol=1e-5)
+    np.testing.assert_allclose(g[..., 1], 6.0, atol=1e-5)
+    with pytest.raises(ValueError, match=r"\(10, 20\)"):
+        resize_flow(np.zeros((10, 20)), (5, 5))
+
+
+def test_resize_disp_keeps_invalid_out_of_valid():
+    d = np.full((20, 40), 8.0, np.float32)
+    d[:, :10] = 0.0  # invalid band
+    r = resize_disp(d, (10, 20))  # sx = 0.5
+    assert np.all(r[:, :4] == 0)  # invalid stays invalid
+    np.testing.assert_allclose(r[:, 6:], 4.0, atol=1e-5)  # no bleeding of zeros into valid pixels
+    assert set(np.unique(r)) <= {0.0, 4.0}
+
+
+def test_chain_poses_hand_computed():
+    # camera moves 1 m forward each step: points move towards it, T_t1_t has t = (0, 0, -1)
+    fwd = from_rt(np.eye(3), np.array([0.0, 0.0, -1.0]))
+    P = chain_poses([fwd, fwd])
+    np.testing.assert_allclose(P[0], np.eye(4))
+    np.testing.assert_allclose(P[:, :3, 3], [[0, 0, 0], [0, 0, 1], [0, 0, 2]], atol=1e-12)
+    # a yaw of 90° then 1 m forward in the new heading goes along world +x... check by composition
+    R = exp_so3(np.array([0.0, np.pi / 2, 0.0]))
+    turn = from_rt(R.T, np.zeros(3))  # camera rotates by R: points rotate by R^T
+    P = chain_poses([turn, fwd])
+    np.testing.assert_allclose(P[2][:3, 3], R @ np.array([0.0, 0.0, 1.0]), atol=1e-12)
+    np.testing.assert_allclose(P[2][:3, 3], [1.0, 0.0, 0.0], atol=1e-12)
+
+
+# ----------------------------------------------------------------------------- pipeline on ONNX
+
+
+def test_pipeline_onnx_end_to_end(models_dir):
+    pl = Pipeline.from_dir(models_dir, threads=1, working_size=(64, 208))
+    rng = np.random.default_rng(1)
+    H, W = 90, 250  # H != W, not multiples of the divisor
+    a, b, c = (rng.random((H, W, 3)).astype(np.float32) for _ in range(3))
+    K = np.array([[200.0, 0, 120.0], [0, 190.0, 44.0], [0, 0, 1]])
+    r = pl(a, b, c, K, 0.54)
+    assert isinstance(r, SceneResult)
+    for name in ("flow", "flow_optical", "flow_rigid"):
+        assert getattr(r, name).shape == (H, W, 2) and getattr(r, name).dtype == np.float32
+    for name in ("disp", "depth", "rigidity", "motion"):
+        assert getattr(r, name).shape == (H, W)
+    assert r.T_t1_t.shape == (4, 4)
+    assert set(r.timings_ms) == set(TIMING_KEYS)
+    assert all(v >= 0 for v in r.timings_ms.values())
+    assert r.providers == ["CPUExecutionProvider"]
+    assert set(r.models) == {"flow", "depth", "rfm_boundary"}
+    # working size keeps the aspect ratio, sides multiples of lcm(8, 16) = 16
+    wh, ww = r.working_size
+    assert wh % 16 == 0 and ww % 16 == 0 and abs(ww / wh - W / H) < 0.35
+    # the tiny flow net's bias: flow ≈ FLOW_BIAS at the working size, scaled back per axis
+    sx, sy = ww / W, wh / H
+    med = np.median(r.flow_optical.reshape(-1, 2), axis=0)
+    np.testing.assert_allclose(med, [FLOW_BIAS[0] / sx, FLOW_BIAS[1] / sy], atol=0.05)
+    # depth at input resolution = fx_in * B / disp_in
+    ok = r.disp > 0
+    np.testing.assert_allclose(r.depth[ok], 200.0 * 0.54 / r.disp[ok], rtol=1e-5)
+    np.testing.assert_allclose(r.motion, 1.0 - r.rigidity, atol=1e-6)
+
+
+def test_boundary_model_matches_numpy_mlp(models_dir):
+    from effiscene.rfm.numpy_ops import BoundaryMLP
+
+    pl = Pipeline.from_dir(models_dir, threads=1)
+    h = np.random.default_rng(2).random(100).astype(np.float32)
+    h /= h.sum()
+    g_onnx = pl.backend.boundary(h)
+    g_np = BoundaryMLP(rfm_weights())(h)
+    assert abs(g_onnx - g_np) < 1e-5
+    assert (pl.backend.rfm_alpha, pl.backend.rfm_q, pl.backend.rfm_floor_px) == (12.5, 0.95, 0.75)
+
+
+def test_dnn_variant_uses_pose_network(models_dir):
+    pl = Pipeline.from_dir(models_dir, threads=1, variant="dnn", working_size=(64, 208))
+    a = np.full((64, 208, 3), 0.25, np.float32)
+    b = np.full((64, 208, 3), 0.75, np.float32)
+    K = np.array([[100.0, 0, 100.0], [0, 100.0, 30.0], [0, 0, 1]])
+    r = pl(a, b, a, K, 0.5)
+    expect = np.eye(4)
+    expect[2, 3] = 0.5  # the tiny pose net: tz = mean(image_t1 - image_t)
+    np.testing.assert_allclose(r.T_t1_t, expect, atol=1e-6)
+    assert r.pose_valid and r.pnp_inliers == 0 and r.variant == "dnn"
+
+
+def test_pipeline_rejects_bad_inputs(models_dir):
+    pl = Pipeline.from_dir(models_dir, threads=1, working_size=(32, 64))
+    a = np.zeros((40, 60, 3), np.float32)
+    K = np.array([[50.0, 0, 30], [0, 50.0, 20], [0, 0, 1]])
+    with pytest.raises(InputError, match="right_t is 61x40"):
+        pl(a, a, np.zeros((40, 61, 3), np.float32), K, 0.5)
+    with pytest.raises(ValueError, match=r"\(40, 60\)"):
+        pl(a[..., 0], a, a, K, 0.5)
+    with pytest.raises(InputError, match=r"\(2, 3\)"):
+        pl(a, a, a, K[:2], 0.5)
+    with pytest.raises(InputError, match="baseline"):
+        pl(a, a, a, K, -1.0)
+    with pytest.raises(ValueError, match="variant"):
+        Pipeline(pl.backend, variant="cnn")
+
+
+# ----------------------------------------------------------------------------- ground truth in, ground truth out
+
+
+def test_ground_truth_backend_exact_without_resizing(scene):
+    p = scene
+    H, W = p.left_t.shape[:2]
+    pl = Pipeline(GroundTruthBackend(p.flow, p.disp), working_size=(H, W))
+    r = pl(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    assert r.working_size == (H, W)
+    rot, trans, _ = pose_error(r.T_t1_t, p.T_t1_t)
+    assert r.pose_valid and rot < 1e-3 and trans < 1e-4
+    np.testing.assert_array_equal(r.disp, p.disp)
+    np.testing.assert_allclose(r.depth, p.depth_t, rtol=1e-5)
+    static = (p.obj_map == 0) & p.valid_noc
+    np.testing.assert_allclose(r.flow_rigid[static], p.flow[static], atol=1e-2)
+    np.testing.assert_allclose(r.flow[static], p.flow[static], atol=1e-2)
+    np.testing.assert_array_equal(r.flow_optical, p.flow)
+    # moving objects: the rigid flow disagrees there, and RfM marks them moving
+    moving = p.obj_map > 0
+    assert moving.sum() > 50
+    assert r.motion[moving].mean() > 0.8 and r.motion[static].mean() < 0.05
+
+
+@pytest.mark.parametrize("work", [(64, 208), (240, 800)])
+def test_ground_truth_backend_through_resizing(scene, work):
+    """GT flow/disparity resized to the working size and back: static flow, disparity and pose survive."""
+    p = scene
+    r = Pipeline(GroundTruthBackend(p.flow, p.disp), working_size=work)(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    assert r.working_size != p.left_t.shape[:2]
+    rot, trans, _ = pose_error(r.T_t1_t, p.T_t1_t)
+    assert rot < 0.01 and trans < 1e-3, (rot, trans)
+    sm = smooth_mask(p)
+    st = sm & (p.obj_map == 0) & p.valid_noc
+    assert st.sum() > 500
+    e = np.linalg.norm(r.flow - p.flow, axis=2)[st]
+    assert np.median(e) < 5e-3 and np.percentile(e, 99) < 0.1
+    d = np.abs(r.disp - p.disp)[sm]
+    assert np.median(d) < 1e-3 and np.percentile(d, 99) < 0.1
+    ok = sm & (r.depth > 0) & (p.depth_t < 30)  # far away a 0.01 px disparity error is metres
+    np.testing.assert_allclose(r.depth[ok], p.depth_t[ok], rtol=0.02)
+
+
+def test_ground_truth_fb_mask_path(scene):
+    p = scene
+    with pytest.raises(ValueError, match="flow_bw"):
+        Pipeline(GroundTruthBackend(p.flow, p.disp), pnp_mask="fb")(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+
+
+def test_classical_pipeline_on_synthetic_scene(scene):
+    p = scene
+    r = ClassicalPipeline(threads=1, working_size=(120, 400))(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    rot, trans, _ = pose_error(r.T_t1_t, p.T_t1_t)
+    assert r.pose_valid and rot < 0.5 and trans < 0.05, (rot, trans)
+    moving = p.obj_map > 0
+    static = (p.obj_map == 0) & p.valid_noc & (r.depth > 0)
+    assert r.motion[moving].mean() > r.motion[static].mean() + 0.3
+    assert r.providers == [] and r.backend == "opencv-classical"
+
+
+# ----------------------------------------------------------------------------- writer and batch
+
+
+def test_write_result_files_readable(scene, tmp_path):
+    from effiscene.io import read_disp_png, read_flow_png, read_image, read_pose_3x4
+
+    p = scene
+    r = Pipeline(GroundTruthBackend(p.flow, p.disp), working_size=p.left_t.shape[:2])(
+        p.left_t, p.left_t1, p.right_t, p.K, p.baseline
+    )
+    written = write_result(tmp_path, r, {"left_t_image": p.left_t, "left_t": "a.png"})
+    assert sorted(written) == sorted(RESULT_FILES)
+    assert all((tmp_path / f).is_file() for f in RESULT_FILES)
+    H, W = p.left_t.shape[:2]
+    f, v = read_flow_png(tmp_path / "flow.png")
+    assert f.shape == (H, W, 2) and v.all()
+    np.testing.assert_allclose(f, r.flow, atol=1 / 64)
+    fr, vr = read_flow_png(tmp_path / "flow_rigid.png")
+    np.testing.assert_array_equal(vr, r.rigid_valid)
+    d, dv = read_disp_png(tmp_path / "disp.png")
+    np.testing.assert_allclose(d[dv], r.disp[dv], atol=1 / 256)
+    depth = np.load(tmp_path / "depth.npy")
+    assert depth.dtype == np.float32 and depth.shape == (H, W)
+    np.testing.assert_allclose(read_pose_3x4(tmp_path / "pose.txt"), r.T_t1_t, atol=1e-12)
+    m = cv2.imread(str(tmp_path / "motion.png"), cv2.IMREAD_UNCHANGED)
+    assert m.dtype == np.uint8 and m.shape == (H, W) and set(np.unique(m)) <= {0, 255}
+    np.testing.assert_array_equal(m == 255, r.moving)
+    rig = cv2.imread(str(tmp_path / "rigidity.png"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_array_equal(rig, np.round(r.rigidity * 255).astype(np.uint8))
+    for name in ("flow_vis.png", "depth_vis.png", "motion_vis.png"):
+        assert read_image(tmp_path / name).shape == (H, W, 3)
+    rep = json.loads((tmp_path / "report.json").read_text())
+    assert rep["pose_valid"] is True and rep["pnp_inliers"] == r.pnp_inliers > 0
+    assert set(rep["timings_ms"]) == set(TIMING_KEYS)
+    assert rep["input_size"] == [H, W] and rep["inputs"] == {"left_t": "a.png"}
+    assert "effiscene_version" in rep and np.allclose(rep["pose"]["T_t1_t"], r.T_t1_t)
+
+
+def _write_kitti_layout(root: Path, scenes) -> None:
+    from effiscene.io import write_calib_cam_to_cam, write_image
+
+    t = root / "training"
+    for i, p in enumerate(scenes):
+        n = f"{i:06d}"
+        write_image(t / "image_2" / f"{n}_10.png", p.left_t)
+        write_image(t / "image_2" / f"{n}_11.png", p.left_t1)
+        write_image(t / "image_3" / f"{n}_10.png", p.right_t)
+        write_image(t / "image_3" / f"{n}_11.png", p.right_t1)
+        K = p.K
+        P2 = np.hstack([K, np.zeros((3, 1))])
+        P3 = np.hstack([K, np.array([[-K[0, 0] * p.baseline], [0], [0]])])
+        write_calib_cam_to_cam(t / "calib_cam_to_cam" / f"{n}.txt", P2, P3, image_hw=p.left_t.shape[:2])
+
+
+def test_predict_kitti_submission_layout(scene, tmp_path):
+    from effiscene.io import read_disp_png, read_flow_png, read_pose_3x4
+
+    _write_kitti_layout(tmp_path / "kitti", [scene, scene])
+    calls = []
+    recs = predict_kitti(
+        tmp_path / "kitti", tmp_path / "out", ClassicalPipeline(threads=1, working_size=(64, 208)),
+        progress=lambda d, n, name: calls.append((d, n, name)),
+    )
+    assert [r["name"] for r in recs] == ["000000", "000001"]
+    assert calls[0] == (0, 2, "") and calls[-1] == (2, 2, "000001")
+    H, W = scene.left_t.shape[:2]
+    for d in ("flow", "flow_optical", "flow_rigid"):
+        assert read_flow_png(tmp_path / "out" / d / "000001_10.png")[0].shape == (H, W, 2)
+    assert read_disp_png(tmp_path / "out" / "disp_0" / "000000_10.png")[0].shape == (H, W)
+    assert cv2.imread(str(tmp_path / "out" / "motion" / "000000_10.png"), cv2.IMREAD_UNCHANGED).shape == (H, W)
+    T = read_pose_3x4(tmp_path / "out" / "pose" / "000000.txt")
+    assert pose_error(T, scene.T_t1_t)[1] < 0.1
