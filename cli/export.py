@@ -88,6 +88,7 @@ def export_cmd(
             config=cfg,
             int8=int8,
             calib_frames=frames,
+            weights_from=ckpt,
             on_step=step,
         )
         progress.advance(task)

@@ -67,13 +67,6 @@ __all__ = [
 
 OPSET = 17
 WEIGHTS_FILE = "weights.pt"
-_NET_KEYS = {
-    # kind -> keys a checkpoint may use for that network's state dict
-    "flow": ("flow", "flow_net", "flownet", "flow_cnn"),
-    "depth": ("depth", "depth_net", "depthnet", "depth_cnn"),
-    "rfm": ("rfm", "rfm_layer", "rfm_net"),
-    "pose": ("pose", "pose_net", "posenet"),
-}
 _DEFAULT_DIVISOR = {"flow": 8, "depth": 32, "rfm_boundary": 1, "pose": 32}
 
 
@@ -127,6 +120,8 @@ class PoseExport(nn.Module):
         self._to_mat = to_mat
 
     def forward(self, image_t: torch.Tensor, image_t1: torch.Tensor) -> torch.Tensor:
+        if hasattr(self.net, "forward_matrix"):  # PoseNet's own network + Rodrigues graph
+            return self.net.forward_matrix(image_t, image_t1)
         out = self.net(image_t, image_t1)
         if out.dim() == 3 and out.shape[-2:] == (4, 4):
             return out
@@ -157,7 +152,7 @@ def wrap_network(kind: str, net: Any) -> Any:
     if kind == "pose":
         to_mat = getattr(net, "pose_vec_to_mat", None)
         if to_mat is None:
-            from effiscene.nn import pose_vec_to_mat as to_mat  # type: ignore[attr-defined]
+            from effiscene.nn import pose_vec_to_mat as to_mat
         return PoseExport(net, to_mat)
     raise ValueError(f"unknown model kind {kind!r}; expected one of {KINDS}")
 
@@ -306,43 +301,76 @@ def export_network(
 
 
 def load_checkpoint(path: str | PathLike[str]) -> dict[str, Any]:
-    """Read a checkpoint (``torch.save`` dict) on CPU; ``InputError`` if unreadable."""
+    """Read a trainer checkpoint (``effiscene.train.checkpoint`` format) on CPU.
+
+    Raises ``InputError``/``ModelError`` (one line, naming the file) when it is
+    missing, unreadable or not an effiscene training checkpoint.
+    """
+    from effiscene.train.checkpoint import load_checkpoint as _load
+
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "no such checkpoint file")
+    return _load(path)
+
+
+def load_networks_from_checkpoint(path: str | PathLike[str]) -> dict[str, Any]:
+    """Build the networks stored in a trainer checkpoint (or an exported ``weights.pt``).
+
+    The format is the trainer's (``effiscene.train.checkpoint``): ``ckpt["nets"]``
+    holds ``{"flow", "depth", "rfm"[, "pose"]}`` records with ``state_dict``,
+    and ``ckpt["config"]`` the run config from which
+    ``effiscene.train.stages.build_nets`` constructs the networks.
+
+    Returns:
+        ``{"flow": FlowCNN, "depth": DepthCNN, "rfm": RfMLayer[, "pose": PoseNet]}``
+        in eval mode (only the networks whose weights the checkpoint holds),
+        plus ``"_config"``: the config dict.
+
+    Raises:
+        InputError / ModelError: missing or unreadable file, not an effiscene
+            checkpoint, weights missing for flow/depth/rfm, or weights that do
+            not fit the configured networks.
+    """
+    from effiscene.train.checkpoint import init_from_checkpoint
+    from effiscene.train.config import config_from_dict
+    from effiscene.train.stages import build_nets
+
+    ckpt = load_checkpoint(path)
+    recorded = dict(ckpt.get("nets") or {})
+    missing = [n for n in ("flow", "depth", "rfm") if n not in recorded]
+    if missing:
+        raise ModelError(path, f"checkpoint holds no weights for {', '.join(missing)} (has {sorted(recorded)})")
+    cfg = config_from_dict(dict(ckpt.get("config") or {}))
+    if "pose" in recorded and cfg.model.pose != "posenet":
+        cfg.model.pose = "posenet"  # weights present: build the network that takes them
+    nets = build_nets(cfg.model)
+    init_from_checkpoint(nets, ckpt, source=str(path))
+    out: dict[str, Any] = {k: v.eval() for k, v in nets.items() if k in recorded}
+    out["_config"] = cfg.to_dict()
+    return out
+
+
+def save_weights(path_in: str | PathLike[str], path_out: str | PathLike[str]) -> Path:
+    """Copy a trainer checkpoint without optimiser, scheduler and RNG states (atomically).
+
+    The result (``weights.pt`` beside the ONNX files) is still a valid trainer
+    checkpoint, so :func:`load_networks_from_checkpoint` and the trainer's
+    ``--init`` read it; the benchmark builds its torch-eager rows from it.
+    """
+    path_out = Path(path_out)
+    ckpt = load_checkpoint(path_in)
+    slim = {k: v for k, v in ckpt.items() if k not in ("optimizer", "scheduler", "rng")}
+    fd, part = tempfile.mkstemp(prefix=f".{path_out.name}.", suffix=".partial", dir=path_out.parent)
+    os.close(fd)
+    _public_mode(part)
     try:
-        ckpt = torch.load(str(path), map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001
-        raise InputError(path, f"not a readable torch checkpoint ({type(exc).__name__})") from None
-    if not isinstance(ckpt, dict):
-        raise InputError(path, f"checkpoint is a {type(ckpt).__name__}, expected a dict")
-    return ckpt
-
-
-def _find_state(ckpt: Mapping[str, Any], net: str) -> Mapping[str, Any] | None:
-    pools = [ckpt]
-    for key in ("models", "model", "networks", "nets", "state_dicts", "state_dict"):
-        sub = ckpt.get(key)
-        if isinstance(sub, Mapping):
-            pools.append(sub)
-    for pool in pools:
-        for key in _NET_KEYS[net]:
-            sd = pool.get(key)
-            if isinstance(sd, Mapping) and sd and all(isinstance(k, str) for k in sd):
-                return sd
-    return None
-
-
-def _config_dict(cfg: Any) -> dict[str, Any]:
-    if cfg is None:
-        return {}
-    if isinstance(cfg, Mapping):
-        return dict(cfg)
-    import dataclasses
-
-    if dataclasses.is_dataclass(cfg):
-        return dataclasses.asdict(cfg)
-    return dict(vars(cfg))
+        torch.save(slim, part)
+        os.replace(part, path_out)
+    except BaseException:
+        Path(part).unlink(missing_ok=True)
+        raise
+    return path_out
 
 
 def _lookup(cfg: Mapping[str, Any], *paths: str, default: Any = None) -> Any:
@@ -358,96 +386,6 @@ def _lookup(cfg: Mapping[str, Any], *paths: str, default: Any = None) -> Any:
         if node is not None:
             return node
     return default
-
-
-def _build_nets(cfg: Mapping[str, Any], present: set[str]) -> dict[str, Any]:
-    """Construct the networks a config describes (untrained), by the trainer's own builder
-    when it exists, else by ``effiscene.nn``'s constructors."""
-    try:  # the trainer's builder is the one definition of "config -> networks"
-        from effiscene.train import checkpoint as tc  # type: ignore[attr-defined]
-
-        builder = getattr(tc, "build_networks", None)
-    except Exception:  # noqa: BLE001
-        builder = None
-    if builder is not None:
-        nets = builder(cfg)
-        return {k: v for k, v in dict(nets).items() if v is not None}
-    import effiscene.nn as enn
-
-    nets: dict[str, Any] = {}
-    kind = _lookup(cfg, "model.flow_kind", "flow_kind", "flow.kind", "model.flow", default="raft")
-    preset = _lookup(cfg, "model.flow_preset", "flow_preset", "flow.preset", "model.preset", default="small")
-    nets["flow"] = enn.build_flow_net(kind, preset)
-    iters = _lookup(cfg, "model.iters", "iters", "flow.iters", "model.flow_iters")
-    if iters is not None and hasattr(nets["flow"], "iters"):
-        nets["flow"].iters = int(iters)
-    nets["depth"] = enn.DepthCNN()
-    alpha = _lookup(cfg, "model.alpha", "alpha", "rfm.alpha", default=20.0)
-    nets["rfm"] = enn.RfMLayer(alpha=float(alpha))
-    if "pose" in present:
-        nets["pose"] = enn.PoseNet()
-    return nets
-
-
-def load_networks_from_checkpoint(path: str | PathLike[str]) -> dict[str, Any]:
-    """Build the networks stored in a trainer checkpoint (or an exported ``weights.pt``).
-
-    Expected format (the trainer's ``torch.save`` dict): network state dicts
-    under ``ckpt["models"]`` (or at top level) keyed ``flow``, ``depth``,
-    ``rfm``, optionally ``pose``, and the run's config under ``ckpt["config"]``
-    (a dict or dataclass) from which the networks are constructed (via
-    ``effiscene.train.checkpoint.build_networks(config)`` when the trainer
-    provides it).
-
-    Returns:
-        ``{"flow": FlowCNN, "depth": DepthCNN, "rfm": RfMLayer, ["pose": PoseNet]}``
-        in eval mode, plus the key ``"_config"`` holding the config dict.
-
-    Raises:
-        InputError: the file is missing/unreadable or lacks flow/depth/rfm weights.
-    """
-    ckpt = load_checkpoint(path)
-    cfg = _config_dict(ckpt.get("config"))
-    states = {net: _find_state(ckpt, net) for net in _NET_KEYS}
-    missing = [n for n in ("flow", "depth", "rfm") if states[n] is None]
-    if missing:
-        raise InputError(path, f"checkpoint lacks weights for {', '.join(missing)} (keys: {sorted(ckpt)})")
-    present = {n for n, s in states.items() if s is not None}
-    nets = _build_nets(cfg, present)
-    for name in present:
-        if name not in nets:
-            continue
-        try:
-            nets[name].load_state_dict(states[name])
-        except Exception as exc:  # noqa: BLE001
-            first = str(exc).strip().splitlines()[0][:200]
-            raise InputError(path, f"{name} weights do not fit the configured network ({first})") from None
-        nets[name].eval()
-    out = {k: v for k, v in nets.items() if k in present}
-    out["_config"] = cfg  # type: ignore[assignment]
-    return out
-
-
-def save_weights(nets: Mapping[str, Any], config: Mapping[str, Any], path: str | PathLike[str]) -> Path:
-    """Write ``{"models": {name: state_dict}, "config": config}`` (no optimiser) atomically."""
-    path = Path(path)
-    fd, part = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.close(fd)
-    _public_mode(part)
-    try:
-        torch.save(
-            {
-                "format": "effiscene-weights",
-                "models": {k: v.state_dict() for k, v in nets.items() if not k.startswith("_")},
-                "config": dict(config),
-            },
-            part,
-        )
-        os.replace(part, path)
-    except BaseException:
-        Path(part).unlink(missing_ok=True)
-        raise
-    return path
 
 
 # --------------------------------------------------------------------------- everything
@@ -479,22 +417,26 @@ class ExportReport:
 
 def _metadata_for(kind: str, net: Any, cfg: Mapping[str, Any], train_size: tuple[int, int] | None) -> dict[str, str]:
     module = _boundary_of(net) if kind == "rfm_boundary" else net
-    name = getattr(net, "name", None) or _lookup(cfg, f"model.{kind}_name") or type(net).__name__
+    name = type(net).__name__
     if kind == "flow":
-        preset = _lookup(cfg, "model.flow_preset", "flow_preset", "flow.preset")
-        fkind = _lookup(cfg, "model.flow_kind", "flow_kind", "flow.kind")
-        if getattr(net, "name", None) is None and fkind:
-            name = f"{fkind}-{preset}" if preset else str(fkind)
+        fkind = _lookup(cfg, "model.flow_kind", default="raft")
+        name = f"{type(net).__name__} ({fkind}-{_lookup(cfg, 'model.flow_preset', default='small')})"
+    elif kind == "depth":
+        name = f"{type(net).__name__} (pwc-{_lookup(cfg, 'model.depth_preset', default='small')})"
+    elif kind == "rfm_boundary":
+        name = "RfM boundary MLP (Linear(100,32)-ReLU-Linear(32,1)-Sigmoid)"
     iters = getattr(net, "iters", None) if kind == "flow" else None
-    train_data = _lookup(cfg, "data.name", "data_name", "train_data", "data.root", "data", default="unknown")
-    if isinstance(train_data, Mapping):
-        train_data = train_data.get("root") or train_data.get("name") or "unknown"
+    root = _lookup(cfg, "data.root", default="")
+    stage = _lookup(cfg, "stage")
+    train_data = f"{root or 'unknown'} ({_lookup(cfg, 'data.format', default='auto')} layout)" + (
+        f", stage {stage}" if stage is not None else ""
+    )
     extra: dict[str, Any] = {}
     if kind == "rfm_boundary":
         extra = {
-            "alpha": float(getattr(net, "alpha", _lookup(cfg, "model.alpha", "rfm.alpha", "alpha", default=20.0))),
-            "residual_q": float(getattr(net, "q", getattr(net, "residual_q", _lookup(cfg, "rfm.q", "model.residual_q", default=0.99)))),
-            "floor_px": float(getattr(net, "floor_px", _lookup(cfg, "rfm.floor_px", "model.floor_px", default=1.0))),
+            "alpha": float(getattr(net, "alpha", _lookup(cfg, "model.rfm_alpha", default=20.0))),
+            "residual_q": float(getattr(net, "q", 0.99)),
+            "floor_px": float(getattr(net, "floor_px", 1.0)),
         }
     return build_metadata(
         kind,
@@ -513,7 +455,7 @@ def _metadata_for(kind: str, net: Any, cfg: Mapping[str, Any], train_size: tuple
 
 
 def _train_size(cfg: Mapping[str, Any]) -> tuple[int, int] | None:
-    s = _lookup(cfg, "size", "train.size", "data.size", "image_size", "train_size")
+    s = _lookup(cfg, "data.size")
     if isinstance(s, str):
         from .metadata import parse_hw
 
@@ -536,7 +478,7 @@ def export_all(
     int8: bool = False,
     calib_frames: list | None = None,
     int8_size: tuple[int, int] | None = None,
-    write_weights: bool = True,
+    weights_from: str | PathLike[str] | None = None,
     on_step: Callable[[str], None] | None = None,
 ) -> ExportReport:
     """Export flow, depth, rfm_boundary (and pose when present) into ``out_dir``.
@@ -551,6 +493,8 @@ def export_all(
         calib_frames: ``(left_t, left_t1, right_t)`` triples at ``int8_size``
             (half for calibration, half for measuring int8 vs fp32).
         int8_size: the size of the calibration frames (default ``size``).
+        weights_from: a checkpoint to copy (slimmed) as ``weights.pt`` beside
+            the models, for the benchmark's torch rows.
         on_step: called with a label before each step (progress bars).
 
     Raises:
@@ -585,8 +529,8 @@ def export_all(
         report.params[kind] = int(meta["effiscene.params"])
     if int8:
         _export_int8(nets, report, cfg, train_size, calib_frames, int8_size or tuple(size), on_step)
-    if write_weights:
-        save_weights({k: v for k, v in nets.items() if not str(k).startswith("_")}, cfg, out_dir / WEIGHTS_FILE)
+    if weights_from is not None:
+        save_weights(weights_from, out_dir / WEIGHTS_FILE)
         report.files["weights"] = WEIGHTS_FILE
     return report
 

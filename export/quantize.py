@@ -22,6 +22,7 @@ for pose. The result goes into the int8 model's metadata
 
 from __future__ import annotations
 
+import logging
 import os
 import tempfile
 from collections.abc import Callable, Iterable, Sequence
@@ -72,6 +73,7 @@ class Int8Result:
     excluded_nodes: int
     quantized_ops: tuple[str, ...]
     calib_size: tuple[int, int]
+    preprocessed: bool = False
 
     @property
     def ok(self) -> bool:
@@ -88,6 +90,7 @@ class Int8Result:
             "excluded_nodes": self.excluded_nodes,
             "quantized_ops": list(self.quantized_ops),
             "calib_size": list(self.calib_size),
+            "preprocessed": self.preprocessed,
         }
 
 
@@ -291,26 +294,32 @@ def quantize_model(
         pre = Path(tmp) / "fp32.pre.onnx"
         dst = Path(tmp) / "int8.onnx"
         onnx.save(model, str(src))
+        root = logging.getLogger()
+        level = root.level
+        root.setLevel(logging.ERROR)  # the quantizer logs advice on the root logger
         try:
-            from onnxruntime.quantization.shape_inference import quant_pre_process
+            try:
+                from onnxruntime.quantization.shape_inference import quant_pre_process
 
-            quant_pre_process(str(src), str(pre), skip_symbolic_shape=False)
-            qin = pre
-        except Exception:  # noqa: BLE001 - pre-processing is an optimisation only
-            qin = src
-        quantize_static(
-            str(qin),
-            str(dst),
-            FeedReader(calib_feeds),
-            quant_format=QuantFormat.QDQ,
-            op_types_to_quantize=list(op_types),
-            per_channel=True,
-            activation_type=QuantType.QUInt8,
-            weight_type=QuantType.QInt8,
-            nodes_to_exclude=excluded or None,
-            calibrate_method=CalibrationMethod.MinMax,
-            extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
-        )
+                quant_pre_process(str(src), str(pre), skip_symbolic_shape=False)
+                qin, preprocessed = pre, True
+            except Exception:  # noqa: BLE001 - optional; fails on dynamic shapes (CPU_NOTES)
+                qin, preprocessed = src, False
+            quantize_static(
+                str(qin),
+                str(dst),
+                FeedReader(calib_feeds),
+                quant_format=QuantFormat.QDQ,
+                op_types_to_quantize=list(op_types),
+                per_channel=True,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                nodes_to_exclude=excluded or None,
+                calibrate_method=CalibrationMethod.MinMax,
+                extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
+            )
+        finally:
+            root.setLevel(level)
         qmodel = onnx.load(str(dst))
         qbytes = qmodel.SerializeToString()
         fbytes = model.SerializeToString()
@@ -355,6 +364,7 @@ def quantize_model(
         excluded_nodes=len(excluded),
         quantized_ops=tuple(op_types),
         calib_size=calib_size,  # type: ignore[arg-type]
+        preprocessed=preprocessed,
     )
 
 
