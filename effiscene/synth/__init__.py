@@ -1,1 +1,31 @@
-"""effiscene.synth."""
+"""Synthetic street scenes with exact ground truth, in the KITTI layouts.
+
+A stereo rig with KITTI's intrinsics (scaled to the requested size) and a
+0.54 m baseline drives through a street of textured planes and boxes
+(buildings, parked and moving cars) that is ray cast per pixel in numpy.
+Textures are the photographs shipped inside scikit-image. Ground truth is
+exact: flow (occ / noc), disparity (occ / noc), moving-object map, camera
+pose ``T_t1_t``; see :func:`render_pair`.
+
+- :func:`render_pair` ``(index, seed, size=(375, 1242)) -> SynthPair``
+- :func:`write_kitti2015` ``(root, n, seed, size, workers, progress)``
+- :func:`write_odometry` ``(root, frames, seed, size)``
+"""
+
+from effiscene.synth.odometry import odometry_trajectory, render_odometry_frame, write_odometry
+from effiscene.synth.render import SynthPair, render_pair
+from effiscene.synth.scene import BASELINE, kitti_intrinsics
+from effiscene.synth.writer import parse_size, write_kitti2015, write_pair
+
+__all__ = [
+    "SynthPair",
+    "render_pair",
+    "write_kitti2015",
+    "write_pair",
+    "write_odometry",
+    "odometry_trajectory",
+    "render_odometry_frame",
+    "kitti_intrinsics",
+    "parse_size",
+    "BASELINE",
+]

@@ -399,6 +399,26 @@ def _parked(rng: np.random.Generator, bank: TextureBank, road: tuple, parking: l
     return boxes
 
 
+#: A moving car must move its centre by at least this many pixels (at KITTI's
+#: 375×1242) relative to where it would be if it were static, so "moving" is
+#: perceptible in the flow (a sub-pixel mover is label noise for segmentation).
+_MIN_MOTION_PX = 3.0
+
+
+def _image_motion_px(T0: np.ndarray, T1: np.ndarray, T_wc1: np.ndarray) -> float:
+    """Pixels (KITTI K) between a car centre moved by its motion and left static, seen at t+1."""
+    X = np.array([0.0, -0.8, 0.0, 1.0])
+    T_c1w = np.linalg.inv(T_wc1)
+    a = T_c1w @ (T0 @ X)  # static hypothesis
+    b = T_c1w @ (T1 @ X)  # true position at t+1
+    if a[2] < 0.5 or b[2] < 0.5:
+        return 0.0
+    K = KITTI_K
+    pa = K[:2, :2] @ (a[:2] / a[2]) + K[:2, 2]
+    pb = K[:2, :2] @ (b[:2] / b[2]) + K[:2, 2]
+    return float(np.hypot(*(pa - pb)))
+
+
 def sample_pair_scene(rng: np.random.Generator, bank: TextureBank) -> tuple[Scene, np.ndarray, np.ndarray]:
     """A street scene for one frame pair.
 
@@ -434,9 +454,9 @@ def sample_pair_scene(rng: np.random.Generator, bank: TextureBank) -> tuple[Scen
     boxes += _parked(rng, bank, road, parking, -8.0, z_end - 4.0, objects, taken)
 
     # 0–4 moving cars, rigid motion D in their own frame.
-    n_moving = int(rng.integers(0, 5))
+    n_moving = int(rng.choice(5, p=[0.1, 0.2, 0.25, 0.25, 0.2]))
     tries = 0
-    while len(objects) - 1 < n_moving and tries < 60:
+    while len(objects) - 1 < n_moving and tries < 100:
         tries += 1
         size = _car_size(rng)
         r = 0.5 * float(np.hypot(size[0], size[2]))
@@ -458,6 +478,8 @@ def sample_pair_scene(rng: np.random.Generator, bank: TextureBank) -> tuple[Scen
         p0 = np.array([T0[0, 3], T0[2, 3]])
         p1 = np.array([T1[0, 3], T1[2, 3]])
         if abs(p0[0] - x_c) > road_half - 0.8 or abs(p1[0] - x_c) > road_half - 0.8:
+            continue
+        if _image_motion_px(T0, T1, T_wc1) < _MIN_MOTION_PX:
             continue
         if not (_footprint_free(p0, r, taken) and _footprint_free(p1, r, taken)
                 and _footprint_free((p0 + p1) / 2, r, taken)):
