@@ -219,7 +219,7 @@ def bilinear_sample(img: Tensor, x: Tensor, y: Tensor) -> Tensor:
     rounding and much faster than onnxruntime's ``GridSample``.
     Returns ``(B, C, H', W')``.
     """
-    if img.dim() != 4 or x.dim() != 4 or x.shape[1] != 1 or x.shape != y.shape:
+    if img.dim() != 4 or x.dim() != 4 or x.shape[1] != 1 or x.shape != y.shape or x.shape[0] != img.shape[0]:
         raise ValueError(
             f"bilinear_sample: expected img (B, C, H, W) and x, y (B, 1, H', W'), got "
             f"{tuple(img.shape)}, {tuple(x.shape)}, {tuple(y.shape)}"
@@ -254,7 +254,7 @@ def linear_sample_x(img: Tensor, x: Tensor) -> Tensor:
     1-D linear interpolation along x (stereo warping), zeros outside the
     image, one ``gather`` along the last axis. Returns ``(B, C, H, W)``.
     """
-    if img.dim() != 4 or x.dim() != 4 or x.shape[1] != 1 or x.shape[-2:] != img.shape[-2:]:
+    if img.dim() != 4 or x.dim() != 4 or x.shape[1] != 1 or x.shape[-2:] != img.shape[-2:] or x.shape[0] != img.shape[0]:
         raise ValueError(
             f"linear_sample_x: expected img (B, C, H, W) and x (B, 1, H, W), got "
             f"{tuple(img.shape)}, {tuple(x.shape)}"

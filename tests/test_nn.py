@@ -1,0 +1,304 @@
+"""Networks of effiscene.nn: shapes, divisibility errors, gradients, exact building blocks."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from effiscene.nn import (
+    BoundaryNet,
+    DepthCNN,
+    FlowCNN,
+    PoseNet,
+    PWCFlowCNN,
+    RAFTConfig,
+    RfMLayer,
+    build_depth_net,
+    build_flow_net,
+    count_parameters,
+    pad_to,
+    pose_vec_to_mat,
+    unpad,
+)
+from effiscene.nn.common import (
+    bilinear_sample,
+    coords_grid,
+    correlation_1d,
+    linear_sample_x,
+    local_correlation,
+)
+from effiscene.nn.flow_raft import CorrBlock
+
+torch.manual_seed(0)
+
+# two sizes, H != W, divisible by 64 (the largest divisor used)
+SIZES = [(64, 128), (128, 64)]
+
+
+def tiny_raft(**kw) -> FlowCNN:
+    cfg = RAFTConfig.small(
+        enc_stem=8, enc_stages=((12, 1, 2), (16, 1, 2)), feat_dim=16, hidden_dim=16, context_dim=8,
+        motion_corr=(16,), motion_flow=(8, 8), motion_out=16, head_dim=16, iters=3, **kw
+    )
+    return FlowCNN(cfg)
+
+
+def imgs(b, h, w):
+    return torch.rand(b, 3, h, w), torch.rand(b, 3, h, w)
+
+
+# ------------------------------------------------------------------ building blocks
+
+
+def test_pad_to_unpad_round_trip_and_sizes():
+    x = torch.arange(2 * 3 * 37 * 50, dtype=torch.float32).reshape(2, 3, 37, 50)
+    y, pad = pad_to(x, 8)
+    assert y.shape == (2, 3, 40, 56)
+    assert pad == (3, 3, 1, 2)
+    assert torch.equal(unpad(y, pad), x)
+    z, pad0 = pad_to(torch.zeros(1, 1, 16, 24), 8)
+    assert pad0 == (0, 0, 0, 0) and z.shape == (1, 1, 16, 24)
+    with pytest.raises(ValueError, match=r"\(3, 37, 50\)"):
+        pad_to(x[0], 8)
+
+
+def test_coords_grid_convention():
+    g = coords_grid(torch.zeros(2, 5, 3, 4))
+    assert g.shape == (2, 2, 3, 4)
+    assert g[0, 0, 2, 3] == 3 and g[0, 1, 2, 3] == 2  # channel 0 = x (column), 1 = y (row)
+
+
+def test_bilinear_sample_matches_grid_sample_align_corners():
+    img = torch.randn(2, 3, 7, 11)
+    x = torch.rand(2, 1, 5, 6) * 14 - 2  # some samples outside
+    y = torch.rand(2, 1, 5, 6) * 10 - 2
+    grid = torch.stack([2 * x[:, 0] / 10 - 1, 2 * y[:, 0] / 6 - 1], -1)
+    ref = F.grid_sample(img, grid, align_corners=True, padding_mode="zeros")
+    torch.testing.assert_close(bilinear_sample(img, x, y), ref, atol=1e-5, rtol=0)
+    # exact at an integer position, on an asymmetric image: pins the x/y order
+    out = bilinear_sample(img[:1], torch.full((1, 1, 1, 1), 9.0), torch.full((1, 1, 1, 1), 2.0))
+    torch.testing.assert_close(out[0, :, 0, 0], img[0, :, 2, 9])
+
+
+def test_linear_sample_x_is_1d_interpolation():
+    img = torch.randn(1, 2, 4, 9)
+    x = torch.full((1, 1, 4, 9), 2.25)
+    out = linear_sample_x(img, x)
+    torch.testing.assert_close(out, (0.75 * img[..., 2] + 0.25 * img[..., 3]).unsqueeze(-1).expand(-1, -1, -1, 9))
+    assert torch.all(linear_sample_x(img, torch.full((1, 1, 4, 9), -1.5)) == 0)
+
+
+def test_local_and_1d_correlation_by_hand():
+    f1 = torch.randn(2, 5, 6, 9)
+    f2 = torch.randn(2, 5, 6, 9)
+    c = local_correlation(f1, f2, 2)
+    assert c.shape == (2, 25, 6, 9)
+    # channel (dy=+1, dx=-2) -> index (1+2)*5 + (-2+2) = 15; at pixel (y=3, x=4): f2[y+1, x-2]
+    assert math.isclose(c[1, 15, 3, 4].item(), (f1[1, :, 3, 4] * f2[1, :, 4, 2]).mean().item(), rel_tol=1e-5)
+    assert c[0, 0, 0, 0] == 0  # (dy, dx) = (-2, -2) at the corner is outside
+    d = correlation_1d(f1, f2, [0, 3])
+    assert math.isclose(d[0, 1, 2, 5].item(), (f1[0, :, 2, 5] * f2[0, :, 2, 2]).mean().item(), rel_tol=1e-5)
+    assert d[0, 1, 2, 1] == 0
+
+
+def test_corr_lookup_equals_raft_grid_sample_lookup():
+    """The gather lookup reproduces RAFT's pooled-volume + grid_sample lookup exactly."""
+    r, levels = 3, 3
+    cb = CorrBlock(levels, r)
+    f1, f2 = torch.randn(2, 8, 12, 20), torch.randn(2, 8, 12, 20)
+    corr, meta = cb.build(f1, f2)
+    B, C, H, W = f1.shape
+    flow = torch.randn(B, 2, H, W) * 5
+    x = torch.arange(W, dtype=torch.float32).view(1, 1, 1, W) + flow[:, :1]
+    y = torch.arange(H, dtype=torch.float32).view(1, 1, H, 1) + flow[:, 1:]
+    out = cb.lookup(corr, meta, x, y)
+    vol = torch.einsum("bchw,bcuv->bhwuv", f1, f2).reshape(B * H * W, 1, H, W) / C**0.5
+    d = torch.arange(-r, r + 1, dtype=torch.float32)
+    ref = []
+    for lvl in range(levels):
+        vol = vol if lvl == 0 else F.avg_pool2d(vol, 2, 2)
+        hl, wl = vol.shape[-2:]
+        cx = (x.reshape(-1, 1, 1) / 2**lvl + d.view(1, 1, -1)).expand(-1, 2 * r + 1, -1)
+        cy = (y.reshape(-1, 1, 1) / 2**lvl + d.view(1, -1, 1)).expand(-1, -1, 2 * r + 1)
+        grid = torch.stack([2 * cx / (wl - 1) - 1, 2 * cy / (hl - 1) - 1], -1)
+        s = F.grid_sample(vol, grid, align_corners=True)
+        ref.append(s.reshape(B, H, W, -1).permute(0, 3, 1, 2))
+    torch.testing.assert_close(out, torch.cat(ref, 1), atol=1e-4, rtol=0)
+
+
+# ------------------------------------------------------------------ shapes and errors
+
+
+@pytest.mark.parametrize("make", [tiny_raft, lambda: build_flow_net("pwc", "small")], ids=["raft", "pwc"])
+def test_flow_shapes_two_sizes(make):
+    net = make().eval()
+    for h, w in SIZES:
+        a, b = imgs(2, h, w)
+        with torch.no_grad():
+            assert net(a, b).shape == (2, 2, h, w)
+            seq = net.forward_train(a, b)
+        assert len(seq) >= 2 and all(s.shape == (2, 2, h, w) for s in seq)
+
+
+def test_raft_iteration_count_and_forward_is_last_train_prediction():
+    net = tiny_raft().eval()
+    a, b = imgs(1, 64, 96)
+    with torch.no_grad():
+        seq = net.forward_train(a, b)
+        assert len(seq) == net.iters == 3
+        assert len(net.forward_train(a, b, iters=5)) == 5
+        torch.testing.assert_close(net(a, b), seq[-1])
+
+
+def test_raft_full_preset_convex_upsampling_shapes():
+    net = FlowCNN(RAFTConfig.full(iters=2, feat_dim=32, hidden_dim=32, context_dim=16)).eval()
+    with torch.no_grad():
+        assert net(*imgs(1, 64, 96)).shape == (1, 2, 64, 96)
+
+
+def test_depth_shapes_positive_and_flip_trick():
+    net = DepthCNN().eval()
+    for h, w in SIZES:
+        left, right = imgs(2, h, w)
+        with torch.no_grad():
+            d = net(left, right)
+            dl, dr = net.forward_both(left, right)
+            seq = net.forward_train(left, right)
+        assert d.shape == (2, 1, h, w) and torch.all(d > 0)
+        torch.testing.assert_close(dl, d, atol=1e-5, rtol=1e-5)
+        ref_r = torch.flip(net(torch.flip(right, [3]), torch.flip(left, [3])), [3])
+        torch.testing.assert_close(dr, ref_r, atol=1e-5, rtol=1e-5)
+        assert all(s.shape == (2, 1, h, w) for s in seq)
+
+
+def test_posenet_shapes_and_near_identity():
+    net = PoseNet().eval()
+    for h, w in [(64, 160), (96, 128)]:
+        a, b = imgs(2, h, w)
+        with torch.no_grad():
+            p = net(a, b)
+            T = net.forward_matrix(a, b)
+        assert p.shape == (2, 6) and T.shape == (2, 4, 4)
+    z = torch.full((1, 3, 64, 160), 0.45)
+    with torch.no_grad():
+        T = net.forward_matrix(z, z)[0]
+    assert torch.allclose(T, torch.eye(4), atol=1e-3)
+
+
+@pytest.mark.parametrize(
+    "net, div",
+    [(tiny_raft(), 8), (build_flow_net("pwc", "small"), 64), (DepthCNN(), 32)],
+    ids=["raft", "pwc", "depth"],
+)
+def test_forward_rejects_non_divisible(net, div):
+    assert net.size_divisor == div
+    h, w = 2 * div, 2 * div + 4
+    a, b = imgs(1, h, w)
+    with pytest.raises(ValueError, match=rf"\(1, 3, {h}, {w}\)"):
+        net(a, b)
+    with pytest.raises(ValueError, match="differ in shape"):
+        net(a, b[..., :-4])
+
+
+# ------------------------------------------------------------------ gradients
+
+
+def _assert_all_grads(net):
+    missing = [n for n, p in net.named_parameters() if p.grad is None or not torch.isfinite(p.grad).all()]
+    assert not missing, f"no gradient for {missing}"
+    zero = [n for n, p in net.named_parameters() if p.grad.abs().sum() == 0]
+    assert not zero, f"all-zero gradient for {zero}"
+
+
+def test_gradients_reach_every_parameter_raft_and_pwc():
+    for net in (tiny_raft(), build_flow_net("pwc", "small", pyramid=(8, 8, 8, 8, 8, 8), estimator=(8,), context=(8,), context_dilations=(2,))):
+        a, b = imgs(1, 64, 128)
+        loss = sum(((p - 1.0) ** 2).mean() for p in net.forward_train(a, b))
+        loss.backward()
+        _assert_all_grads(net)
+
+
+def test_gradients_reach_every_parameter_depth_pose_rfm():
+    dnet = build_depth_net("small", pyramid=(8, 8, 8, 8, 8), estimator=(8,), context=(8,), context_dilations=(2,))
+    left, right = imgs(1, 64, 128)
+    dl, dr = dnet.forward_both(left, right)
+    (dl.mean() + (dr - 3.0).abs().mean() + sum(d.mean() for d in dnet.forward_train(left, right))).backward()
+    _assert_all_grads(dnet)
+
+    pnet = PoseNet()
+    T = pnet.forward_matrix(*imgs(2, 64, 96))
+    ((T[:, :3, :] - torch.eye(4)[:3] - 0.1) ** 2).sum().backward()
+    _assert_all_grads(pnet)
+
+    rfm = RfMLayer(alpha=10.0)
+    fo = torch.randn(2, 2, 24, 40) * 3
+    fr = torch.randn(2, 2, 24, 40)
+    M, g, C = rfm(fo, fr, torch.ones(2, 1, 24, 40))
+    assert M.shape == C.shape == (2, 1, 24, 40) and g.shape == (2, 1)
+    assert torch.all((M >= 0) & (M <= 1))
+    M.mean().backward()
+    _assert_all_grads(rfm)
+
+
+# ------------------------------------------------------------------ RfM, pose maths
+
+
+def test_boundary_net_has_3265_parameters():
+    assert count_parameters(BoundaryNet()) == 3265
+    assert count_parameters(RfMLayer()) == 3265
+    assert isinstance(RfMLayer().boundary, torch.nn.Sequential)
+    with pytest.raises(ValueError, match=r"\(2, 99\)"):
+        BoundaryNet()(torch.zeros(2, 99))
+
+
+def test_rfm_layer_matches_formula_and_alpha():
+    rfm = RfMLayer(alpha=7.0)
+    fo = torch.zeros(1, 2, 8, 12)
+    fr = torch.zeros(1, 2, 8, 12)
+    fo[:, 0, 2:5, 3:7] = 10.0  # a moving block
+    with torch.no_grad():
+        M, g, C = rfm(fo, fr)
+        expect = 1.0 - torch.sigmoid(7.0 * (C - g.view(1, 1, 1, 1)))
+    torch.testing.assert_close(M, expect)
+    assert C[0, 0, 3, 4] == 1.0 and C[0, 0, 0, 0] == 0.0
+
+
+def test_pose_vec_to_mat_is_rotation_and_rodrigues():
+    torch.manual_seed(1)
+    p = torch.randn(5, 6, dtype=torch.float64)
+    p[0, :3] = 0.0  # exact zero rotation
+    T = pose_vec_to_mat(p)
+    R = T[:, :3, :3]
+    eye = torch.eye(3, dtype=torch.float64).expand(5, 3, 3)
+    torch.testing.assert_close(R.transpose(1, 2) @ R, eye, atol=1e-10, rtol=0)
+    torch.testing.assert_close(torch.linalg.det(R), torch.ones(5, dtype=torch.float64))
+    torch.testing.assert_close(T[:, :3, 3], p[:, 3:])
+    torch.testing.assert_close(T[:, 3], torch.tensor([0, 0, 0, 1.0], dtype=torch.float64).expand(5, 4))
+    torch.testing.assert_close(R[0], eye[0])
+    # rotation by +90° about z maps x to y (right-handed, x right, y down)
+    Tz = pose_vec_to_mat(torch.tensor([[0, 0, math.pi / 2, 0, 0, 0]], dtype=torch.float64))
+    torch.testing.assert_close(Tz[0, :3, :3] @ torch.tensor([1.0, 0, 0], dtype=torch.float64),
+                               torch.tensor([0, 1.0, 0], dtype=torch.float64), atol=1e-12, rtol=0)
+    # matrix exponential of the skew matrix
+    w = p[1, :3]
+    K = torch.tensor([[0, -w[2], w[1]], [w[2], 0, -w[0]], [-w[1], w[0], 0]], dtype=torch.float64)
+    torch.testing.assert_close(R[1], torch.linalg.matrix_exp(K))
+    # smooth gradient at zero rotation
+    z = torch.zeros(1, 6, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: pose_vec_to_mat(v + 0.0), (z,))
+    with pytest.raises(ValueError, match=r"\(2, 3\)"):
+        pose_vec_to_mat(torch.zeros(2, 3))
+
+
+def test_presets_parameter_counts():
+    """Parameter counts of the presets (recorded in the report / model metadata)."""
+    small = count_parameters(build_flow_net("raft", "small"))
+    full = count_parameters(build_flow_net("raft", "full"))
+    assert 3e5 < small < 1e6 < 4e6 < full < 7e6
+    assert build_flow_net("raft", "small").iters == 8 and build_flow_net("raft", "full").iters == 12
+    assert isinstance(build_flow_net("pwc", "small"), PWCFlowCNN)
+    with pytest.raises(ValueError, match="kind"):
+        build_flow_net("lstm")
