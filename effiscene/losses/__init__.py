@@ -6,7 +6,7 @@ the mean over valid pixels and return scalars (plus masks where useful).
 
 from effiscene.losses.depth import depth_losses, disp_flow, stereo_warp
 from effiscene.losses.energy import STAGE_WEIGHTS, TERMS, Energy, LossWeights
-from effiscene.losses.flow import flow_losses, flow_photometric_loss, occlusion_masks, sequence_weights
+from effiscene.losses.flow import flow_losses, flow_photometric_loss, noc_mask, occlusion_masks, sequence_weights
 from effiscene.losses.photometric import (
     LAMBDA_RHO_PAPER,
     LAMBDA_RHO_PEERS,
@@ -31,6 +31,7 @@ __all__ = [
     "flow_photometric_loss",
     "flow_losses",
     "occlusion_masks",
+    "noc_mask",
     "sequence_weights",
     "depth_losses",
     "disp_flow",

@@ -25,11 +25,11 @@ from collections.abc import Sequence
 
 import torch
 
-from effiscene.geometry.torch_ops import fb_consistency, warp
+from effiscene.geometry.torch_ops import fb_consistency, inside_image, warp
 from effiscene.losses.photometric import LAMBDA_RHO_PAPER, census_error, fill_outside, masked_mean, photometric_error
 from effiscene.losses.smoothness import edge_aware_smoothness
 
-__all__ = ["flow_photometric_loss", "sequence_weights", "flow_losses", "occlusion_masks"]
+__all__ = ["flow_photometric_loss", "sequence_weights", "flow_losses", "occlusion_masks", "noc_mask"]
 
 
 def _check_flow(flow: torch.Tensor, img: torch.Tensor, name: str) -> None:
@@ -39,14 +39,36 @@ def _check_flow(flow: torch.Tensor, img: torch.Tensor, name: str) -> None:
         raise ValueError(f"{name} {tuple(flow.shape)} does not match image {tuple(img.shape)} in B, H, W")
 
 
-def occlusion_masks(flow_fw: torch.Tensor, flow_bw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def noc_mask(flow_fw: torch.Tensor, flow_bw: torch.Tensor, *, occlusion: bool = True, min_fraction: float = 0.05) -> torch.Tensor:
+    """Non-occluded mask of frame t ``(B, 1, H, W)`` 0/1, no gradient.
+
+    The forward-backward check of ``flow_fw`` against ``flow_bw`` (which also
+    drops targets outside the image). Images where fewer than
+    ``min_fraction`` of the pixels pass — typically an untrained network,
+    whose flows are not yet consistent — fall back to the inside-the-image
+    mask, so training never starts without a signal. ``occlusion=False``
+    (the warm-up before ``loss.occ_after`` steps) always uses that fallback.
+    """
+    fw = flow_fw.detach()
+    inside = inside_image(fw)
+    if not occlusion:
+        return inside
+    noc = fb_consistency(fw, flow_bw.detach())
+    ok = (noc.mean((1, 2, 3), keepdim=True) >= min_fraction).to(noc.dtype)
+    return ok * noc + (1.0 - ok) * inside
+
+
+def occlusion_masks(
+    flow_fw: torch.Tensor, flow_bw: torch.Tensor, *, occlusion: bool = True, min_fraction: float = 0.05
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Non-occluded masks ``(noc_t, noc_t1)``, each ``(B, 1, H, W)`` 0/1, no gradient.
 
     ``noc_t`` marks pixels of frame t whose forward flow passes the
     forward-backward check (and lands inside frame t+1); ``noc_t1`` the same
-    for frame t+1 and the backward flow.
+    for frame t+1 and the backward flow; see :func:`noc_mask` for the fallback.
     """
-    return fb_consistency(flow_fw.detach(), flow_bw.detach()), fb_consistency(flow_bw.detach(), flow_fw.detach())
+    kw = {"occlusion": occlusion, "min_fraction": min_fraction}
+    return noc_mask(flow_fw, flow_bw, **kw), noc_mask(flow_bw, flow_fw, **kw)
 
 
 def flow_photometric_loss(
@@ -101,6 +123,8 @@ def flow_losses(
     smooth_beta: float = 10.0,
     smooth_order: int = 2,
     census: bool = False,
+    occlusion: bool = True,
+    min_noc: float = 0.05,
 ) -> dict[str, torch.Tensor]:
     """L_f and L_s of stage 1 for a (sequence of) forward and backward flows.
 
@@ -112,6 +136,8 @@ def flow_losses(
         lambda_rho: ρ's L1 weight; gamma: sequence decay; smooth_beta,
             smooth_order: smoothness edge sensitivity and order.
         census: use the census distance for L_f.
+        occlusion, min_noc: occlusion masking on/off and the fallback
+            fraction (:func:`noc_mask`).
 
     Returns:
         ``{"L_f", "L_s", "noc"}``: two scalars and the ``(B, 1, H, W)``
@@ -121,7 +147,7 @@ def flow_losses(
         raise ValueError(f"need equally many forward and backward flows, got {len(flows_fw)} and {len(flows_bw)}")
     if img1.dim() != 4 or img1.shape[1] != 3 or img2.shape != img1.shape:
         raise ValueError(f"img1, img2 must be (B, 3, H, W) of the same shape, got {tuple(img1.shape)}, {tuple(img2.shape)}")
-    noc_t, noc_t1 = occlusion_masks(flows_fw[-1], flows_bw[-1])
+    noc_t, noc_t1 = occlusion_masks(flows_fw[-1], flows_bw[-1], occlusion=occlusion, min_fraction=min_noc)
     weights = sequence_weights(len(flows_fw), gamma)
     l_f = img1.new_zeros(())
     l_s = img1.new_zeros(())

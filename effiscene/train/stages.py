@@ -1,0 +1,292 @@
+"""What each training stage computes: networks, trainable sets and the energy.
+
+:class:`StageModel` holds the four networks (FlowCNN ``flow``, DepthCNN
+``depth``, RfM layer ``rfm``, and ``pose`` = PoseNet in the −dnn variant)
+and computes one stage's loss terms on a batch in ``forward`` — it is the
+module that ``DistributedDataParallel`` wraps.
+
+Stages (paper §4.1; weights from the config, defaults in
+:data:`effiscene.losses.STAGE_WEIGHTS`):
+
+1. **FlowCNN and DepthCNN, in the same run with disjoint terms**:
+   ``λf·L_f + λs·L_s`` reach only the flow net, ``λd·L_d`` only the depth
+   net, so one AdamW step on the sum equals two separate trainings (AdamW is
+   per-parameter; gradient clipping is applied per network). The flow net
+   runs both ways in one batch of 2B (t→t+1 and t+1→t) for the
+   forward-backward occlusion check. With ``pose="posenet"`` PoseNet is
+   trained here too with the rigid photometric term (M_R ≡ 1).
+2. **RfM only**: F^o (both ways, final iteration) and the disparity come
+   from the frozen networks under ``no_grad``; the pose from PnP-RANSAC on
+   the detached F^o and D (:func:`pnp_poses`; not differentiated, as in the
+   paper) or from the frozen PoseNet; ``F^r = rigid_flow(D, T, K)``;
+   ``(M_R, g, C_F) = rfm(F^o, F^r, valid_r)``;
+   ``λr·L_r(F^r weighted by M_R) + λbnd·L_bnd(M_R)``.
+3. **All networks jointly on the fused flow** ``F = M_R·F^r + (1−M_R)·F^o``:
+   ``λr·L_r + λd·L_d + λbnd·L_bnd + λunc·L_unc`` where here L_r is the
+   photometric error of the *fused* flow on the non-occluded pixels
+   (gradients reach the flow net through (1−M_R)·F^o, the depth net through
+   F^r, RfM through M_R), L_d the stereo loss, and L_unc supervises F^o by
+   F^r on the uncover region (:mod:`effiscene.losses.rigid`). The pose is
+   still PnP on detached tensors (or PoseNet, then trained too). λf and λs
+   may be set non-zero in stage 3 to add the stage-1 flow terms on F^o.
+
+Batch keys: ``img1, img2, right (B, 3, H, W)``, ``K (B, 3, 3)`` at (H, W),
+``baseline (B,)`` — see :mod:`effiscene.train.dataset`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from effiscene.geometry.torch_ops import disp_to_depth, rigid_flow
+from effiscene.losses import (
+    Energy,
+    boundary_loss,
+    depth_losses,
+    flow_losses,
+    noc_mask,
+    rigid_photometric_loss,
+    uncover_loss,
+    uncover_region,
+)
+from effiscene.rfm.torch_ops import fuse
+
+__all__ = [
+    "NET_NAMES",
+    "trainable_names",
+    "build_nets",
+    "StageModel",
+    "pnp_poses",
+    "MIN_DISP_PX",
+]
+
+NET_NAMES = ("flow", "depth", "rfm", "pose")
+
+#: Disparities are clamped to at least this (pixels) before depth = fx·B/disp
+#: for the rigid flow, so the depth (and its gradient) stays finite.
+MIN_DISP_PX = 0.1
+
+
+def trainable_names(stage: int, pose: str = "pnp") -> tuple[str, ...]:
+    """Networks trained in ``stage``: 1 → flow, depth (+pose); 2 → rfm; 3 → all."""
+    with_pose = pose == "posenet"
+    if stage == 1:
+        return ("flow", "depth", "pose") if with_pose else ("flow", "depth")
+    if stage == 2:
+        return ("rfm",)
+    if stage == 3:
+        return ("flow", "depth", "rfm", "pose") if with_pose else ("flow", "depth", "rfm")
+    raise ValueError(f"stage must be 1, 2 or 3, got {stage}")
+
+
+def build_nets(model_cfg: Any) -> dict[str, nn.Module]:
+    """The networks of a :class:`~effiscene.train.config.ModelConfig` (fresh weights)."""
+    from effiscene.nn.factory import build_depth_net, build_flow_net, build_pose_net, build_rfm
+
+    kw = {} if model_cfg.flow_iters is None or model_cfg.flow_kind != "raft" else {"iters": int(model_cfg.flow_iters)}
+    nets: dict[str, nn.Module] = {
+        "flow": build_flow_net(model_cfg.flow_kind, model_cfg.flow_preset, **kw),
+        "depth": build_depth_net(model_cfg.depth_preset),
+        "rfm": build_rfm(alpha=float(model_cfg.rfm_alpha)),
+    }
+    if model_cfg.pose == "posenet":
+        nets["pose"] = build_pose_net()
+    return nets
+
+
+def pnp_poses(
+    flow: Tensor, depth: Tensor, K: Tensor, mask: Tensor | None, model_cfg: Any
+) -> tuple[Tensor, Tensor]:
+    """Per-sample PnP-RANSAC + LM (numpy/OpenCV) on detached tensors.
+
+    Args:
+        flow: ``(B, 2, H, W)`` F^o t→t+1; depth: ``(B, 1, H, W)`` metres;
+        K: ``(B, 3, 3)``; mask: ``(B, 1, H, W)`` usable pixels (fb-consistent) or None.
+
+    Returns:
+        ``(T (B, 4, 4) float32 T_t1_t on flow's device, valid (B,) bool)``;
+        identity where PnP failed.
+    """
+    from effiscene.geometry.pnp import pnp_from_flow
+
+    f = flow.detach().float().cpu().numpy()
+    d = depth.detach().float().cpu().numpy()
+    k = K.detach().double().cpu().numpy()
+    m = None if mask is None else (mask.detach().cpu().numpy() > 0.5)
+    Ts, ok = [], []
+    for b in range(f.shape[0]):
+        res = pnp_from_flow(
+            f[b].transpose(1, 2, 0),
+            d[b, 0],
+            k[b],
+            mask=None if m is None else m[b, 0],
+            step=int(model_cfg.pnp_step),
+            reproj_px=float(model_cfg.pnp_reproj_px),
+            iterations=int(model_cfg.pnp_iterations),
+        )
+        Ts.append(res.T_t1_t)
+        ok.append(bool(res.valid))
+    T = torch.from_numpy(np.stack(Ts).astype(np.float32)).to(flow.device)
+    return T, torch.tensor(ok, device=flow.device)
+
+
+class StageModel(nn.Module):
+    """The networks plus one stage's energy; ``forward(batch) -> dict`` of scalar tensors.
+
+    Args:
+        config: a :class:`~effiscene.train.config.TrainConfig` (stage, model, loss).
+        nets: prebuilt networks (default: :func:`build_nets`).
+
+    The returned dict holds every loss term (``L_*``, parts such as
+    ``L_d_photo``), diagnostics (``pnp_valid``: fraction of samples with a
+    PnP pose, ``m_r_mean``) and ``loss`` (the weighted total to minimise).
+    Parameters outside the stage's trainable set have ``requires_grad=False``
+    and their modules stay in eval mode.
+    """
+
+    def __init__(self, config: Any, nets: dict[str, nn.Module] | None = None) -> None:
+        super().__init__()
+        self.stage = int(config.stage)
+        self.model_cfg = config.model
+        self.loss_cfg = config.loss
+        nets = build_nets(config.model) if nets is None else nets
+        self.flow = nets["flow"]
+        self.depth = nets["depth"]
+        self.rfm = nets["rfm"]
+        self.pose = nets.get("pose")
+        self.energy = Energy(config.loss.weights())
+        #: optimiser steps done so far (set by the trainer; switches the occlusion mask on)
+        self.step = 0
+        self.trainable = trainable_names(self.stage, config.model.pose)
+        for name in NET_NAMES:
+            net = getattr(self, name)
+            if net is not None:
+                net.requires_grad_(name in self.trainable)
+        self.train()
+
+    def nets(self) -> dict[str, nn.Module]:
+        """``{"flow", "depth", "rfm"[, "pose"]}``."""
+        return {n: getattr(self, n) for n in NET_NAMES if getattr(self, n) is not None}
+
+    def train(self, mode: bool = True) -> "StageModel":
+        super().train(mode)
+        for name, net in self.nets().items():
+            net.train(mode and name in self.trainable)
+        return self
+
+    # ------------------------------------------------------------ pieces
+
+    def _occ_kw(self) -> dict[str, Any]:
+        return {"occlusion": self.step >= int(self.loss_cfg.occ_after), "min_fraction": float(self.loss_cfg.min_noc)}
+
+    def _flows_train(self, img1: Tensor, img2: Tensor) -> tuple[list[Tensor], list[Tensor]]:
+        """All iterations of F_fw and F_bw from one 2B-batch call."""
+        B = img1.shape[0]
+        seq = self.flow.forward_train(torch.cat([img1, img2]), torch.cat([img2, img1]))
+        return [f[:B] for f in seq], [f[B:] for f in seq]
+
+    def _disp_both(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
+        return self.depth.forward_both(left, right)
+
+    def _depth(self, disp: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        return disp_to_depth(disp.clamp(min=MIN_DISP_PX), batch["K"][:, 0, 0], batch["baseline"])
+
+    def _pose(self, batch: dict[str, Tensor], flow_o: Tensor, depth: Tensor, noc: Tensor) -> tuple[Tensor, Tensor]:
+        if self.pose is not None:
+            T = self.pose.forward_matrix(batch["img1"], batch["img2"])
+            return T, torch.ones(T.shape[0], dtype=torch.bool, device=T.device)
+        return pnp_poses(flow_o, depth, batch["K"], noc, self.model_cfg)
+
+    # ------------------------------------------------------------ stages
+
+    def forward(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
+        img1, img2, right = batch["img1"], batch["img2"], batch["right"]
+        if img1.dim() != 4 or img1.shape[1] != 3 or img2.shape != img1.shape or right.shape != img1.shape:
+            raise ValueError(
+                f"img1, img2, right must be (B, 3, H, W) alike, got {tuple(img1.shape)}, {tuple(img2.shape)}, {tuple(right.shape)}"
+            )
+        if self.stage == 1:
+            terms = self._stage1(batch)
+        elif self.stage == 2:
+            terms = self._stage2(batch)
+        else:
+            terms = self._stage3(batch)
+        return self.energy(terms)
+
+    def _stage1(self, b: dict[str, Tensor]) -> dict[str, Tensor]:
+        lc = self.loss_cfg
+        fw, bw = self._flows_train(b["img1"], b["img2"])
+        out = flow_losses(
+            b["img1"], b["img2"], fw, bw, lambda_rho=lc.lambda_rho, gamma=lc.gamma, smooth_beta=lc.smooth_beta, census=lc.census,
+            occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc,
+        )
+        noc = out.pop("noc")
+        disp_l, disp_r = self._disp_both(b["img1"], b["right"])
+        out.update(
+            depth_losses(
+                b["img1"], b["right"], disp_l, disp_r, lambda_rho=lc.lambda_rho,
+                smooth_weight=lc.depth_smooth, lr_weight=lc.depth_lr, smooth_beta=lc.smooth_beta,
+            )
+        )
+        if self.pose is not None:  # −dnn: PoseNet + depth by the rigid photometric term, M_R ≡ 1
+            depth = self._depth(disp_l, b)
+            T, _ = self._pose(b, fw[-1], depth, noc)
+            flow_r, valid_r = rigid_flow(depth, T, b["K"])
+            out["L_r"] = rigid_photometric_loss(b["img1"], b["img2"], flow_r, None, valid_r, lambda_rho=lc.lambda_rho)
+        return out
+
+    def _rigid_inputs(self, b: dict[str, Tensor], flow_o: Tensor, flow_bw: Tensor, disp_l: Tensor):
+        noc = noc_mask(flow_o, flow_bw, **self._occ_kw())
+        depth = self._depth(disp_l, b)
+        T, ok = self._pose(b, flow_o, depth, noc)
+        flow_r, valid_r = rigid_flow(depth, T, b["K"])
+        return noc, flow_r, valid_r, ok
+
+    def _stage2(self, b: dict[str, Tensor]) -> dict[str, Tensor]:
+        lc = self.loss_cfg
+        B = b["img1"].shape[0]
+        with torch.no_grad():
+            flows = self.flow(torch.cat([b["img1"], b["img2"]]), torch.cat([b["img2"], b["img1"]]))
+            flow_o, flow_bw = flows[:B], flows[B:]
+            disp_l = self.depth(b["img1"], b["right"])
+            noc, flow_r, valid_r, ok = self._rigid_inputs(b, flow_o, flow_bw, disp_l)
+        m_r, _g, _c = self.rfm(flow_o, flow_r, valid_r)
+        return {
+            "L_r": rigid_photometric_loss(b["img1"], b["img2"], flow_r, m_r, valid_r, lambda_rho=lc.lambda_rho),
+            "L_bnd": boundary_loss(m_r, valid_r),
+            "pnp_valid": ok.float().mean(),
+            "m_r_mean": m_r.detach().mean(),
+        }
+
+    def _stage3(self, b: dict[str, Tensor]) -> dict[str, Tensor]:
+        lc = self.loss_cfg
+        fw, bw = self._flows_train(b["img1"], b["img2"])
+        flow_o, flow_bw = fw[-1], bw[-1]
+        disp_l, disp_r = self._disp_both(b["img1"], b["right"])
+        noc, flow_r, valid_r, ok = self._rigid_inputs(b, flow_o, flow_bw, disp_l)
+        m_r, _g, _c = self.rfm(flow_o, flow_r, valid_r)
+        fused = fuse(m_r, flow_r, flow_o)
+        out: dict[str, Tensor] = {
+            "L_r": rigid_photometric_loss(b["img1"], b["img2"], fused, None, noc, lambda_rho=lc.lambda_rho),
+            "L_bnd": boundary_loss(m_r, valid_r),
+            "L_unc": uncover_loss(flow_o, flow_r, m_r, uncover_region(noc, flow_o, valid_r, flow_r)),
+        }
+        out.update(
+            depth_losses(
+                b["img1"], b["right"], disp_l, disp_r, lambda_rho=lc.lambda_rho,
+                smooth_weight=lc.depth_smooth, lr_weight=lc.depth_lr, smooth_beta=lc.smooth_beta,
+            )
+        )
+        if lc.lambda_f or lc.lambda_s:
+            fl = flow_losses(
+                b["img1"], b["img2"], fw, bw, lambda_rho=lc.lambda_rho, gamma=lc.gamma, smooth_beta=lc.smooth_beta,
+                census=lc.census, occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc,
+            )
+            out["L_f"], out["L_s"] = fl["L_f"], fl["L_s"]
+        out["pnp_valid"] = ok.float().mean()
+        out["m_r_mean"] = m_r.detach().mean()
+        return out
