@@ -95,7 +95,7 @@ def resolve_calibration(
 
 def build_pipeline(
     models: Path | None,
-    threads: int,
+    threads: int | None,
     variant: str,
     classical: bool,
     int8: bool = False,
@@ -173,7 +173,7 @@ def infer(
     cy: Annotated[Optional[float], typer.Option("--cy", help="Principal point y (px).")] = None,
     baseline: Annotated[Optional[float], typer.Option("--baseline", help="Stereo baseline (m).")] = None,
     models: ModelsOpt = None,
-    threads: ThreadsOpt = 2,
+    threads: ThreadsOpt = None,  # type: ignore[assignment]  # None: $EFFISCENE_THREADS or 2
     variant: Annotated[str, typer.Option("--variant", help="Pose by 'pnp' (PnP from flow+depth) or 'dnn' (PoseNet).")] = "pnp",
     classical: Annotated[
         bool, typer.Option("--classical", help="OpenCV DIS flow + SGBM stereo instead of the networks (no models needed).")

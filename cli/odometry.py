@@ -94,7 +94,7 @@ def odometry(
     seq_dir: Annotated[Path, typer.Argument(help="KITTI odometry sequence folder (image_2/, image_3/, calib.txt).")],
     out: Annotated[Path, typer.Option("-o", "--out", help="Output folder (poses.txt, trajectory.png).")],
     models: ModelsOpt = None,
-    threads: ThreadsOpt = 2,
+    threads: ThreadsOpt = None,  # type: ignore[assignment]  # None: $EFFISCENE_THREADS or 2
     variant: Annotated[str, typer.Option("--variant", help="Pose by 'pnp' or 'dnn' (PoseNet).")] = "pnp",
     classical: Annotated[
         bool, typer.Option("--classical", help="OpenCV DIS flow + SGBM stereo instead of the networks (no models).")

@@ -426,10 +426,19 @@ def test_ground_truth_backend_exact_without_resizing(scene):
     np.testing.assert_allclose(r.flow_rigid[static], p.flow[static], atol=1e-2)
     np.testing.assert_allclose(r.flow[static], p.flow[static], atol=1e-2)
     np.testing.assert_array_equal(r.flow_optical, p.flow)
-    # moving objects: the rigid flow disagrees there, and RfM marks them moving
-    moving = p.obj_map > 0
-    assert moving.sum() > 50
-    assert r.motion[moving].mean() > 0.8 and r.motion[static].mean() < 0.05
+    # moving objects: where the residual |F - F^r| is well above g times its 99th percentile
+    # (C_F's normaliser), RfM marks them moving; static pixels stay static
+    from effiscene.geometry.flow import rigid_flow
+
+    fr, _ = rigid_flow(p.depth_t, p.T_t1_t, p.K)
+    res = np.linalg.norm(p.flow - fr, axis=2)
+    scale = max(np.quantile(res, 0.99), 1.0)
+    strong = (p.obj_map > 0) & (res > (r.g + 0.15) * scale)
+    weak = (p.obj_map > 0) & (res < (r.g - 0.15) * scale)
+    assert strong.sum() > 50
+    assert r.motion[strong].mean() > 0.9 and r.motion[static].mean() < 0.05
+    if weak.sum() > 20:
+        assert r.motion[weak].mean() < r.motion[strong].mean() - 0.5
 
 
 @pytest.mark.parametrize("work", [(64, 208), (240, 800)])
@@ -540,3 +549,32 @@ def test_predict_kitti_submission_layout(scene, tmp_path):
     assert cv2.imread(str(tmp_path / "out" / "motion" / "000000_10.png"), cv2.IMREAD_UNCHANGED).shape == (H, W)
     T = read_pose_3x4(tmp_path / "out" / "pose" / "000000.txt")
     assert pose_error(T, scene.T_t1_t)[1] < 0.1
+
+
+# ----------------------------------------------------------------------------- the real exporter's files
+
+
+def test_pipeline_on_exported_networks(tmp_path):
+    """Models written by effiscene.export (random weights) load and run: names and metadata agree."""
+    torch = pytest.importorskip("torch")
+    factory = pytest.importorskip("effiscene.nn.factory")
+    onnx_export = pytest.importorskip("effiscene.export.onnx_export")
+    torch.manual_seed(0)
+    nets = {
+        "flow": factory.build_flow_net(),
+        "depth": factory.build_depth_net(),
+        "rfm": factory.build_rfm(),
+        "pose": factory.build_pose_net(),
+    }
+    onnx_export.export_all(nets, tmp_path / "m", size=(64, 192))
+    img = np.random.default_rng(0).random((70, 230, 3)).astype(np.float32)
+    K = np.array([[150.0, 0, 110.0], [0, 140.0, 36.0], [0, 0, 1]])
+    for variant in ("pnp", "dnn"):
+        pl = Pipeline.from_dir(tmp_path / "m", threads=1, variant=variant, working_size=(64, 192))
+        r = pl(img, img, img, K, 0.54)
+        assert r.flow.shape == (70, 230, 2) and r.depth.shape == (70, 230)
+        assert r.providers == ["CPUExecutionProvider"] and r.threads == 1
+        assert r.models["flow"]["kind"] == "flow" and r.models["flow"]["format_version"] == FORMAT_VERSION
+        wh, ww = r.working_size
+        assert wh % pl.backend.size_divisor == 0 and ww % pl.backend.size_divisor == 0
+    assert set(r.models) == {"flow", "depth", "rfm_boundary", "pose"}

@@ -188,6 +188,7 @@ class Backend:
         self.rfm_q = DEFAULT_RESIDUAL_Q
         self.rfm_floor_px = DEFAULT_FLOOR_PX
         self.fixed_g = FIXED_G
+        self.threads = 0  # CPU threads the backend runs with (0: not applicable)
 
     def flow(self, img1: np.ndarray, img2: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
         raise NotImplementedError
@@ -274,9 +275,14 @@ class OnnxBackend(Backend):
                 p = model_path(d, kind)
             return load_model(p, kind, threads=threads, providers=providers)
 
+        from effiscene.runtime.session import resolve_threads
+
+        threads = resolve_threads(threads)
         loaded = {k: _load(k) for k in REQUIRED_KINDS}
         pose = _load("pose") if need_pose else None
-        return cls(loaded["flow"], loaded["depth"], loaded["rfm_boundary"], pose)
+        backend = cls(loaded["flow"], loaded["depth"], loaded["rfm_boundary"], pose)
+        backend.threads = threads
+        return backend
 
     def _run_pair(self, model: LoadedModel, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
         div = max(1, model.info.size_divisor)

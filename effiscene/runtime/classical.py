@@ -66,6 +66,7 @@ class ClassicalBackend(Backend):
             raise ValueError(f"dis_preset must be one of {DIS_PRESETS}, got {dis_preset!r}")
         if threads is not None:
             cv2.setNumThreads(int(threads))
+            self.threads = int(threads)
         preset = {
             "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
             "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
@@ -145,7 +146,7 @@ class ClassicalPipeline(Pipeline):
 
     def __init__(
         self,
-        threads: int | None = 2,
+        threads: int | None = None,
         dis_preset: str = "medium",
         models_dir: str | os.PathLike[str] | None = None,
         working_size: tuple[int, int] | None = None,

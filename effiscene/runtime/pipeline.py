@@ -136,7 +136,7 @@ class Pipeline:
     def from_dir(
         cls,
         models_dir: str | os.PathLike[str],
-        threads: int | None = 2,
+        threads: int | None = None,
         variant: str = "pnp",
         working_size: tuple[int, int] | None = None,
         int8: bool = False,
@@ -339,4 +339,5 @@ class Pipeline:
             baseline=baseline,
             variant=self.variant,
             backend=b.name,
+            threads=int(getattr(b, "threads", 0) or 0),
         )

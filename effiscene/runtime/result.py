@@ -39,7 +39,7 @@ class SceneResult:
         working_size: ``(H, W)`` the networks ran at.
         K: ``(3, 3)`` intrinsics at the input resolution; ``K_work`` at the working one.
         baseline: stereo baseline, metres.
-        variant: ``"pnp"`` or ``"dnn"``; backend: the backend's name.
+        variant: ``"pnp"`` or ``"dnn"``; backend: the backend's name; threads: its CPU threads.
     """
 
     flow: np.ndarray
@@ -64,6 +64,7 @@ class SceneResult:
     baseline: float = 0.0
     variant: str = "pnp"
     backend: str = ""
+    threads: int = 0
 
     @property
     def moving(self) -> np.ndarray:
@@ -87,6 +88,7 @@ class SceneResult:
             "models": self.models,
             "variant": self.variant,
             "backend": self.backend,
+            "threads": int(self.threads),
             "input_size": [int(v) for v in self.input_size],
             "working_size": [int(v) for v in self.working_size],
             "K": None if self.K is None else np.asarray(self.K, dtype=float).tolist(),
