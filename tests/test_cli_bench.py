@@ -1,0 +1,99 @@
+"""``effiscene bench``: JSON contract (DESIGN §6), required rows, errors. No timed assertions."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+pytest.importorskip("torch")
+from typer.testing import CliRunner  # noqa: E402
+
+from effiscene.cli.main import app  # noqa: E402
+
+from test_export import build_models  # noqa: E402  (same session cache: one export)
+
+ROW_KEYS = {"method", "backend", "runtime_ms", "runtime_ms_min", "runtime_ms_max", "fps", "params_m",
+            "seg_params_m", "stages_ms"}
+STAGE_KEYS = {"flow", "depth", "pose", "rigid", "rfm", "fusion"}
+
+
+@pytest.fixture(scope="module")
+def models(tmp_path_factory):
+    return build_models(tmp_path_factory.getbasetemp() / "export-shared")
+
+
+def test_bench_json(models, tmp_path):
+    ckpt, out = models
+    js = tmp_path / "bench.json"
+    res = CliRunner().invoke(app, ["bench", "--fps", "--runs", "2", "--warmup", "1", "--size", "64x192",
+                                   "--models", str(out), "--threads", "1", "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    data = json.loads(js.read_text())
+    assert data["threads"] == 1 and data["size"] == [64, 192] and data["runs"] == 2
+    assert isinstance(data["load_avg"], list) and data["providers"] == ["CPUExecutionProvider"]
+    rows = {(r["method"], r["backend"]): r for r in data["rows"]}
+    for key in [("EffiScene", "onnxruntime"), ("EffiScene (-dnn)", "onnxruntime"), ("EffiScene", "torch"),
+                ("EffiScene (-dnn)", "torch"), ("OpenCV (DIS + SGBM)", "opencv")]:
+        assert key in rows, sorted(rows)
+    assert not any(b == "onnxruntime-int8" for _, b in rows)  # no *.int8.onnx in this folder
+    for r in data["rows"]:
+        assert ROW_KEYS <= set(r) and STAGE_KEYS <= set(r["stages_ms"])
+        assert 0 < r["runtime_ms_min"] <= r["runtime_ms"] <= r["runtime_ms_max"]
+        assert r["fps"] == pytest.approx(1000.0 / r["runtime_ms"], rel=0.01)
+        assert all(v >= 0 for v in r["stages_ms"].values())
+        # stages are parts of the whole call (medians of parts may not add up exactly)
+        assert sum(r["stages_ms"].values()) <= 2.0 * r["runtime_ms_max"] + 1.0
+    # parameters from the model metadata; the torch rows count the same weights
+    ort, tch = rows[("EffiScene", "onnxruntime")], rows[("EffiScene", "torch")]
+    assert ort["params_m"] == pytest.approx(tch["params_m"]) and ort["params_m"] > 0.5
+    assert rows[("EffiScene (-dnn)", "onnxruntime")]["params_m"] > ort["params_m"]  # + PoseNet
+    for r in data["rows"]:
+        assert r["seg_params_m"] == pytest.approx(0.0033, abs=1e-4)  # 3,265 RfM parameters
+    assert data["reference"][0]["runtime_ms"] == 93.0 and data["reference"][0]["fps"] == 10.74
+    assert "FPS" in res.output and "10.74" in res.output and "P40" in res.output
+
+
+def test_bench_missing_models(tmp_path):
+    empty = tmp_path / "nomodels"
+    empty.mkdir()
+    res = CliRunner().invoke(app, ["bench", "--runs", "1", "--warmup", "0", "--size", "64x192",
+                                   "--models", str(empty), "--json", str(tmp_path / "b.json")])
+    assert res.exit_code != 0
+    line = res.output.strip().splitlines()[-1]
+    assert "nomodels" in line and "flow.onnx" in line and "--classical-only" in line
+    assert not (tmp_path / "b.json").exists()
+
+
+def test_bench_classical_only(tmp_path):
+    js = tmp_path / "b.json"
+    res = CliRunner().invoke(app, ["bench", "--classical-only", "--runs", "1", "--warmup", "0", "--size",
+                                   "64x192", "--models", str(tmp_path / "none"), "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    rows = json.loads(js.read_text())["rows"]
+    assert [(r["method"], r["backend"]) for r in rows] == [("OpenCV (DIS + SGBM)", "opencv")]
+    assert rows[0]["seg_params_m"] == 0.0  # fixed g: no learned boundary without models
+
+
+def test_bench_int8_rows(models, tmp_path):
+    """With an int8 twin in the folder, int8 rows appear (the runtime picks *.int8.onnx)."""
+    import shutil
+
+    ckpt, out = models
+    folder = tmp_path / "m"
+    shutil.copytree(out, folder)
+    shutil.copy(folder / "flow.onnx", folder / "flow.int8.onnx")  # stands in for a quantized file
+    js = tmp_path / "b.json"
+    res = CliRunner().invoke(app, ["bench", "--runs", "1", "--warmup", "0", "--size", "64x192", "--no-torch",
+                                   "--models", str(folder), "--threads", "1", "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    rows = json.loads(js.read_text())["rows"]
+    backends = [(r["method"], r["backend"]) for r in rows]
+    assert ("EffiScene", "onnxruntime-int8") in backends and ("EffiScene (-dnn)", "onnxruntime-int8") in backends
+    assert not any(b == "torch" for _, b in backends)
+    assert next(r for r in rows if r["backend"] == "onnxruntime-int8")["precision"] == "int8 (flow)"
+
+
+def test_bench_bad_size():
+    res = CliRunner().invoke(app, ["bench", "--size", "big"])
+    assert res.exit_code != 0 and "HxW" in res.output
