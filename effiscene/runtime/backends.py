@@ -267,7 +267,7 @@ class OnnxBackend(Backend):
         """
         d = Path(models_dir)
         if not d.is_dir():
-            raise ModelError(d, "no such models folder (pass --models DIR or set EFFISCENE_MODELS)")
+            raise ModelError(d, "no such models folder (pass --models DIR, set EFFISCENE_MODELS, or use --classical)")
 
         def _load(kind: str) -> LoadedModel:
             p = model_path(d, kind, int8=True) if int8 else None

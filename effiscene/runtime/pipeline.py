@@ -18,8 +18,10 @@ Steps (DESIGN §1), with the stage names of ``timings_ms``:
    - ``"photometric"`` (default): pixels whose flow target in I_t+1 matches
      I_t photometrically (mean |ΔRGB| < ``photo_thresh``) — costs ~1 ms;
    - ``"fb"``: the forward-backward check of DESIGN §3 — needs a second flow
-     pass (the backward flow), which doubles the flow stage, the most costly
-     one (~0.3–0.5 s at 256×832 on 2 CPU cores), so it is opt-in;
+     pass (the backward flow), which nearly doubles the flow stage, by far the
+     most costly one (measured with an untrained RAFT-small export at 256×832,
+     2 threads, interleaved runs on a loaded 2-core machine: flow stage median
+     1128 ms with ``"fb"`` against 606 ms with ``"photometric"``), so it is opt-in;
    - ``"none"``: every pixel with valid depth (RANSAC alone rejects outliers).
 6. ``rigid``: F^r from depth, pose and K (eq. 2);
 7. ``rfm``: C_F = residual_map(F^o, F^r), h = soft_histogram(C_F), g = boundary(h),
