@@ -8,7 +8,6 @@ The helpers ``make_tiny_models`` / ``synth_scene`` are imported by the CLI tests
 from __future__ import annotations
 
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
