@@ -18,7 +18,7 @@ from effiscene.synth.scene import (
     make_T,
     rot_xyz,
 )
-from effiscene.synth.textures import TEXTURE_FILES, _mirror_pow2, load_bank
+from effiscene.synth.textures import TEXTURE_FILES, _fold, _mirror_pow2, load_bank
 
 SIZE = (96, 320)  # H != W; aspect != KITTI's so fx != fy
 
@@ -61,6 +61,29 @@ def test_mirror_pow2_hand_values():
     np.testing.assert_array_equal(got, [2, 1, 0, 0, 1, 2, 3, 3, 2, 1, 0, 0, 1])
 
 
+def test_fold_hand_values():
+    # n = 4: reflect about -0.5 and 3.5, period 8.
+    x = np.array([-1.0, -0.5, 0.0, 1.25, 3.5, 4.0, 5.0, 7.0, 8.0, 9.0, -9.0], np.float32)
+    np.testing.assert_allclose(_fold(x, np.float32(4.0)),
+                               [0.0, -0.5, 0.0, 1.25, 3.5, 3.0, 2.0, 0.0, 0.0, 1.0, 0.0], atol=1e-5)
+
+
+def test_atlas_sampling_matches_numpy_reference():
+    bank = load_bank()
+    rng = np.random.default_rng(0)
+    n = 5000
+    tex = rng.integers(0, len(bank.names), n)
+    s = rng.uniform(-3000, 3000, n).astype(np.float32)
+    t = rng.uniform(-3000, 3000, n).astype(np.float32)
+    fp = np.exp2(rng.uniform(-1, 6, n)).astype(np.float32)
+    a = bank.sample(tex, s, t, fp)
+    b = bank.sample_reference(tex, s, t, fp)
+    assert a.shape == (n, 3) and a.dtype == np.float32
+    assert np.abs(a - b).max() < 1.0 / 255  # OpenCV's 1/32-texel weights + 8-bit per level
+    with pytest.raises(ValueError, match=r"\(5000,\)"):
+        bank.sample(tex, s[:10], t, fp)
+
+
 def test_texture_bank_is_natural_and_excludes_motorcycle():
     bank = load_bank()
     assert bank.natural
@@ -82,7 +105,7 @@ def test_texture_sample_at_texel_centres_and_between():
     got = bank.sample(np.full(3, tex), s, t, one)
     np.testing.assert_allclose(got[0], texel[2, 5], atol=1e-6)
     np.testing.assert_allclose(got[1], texel[1, 7], atol=1e-6)
-    np.testing.assert_allclose(got[2], (texel[2, 5] + texel[2, 6]) / 2, atol=1e-6)
+    np.testing.assert_allclose(got[2], (texel[2, 5] + texel[2, 6]) / 2, atol=0.51 / 255)
     # Mirrored repetition: column -1 is column 0, column 2w is column 2w-1 → w-1... period 2w.
     got = bank.sample(np.full(2, tex), np.array([-1.0, 2 * w + 3.0], np.float32),
                       np.array([1.0, 1.0], np.float32), np.ones(2, np.float32))

@@ -110,6 +110,20 @@ def _ray_dirs(K: np.ndarray, T_wc: np.ndarray, u: np.ndarray, v: np.ndarray):
     return dx, dy, dz, xc, yc
 
 
+def _combo(w: np.ndarray, arrays) -> np.ndarray:
+    """``w[0]·a0 + w[1]·a1 + w[2]·a2`` in float32, skipping zero weights (axis-aligned boxes)."""
+    out = None
+    for wi, ai in zip(w, arrays):
+        wi = float(wi)
+        if abs(wi) < 1e-12:
+            continue
+        term = ai * np.float32(wi) if wi != 1.0 else ai.copy()
+        out = term if out is None else np.add(out, term, out=out)
+    if out is None:
+        return np.zeros_like(arrays[0])
+    return out
+
+
 def _screen_rect(T_cw: np.ndarray, T_wb: np.ndarray, half: np.ndarray, K: np.ndarray,
                  W: int, H: int):
     """Pixel rectangle (x0, x1, y0, y1) covering the box, near-plane clipped; None if unseen."""
@@ -174,19 +188,22 @@ def cast(scene: Scene, time: int, T_wc: np.ndarray, K: np.ndarray, size: tuple[i
     face = np.full(u.shape, -1, np.int32)
     plane_base, box_base = scene.face_base()
     x_c, road_half, curb_half, _ = scene.road
+    d_all = (dx, dy, dz)
+    f32 = np.float32
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         for p, fb in zip(scene.planes, plane_base):
-            den = p.n[0] * dx + p.n[1] * dy + p.n[2] * dz
-            t = (np.float32(p.c - p.n @ C)) / den
+            # Python-float / float32 scalars only, so the arithmetic stays float32.
+            den = _combo(p.n, d_all)
+            t = f32(p.c - p.n @ C) / den
             hit = (t > _NEAR) & (t < lam)
-            lam = np.where(hit, t, lam)
+            np.copyto(lam, t, where=hit)
             if p.kind == "ground":
-                xh = np.float32(C[0]) + t * dx
-                ax = np.abs(xh - np.float32(x_c))
-                fid = np.where(ax < road_half, fb, np.where(ax < curb_half, fb + 1, fb + 2))
-                face = np.where(hit, fid, face).astype(np.int32)
+                ax = np.abs(t * dx + f32(C[0] - x_c))
+                fid = np.where(ax < f32(road_half), fb,
+                               np.where(ax < f32(curb_half), fb + 1, fb + 2)).astype(np.int32)
+                np.copyto(face, fid, where=hit)
             else:
-                face = np.where(hit, fb, face).astype(np.int32)
+                face[hit] = fb
         T_cw = np.linalg.inv(T_wc)
         for i, (bx, fb) in enumerate(zip(scene.boxes, box_base)):
             T_wb = scene.box_pose(i, time)
@@ -210,34 +227,36 @@ def cast(scene: Scene, time: int, T_wc: np.ndarray, K: np.ndarray, size: tuple[i
                 if sel.size == 0:
                     continue
             R = T_wb[:3, :3]
-            o = (R.T @ (C - T_wb[:3, 3])).astype(np.float32)
-            sx, sy, sz = dx[sel], dy[sel], dz[sel]
-            tn = None
+            o = R.T @ (C - T_wb[:3, 3])  # camera centre in the box frame
+            sub = (dx[sel], dy[sel], dz[sel])
+            los, ds = [], []
             tf = None
-            axis = None
-            neg = None
             for a in range(3):
-                d = R[0, a] * sx + R[1, a] * sy + R[2, a] * sz
-                inv = np.float32(1.0) / d
-                h = np.float32(bx.half[a])
-                t1 = (-h - o[a]) * inv
-                t2 = (h - o[a]) * inv
-                lo = np.minimum(t1, t2)
-                hi = np.maximum(t1, t2)
-                if tn is None:
-                    tn, tf, axis, neg = lo, hi, np.zeros(lo.shape, np.int32), d < 0
-                else:
-                    better = lo > tn
-                    tn = np.where(better, lo, tn)
-                    axis = np.where(better, a, axis)
-                    neg = np.where(better, d < 0, neg)
-                    tf = np.minimum(tf, hi)
+                d = _combo(R[:, a], sub)  # ray direction along box axis a
+                inv = f32(1.0) / d
+                t1 = f32(-bx.half[a] - o[a]) * inv
+                t2 = f32(bx.half[a] - o[a]) * inv
+                lo_a = np.minimum(t1, t2)
+                hi_a = np.maximum(t1, t2)
+                los.append(lo_a)
+                ds.append(d)
+                tf = hi_a if tf is None else np.minimum(tf, hi_a, out=tf)
+            tn = np.maximum(np.maximum(los[0], los[1]), los[2])
             cur = lam[sel]
             hit = (tn <= tf) & (tn > _NEAR) & (tn < cur)
-            if not hit.any():
+            k = np.flatnonzero(hit.ravel())
+            if k.size == 0:
                 continue
-            lam[sel] = np.where(hit, tn, cur)
-            face[sel] = np.where(hit, fb + 2 * axis + neg, face[sel])
+            # Entry face of the hits only: the axis whose slab is entered last.
+            tk = tn.ravel()[k]
+            axis = np.where(los[0].ravel()[k] == tk, 0,
+                            np.where(los[1].ravel()[k] == tk, 1, 2)).astype(np.int32)
+            dk = np.choose(axis, [d_.ravel()[k] for d_ in ds])
+            fsub = face[sel].ravel()
+            fsub[k] = fb + 2 * axis + (dk < 0)
+            np.copyto(cur, tn, where=hit)
+            lam[sel] = cur
+            face[sel] = fsub.reshape(cur.shape)
     return lam, face, (dx, dy, dz, xc, yc)
 
 

@@ -98,6 +98,11 @@ class TextureBank:
     log2w: np.ndarray = field(init=False, repr=False)
     log2h: np.ndarray = field(init=False, repr=False)
     offset32: np.ndarray = field(init=False, repr=False)
+    atlas: np.ndarray = field(init=False, repr=False)
+    atlas_x: np.ndarray = field(init=False, repr=False)
+    atlas_y: np.ndarray = field(init=False, repr=False)
+    atlas_w: np.ndarray = field(init=False, repr=False)
+    atlas_h: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         if self.flat.shape[0] >= 2**31:
@@ -108,6 +113,33 @@ class TextureBank:
         object.__setattr__(self, "log2w", np.log2(self.width).astype(np.int32))
         object.__setattr__(self, "log2h", np.log2(self.height).astype(np.int32))
         object.__setattr__(self, "offset32", self.offset.astype(np.int32))
+        self._build_atlas()
+
+    def _build_atlas(self) -> None:
+        """One uint8 RGB image holding every level of every texture, each tile with a
+        1-texel replicated border, so bilinear taps at the mirror fold are exact."""
+        T, L = self.width.shape
+        col_w = int(self.width[:, 0].max()) + 2
+        heights = [int(self.height[:, lv].max()) + 2 for lv in range(L)]
+        ys = np.cumsum([0] + heights[:-1])
+        atlas = np.zeros((int(sum(heights)), T * col_w, 3), np.uint8)
+        ax = np.zeros((T, L), np.float32)
+        ay = np.zeros((T, L), np.float32)
+        for i in range(T):
+            for lv in range(L):
+                w, h, off = int(self.width[i, lv]), int(self.height[i, lv]), int(self.offset[i, lv])
+                tile = np.round(np.clip(self.flat[off:off + w * h], 0, 1) * 255).astype(np.uint8)
+                tile = cv2.copyMakeBorder(tile.reshape(h, w, 3), 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+                x0, y0 = i * col_w, int(ys[lv])
+                atlas[y0:y0 + h + 2, x0:x0 + w + 2] = tile
+                ax[i, lv], ay[i, lv] = x0 + 1, y0 + 1
+        if max(atlas.shape[:2]) >= 32767:
+            raise ValueError(f"texture atlas too large for cv2.remap: {atlas.shape}")
+        object.__setattr__(self, "atlas", atlas)
+        object.__setattr__(self, "atlas_x", ax)
+        object.__setattr__(self, "atlas_y", ay)
+        object.__setattr__(self, "atlas_w", self.width.astype(np.float32))
+        object.__setattr__(self, "atlas_h", self.height.astype(np.float32))
 
     def ids(self, group: tuple[str, ...]) -> np.ndarray:
         """Texture ids of the names in ``group`` that the bank holds (all ids if none)."""
@@ -117,7 +149,67 @@ class TextureBank:
     def sample(
         self, tex: np.ndarray, s: np.ndarray, t: np.ndarray, footprint: np.ndarray
     ) -> np.ndarray:
-        """Trilinear, mirror-repeated lookup.
+        """Trilinear, mirror-repeated lookup (``cv2.remap`` on the padded atlas).
+
+        Args:
+            tex: ``(n,)`` integer texture ids.
+            s, t: ``(n,)`` float32 texture coordinates in level-0 texels (column, row).
+            footprint: ``(n,)`` size of the screen pixel in level-0 texels; selects
+                the mip level ``log2(footprint)`` (blend of the two nearest).
+
+        Returns:
+            ``(n, 3)`` float32 RGB in [0, 1]. Same as :meth:`sample_reference` up to
+            OpenCV's 1/32-texel weight quantisation and 8-bit rounding per level.
+        """
+        tex = np.asarray(tex)
+        if not (tex.shape == s.shape == t.shape == footprint.shape) or tex.ndim != 1:
+            raise ValueError(
+                f"tex, s, t, footprint must be 1-D of one length, got {tex.shape}, "
+                f"{s.shape}, {t.shape}, {footprint.shape}"
+            )
+        n = tex.shape[0]
+        if n == 0:
+            return np.zeros((0, 3), np.float32)
+        tex = tex.astype(np.int32, copy=False)
+        lev = np.log2(np.maximum(footprint, np.float32(1e-6)).astype(np.float32))
+        np.clip(lev, 0.0, self.levels - 1.0, out=lev)
+        l0 = np.minimum(lev.astype(np.int32), np.int32(self.levels - 2))
+        frac = (lev - l0)[:, None]
+        s = s.astype(np.float32, copy=False)
+        t = t.astype(np.float32, copy=False)
+        a = self._remap(tex, l0, s, t)
+        b = self._remap(tex, l0 + np.int32(1), s, t)
+        b -= a
+        b *= frac
+        a += b
+        a *= np.float32(1.0 / 255.0)
+        return a
+
+    def _remap(self, tex: np.ndarray, lev: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Bilinear lookup at one level per sample via ``cv2.remap``: ``(n, 3)`` float32 in [0, 255]."""
+        k = tex * np.int32(self.levels) + lev
+        scale = np.ldexp(np.float32(1.0), -lev).astype(np.float32)
+        w = self.atlas_w.ravel()[k]
+        h = self.atlas_h.ravel()[k]
+        mx = _fold((s + np.float32(0.5)) * scale - np.float32(0.5), w)
+        mx += self.atlas_x.ravel()[k]
+        my = _fold((t + np.float32(0.5)) * scale - np.float32(0.5), h)
+        my += self.atlas_y.ravel()[k]
+        n = mx.shape[0]
+        cols = 1024
+        rows = -(-n // cols)
+        pad = rows * cols - n
+        if pad:
+            mx = np.concatenate([mx, np.zeros(pad, np.float32)])
+            my = np.concatenate([my, np.zeros(pad, np.float32)])
+        out = cv2.remap(self.atlas, mx.reshape(rows, cols), my.reshape(rows, cols),
+                        interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape(-1, 3)[:n].astype(np.float32)
+
+    def sample_reference(
+        self, tex: np.ndarray, s: np.ndarray, t: np.ndarray, footprint: np.ndarray
+    ) -> np.ndarray:
+        """Pure-numpy trilinear, mirror-repeated lookup (reference for :meth:`sample`).
 
         Args:
             tex: ``(n,)`` integer texture ids.
@@ -188,6 +280,20 @@ class TextureBank:
         bot *= ft
         top += bot
         return top
+
+
+def _fold(x: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Mirrored repetition of a continuous texel coordinate into ``[-0.5, n - 0.5]``.
+
+    Texel centres are at integers; the texture is reflected about −0.5 and
+    n − 0.5 (period 2n): ``n − 0.5 − |((x + 0.5) mod 2n) − n|``.
+    """
+    p = 2 * n
+    m = x + np.float32(0.5)
+    m -= p * np.floor(m * (np.float32(1.0) / p))  # mod, cheaper than np.mod for float32
+    m -= n
+    np.abs(m, out=m)
+    return (n - np.float32(0.5)) - m
 
 
 def _mirror_pow2(i: np.ndarray, log2n: np.ndarray) -> np.ndarray:
