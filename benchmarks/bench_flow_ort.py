@@ -51,10 +51,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-torch", action="store_true", help="time onnxruntime only")
     ap.add_argument("--profile", default=None, help="write an onnxruntime profile with this prefix")
     ap.add_argument("--json", default=None, help="write the figures to this JSON file")
+    ap.add_argument(
+        "--omp-passive",
+        action="store_true",
+        help="set OMP_WAIT_POLICY=PASSIVE for torch (steadier on a loaded machine, slower when idle)",
+    )
     args = ap.parse_args(argv)
 
     h, w = (int(v) for v in args.size.lower().split("x"))
     load_before = os.getloadavg()
+    if args.omp_passive:
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"  # must precede the torch import
 
     import numpy as np
     import onnxruntime as ort
@@ -136,6 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         "max_abs_diff": max_diff,
         "torch": stats(t_torch),
         "onnxruntime": stats(t_ort),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "default"),
         "loadavg_before": load_before,
         "loadavg_after": load_after,
     }

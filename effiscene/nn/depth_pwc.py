@@ -25,7 +25,7 @@ and a local 1-D cost volume of ±``search_radius`` is computed
 (:func:`effiscene.nn.common.correlation_1d`: stacked shifted views, one
 multiply-reduce, no loop doing arithmetic per displacement); a per-level
 estimator predicts a disparity residual; a dilated context network refines
-the finest estimate; the last layer has 1 channel; upsampling between levels
+the finest estimate from the estimator's features; the last layer has 1 channel; upsampling between levels
 and to full resolution is bilinear (no deconvolution). Disparities stay
 positive through a softplus after each update.
 """
@@ -59,14 +59,19 @@ class DepthConfig:
     estimated (2 = 1/4); ``coarse_disp``: largest disparity searched at the
     coarsest level, in that level's pixels (8 at 1/32 = 256 input pixels);
     ``search_radius``: ± residual search at finer levels.
+
+    Channel counts are chosen so every convolution's input is a multiple of 4
+    (``coarse_disp + 1 + C + 1`` and ``2·search_radius + 1 + C + 1`` with C a
+    multiple of 4): onnxruntime runs only those in its fast blocked (NCHWc)
+    layout; a 42-channel input fell back to a plain convolution.
     """
 
     pyramid: tuple[int, ...] = (16, 32, 48, 64, 96)
     out_level: int = 2
-    coarse_disp: int = 8
-    search_radius: int = 4
-    estimator: tuple[int, ...] = (64, 48, 32)
-    context: tuple[int, ...] = (48, 48, 32)
+    coarse_disp: int = 10
+    search_radius: int = 5
+    estimator: tuple[int, ...] = (48, 32, 32)
+    context: tuple[int, ...] = (32, 32, 32)
     context_dilations: tuple[int, ...] = (1, 2, 4)
     preset: str = field(default="small", compare=False)
 
@@ -78,7 +83,7 @@ class DepthConfig:
     def full(**kw) -> "DepthConfig":
         base = DepthConfig(
             pyramid=(16, 32, 64, 96, 128, 196),
-            coarse_disp=4,
+            coarse_disp=6,
             estimator=(128, 96, 64, 32),
             context=(96, 96, 64, 32),
             context_dilations=(1, 2, 4, 8),
@@ -113,7 +118,9 @@ class DepthCNN(nn.Module):
             nd = len(self.coarse_disps) if i == 0 else len(self.fine_disps)
             ests.append(FlowEstimator(nd + cfg.pyramid[lvl - 1] + 1, cfg.estimator, out=1))
         self.estimators = nn.ModuleList(ests)
-        self.context = ContextNetwork(self.estimators[-1].out_channels + 1, cfg.context, cfg.context_dilations, out=1)
+        # the context net sees the estimator's features only (their width keeps
+        # the input a multiple of 4; the disparity is encoded in them)
+        self.context = ContextNetwork(self.estimators[-1].out_channels, cfg.context, cfg.context_dilations, out=1)
 
     def _levels(self, left: Tensor, right: Tensor) -> list[Tensor]:
         check_pair("DepthCNN", left, right)
@@ -136,7 +143,7 @@ class DepthCNN(nn.Module):
             feat, delta = self.estimators[i](torch.cat([cost, fl, disp_in], dim=1))
             disp = F.softplus(disp_in + delta)
             disps.append(disp)
-        disp = F.softplus(disp + self.context(torch.cat([feat, disp], dim=1)))
+        disp = F.softplus(disp + self.context(feat))
         disps.append(disp)
         return disps
 
