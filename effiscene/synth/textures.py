@@ -7,7 +7,8 @@ is reserved for evaluation and is never used as a texture. When scikit-image is
 not installed, a deterministic procedural bank (band-limited noise) is used
 instead and :attr:`TextureBank.natural` is ``False``.
 
-Every texture is normalised (mean ~0.5, std ~0.2 per channel before tinting),
+Every texture is normalised (mean ~0.5, std ~0.2 over all channels, so its
+colours stay; a per-face tint is applied when rendering),
 resized to power-of-two sides (128–512) and mip-mapped by exact 2×2 box
 halving, so a texel of level L covers 2**L texels of level 0 with centres
 aligned (``s_L = (s_0 + 0.5) / 2**L - 0.5``). All levels of all textures are
@@ -331,8 +332,9 @@ def _prepare(img: np.ndarray) -> np.ndarray:
     x = cv2.resize(img, (pw, ph), interpolation=interp).astype(np.float32) / 255.0
     # Contrast normalisation: same mean / spread for every photograph, so dark
     # ones (hubble, moon) are as textured as bright ones.
-    mean = x.mean(axis=(0, 1), keepdims=True)
-    std = x.reshape(-1, 3).std(axis=0).mean()
+    # One mean / spread for all channels, so each photograph keeps its colours.
+    mean = float(x.mean())
+    std = float(x.std())
     x = 0.5 + (x - mean) * (0.2 / max(float(std), 1e-3))
     return np.clip(x, 0.02, 0.98).astype(np.float32)
 
