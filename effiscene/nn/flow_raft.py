@@ -193,12 +193,19 @@ class CorrBlock(nn.Module):
         self.register_buffer(
             "offsets", torch.arange(-radius, radius + 2, dtype=torch.float32).reshape(1, 1, k1, 1), persistent=False
         )
-        self.register_buffer(
-            "offsets_q", torch.arange(-radius, radius + 2, dtype=torch.float32).reshape(1, 1, 1, k1), persistent=False
-        )
-        self.register_buffer(
-            "level_scale_q", (0.5 ** torch.arange(num_levels, dtype=torch.float32)).reshape(1, 1, num_levels), persistent=False
-        )
+        # 0/1 expansion matrix: [row terms (l, i); column terms (l, j)] -> flat
+        # window index (l, i, j). One small matmul builds all L·K1² gather
+        # indices from 2·L·K1 terms (exact: integer sums far below 2^24), with
+        # no broadcast over tiny inner dimensions (slow in onnxruntime).
+        L = num_levels
+        expand = torch.zeros(2 * L * k1, L * k1 * k1)
+        for lvl in range(L):
+            for i in range(k1):
+                for j in range(k1):
+                    col = (lvl * k1 + i) * k1 + j
+                    expand[lvl * k1 + i, col] = 1.0
+                    expand[L * k1 + lvl * k1 + j, col] = 1.0
+        self.register_buffer("expand", expand, persistent=False)
         self.register_buffer(
             "level_scale", (0.5 ** torch.arange(num_levels, dtype=torch.float32)).reshape(1, num_levels, 1, 1),
             persistent=False,
@@ -238,6 +245,7 @@ class CorrBlock(nn.Module):
         k = 2 * self.radius + 1
         hl = meta[0].reshape(1, L, 1, 1)
         wl = meta[1].reshape(1, L, 1, 1)
+        off = meta[2].reshape(1, L, 1, 1)
         # bilinear weights and validity masks in the query-last layout (B, L, K1, N)
         xl = x.reshape(b, 1, 1, -1) * self.level_scale  # (B, L, 1, N)
         yl = y.reshape(b, 1, 1, -1) * self.level_scale
@@ -249,17 +257,15 @@ class CorrBlock(nn.Module):
         cy = y0 + self.offsets
         mx = ((cx >= 0) & (cx <= wl - 1.0)).to(corr.dtype)
         my = ((cy >= 0) & (cy <= hl - 1.0)).to(corr.dtype)
-        # indices in the query-major layout (B, N, L, K1y, K1x) of ``corr``
-        xq = torch.floor(x.reshape(b, -1, 1) * self.level_scale_q).unsqueeze(-1) + self.offsets_q  # (B, N, L, K1)
-        yq = torch.floor(y.reshape(b, -1, 1) * self.level_scale_q).unsqueeze(-1) + self.offsets_q
-        wq = meta[1].reshape(1, 1, L, 1)
-        hq = meta[0].reshape(1, 1, L, 1)
-        xq = torch.minimum(torch.clamp(xq, min=0.0), wq - 1.0)
-        yq = torch.minimum(torch.clamp(yq, min=0.0), hq - 1.0)
-        base = yq * wq + meta[2].reshape(1, 1, L, 1)
-        idx = (base.unsqueeze(-1) + xq.unsqueeze(-2)).to(torch.int64)  # (B, N, L, K1y, K1x)
+        # flat indices into the query-major ``corr (B, N, S)``: row term
+        # off_l + clamp(y)·w_l and column term clamp(x), expanded by one matmul
+        cxc = torch.minimum(torch.clamp(cx, min=0.0), wl - 1.0)
+        cyc = torch.minimum(torch.clamp(cy, min=0.0), hl - 1.0)
+        # (+0.5 so that the float → int cast, which truncates, rounds)
+        terms = torch.cat([cyc * wl + off, cxc + 0.5], dim=1).reshape(b, 2 * L * (k + 1), -1)  # (B, 2·L·K1, N)
+        idx = torch.matmul(terms.transpose(1, 2), self.expand).to(torch.int64)  # (B, N, L·K1²)
         n = idx.shape[1]
-        g = torch.gather(corr, 2, idx.reshape(b, n, -1))  # (B, N, L·K1²)
+        g = torch.gather(corr, 2, idx)  # (B, N, L·K1²)
         g = g.transpose(1, 2).reshape(b, L, k + 1, k + 1, n)
         # separable bilinear weights; the validity masks are folded in
         wx0 = ((1.0 - fx) * mx[:, :, :-1]).unsqueeze(2)  # (B, L, 1, K, N)
