@@ -1,0 +1,316 @@
+"""Trainer: config, data/augmentation, trainable sets, a short run, resume, CLI.
+
+Everything runs on generated scenes at 64×128 with the small presets and one
+RAFT iteration, so the whole file stays within a few tens of seconds on 2 cores.
+"""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import default_collate
+from typer.testing import CliRunner
+
+from effiscene.data import FrameSample
+from effiscene.errors import InputError
+from effiscene.geometry.camera import resize_intrinsics
+from effiscene.train.checkpoint import load_checkpoint, load_nets
+from effiscene.train.config import (
+    DataConfig,
+    config_from_dict,
+    config_to_toml,
+    default_config,
+    load_config,
+    parse_size,
+)
+from effiscene.train.dataset import EpochSampler, PairDataset, augment_params, open_dataset, prepare_sample
+from effiscene.train.stages import StageModel, trainable_names
+from effiscene.train.trainer import read_log, train
+
+REPO = Path(__file__).resolve().parent.parent
+SIZE = [64, 128]  # H != W; divisible by RAFT's 8 and the small DepthCNN's 32
+LOG_KEYS = {"step", "loss", "lr", "seconds"}
+
+
+@pytest.fixture(scope="session")
+def scenes(tmp_path_factory) -> Path:
+    """8 generated KITTI-layout pairs at 80×160 (bigger than SIZE, so crops move)."""
+    from effiscene.synth import write_kitti2015
+
+    root = tmp_path_factory.mktemp("scenes")
+    write_kitti2015(root, 8, seed=3, size=(80, 160))
+    return root
+
+
+def tiny_config(stage: int, root: Path, **kw):
+    cfg = default_config(stage)
+    cfg.data.root = str(root)
+    cfg.data.size = list(SIZE)
+    cfg.data.batch = 2
+    cfg.data.workers = 0
+    cfg.model.flow_iters = 1
+    cfg.log_every = 1
+    cfg.val_every = 0
+    cfg.ckpt_every = 0
+    cfg.threads = 2
+    for k, v in kw.items():
+        obj = cfg
+        *path, last = k.split("__")
+        for p in path:
+            obj = getattr(obj, p)
+        setattr(obj, last, v)
+    return cfg.validate()
+
+
+# ----------------------------------------------------------------------- config
+
+
+def test_default_config_is_paper_schedule():
+    c1, c2, c3 = (default_config(s) for s in (1, 2, 3))
+    assert (c1.optim.lr, c2.optim.lr, c3.optim.lr) == (1e-4, 1e-4, 1.25e-5)
+    assert (c1.optim.beta1, c1.optim.beta2, c1.optim.weight_decay) == (0.9, 0.99, 1e-5)
+    assert (c1.optim.lr_step, c1.optim.lr_decay) == (50_000, 0.5)
+    assert (c1.data.batch, c1.data.size) == (4, [256, 832])
+    assert (c1.loss.lambda_f, c1.loss.lambda_s, c1.loss.lambda_d, c1.loss.lambda_r) == (1.0, 0.5, 1.0, 0.0)
+    assert (c2.loss.lambda_r, c2.loss.lambda_bnd, c2.loss.lambda_d) == (1.0, 0.023, 0.0)
+    w3 = c3.loss.weights()
+    assert (w3.lambda_r, w3.lambda_d, w3.lambda_bnd, w3.lambda_unc, w3.lambda_f) == (1.0, 1.0, 0.023, 1.0, 0.0)
+    assert c1.loss.lambda_rho == 0.003
+
+
+def test_config_toml_round_trip_and_shipped_files(tmp_path):
+    cfg = default_config(3)
+    cfg.data.size = [128, 416]
+    cfg.model.flow_iters = 4
+    cfg.init = "runs/s2/last.ckpt"
+    again = config_from_dict(tomllib.loads(config_to_toml(cfg)))
+    assert again == cfg
+    for s in (1, 2, 3):
+        assert load_config(REPO / "configs" / f"stage{s}.toml") == default_config(s)
+
+
+def test_config_partial_file_unknown_key_and_stage_mismatch(tmp_path):
+    p = tmp_path / "c.toml"
+    p.write_text("stage = 2\n[optim]\nlr = 3e-4\n[data]\nsize = [128, 416]\n")
+    cfg = load_config(p)
+    assert cfg.stage == 2 and cfg.optim.lr == 3e-4 and cfg.data.size == [128, 416]
+    assert cfg.loss.lambda_bnd == 0.023  # untouched keys keep the stage defaults
+    with pytest.raises(InputError, match="stage"):
+        load_config(p, stage=3)
+    p.write_text("[optim]\nlearning_rate = 1.0\n")
+    with pytest.raises(InputError, match="learning_rate"):
+        load_config(p)
+    p.write_text("[optim]\nlr = 'fast'\n")
+    with pytest.raises(InputError, match="optim.lr"):
+        load_config(p)
+    assert parse_size("128x416") == [128, 416]
+    with pytest.raises(InputError):
+        parse_size("128")
+
+
+# ------------------------------------------------------------------ data / aug
+
+
+def _sample(h=40, w=64) -> FrameSample:
+    rng = np.random.default_rng(0)
+    img = rng.random((h, w, 3), dtype=np.float32)
+    K = np.array([[50.0, 0, 30.5], [0, 45.0, 18.25], [0, 0, 1]])
+    return FrameSample("x", img, img.copy(), rng.random((h, w, 3), dtype=np.float32), K, 0.54)
+
+
+def test_crop_shifts_principal_point_and_photometric_is_shared():
+    s = _sample()
+    cfg = DataConfig(size=[32, 48], crop_scale=1.25)
+    aug = augment_params(np.random.default_rng(5), cfg, s.hw, (32, 48))
+    (l0, l1, r0), K = prepare_sample(s, (32, 48), aug)
+    assert l0.shape == (32, 48, 3)
+    big = aug["resize"]
+    assert big == (40, 60)
+    oy, ox = aug["crop"]
+    Kb = resize_intrinsics(s.K, s.hw, big)
+    expect = Kb.copy()
+    expect[0, 2] -= ox
+    expect[1, 2] -= oy
+    np.testing.assert_allclose(K, expect)
+    assert K[0, 0] == pytest.approx(50.0 * 60 / 64) and K[1, 1] == pytest.approx(45.0 * 40 / 40)
+    # the same photometric change on every image: identical inputs stay identical
+    np.testing.assert_array_equal(l0, l1)
+    assert not np.allclose(l0, r0)
+    # no augmentation: only a resize
+    (m0, _, _), K2 = prepare_sample(s, (32, 48), None)
+    np.testing.assert_allclose(K2, resize_intrinsics(s.K, s.hw, (32, 48)))
+
+
+def test_crop_content_matches_shifted_window():
+    s = _sample()
+    cfg = DataConfig(size=[32, 48], crop_scale=1.25, photometric=False)
+    aug = augment_params(np.random.default_rng(11), cfg, s.hw, (32, 48))
+    (l0, _, _), _ = prepare_sample(s, (32, 48), aug)
+    from effiscene.data.transforms import resize_image
+
+    oy, ox = aug["crop"]
+    np.testing.assert_array_equal(l0, resize_image(s.left_t, aug["resize"])[oy : oy + 32, ox : ox + 48])
+
+
+def test_dataset_deterministic_per_epoch_and_index(scenes):
+    cfg = tiny_config(1, scenes)
+    base = open_dataset(scenes)
+    ds = PairDataset(base, range(len(base)), cfg.data, seed=0)
+    a, b, c = ds[(3, 0)], ds[(3, 0)], ds[(3, 1)]
+    assert a["img1"].shape == (3, 64, 128) and a["K"].shape == (3, 3)
+    assert torch.equal(a["img1"], b["img1"]) and torch.equal(a["K"], b["K"])
+    assert not torch.equal(a["img1"], c["img1"])  # another epoch, another augmentation
+    assert float(a["baseline"]) == pytest.approx(0.54)
+
+
+def test_epoch_sampler_resume_and_ranks():
+    ds = list(range(10))
+    full = list(EpochSampler(ds, seed=1).__iter__())
+    s = EpochSampler(ds, seed=1)
+    s.set_position(0, 4)
+    assert list(s) == full[4:]
+    s.set_position(1, 0)
+    assert [i for i, e in s] != [i for i, _ in full] and all(e == 1 for _, e in s)
+    r0 = {i for i, _ in EpochSampler(ds, num_replicas=2, rank=0, seed=1)}
+    r1 = {i for i, _ in EpochSampler(ds, num_replicas=2, rank=1, seed=1)}
+    assert not r0 & r1 and len(r0) == len(r1) == 5
+
+
+def test_open_dataset_rejects_unknown_layout(tmp_path):
+    with pytest.raises(InputError, match="KITTI raw"):
+        open_dataset(tmp_path)
+
+
+# ------------------------------------------------------------- trainable sets
+
+
+def _batch(root: Path, cfg) -> dict:
+    base = open_dataset(root)
+    ds = PairDataset(base, range(len(base)), cfg.data, seed=0)
+    b = default_collate([ds[(0, 0)], ds[(1, 0)]])
+    b.pop("index")
+    return b
+
+
+@pytest.mark.parametrize("stage,pose", [(1, "pnp"), (2, "pnp"), (3, "pnp"), (1, "posenet")])
+def test_gradients_reach_exactly_the_trainable_set(scenes, stage, pose):
+    torch.manual_seed(0)
+    cfg = tiny_config(stage, scenes, model__pose=pose)
+    if pose == "posenet":
+        cfg.loss.lambda_r = 1.0
+    model = StageModel(cfg)
+    out = model(_batch(scenes, cfg))
+    assert torch.isfinite(out["loss"]) and float(out["loss"].detach()) > 0
+    out["loss"].backward()
+    trainable = set(trainable_names(stage, pose))
+    assert trainable == {1: {"flow", "depth"}, 2: {"rfm"}, 3: {"flow", "depth", "rfm"}}[stage] | ({"pose"} if pose == "posenet" else set())
+    for name, net in model.nets().items():
+        for pname, p in net.named_parameters():
+            if name in trainable:
+                assert p.requires_grad and p.grad is not None, f"{name}.{pname} got no gradient"
+                assert torch.isfinite(p.grad).all(), f"{name}.{pname}"
+            else:
+                assert not p.requires_grad and p.grad is None, f"{name}.{pname} should be frozen"
+        if name in trainable:
+            total = sum(float(p.grad.abs().sum()) for p in net.parameters())
+            assert total > 0, name
+            assert net.training
+        else:
+            assert not net.training  # frozen networks stay in eval mode
+
+
+# ---------------------------------------------------------------- short runs
+
+
+def test_stage1_run_lowers_photometric_loss(scenes, tmp_path):
+    # one fixed batch (2 pairs, no augmentation) so the 20 steps see the same data
+    cfg = tiny_config(1, scenes, steps=20, data__val_count=6, data__crop_scale=1.0, data__photometric=False)
+    cfg.optim.lr = 2e-3
+    res = train(cfg, tmp_path / "run")
+    rows = read_log(tmp_path / "run" / "log.jsonl")
+    assert [r["step"] for r in rows] == list(range(1, 21)) and res.step == 20
+    assert LOG_KEYS | {"L_f", "L_s", "L_d", "L_d_photo"} <= set(rows[0])
+    first = np.mean([r["L_f"] for r in rows[:3]])
+    last = np.mean([r["L_f"] for r in rows[-3:]])
+    assert last < 0.98 * first, (first, last)
+    assert np.mean([r["L_d_photo"] for r in rows[-3:]]) < np.mean([r["L_d_photo"] for r in rows[:3]])
+    assert rows[-1]["lr"] == pytest.approx(2e-3)
+    assert (tmp_path / "run" / "config.toml").is_file()
+    saved = load_config(tmp_path / "run" / "config.toml")
+    assert saved == cfg
+    ckpt = load_checkpoint(tmp_path / "run" / "last.ckpt")
+    assert ckpt["step"] == 20 and ckpt["stage"] == 1 and {"flow", "depth", "rfm"} <= set(ckpt["nets"])
+    nets = load_nets(ckpt)
+    for k, v in nets["flow"].state_dict().items():
+        assert torch.equal(v, ckpt["nets"]["flow"]["state_dict"][k])
+
+
+def test_resume_continues_the_same_loss_curve(scenes, tmp_path):
+    # augmentation on, 8 pairs / batch 2 = 4 steps per epoch: the resume is mid-epoch
+    cfg6 = tiny_config(1, scenes, steps=6)
+    train(cfg6, tmp_path / "a")
+    cfg3 = tiny_config(1, scenes, steps=3)
+    train(cfg3, tmp_path / "b")
+    train(tiny_config(1, scenes, steps=6), tmp_path / "b", resume=True)
+    a = read_log(tmp_path / "a" / "log.jsonl")
+    b = read_log(tmp_path / "b" / "log.jsonl")
+    assert [r["step"] for r in b] == [1, 2, 3, 4, 5, 6]
+    for ra, rb in zip(a, b):
+        for k in ("loss", "L_f", "L_d"):
+            assert rb[k] == pytest.approx(ra[k], rel=1e-4, abs=1e-6), (ra["step"], k)
+    assert b[-1]["seconds"] >= b[2]["seconds"]  # time accumulates over the resume
+    with pytest.raises(InputError, match="checkpoint"):
+        train(cfg6, tmp_path / "empty", resume=True)
+
+
+def test_stage2_from_stage1_trains_rfm_only(scenes, tmp_path):
+    s1 = tiny_config(1, scenes, steps=1)
+    train(s1, tmp_path / "s1")
+    init = load_checkpoint(tmp_path / "s1" / "last.ckpt")
+    s2 = tiny_config(2, scenes, steps=2, init=str(tmp_path / "s1" / "last.ckpt"))
+    s2.optim.lr = 1e-2
+    train(s2, tmp_path / "s2")
+    after = load_checkpoint(tmp_path / "s2" / "last.ckpt")
+    for net in ("flow", "depth"):
+        for k, v in init["nets"][net]["state_dict"].items():
+            assert torch.equal(v, after["nets"][net]["state_dict"][k]), f"{net}.{k} changed in stage 2"
+    changed = [k for k, v in init["nets"]["rfm"]["state_dict"].items() if not torch.equal(v, after["nets"]["rfm"]["state_dict"][k])]
+    assert changed
+    rows = read_log(tmp_path / "s2" / "log.jsonl")
+    assert {"L_r", "L_bnd", "pnp_valid", "m_r_mean"} <= set(rows[-1])
+
+
+# ------------------------------------------------------------------------ CLI
+
+
+def test_cli_help_and_two_step_run(scenes, tmp_path):
+    from effiscene.cli.main import app
+
+    runner = CliRunner()
+    r = runner.invoke(app, ["train", "--help"])
+    assert r.exit_code == 0
+    for flag in ("--stage", "--data", "--steps", "--size", "--batch", "--resume", "--config", "--init", "--flow-kind", "--json"):
+        assert flag in r.output
+    out = tmp_path / "cli"
+    args = ["train", "--stage", "1", "--data", str(scenes), "--steps", "2", "--size", "64x128", "--batch", "2",
+            "--out", str(out), "--flow-iters", "1", "--workers", "0", "--log-every", "1", "--val-count", "1",
+            "--val-every", "2", "--json", str(tmp_path / "s.json")]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    rows = read_log(out / "log.jsonl")
+    assert len(rows) == 2 and LOG_KEYS | {"L_f", "L_s", "L_d"} <= set(rows[0])
+    val = read_log(out / "val.jsonl")
+    assert val[0]["step"] == 2 and val[0]["n"] == 1
+    assert {"epe_all", "fl_all"} <= set(val[0]["flow"]) and "abs_rel" in val[0]["depth"] and "mean_iou" in val[0]["seg"]
+    summary = json.loads((tmp_path / "s.json").read_text())
+    assert summary["step"] == 2 and summary["stage"] == 1
+    # bad input: one line, exit code 2
+    r = runner.invoke(app, ["train", "--stage", "1", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "x")])
+    assert r.exit_code == 2 and "no such folder" in r.output
+    r = runner.invoke(app, ["train", "--out", str(out), "--resume", "--steps", "3", "--batch", "3"])
+    assert r.exit_code == 2 and "cannot change" in r.output
