@@ -63,6 +63,7 @@ __all__ = [
     "save_weights",
     "ExportReport",
     "export_all",
+    "INT8_STRATEGIES",
 ]
 
 OPSET = 17
@@ -535,6 +536,24 @@ def export_all(
     return report
 
 
+def _not_in_update_block(node: Any) -> bool:
+    return "/update/" in node.name
+
+
+#: int8 recipes tried in order; the first whose error meets the bar ships.
+#: Measured on RAFT-small (random weights, 256x832, 2 threads, loaded machine,
+#: median of 9; fp32 470 ms): convs + elementwise 279 ms (EPE 0.022 px), convs
+#: only 358 ms (0.012 px). Quantizing the all-pairs correlation MatMul itself
+#: is a loss: dequantizing its (HW/64)^2 output costs more (80 ms) than the
+#: int8 product saves, so MatMul is not in the lists (onnxruntime still fuses
+#: it into MatMulIntegerToFloat when its inputs arrive quantized).
+INT8_STRATEGIES: list[tuple[str, tuple[str, ...], Callable[[Any], bool] | None]] = [
+    ("convs + elementwise", ("Conv", "Add", "Mul", "Concat", "Sigmoid", "Tanh"), None),
+    ("convs only", ("Conv",), None),
+    ("encoder convs only (update block fp32)", ("Conv",), _not_in_update_block),
+]
+
+
 def _export_int8(
     nets: Mapping[str, Any],
     report: ExportReport,
@@ -545,7 +564,7 @@ def _export_int8(
     on_step: Callable[[str], None] | None,
 ) -> None:
     from .metadata import INT8_FILES
-    from .quantize import calibration_frames, default_flow_exclude, feeds_from_frames, quantize_model
+    from .quantize import calibration_frames, feeds_from_frames, quantize_model
 
     if frames is None:
         frames = calibration_frames(None, size, n=8)
@@ -567,13 +586,12 @@ def _export_int8(
         # every size, so the runtime needs no special case for int8.
         graph = export_to_model(kind, wrap_network(kind, net), size, dynamic=True, metadata=meta)
         cfeeds, efeeds = feeds_from_frames(kind, cal), feeds_from_frames(kind, ev)
-        attempts: list[tuple[str, Any]] = [("all convs and matmuls", None)]
-        if kind == "flow":
-            attempts.append(("correlation kept in fp32", default_flow_exclude))
+        attempts = INT8_STRATEGIES
         best = None
-        for label, excl in attempts:
+        for label, op_types, excl in attempts:
             res = quantize_model(
-                kind, graph, report.out_dir / INT8_FILES[kind], cfeeds, efeeds, exclude=excl, metadata=meta
+                kind, graph, report.out_dir / INT8_FILES[kind], cfeeds, efeeds,
+                op_types=op_types, exclude=excl, metadata=meta,
             )
             entry = res.as_dict() | {"strategy": label}
             if best is None or res.error < best["error"]:

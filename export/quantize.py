@@ -48,7 +48,6 @@ __all__ = [
     "feeds_from_frames",
     "output_error",
     "quantize_model",
-    "default_flow_exclude",
 ]
 
 #: Largest accepted int8-vs-fp32 error per kind (metric of :func:`output_error`).
@@ -254,7 +253,7 @@ def quantize_model(
     calib_feeds: Sequence[dict[str, np.ndarray]],
     eval_feeds: Sequence[dict[str, np.ndarray]],
     *,
-    op_types: Sequence[str] = ("Conv", "MatMul", "Gemm"),
+    op_types: Sequence[str] = ("Conv", "Add", "Mul", "Concat", "Sigmoid", "Tanh"),
     exclude: Callable[[Any], bool] | None = None,
     metadata: dict[str, str] | None = None,
     write_if_worse: bool = False,
@@ -366,13 +365,3 @@ def quantize_model(
         calib_size=calib_size,  # type: ignore[arg-type]
         preprocessed=preprocessed,
     )
-
-
-def default_flow_exclude(node: Any) -> bool:
-    """Keep the correlation volume and its lookup in fp32 (MatMul/Gather-based parts).
-
-    Matches nodes whose name mentions ``corr`` (the module path the legacy
-    exporter puts in node names), which is where int8 hurts flow most.
-    """
-    return "corr" in node.name.lower()
-
