@@ -16,7 +16,8 @@ import torch
 
 ort = pytest.importorskip("onnxruntime")
 
-from effiscene.nn import BoundaryNet, DepthCNN, PoseNet, build_flow_net  # noqa: E402
+from effiscene.nn import BoundaryNet, DepthCNN, FlowCNN, PoseNet, build_flow_net  # noqa: E402
+from effiscene.nn.flow_raft import quantization_exclude  # noqa: E402
 
 EXPORT_HW = (64, 160)
 CHECK_HW = (96, 128)  # different from the export size, H != W
@@ -84,6 +85,11 @@ def test_flow_onnx_parity_at_second_size(make, tmp_path):
     ref = _check(sess, net, (a, b), names)
     assert ref.shape == (1, 2, ch, cw) and np.abs(ref).max() > 1e-3
     _check(sess, net, _pair(2, (ch, cw), 2), names)  # dynamic batch
+    if isinstance(net, FlowCNN):
+        import onnx
+
+        # one index-expansion MatMul per unrolled iteration must stay float
+        assert len(quantization_exclude(onnx.load(str(tmp_path / "flow.onnx")))) == net.iters
 
 
 def test_depth_onnx_parity_at_second_size(tmp_path):
