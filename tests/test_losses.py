@@ -267,3 +267,62 @@ def test_energy_weights_and_stage_defaults():
     with pytest.raises(ValueError, match="L_bnd"):
         Energy.for_stage(2)({"L_r": torch.tensor(0.1)})
     assert Energy.for_stage(2, lambda_bnd=0.0).active_terms() == ("L_r",)
+
+
+# ------------------------------------------- L_bnd keeps M_R from collapsing
+
+
+NOISE = 0.01  # sensor noise of I_t
+
+
+def _rfm_problem():
+    """A static scene with a moving box: F^o is the true flow; F^r is wrong on the box.
+
+    I_t = warp(I_t+1, F^o) + sensor noise, so the rigid photometric error is
+    small but non-zero on static pixels and large on the box.
+    """
+    h, w = 32, 48
+    img2 = texture(b=1, h=h, w=w, seed=7)
+    flow_o = const_flow(2.0, 1.0, b=1, h=h, w=w)
+    flow_o[:, :, 10:20, 15:30] += torch.tensor([5.0, -3.0]).view(1, 2, 1, 1)  # the moving box
+    img1, _ = warp(img2, flow_o)
+    img1 = (img1 + NOISE * torch.randn(img1.shape, generator=torch.Generator().manual_seed(1))).clamp(0, 1)
+    noise = 0.3 * torch.randn(flow_o.shape, generator=torch.Generator().manual_seed(2))
+    flow_r = const_flow(2.0, 1.0, b=1, h=h, w=w) + noise  # rigid flow: the background motion everywhere
+    valid = torch.ones(1, 1, h, w)
+    box = torch.zeros(1, 1, h, w, dtype=torch.bool)
+    box[:, :, 10:20, 15:30] = True
+    return img1, img2, flow_o, flow_r, valid, box
+
+
+def _optimise_rfm(lambda_bnd: float, steps: int = 60):
+    from effiscene.nn.rfm import RfMLayer
+
+    torch.manual_seed(0)
+    rfm = RfMLayer(alpha=20.0)
+    img1, img2, flow_o, flow_r, valid, box = _rfm_problem()
+    opt = torch.optim.Adam(rfm.parameters(), lr=0.05)
+    for _ in range(steps):
+        m_r, _g, _c = rfm(flow_o, flow_r, valid)
+        loss = rigid_photometric_loss(img1, img2, flow_r, m_r, valid)
+        if lambda_bnd:
+            loss = loss + lambda_bnd * boundary_loss(m_r, valid)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with torch.no_grad():
+        m_r, _g, _c = rfm(flow_o, flow_r, valid)
+    return float(m_r[~box].mean()), float(m_r[box].mean())
+
+
+def test_boundary_loss_prevents_all_zero_rigid_map():
+    torch.set_num_threads(1)
+    static_lr, box_lr = _optimise_rfm(0.0)
+    static_b, box_b = _optimise_rfm(0.023)
+    # L_r alone: lowering M_R everywhere lowers L_r, so the static scene is
+    # declared moving too (M_R collapses towards 0)
+    assert static_lr < 0.3, static_lr
+    # with L_bnd the static pixels stay rigid, the box stays moving
+    assert static_b > 0.65, static_b
+    assert box_b < 0.2 and box_lr < 0.2
+    assert static_b > static_lr + 0.4

@@ -37,6 +37,15 @@ SIZE = [64, 128]  # H != W; divisible by RAFT's 8 and the small DepthCNN's 32
 LOG_KEYS = {"step", "loss", "lr", "seconds"}
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One torch thread: on a shared 2-core machine two spinning threads collapse."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def scenes(tmp_path_factory) -> Path:
     """8 generated KITTI-layout pairs at 80×160 (bigger than SIZE, so crops move)."""
@@ -57,7 +66,7 @@ def tiny_config(stage: int, root: Path, **kw):
     cfg.log_every = 1
     cfg.val_every = 0
     cfg.ckpt_every = 0
-    cfg.threads = 2
+    cfg.threads = 1
     for k, v in kw.items():
         obj = cfg
         *path, last = k.split("__")
