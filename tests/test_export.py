@@ -330,3 +330,66 @@ def test_torch_backend_matches_onnx_backend(exported):
     assert tb.boundary(h) == pytest.approx(ob.boundary(h), abs=1e-5)
     assert tb.size_divisor == ob.size_divisor and tb.has_pose
     assert tb.params["rfm_boundary"] == 3265
+
+
+def _kitti_layout(root: Path, n: int, size: tuple[int, int]) -> Path:
+    """A minimal KITTI-2015 layout of ``n`` textured triples (PNG, 8-bit)."""
+    import cv2
+
+    from effiscene.export.verify import smooth_texture
+
+    rng = np.random.default_rng(1)
+    for sub in ("image_2", "image_3"):
+        (root / "training" / sub).mkdir(parents=True, exist_ok=True)
+    for i in range(n):
+        for sub, suffix in (("image_2", "_10"), ("image_2", "_11"), ("image_3", "_10")):
+            img = (smooth_texture(size[0] + 11, size[1] + 30, rng) * 255).astype(np.uint8)  # resized on read
+            cv2.imwrite(str(root / "training" / sub / f"{i:06d}{suffix}.png"), img)
+    return root
+
+
+def test_export_int8_cli(tmp_path, exported):
+    """`export --int8 --calib-data`: int8 twins with their measured error, loadable by the runtime."""
+    from effiscene.export.metadata import read_metadata
+    from effiscene.export.quantize import calibration_frames
+    from effiscene.runtime import Pipeline
+
+    calib = _kitti_layout(tmp_path / "calib", 3, EXPORT_SIZE)
+    frames = calibration_frames(calib, EXPORT_SIZE, n=3)
+    assert len(frames) == 3 and frames[0][0].shape == (64, 128, 3) and frames[0][0].dtype == np.float32
+    out = tmp_path / "models"
+    js = tmp_path / "e.json"
+    res = CliRunner().invoke(app, ["export", "--ckpt", str(exported[0]), "-o", str(out), "--size", "64x128",
+                                   "--int8", "--calib-data", str(calib), "--calib-frames", "3", "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    report = json.loads(js.read_text())
+    for kind in ("flow", "depth", "pose"):
+        q = report["int8"][kind]
+        path = out / f"{kind}.int8.onnx"
+        assert q["ok"] and path.is_file(), q
+        meta = read_metadata(path)
+        assert float(meta["effiscene.int8_epe_vs_fp32"]) == pytest.approx(q["error"], rel=1e-4)
+        assert float(meta["effiscene.int8_epe_vs_fp32"]) <= q["bar"]
+        assert meta["effiscene.kind"] == kind and meta["effiscene.format_version"] == "1"
+    assert not (out / "rfm_boundary.int8.onnx").exists()  # 3,265 parameters: nothing to gain
+    pipe = Pipeline.from_dir(out, threads=1, variant="dnn", working_size=(64, 192), int8=True)
+    a, b, c = (np.ascontiguousarray(f) for f in frames[0])
+    import cv2
+
+    big = [cv2.resize(x, (192, 64)) for x in (a, b, c)]
+    K = np.array([[100.0, 0, 95.0], [0, 90.0, 31.0], [0, 0, 1]])
+    r = pipe(big[0], big[1], big[2], K, 0.5)
+    assert r.flow.shape == (64, 192, 2) and np.isfinite(r.flow).all()
+    assert r.models["flow"]["file"] == "flow.int8.onnx"
+
+
+def test_calibration_frames_errors(tmp_path):
+    from effiscene.errors import InputError
+    from effiscene.export.quantize import calibration_frames
+
+    with pytest.raises(InputError, match="image_2"):
+        calibration_frames(tmp_path, (64, 128))
+    (tmp_path / "training" / "image_2").mkdir(parents=True)
+    (tmp_path / "training" / "image_3").mkdir(parents=True)
+    with pytest.raises(InputError, match="triples"):
+        calibration_frames(tmp_path, (64, 128))
