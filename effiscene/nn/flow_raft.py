@@ -82,7 +82,12 @@ class RAFTConfig:
     ``corr_radius``: pyramid depth and lookup radius (window ``2r+1``);
     ``motion_*``: widths of the motion encoder; ``head_dim``: flow head width;
     ``upsample``: ``"bilinear"`` or ``"convex"``; ``iters``: refinements run by
-    ``forward`` (the unrolled count of the ONNX graph).
+    ``forward`` (the unrolled count of the ONNX graph); ``fnet_norm`` /
+    ``cnet_norm``: ``"batch"`` (folded into the convolutions at export: free
+    in onnxruntime, int8-friendly), ``"instance"`` (RAFT's fnet) or ``"none"``.
+
+    The small preset is sized for ~120–150 ms in onnxruntime fp32 at 256×832
+    on 2 threads: 8 iterations, 96-d features, 64-d GRU state, 48-d context.
     """
 
     enc_stem: int = 24
@@ -91,8 +96,8 @@ class RAFTConfig:
     feat_dim: int = 96
     hidden_dim: int = 64
     context_dim: int = 48
-    fnet_norm: str = "none"
-    cnet_norm: str = "none"
+    fnet_norm: str = "batch"
+    cnet_norm: str = "batch"
     corr_levels: int = 4
     corr_radius: int = 3
     motion_corr: tuple[int, ...] = (64,)
