@@ -35,7 +35,7 @@ from ._common import JsonOpt, ModelsOpt, ThreadsOpt, console, default_models_dir
 __all__ = ["register", "bench_cmd", "run_bench", "bench_frames", "PAPER_ROW", "STAGES"]
 
 #: The paper's Table 5 row (P40 GPU), for reference.
-PAPER_ROW = {"method": "EffiScene (paper, P40 GPU)", "runtime_ms": 93.0, "fps": 10.74,
+PAPER_ROW = {"method": "EffiScene (paper)", "device": "P40 GPU", "runtime_ms": 93.0, "fps": 10.74,
              "params_m": None, "seg_params_m": 0.0032}
 #: Stage keys of ``stages_ms`` (DESIGN §6, plus ``io``).
 STAGES = ("flow", "depth", "pose", "rigid", "rfm", "fusion", "io")
@@ -155,8 +155,14 @@ def run_bench(
                 from effiscene.export.torch_bench import count_params_m, torch_backend_from_checkpoint
 
                 say(f"torch weights: {src}")
-                tb = torch_backend_from_checkpoint(src, threads=threads)
-                for method, variant in variants:
+                from effiscene.errors import InputError
+
+                try:
+                    tb = torch_backend_from_checkpoint(src, threads=threads)
+                except InputError as exc:  # stale weights.pt (networks changed since export)
+                    tb = None
+                    notes.append(f"no torch rows: {exc}")
+                for method, variant in variants if tb is not None else []:
                     if variant == "dnn" and not tb.has_pose:
                         notes.append(f"{src}: no PoseNet weights, so no torch EffiScene (-dnn) row")
                         continue
@@ -241,21 +247,30 @@ def _print_table(result: dict[str, Any]) -> None:
     title = (f"EffiScene complexity (paper Table 5) at {h}x{w}, {result['threads']} threads, "
              f"median of {result['runs']} runs after {result['warmup']} warm-up")
     table = Table(title=title)
-    for col in ("Method", "Backend", "RunTime (ms)", "min–max", "FPS", "#Params (M)", "#SegParams (M)"):
-        table.add_column(col, justify="left" if col in ("Method", "Backend") else "right")
+
+    def columns(t: Table, names: tuple[str, ...]) -> None:
+        for col in names:
+            if col == "Method":
+                t.add_column(col, min_width=19)
+            elif col == "Backend":
+                t.add_column(col, no_wrap=True)
+            else:  # numbers: never truncated; headers wrap at spaces
+                t.add_column(col, justify="right", min_width=max(len(w) for w in col.split()))
+
+    columns(table, ("Method", "Backend", "RunTime (ms)", "min–max", "FPS", "#Params (M)", "#SegParams (M)"))
     stages = Table(title="per-stage median (ms); io = resizing, checks, conversions")
-    for col in ("Method", "Backend", *STAGES):
-        stages.add_column(col, justify="left" if col in ("Method", "Backend") else "right")
+    columns(stages, ("Method", "Backend", *STAGES))
     for r in result["rows"]:
         table.add_row(r["method"], r["backend"], f"{r['runtime_ms']:.1f}",
                       f"{r['runtime_ms_min']:.0f}–{r['runtime_ms_max']:.0f}", f"{r['fps']:.2f}",
                       f"{r['params_m']:.3f}", f"{r['seg_params_m']:.4f}")
         stages.add_row(r["method"], r["backend"], *(f"{r['stages_ms'][k]:.1f}" for k in STAGES))
     ref = result["reference"][0]
-    table.add_row(ref["method"], "paper", f"{ref['runtime_ms']:.0f}", "", f"{ref['fps']:.2f}", "",
+    table.add_row(ref["method"], ref["device"], f"{ref['runtime_ms']:.0f}", "", f"{ref['fps']:.2f}", "",
                   f"{ref['seg_params_m']:.4f}", style="dim")
-    console.print(table)
-    console.print(stages)
+    wide = max(console.width, 112)  # never squeeze the figures into ellipses
+    console.print(table, width=wide, crop=False)
+    console.print(stages, width=wide, crop=False)
     console.print(f"onnxruntime providers: {', '.join(result['providers']) or '-'}; "
                   f"load average before/after: {result['load_avg']} / {result['load_avg_after']}",
                   highlight=False)
