@@ -88,8 +88,15 @@ def test_flow_onnx_parity_at_second_size(make, tmp_path):
     if isinstance(net, FlowCNN):
         import onnx
 
-        # one index-expansion MatMul per unrolled iteration must stay float
-        assert len(quantization_exclude(onnx.load(str(tmp_path / "flow.onnx")))) == net.iters
+        model = onnx.load(str(tmp_path / "flow.onnx"))
+        keep = set(quantization_exclude(model))
+        ops = {n.name: n.op_type for n in model.graph.node}
+        # the index path stays float: one index MatMul per unrolled iteration,
+        # every Floor; the correlation MatMul and all convolutions may be quantised
+        assert sum(ops[k] == "MatMul" for k in keep) == net.iters
+        assert all(k in keep for k, op in ops.items() if op == "Floor")
+        assert not any(ops[k] == "Conv" for k in keep)
+        assert sum(op == "MatMul" for op in ops.values()) == net.iters + 1
 
 
 def test_depth_onnx_parity_at_second_size(tmp_path):

@@ -49,6 +49,7 @@ __all__ = [
     "upsample_bilinear",
     "count_parameters",
     "FlowNetBase",
+    "quantization_exclude",
 ]
 
 
@@ -370,3 +371,40 @@ class FlowNetBase(nn.Module):
 
     def forward(self, image1: Tensor, image2: Tensor) -> Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
+
+
+def quantization_exclude(model) -> list[str]:
+    """Names of the nodes of an exported graph that must stay float32 under int8 quantisation.
+
+    ``model``: an ``onnx.ModelProto`` of any effiscene network. Returns every
+    node upstream of a gather's *index* input (``GatherElements`` / ``Gather``
+    with a computed index) — the sampling coordinates: flow / disparity
+    accumulation, pixel grids, scaling, ``Floor``, clamps, the lookup's index
+    ``MatMul`` with its constant 0/1 matrix, ``Cast`` — stopping at (and not
+    including) ``Conv`` nodes, whose outputs may be quantised. Quantising any
+    of these turns an exact integer index into an 8-bit approximation, i.e. a
+    wrong gather. Pass the list as ``quantize_static(..., nodes_to_exclude=...)``.
+    """
+    producer = {}
+    for node in model.graph.node:
+        for o in node.output:
+            producer[o] = node
+    init = {t.name for t in model.graph.initializer}
+    seen: set[str] = set()
+    out: list[str] = []
+    stack = []
+    for node in model.graph.node:
+        if node.op_type in ("GatherElements", "Gather", "GatherND") and len(node.input) > 1:
+            stack.append(node.input[1])
+    while stack:
+        name = stack.pop()
+        if name in init or name in seen:
+            continue
+        seen.add(name)
+        node = producer.get(name)
+        if node is None or node.op_type == "Conv":
+            continue
+        if node.name not in out:
+            out.append(node.name)
+        stack.extend(node.input)
+    return out

@@ -39,11 +39,13 @@ each one is exact or a re-parametrisation, never a change of what is computed:
 - Upsampling: bilinear ×8 (small preset) or RAFT's convex combination with a
   learned 9-neighbour mask (full preset).
 
-Quantisation (static QDQ int8, done by the exporter): quantise ``Conv`` and
-``MatMul`` only, and leave the lookup's index arithmetic in float — the
-gather indices are built by a ``MatMul`` with a constant 0/1 matrix, which
-must not be quantised; :func:`quantization_exclude` lists those node names
-for ``quantize_static(..., nodes_to_exclude=...)``.
+Quantisation (static QDQ int8, done by the exporter): the lookup's
+coordinate and index arithmetic (flow accumulation, floor, the index
+``MatMul`` with a constant 0/1 matrix, casts) must stay float — an 8-bit
+index is a wrong gather. :func:`effiscene.nn.common.quantization_exclude`
+(re-exported here) lists those nodes for
+``quantize_static(..., nodes_to_exclude=...)``; convolutions and the
+correlation itself can be quantised.
 """
 
 from __future__ import annotations
@@ -54,7 +56,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .common import FlowNetBase, ResidualBlock, check_divisible, check_pair, conv, coords_x, coords_y
+from .common import FlowNetBase, quantization_exclude, ResidualBlock, check_divisible, check_pair, conv, coords_x, coords_y
 
 __all__ = [
     "RAFTConfig",
@@ -497,35 +499,3 @@ class FlowCNN(FlowNetBase):
             flow, h, mask = self._step(state, flow, h)
         return self.upsampler(flow, mask)
 
-
-def quantization_exclude(model) -> list[str]:
-    """Names of nodes of an exported FlowCNN ONNX graph that must stay float32.
-
-    ``model``: an ``onnx.ModelProto``. Returns the ``MatMul`` nodes one of
-    whose inputs is a constant (initializer or ``Constant`` node) holding only
-    0s and 1s — the lookup's index expansion (:class:`CorrBlock`); quantising
-    them would corrupt the gather indices. Pass the list as
-    ``nodes_to_exclude`` and quantise only ``["Conv", "MatMul"]`` op types.
-    """
-    import numpy as np
-    from onnx import numpy_helper
-
-    consts = {t.name: t for t in model.graph.initializer}
-    for node in model.graph.node:
-        if node.op_type == "Constant":
-            for a in node.attribute:
-                if a.name == "value":
-                    consts[node.output[0]] = a.t
-    out = []
-    for node in model.graph.node:
-        if node.op_type != "MatMul":
-            continue
-        for name in node.input:
-            t = consts.get(name)
-            if t is None:
-                continue
-            v = numpy_helper.to_array(t)
-            if v.ndim == 2 and v.size > 1 and np.all((v == 0) | (v == 1)):
-                out.append(node.name)
-                break
-    return out
