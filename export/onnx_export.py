@@ -492,7 +492,7 @@ def export_all(
         int8: also write static-int8 twins of flow, depth (and pose) when
             each meets its accuracy bar (``export.quantize.INT8_BARS``).
         calib_frames: ``(left_t, left_t1, right_t)`` triples at ``int8_size``
-            (half for calibration, half for measuring int8 vs fp32).
+            (the first three quarters calibrate, the rest measure int8 vs fp32).
         int8_size: the size of the calibration frames (default ``size``).
         weights_from: a checkpoint to copy (slimmed) as ``weights.pt`` beside
             the models, for the benchmark's torch rows.
