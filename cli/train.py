@@ -37,11 +37,15 @@ def build_config(
     config_file: Path | None,
     resume_ckpt: dict[str, Any] | None,
     options: dict[str, Any],
+    init_ckpt: dict[str, Any] | None = None,
 ):
     """The run's TrainConfig: stage defaults < config file (or checkpoint) < options.
 
     ``options`` maps dotted config keys (``"data.batch"``) to values; None = not given.
     With ``resume_ckpt`` only run-control keys may differ from the saved config.
+    Without a config file, an ``init_ckpt`` (``--init``) supplies the ``[model]``
+    section (kind, presets, iterations, pose source), so the networks match the
+    previous stage's; explicit options still win.
     """
     from effiscene.errors import InputError
     from effiscene.train.config import config_from_dict, default_config, load_config
@@ -64,6 +68,11 @@ def build_config(
         cfg = load_config(config_file, stage)
     else:
         cfg = default_config(stage or 1, pose=options.get("model.pose") or "pnp")
+        if init_ckpt is not None:  # networks as the previous stage built them
+            saved = dict(init_ckpt.get("config", {}).get("model", {}))
+            for key, value in saved.items():
+                if hasattr(cfg.model, key):
+                    setattr(cfg.model, key, value)
     for key, value in options.items():
         if value is not None:
             _set(cfg, key, value)
@@ -147,7 +156,8 @@ def train_command(
         "device": device,
         "threads": threads,
     }
-    cfg = build_config(stage=stage, config_file=config, resume_ckpt=ckpt, options=options)
+    init_ckpt = load_checkpoint(init) if init is not None and not resume else None
+    cfg = build_config(stage=stage, config_file=config, resume_ckpt=ckpt, options=options, init_ckpt=init_ckpt)
     if not cfg.data.root:
         raise InputError("--data", "no dataset folder given (use --data ROOT or data.root in --config)")
     if cfg.init and not Path(cfg.init).is_file():

@@ -318,6 +318,12 @@ def test_cli_help_and_two_step_run(scenes, tmp_path):
     assert {"epe_all", "fl_all"} <= set(val[0]["flow"]) and "abs_rel" in val[0]["depth"] and "mean_iou" in val[0]["seg"]
     summary = json.loads((tmp_path / "s.json").read_text())
     assert summary["step"] == 2 and summary["stage"] == 1
+    # stage 2 from that checkpoint: the networks' config (1 RAFT iteration) comes with --init
+    r = runner.invoke(app, ["train", "--stage", "2", "--data", str(scenes), "--steps", "1", "--size", "64x128", "--batch", "2",
+                            "--out", str(tmp_path / "cli2"), "--workers", "0", "--init", str(out / "last.ckpt")])
+    assert r.exit_code == 0, r.output
+    assert load_config(tmp_path / "cli2" / "config.toml").model.flow_iters == 1
+    assert {"L_r", "L_bnd"} <= set(read_log(tmp_path / "cli2" / "log.jsonl")[-1])
     # bad input: one line, exit code 2
     r = runner.invoke(app, ["train", "--stage", "1", "--data", str(tmp_path / "nope"), "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "no such folder" in r.output
