@@ -36,7 +36,9 @@ def test_two_process_ddp_keeps_ranks_in_sync(scenes, tmp_path):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["world_size"] == 2 and summary["step"] == 3
     a, b = summary["param_checksums"]
-    assert a == b and summary["in_sync"]
+    assert a == b  # DDP's all-reduced gradients kept the parameters identical
+    sa, sb = summary["state_checksums"]
+    assert sa == sb and summary["in_sync"]  # and the buffers after rank 0's broadcast
     # the ranks trained on different pairs (DistributedSampler), yet hold the same parameters
     first0, first1 = summary["first_batch_indices"]
     assert len(first0) == len(first1) == 2 and not set(first0) & set(first1)

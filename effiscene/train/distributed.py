@@ -40,6 +40,7 @@ __all__ = [
     "barrier",
     "cleanup",
     "param_checksum",
+    "broadcast_buffers",
 ]
 
 
@@ -143,10 +144,24 @@ def cleanup(info: DistInfo) -> None:
         dist.destroy_process_group()
 
 
-def param_checksum(module: nn.Module) -> str:
-    """SHA-256 of every parameter's and buffer's bytes, in name order (CPU float32 copies)."""
+def broadcast_buffers(module: nn.Module, info: DistInfo) -> None:
+    """Copy rank 0's buffers (BatchNorm running statistics) to every rank.
+
+    DDP broadcasts buffers at the start of each forward, so after the last
+    step every rank holds the statistics of its own last batch; calling this
+    at the end makes the whole state — not only the parameters — identical.
+    """
+    if not info.distributed:
+        return
+    for buf in unwrap(module).buffers():
+        dist.broadcast(buf.data, src=0)
+
+
+def param_checksum(module: nn.Module, buffers: bool = False) -> str:
+    """SHA-256 of every parameter's bytes (and buffers' if ``buffers``), in name order."""
     h = hashlib.sha256()
-    state = unwrap(module).state_dict()
+    mod = unwrap(module)
+    state = mod.state_dict() if buffers else dict(mod.named_parameters())
     for name in sorted(state):
         t = state[name]
         h.update(name.encode())

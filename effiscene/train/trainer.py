@@ -12,8 +12,10 @@
 - ``val.jsonl`` — one object per validation (``step`` + :func:`validate`'s dict);
 - ``last.ckpt`` (every ``ckpt_every`` steps and at the end) and
   ``step_NNNNNNN.ckpt`` (every ``ckpt_every``);
-- ``summary.json`` — final step, loss, world size, per-rank parameter
-  checksums and whether they agree (``in_sync``), per-rank first batch indices.
+- ``summary.json`` — final step, loss, world size, per-rank checksums of the
+  parameters (``param_checksums``) and of the whole state after rank 0's
+  buffers are broadcast (``state_checksums``), whether they agree
+  (``in_sync``), per-rank first batch indices.
 
 Determinism and resume: the networks are initialised from ``config.seed``;
 the data order is a ``DistributedSampler`` shuffle seeded by
@@ -54,6 +56,7 @@ from effiscene.train.distributed import (
     DistInfo,
     all_reduce_mean,
     barrier,
+    broadcast_buffers,
     cleanup,
     gather_objects,
     init_distributed,
@@ -299,7 +302,12 @@ def _train(config, out: Path, resume: bool, on_step, on_val, info: DistInfo) -> 
         ckpt_path = save_checkpoint(
             last_path, nets=model.nets(), config=config, step=step, optimizer=opt, scheduler=sched, elapsed_s=seconds
         )
-    sums = gather_objects({"rank": info.rank, "checksum": param_checksum(model), "first_batch": first_indices}, info)
+    params_sum = param_checksum(model)  # parameters: kept identical by DDP's gradient all-reduce
+    broadcast_buffers(model, info)  # BatchNorm statistics: rank 0's everywhere, as checkpointed
+    sums = gather_objects(
+        {"rank": info.rank, "checksum": params_sum, "state": param_checksum(model, buffers=True), "first_batch": first_indices},
+        info,
+    )
     if info.is_main:
         summary = {
             "stage": config.stage,
@@ -310,7 +318,8 @@ def _train(config, out: Path, resume: bool, on_step, on_val, info: DistInfo) -> 
             "device": str(device),
             "last": last,
             "param_checksums": [s["checksum"] for s in sums],
-            "in_sync": len({s["checksum"] for s in sums}) == 1,
+            "state_checksums": [s["state"] for s in sums],
+            "in_sync": len({s["checksum"] for s in sums}) == 1 and len({s["state"] for s in sums}) == 1,
             "first_batch_indices": [s["first_batch"] for s in sums],
             "skipped_steps": skipped,
         }
