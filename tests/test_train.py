@@ -206,10 +206,12 @@ def _batch(root: Path, cfg) -> dict:
     return b
 
 
-@pytest.mark.parametrize("stage,pose", [(1, "pnp"), (2, "pnp"), (3, "pnp"), (1, "posenet")])
-def test_gradients_reach_exactly_the_trainable_set(scenes, stage, pose):
+@pytest.mark.parametrize(
+    "stage,pose,kind", [(1, "pnp", "raft"), (2, "pnp", "raft"), (3, "pnp", "raft"), (1, "posenet", "raft"), (3, "pnp", "pwc")]
+)
+def test_gradients_reach_exactly_the_trainable_set(scenes, stage, pose, kind):
     torch.manual_seed(0)
-    cfg = tiny_config(stage, scenes, model__pose=pose)
+    cfg = tiny_config(stage, scenes, model__pose=pose, model__flow_kind=kind)
     if pose == "posenet":
         cfg.loss.lambda_r = 1.0
     model = StageModel(cfg)
