@@ -241,3 +241,149 @@ def test_rigid_map_on_synthetic_ground_truth_flows():
         inter += (pred & gt).sum()
         union += (pred | gt).sum()
     assert union > 0 and inter / union > 0.9, inter / union
+
+
+# ---------------------------------------------------------------- fast paths == straightforward reference
+
+
+def _ref_residual_map(flow_o, flow_r, valid, q=0.99, floor_px=1.0):
+    d = np.asarray(flow_o, np.float64) - np.asarray(flow_r, np.float64)
+    r = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
+    valid = valid & np.isfinite(r)
+    scale = floor_px
+    if valid.any():
+        scale = max(float(np.quantile(r[valid], q)), scale)
+    return np.clip(np.where(valid, r, 0.0) / scale, 0.0, 1.0)
+
+
+def _ref_soft_histogram(C, valid, bins=100):
+    C = np.asarray(C, np.float64)
+    x = C[valid & np.isfinite(C)]
+    if x.size == 0:
+        return np.eye(bins)[0]
+    x = np.clip(x, 0.0, 1.0) * (bins - 1)
+    centres = np.arange(bins)
+    w = np.maximum(0.0, 1.0 - np.abs(x[:, None] - centres[None, :]))  # the kernel, densely
+    return w.sum(0) / x.size
+
+
+def _ref_rigid_map(C, g, alpha):
+    return 1.0 - 1.0 / (1.0 + np.exp(-alpha * (np.asarray(C, np.float64) - g)))
+
+
+def _ref_fuse(M, fr, fo):
+    M = np.asarray(M, np.float64)[..., None]
+    return M * fr + (1.0 - M) * fo
+
+
+def _random_flows(rng, shape, dtype, p_invalid=0.3):
+    H, W = shape
+    fr = rng.normal(0, 5, (H, W, 2))
+    fo = fr + rng.normal(0, 0.5, (H, W, 2)) * rng.gamma(0.5, 1.0, (H, W, 1))
+    fo[H // 4 : H // 2, W // 3 : W // 2] += [8.0, -3.0]  # a moving block
+    valid = rng.random((H, W)) > p_invalid
+    fr[~valid] = 0.0
+    return fo.astype(dtype), fr.astype(dtype), valid
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("shape", [(24, 40), (256, 320)])  # 256×320 takes the sampled-threshold quantile
+def test_fast_ops_equal_reference_with_invalid_pixels(dtype, shape):
+    rng = np.random.default_rng(11)
+    fo, fr, valid = _random_flows(rng, shape, dtype)
+    fo[3, 5] = np.nan  # a non-finite residual at a valid pixel: left out of everything
+    fr[7, 9] = np.inf
+    valid_eff = valid & np.isfinite(fo).all(-1) & np.isfinite(fr).all(-1)
+    for q in (0.0, 0.37, 0.9, 0.99, 1.0):
+        C = residual_map(fo, fr, valid, q=q)
+        assert C.dtype == np.float32 and C.shape == shape
+        np.testing.assert_allclose(C, _ref_residual_map(fo, fr, valid, q=q), rtol=0, atol=3e-7)
+        assert np.all(C[~valid_eff] == 0)
+    C = residual_map(fo, fr, valid)
+    for Cin in (C, C.astype(np.float64)):
+        h = soft_histogram(Cin, valid_eff)
+        assert h.dtype == np.float32 and h.sum() == pytest.approx(1.0, abs=1e-6)
+        np.testing.assert_allclose(h, _ref_soft_histogram(Cin, valid_eff), rtol=0, atol=2e-7)
+    for g, alpha in ((0.3, 20.0), (0.05, 100.0)):
+        np.testing.assert_allclose(rigid_map(C, g, alpha), _ref_rigid_map(C, g, alpha), rtol=0, atol=3e-7)
+    M = rigid_map(C, 0.3)
+    f = np.where(np.isfinite(fo), fo, 0), np.where(np.isfinite(fr), fr, 0)
+    np.testing.assert_allclose(fuse(M, f[1], f[0]), _ref_fuse(M, f[1], f[0]), rtol=0, atol=1e-5)
+
+
+def test_quantile_is_exact_on_ties_and_adversarial_layouts():
+    # The quantile partitions only the top values, with a threshold from a strided
+    # sample; a layout that fools the sample must fall back, still exact.
+    from effiscene.rfm.numpy_ops import RfmWorkspace, _linear_quantile
+
+    rng = np.random.default_rng(12)
+    N = 256 * 832
+    cases = {
+        "random": rng.gamma(1.0, 1.0, N).astype(np.float32),
+        "ties": rng.integers(0, 4, N).astype(np.float32),
+        "all equal": np.full(N, 2.5, np.float32),
+    }
+    fool = rng.random(N).astype(np.float32)
+    fool[:: N // 8192] += 5.0  # the sampled values are the largest: the threshold comes out too high
+    cases["fools the sample"] = fool
+    ws = RfmWorkspace()
+    for name, r in cases.items():
+        for n_inv in (0, N // 3):
+            r2 = r.copy()
+            r2[rng.permutation(N)[:n_inv]] = 0.0
+            vals = np.sort(r2)[n_inv:]  # the n valid values (the zeros put in are the smallest)
+            for q in (0.0, 0.5, 0.9, 0.99, 0.999, 1.0):
+                got = _linear_quantile(r2, n_inv, N - n_inv, q, ws)
+                assert got == float(np.quantile(vals.astype(np.float64), q)), (name, n_inv, q)
+
+
+def test_rfm_fuse_equals_the_runtime_sequence():
+    from effiscene.rfm.numpy_ops import rfm_fuse
+
+    rng = np.random.default_rng(13)
+    mlp = BoundaryMLP(rng.normal(0, 0.1, (32, 100)), np.zeros(32), rng.normal(0, 0.1, (1, 32)), np.zeros(1))
+    for shape, dtype in (((256, 320), np.float32), ((24, 40), np.float64), ((256, 320), np.float32)):
+        fo, fr, valid = _random_flows(rng, shape, dtype)
+        C = residual_map(fo, fr, valid, q=0.95, floor_px=0.5)
+        h = soft_histogram(C, valid)
+        g = float(mlp(h))
+        M = rigid_map(C, g, alpha=30.0)
+        F = fuse(M * valid, fr, fo)
+        M[~valid] = 1.0
+        res = rfm_fuse(fo, fr, valid, mlp, alpha=30.0, q=0.95, floor_px=0.5)
+        assert np.array_equal(res.C, C) and np.array_equal(res.hist, h) and res.g == g
+        assert np.array_equal(res.M_R, M)
+        assert res.fused.dtype == np.float32 and res.fused.shape == fo.shape
+        np.testing.assert_allclose(res.fused, F, rtol=0, atol=4e-6)
+        assert np.array_equal(res.fused[~valid], fo[~valid].astype(np.float32))  # exactly F^o
+        np.testing.assert_allclose(res.fused, _ref_fuse(M * valid, fr, fo), rtol=0, atol=4e-6)
+        # a given g instead of the boundary; no valid mask at all
+        res2 = rfm_fuse(fo, fr, valid, g=0.25, alpha=30.0, q=0.95, floor_px=0.5)
+        np.testing.assert_array_equal(res2.M_R[valid], rigid_map(C, 0.25, 30.0)[valid])
+        res3 = rfm_fuse(fo, fr, None, mlp)
+        C3 = residual_map(fo, fr)
+        assert np.array_equal(res3.C, C3) and np.array_equal(res3.M_R, rigid_map(C3, res3.g))
+    # outputs are fresh arrays, not reused scratch
+    first = rfm_fuse(fo, fr, valid, mlp)
+    keep = [a.copy() for a in (first.C, first.hist, first.M_R, first.fused)]
+    rfm_fuse(fo * 2, fr, valid, mlp)
+    residual_map(fo * 3, fr, valid)
+    for a, b in zip((first.C, first.hist, first.M_R, first.fused), keep):
+        assert np.array_equal(a, b)
+    with pytest.raises(ValueError, match="exactly one"):
+        rfm_fuse(fo, fr, valid)
+    with pytest.raises(ValueError, match="exactly one"):
+        rfm_fuse(fo, fr, valid, mlp, g=0.5)
+
+
+def test_rfm_ops_accept_non_contiguous_inputs():
+    rng = np.random.default_rng(14)
+    fo, fr, valid = _random_flows(rng, (30, 50), np.float32)
+    fo_t = np.ascontiguousarray(fo.transpose(1, 0, 2)).transpose(1, 0, 2)  # same values, other strides
+    fr_f = np.asfortranarray(fr)
+    assert not fo_t.flags.c_contiguous
+    C = residual_map(fo, fr, valid)
+    assert np.array_equal(residual_map(fo_t, fr_f, valid), C)
+    M = rigid_map(C, 0.3)
+    assert np.array_equal(fuse(np.asfortranarray(M), fr_f, fo_t), fuse(M, fr, fo))
+    assert np.array_equal(soft_histogram(np.asfortranarray(C), np.asfortranarray(valid)), soft_histogram(C, valid))

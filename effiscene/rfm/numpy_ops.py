@@ -8,18 +8,46 @@ Pipeline (DESIGN §1, §3)::
     M_R = rigid_map(C_F, g, alpha)             # (H, W), 1 = static
     F   = fuse(M_R, F^r, F^o)                  # (H, W, 2)
 
+or all of it in one call with shared scratch buffers, the way the runtime
+uses it (M_R = 1 and F = F^o where ``valid`` is False)::
+
+    C_F, h_F, g, M_R, F = rfm_fuse(F^o, F^r, valid, boundary, alpha=..., q=..., floor_px=...)
+
 Flows are ``(H, W, 2)`` (u, v) in pixels; maps ``(H, W)``. The torch twins in
 :mod:`effiscene.rfm.torch_ops` compute the same numbers on ``B×C×H×W``.
+
+Speed (``benchmarks/bench_rfm.py``; about 2.4 ms for :func:`rfm_fuse` at
+256×832 on one core, 12 ms before): float32 work for float32 inputs (float64
+inputs are worked in float64); each (u, v) pair viewed as one complex number, so
+the norm is ``abs`` and an (H, W) map scales both components without numpy's
+slow length-2 broadcast loop; the exact quantile from a partition of only the
+top values (invalid pixels are set to 0, below every valid residual; a
+threshold from a strided sample picks the candidates, with a full partition
+as fallback); the histogram from two ``np.bincount`` calls; scratch buffers
+reused between calls (a fresh multi-megabyte temporary costs its page faults
+on every call, about as much as the arithmetic).
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import threading
+from collections.abc import Callable, Mapping
 from os import PathLike
+from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["residual_map", "soft_histogram", "rigid_map", "fuse", "BoundaryMLP", "N_BINS"]
+__all__ = [
+    "residual_map",
+    "soft_histogram",
+    "rigid_map",
+    "fuse",
+    "rfm_fuse",
+    "RfmResult",
+    "RfmWorkspace",
+    "BoundaryMLP",
+    "N_BINS",
+]
 
 #: Number of histogram bins the paper's boundary MLP takes.
 N_BINS = 100
@@ -41,18 +69,152 @@ def _check_valid(valid, hw, name: str = "valid") -> np.ndarray:
     return valid.astype(bool, copy=False)
 
 
+def _valid_or_none(valid, hw) -> np.ndarray | None:
+    """Like :func:`_check_valid` but ``None`` stays ``None`` (all valid, nothing to mask)."""
+    return None if valid is None else _check_valid(valid, hw)
+
+
+class RfmWorkspace:
+    """Scratch buffers reused between calls (one set per name; resized on demand).
+
+    Not thread-safe: use one per thread. The functions of this module take
+    ``workspace=None`` to mean a per-thread default one, so callers never need
+    to create one; pass your own only to control its lifetime. Returned arrays
+    never alias a workspace buffer.
+    """
+
+    def __init__(self) -> None:
+        self._bufs: dict[str, np.ndarray] = {}
+
+    def get(self, name: str, shape, dtype) -> np.ndarray:
+        shape = tuple(int(s) for s in shape)
+        dtype = np.dtype(dtype)
+        b = self._bufs.get(name)
+        if b is None or b.shape != shape or b.dtype != dtype:
+            b = np.empty(shape, dtype)
+            self._bufs[name] = b
+        return b
+
+    def clear(self) -> None:
+        """Free the buffers."""
+        self._bufs.clear()
+
+
+_local = threading.local()
+
+
+def _ws(workspace: RfmWorkspace | None) -> RfmWorkspace:
+    if workspace is not None:
+        return workspace
+    ws = getattr(_local, "ws", None)
+    if ws is None:
+        ws = _local.ws = RfmWorkspace()
+    return ws
+
+
+def _work_dtype(*arrays: np.ndarray) -> np.dtype:
+    """float64 when any input needs it (float64, integers), else float32."""
+    return np.dtype(np.float64 if np.result_type(*arrays, np.float32) == np.float64 else np.float32)
+
+
+def _order_stats(r: np.ndarray, k: int, two: bool, ws: RfmWorkspace) -> tuple[float, float]:
+    """The k-th and (if ``two``) (k+1)-th smallest of the 1-D ``r`` (not modified), exactly.
+
+    A high k (the 0.99 quantile) is found without partitioning all of ``r``: a
+    threshold t below the k-th value, estimated from a strided sample, leaves
+    about 1 % of the values >= t, and only those are partitioned. If the
+    sample misjudged t, or k is not high, all of ``r`` is partitioned instead.
+    """
+    N = r.size
+    if k + 1 >= N:
+        two = False
+    top = N - k  # values of rank >= k
+    if N >= 65536 and top <= N // 16:
+        sub = r[:: N // 8192].copy()
+        ns = sub.size
+        p_top = top / N
+        kk = int(k / N * ns - 6.0 * np.sqrt(ns * p_top) - 8.0)  # ~6 sigma below the k-th value
+        if kk > 0:
+            sub.partition(kk)
+            t = sub[kk]
+            ge = np.greater_equal(r, t, out=ws.get("sel_mask", (N,), bool))
+            n_lt = N - int(np.count_nonzero(ge))
+            if n_lt <= k and N - n_lt <= N // 8:  # every value of rank >= k is >= t: exact
+                cand = r[ge]
+                kc = k - n_lt
+                cand.partition(kc)
+                return float(cand[kc]), (float(cand[kc + 1 :].min()) if two else 0.0)
+    part = ws.get("part", (N,), r.dtype)
+    np.copyto(part, r)
+    part.partition(k)
+    return float(part[k]), (float(part[k + 1 :].min()) if two else 0.0)
+
+
+def _linear_quantile(r: np.ndarray, offset: int, n: int, q: float, ws: RfmWorkspace) -> float:
+    """``np.quantile(values, q)`` (method 'linear', == torch.quantile) of ``n`` values
+    that are the largest ``n`` of the 1-D ``r``, the other ``offset = r.size − n`` being
+    ``<=`` them (invalid pixels set to 0 below residuals >= 0)."""
+    # Index and weight as numpy computes them for method 'linear' (torch: the same).
+    virtual = (n - 1) * float(q)
+    if virtual >= n - 1:
+        lo, gamma = n - 1, 0.0
+    else:
+        lo = max(int(np.floor(virtual)), 0)
+        gamma = virtual - lo
+    two = gamma != 0.0
+    a, b = _order_stats(r, offset + lo, two, ws)
+    if not two:
+        return a
+    diff = b - a
+    # numpy's _lerp (and torch.lerp): a + d·t below t = 0.5, b − d·(1 − t) from there.
+    return b - diff * (1.0 - gamma) if gamma >= 0.5 else a + diff * gamma
+
+
+def _residual(flow_o, flow_r, valid, q, floor_px, ws, out=None) -> tuple[np.ndarray, np.ndarray]:
+    """``(C, d)`` in the work dtype: C ``(H, W)`` (``out`` when that is float32) and the
+    scratch ``d = F^o − F^r`` ``(H, W, 2)``, 0 where ``valid`` is False."""
+    H, W = flow_o.shape[:2]
+    dt = _work_dtype(flow_o, flow_r)
+    ct = np.complex64 if dt == np.float32 else np.complex128
+    d = ws.get("d", (H, W, 2), dt)
+    np.subtract(flow_o, flow_r, out=d, dtype=dt)
+    dc = d.view(ct)[..., 0]  # u + iv
+    if valid is not None:
+        with np.errstate(invalid="ignore"):  # inf·0: NaN, caught below
+            np.multiply(dc, valid, out=dc)  # 0 where invalid (NaN/inf stay non-finite)
+    r = out if out is not None and out.dtype == dt else ws.get("r", (H, W), dt)
+    np.abs(dc, out=r)  # ‖(u, v)‖
+    if np.isfinite(np.add.reduce(r, axis=None)):  # r >= 0: a finite sum means all finite
+        n_valid = r.size if valid is None else int(np.count_nonzero(valid))
+    else:
+        fin = np.isfinite(r)
+        r[~fin] = 0.0
+        n_valid = int(np.count_nonzero(fin if valid is None else fin & valid))
+    scale = float(floor_px)
+    if n_valid > 0:
+        # Invalid pixels hold 0 <= every valid residual: they are the r.size − n_valid smallest.
+        scale = max(_linear_quantile(r.reshape(-1), r.size - n_valid, n_valid, q, ws), scale)
+    np.divide(r, scale, out=r)
+    np.minimum(r, 1.0, out=r)
+    return r, d
+
+
 def residual_map(
     flow_o: np.ndarray,
     flow_r: np.ndarray,
     valid: np.ndarray | None = None,
     q: float = 0.99,
     floor_px: float = 1.0,
+    *,
+    workspace: RfmWorkspace | None = None,
 ) -> np.ndarray:
     """Normalised flow residual ``C_F = clip(‖F^o − F^r‖₂ / s, 0, 1)``.
 
     ``s = max(quantile_q(‖F^o − F^r‖ over valid pixels), floor_px)``: a high
     percentile keeps a few huge residuals from squashing the rest; the floor
     keeps sub-pixel noise of a fully static scene from being stretched to 1.
+    The quantile is exact (numpy's / torch's 'linear' interpolation); pixels
+    with a non-finite residual count as invalid.
 
     Args:
         flow_o: ``(H, W, 2)`` optical flow F^o (pixels).
@@ -60,6 +222,7 @@ def residual_map(
         valid: optional ``(H, W)`` bool (e.g. rigid-flow validity); C_F = 0 elsewhere.
         q: quantile in [0, 1] used for the normaliser.
         floor_px: smallest normaliser, pixels (> 0).
+        workspace: scratch buffers (default: a per-thread one).
 
     Returns:
         ``(H, W)`` float32 C_F in [0, 1].
@@ -70,30 +233,62 @@ def residual_map(
         raise ValueError(f"flow_o {flow_o.shape} and flow_r {flow_r.shape} must have the same shape")
     if not 0.0 <= q <= 1.0 or floor_px <= 0:
         raise ValueError(f"need 0 <= q <= 1 and floor_px > 0, got q={q}, floor_px={floor_px}")
-    valid = _check_valid(valid, flow_o.shape[:2])
-    d = flow_o.astype(np.float64) - flow_r.astype(np.float64)
-    r = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
-    valid = valid & np.isfinite(r)
-    scale = float(floor_px)
-    if valid.any():
-        scale = max(float(np.quantile(r[valid], q)), scale)
-    c = np.clip(np.where(valid, r, 0.0) / scale, 0.0, 1.0)
-    return c.astype(np.float32)
+    valid = _valid_or_none(valid, flow_o.shape[:2])
+    out = np.empty(flow_o.shape[:2], np.float32)
+    C, _ = _residual(flow_o, flow_r, valid, q, floor_px, _ws(workspace), out=out)
+    if C is not out:  # worked in float64
+        np.copyto(out, C, casting="same_kind")
+    return out
 
 
-def soft_histogram(C: np.ndarray, valid: np.ndarray | None = None, bins: int = N_BINS) -> np.ndarray:
+def _hist_from_x(x: np.ndarray, n_valid: int, bins: int, ws: RfmWorkspace) -> np.ndarray:
+    """Histogram from ``x = clip(C, 0, 1)·(bins − 1)`` (1-D scratch, float32 or float64)
+    where the ``x.size − n_valid`` pixels not counted hold exactly 0."""
+    h = np.zeros(bins, np.float64)
+    if n_valid == 0:
+        h[0] = 1.0
+        return h.astype(np.float32)
+    f = ws.get("hist_floor", x.shape, x.dtype)
+    i0 = ws.get("hist_i0", x.shape, np.intp)
+    np.floor(x, out=f)
+    np.copyto(i0, f, casting="unsafe")
+    # bincount sums float64 weights: write frac (exact: x − floor(x)) as float64 in one pass.
+    frac = x if x.dtype == np.float64 else ws.get("hist_frac", x.shape, np.float64)
+    np.subtract(x, f, out=frac)
+    # Weight (1 − frac) to bin i0 and frac to bin i0 + 1. x = bins − 1 gives i0 = bins − 1,
+    # frac = 0: all of it to the last bin, as the kernel says.
+    cnt = np.bincount(i0, minlength=bins).astype(np.float64)
+    wfr = np.bincount(i0, weights=frac, minlength=bins)
+    cnt[0] -= x.size - n_valid  # the uncounted pixels: x = 0 put exactly 1 each into bin 0
+    h = cnt - wfr
+    h[1:] += wfr[:-1]
+    h /= n_valid
+    return h.astype(np.float32)
+
+
+def soft_histogram(
+    C: np.ndarray,
+    valid: np.ndarray | None = None,
+    bins: int = N_BINS,
+    *,
+    workspace: RfmWorkspace | None = None,
+) -> np.ndarray:
     """Soft (linear-kernel) histogram of C over [0, 1], normalised to sum 1.
 
     Bin centres are ``c_k = k / (bins − 1)``; a value ``x`` (clipped to [0, 1])
     gives weight ``max(0, 1 − |x − c_k|·(bins − 1))`` to bin k, i.e. it is
     split linearly between its two neighbouring centres (weights sum to 1).
-    With no valid pixel the histogram is all in bin 0 (as if C = 0 everywhere,
-    which is what :func:`residual_map` writes at invalid pixels).
+    Non-finite values count as invalid. With no valid pixel the histogram is
+    all in bin 0 (as if C = 0 everywhere, which is what :func:`residual_map`
+    writes at invalid pixels). ``x·(bins − 1)`` is worked in float32 for
+    float32 C (as the torch twin does for float32), else float64; the bin sums
+    are float64.
 
     Args:
         C: ``(H, W)`` values in [0, 1] (any shape is accepted).
         valid: optional bool mask of C's shape.
         bins: number of bins (>= 2).
+        workspace: scratch buffers (default: a per-thread one).
 
     Returns:
         ``(bins,)`` float32 histogram summing to 1.
@@ -104,22 +299,40 @@ def soft_histogram(C: np.ndarray, valid: np.ndarray | None = None, bins: int = N
     bins = int(bins)
     if bins < 2:
         raise ValueError(f"bins must be >= 2, got {bins}")
-    valid = _check_valid(valid, C.shape)
-    x = C.astype(np.float64)[valid & np.isfinite(C)]
-    h = np.zeros(bins, np.float64)
-    if x.size == 0:
-        h[0] = 1.0
-        return h.astype(np.float32)
-    x = np.clip(x, 0.0, 1.0) * (bins - 1)
-    i0 = np.minimum(np.floor(x).astype(np.int64), bins - 2)
-    frac = x - i0
-    h += np.bincount(i0, weights=1.0 - frac, minlength=bins)
-    h += np.bincount(i0 + 1, weights=frac, minlength=bins)
-    return (h / x.size).astype(np.float32)
+    valid = _valid_or_none(valid, C.shape)
+    ws = _ws(workspace)
+    dt = _work_dtype(C)
+    x = ws.get("hist_x", (C.size,), dt)
+    xs = x.reshape(C.shape)
+    np.multiply(C, bins - 1, out=xs, dtype=dt)
+    if valid is not None:
+        np.multiply(xs, valid, out=xs)  # 0 where invalid (inf/NaN stay non-finite)
+    with np.errstate(over="ignore", invalid="ignore"):
+        total = np.add.reduce(x, dtype=np.float64)
+    if np.isfinite(total):
+        n_valid = C.size if valid is None else int(np.count_nonzero(valid))
+    else:
+        fin = np.isfinite(x)
+        x[~fin] = 0.0
+        n_valid = int(np.count_nonzero(fin if valid is None else fin & valid.reshape(-1)))
+    np.clip(x, 0.0, bins - 1, out=x)
+    return _hist_from_x(x, n_valid, bins, ws)
+
+
+def _sigmoid_neg(z: np.ndarray) -> np.ndarray:
+    """In place: z ← 1 / (1 + exp(z)) = 1 − sigmoid(z) (exact limits 0 and 1, no warning)."""
+    with np.errstate(over="ignore"):
+        np.exp(z, out=z)
+    z += 1.0
+    np.reciprocal(z, out=z)
+    return z
 
 
 def rigid_map(C: np.ndarray, g, alpha: float = 20.0) -> np.ndarray:
     """Rigid map ``M_R = 1 − sigmoid(alpha·(C − g))`` (DESIGN §3); 1 = static, 0.5 at C = g.
+
+    Computed like torch's ``sigmoid(alpha·(g − C))``: ``1 / (1 + exp(alpha·(C − g)))``
+    (float32 for float32 C; the limits 0 and 1 are exact, no overflow).
 
     Args:
         C: ``(H, W)`` C_F in [0, 1].
@@ -129,18 +342,29 @@ def rigid_map(C: np.ndarray, g, alpha: float = 20.0) -> np.ndarray:
     Returns:
         ``(H, W)`` float32 M_R in [0, 1].
     """
-    C = np.asarray(C, dtype=np.float64)
-    z = float(alpha) * (C - np.asarray(g, dtype=np.float64))
-    # 1 − sigmoid(z) = sigmoid(−z) = (1 − tanh(z/2)) / 2, overflow-free.
-    return (0.5 * (1.0 - np.tanh(0.5 * z))).astype(np.float32)
+    C = np.asarray(C)
+    dt = _work_dtype(C)
+    if np.ndim(g) == 0:
+        g = float(g)  # a Python float keeps float32 work float32
+    else:
+        g = np.asarray(g, dtype=dt)
+    shape = np.broadcast_shapes(C.shape, np.shape(g))
+    z = np.empty(shape, dt)
+    np.subtract(C, g, out=z, dtype=dt)
+    z *= float(alpha)
+    _sigmoid_neg(z)
+    return z if dt == np.float32 else z.astype(np.float32)
 
 
-def fuse(M_R: np.ndarray, flow_r: np.ndarray, flow_o: np.ndarray) -> np.ndarray:
+def fuse(
+    M_R: np.ndarray, flow_r: np.ndarray, flow_o: np.ndarray, *, workspace: RfmWorkspace | None = None
+) -> np.ndarray:
     """Fused flow ``F = M_R·F^r + (1 − M_R)·F^o``.
 
     Args:
         M_R: ``(H, W)`` rigid map in [0, 1].
         flow_r, flow_o: ``(H, W, 2)`` rigid and optical flow.
+        workspace: scratch buffers (default: a per-thread one).
 
     Returns:
         ``(H, W, 2)`` float32 fused flow.
@@ -152,8 +376,121 @@ def fuse(M_R: np.ndarray, flow_r: np.ndarray, flow_o: np.ndarray) -> np.ndarray:
         raise ValueError(
             f"M_R must be (H, W) and flows (H, W, 2) of one size, got {M_R.shape}, {flow_r.shape}, {flow_o.shape}"
         )
-    m = M_R.astype(np.float32)[..., None]
-    return (m * flow_r.astype(np.float32) + (1.0 - m) * flow_o.astype(np.float32)).astype(np.float32)
+    ws = _ws(workspace)
+    H, W = M_R.shape
+    m = np.ascontiguousarray(M_R, dtype=np.float32)
+    # The float32 operations of m·F^r + (1 − m)·F^o, with each (u, v) pair as one complex
+    # number u + iv: (u + iv)·m = um + ivm, so the (H, W) map needs no broadcast over the
+    # pairs (a stride-0 loop of length 2 is slow in numpy).
+    fr = np.ascontiguousarray(flow_r, dtype=np.float32).view(np.complex64)[..., 0]
+    fo = np.ascontiguousarray(flow_o, dtype=np.float32).view(np.complex64)[..., 0]
+    out = np.empty((H, W, 2), np.float32)
+    oc = out.view(np.complex64)[..., 0]
+    np.multiply(fr, m, out=oc)
+    om = np.subtract(1.0, m, out=ws.get("fuse_om", (H, W), np.float32))
+    tmp = np.multiply(fo, om, out=ws.get("fuse_tmp", (H, W), np.complex64))
+    np.add(oc, tmp, out=oc)
+    return out
+
+
+class RfmResult(NamedTuple):
+    """What :func:`rfm_fuse` returns (fresh arrays, never workspace buffers)."""
+
+    C: np.ndarray  #: (H, W) float32 C_F in [0, 1], 0 where invalid
+    hist: np.ndarray  #: (bins,) float32 soft histogram of C_F over valid pixels
+    g: float  #: boundary
+    M_R: np.ndarray  #: (H, W) float32 rigid map, 1 where invalid
+    fused: np.ndarray  #: (H, W, 2) float32 fused flow, F^o where invalid
+
+
+def rfm_fuse(
+    flow_o: np.ndarray,
+    flow_r: np.ndarray,
+    valid: np.ndarray | None = None,
+    boundary: Callable[[np.ndarray], float] | None = None,
+    *,
+    g: float | None = None,
+    alpha: float = 20.0,
+    q: float = 0.99,
+    floor_px: float = 1.0,
+    bins: int = N_BINS,
+    workspace: RfmWorkspace | None = None,
+) -> RfmResult:
+    """The whole RfM + fusion stage in one pass over shared scratch buffers.
+
+    Same numbers as the runtime's sequence::
+
+        C = residual_map(flow_o, flow_r, valid, q, floor_px)
+        hist = soft_histogram(C, valid, bins)
+        g = float(boundary(hist))                  # unless g is given
+        M_R = rigid_map(C, g, alpha)
+        fused = fuse(M_R * valid, flow_r, flow_o)  # F^o where invalid
+        M_R[~valid] = 1
+
+    ``C``, ``hist``, ``g`` and ``M_R`` bit for bit; ``fused`` is computed as
+    ``F^o − M_R·(F^o − F^r)`` from the residual's difference (exactly F^o where
+    invalid), which equals ``fuse``'s ``M·F^r + (1 − M)·F^o`` up to float32
+    rounding (a few ulp of the flow values). Faster than the sequence: C is known
+    to be finite, in [0, 1] and 0 where invalid, so the histogram skips its clip /
+    mask / finiteness passes, and scratch buffers are reused. Pixels whose
+    residual is not finite are left out of the quantile and get C = 0, as in
+    :func:`residual_map`.
+
+    Args:
+        flow_o, flow_r: ``(H, W, 2)`` optical and rigid flow (pixels).
+        valid: optional ``(H, W)`` bool (rigid-flow validity); None = all valid.
+        boundary: ``hist → g`` (e.g. :class:`BoundaryMLP` or the ONNX boundary).
+        g: the boundary itself, instead of ``boundary`` (then ``hist`` is still computed).
+        alpha, q, floor_px, bins: as in :func:`rigid_map`, :func:`residual_map`, :func:`soft_histogram`.
+        workspace: scratch buffers (default: a per-thread one).
+
+    Returns:
+        :class:`RfmResult` ``(C, hist, g, M_R, fused)``.
+    """
+    flow_o = _check_flow(flow_o, "flow_o")
+    flow_r = _check_flow(flow_r, "flow_r")
+    if flow_o.shape != flow_r.shape:
+        raise ValueError(f"flow_o {flow_o.shape} and flow_r {flow_r.shape} must have the same shape")
+    if not 0.0 <= q <= 1.0 or floor_px <= 0:
+        raise ValueError(f"need 0 <= q <= 1 and floor_px > 0, got q={q}, floor_px={floor_px}")
+    bins = int(bins)
+    if bins < 2:
+        raise ValueError(f"bins must be >= 2, got {bins}")
+    if (boundary is None) == (g is None):
+        raise ValueError("pass exactly one of boundary (hist -> g) and g")
+    H, W = flow_o.shape[:2]
+    valid = _valid_or_none(valid, (H, W))
+    ws = _ws(workspace)
+
+    C = np.empty((H, W), np.float32)
+    Cw, d = _residual(flow_o, flow_r, valid, q, floor_px, ws, out=C)
+    if Cw is not C:
+        np.copyto(C, Cw, casting="same_kind")
+
+    # C is finite, in [0, 1] and 0 where invalid. Like soft_histogram(C, valid), count every
+    # valid pixel (one whose residual was not finite has C = 0 and counts in bin 0).
+    n_hist = H * W if valid is None else int(np.count_nonzero(valid))
+    x = ws.get("hist_x", (H * W,), np.float32)
+    np.multiply(C.reshape(-1), bins - 1, out=x)
+    hist = _hist_from_x(x, n_hist, bins, ws)
+    g = float(boundary(hist)) if g is None else float(g)
+
+    M = np.empty((H, W), np.float32)
+    np.subtract(C, g, out=M)
+    M *= float(alpha)
+    _sigmoid_neg(M)
+
+    # F = F^o − M·(F^o − F^r) with the residual's F^o − F^r, which is 0 where invalid (so
+    # F = F^o there). Equal to M·F^r + (1 − M)·F^o up to float rounding. As complex
+    # numbers (u + iv) the (H, W) map multiplies both components without a broadcast.
+    ct = np.complex64 if d.dtype == np.float32 else np.complex128
+    fused = np.empty((H, W, 2), np.float32)
+    prod = fused if d.dtype == np.float32 else ws.get("prod", (H, W, 2), d.dtype)
+    np.multiply(d.view(ct)[..., 0], M, out=prod.view(ct)[..., 0])
+    np.subtract(flow_o, prod, out=fused, dtype=d.dtype)
+    if valid is not None:
+        np.maximum(M, ~valid, out=M)  # M where valid, exactly 1 elsewhere (M <= 1)
+    return RfmResult(C, hist, g, M, fused)
 
 
 _KEYS = {
