@@ -10,7 +10,12 @@ static export (RAFT-small, 256x832, 2 threads: 285 vs 281 ms median), so the
 exporter ships dynamic-shape int8 models. Before quantizing,
 initializers that the legacy exporter shared between several nodes through
 ``Identity`` (it folds identical zero biases that way) are given back to each
-consumer, otherwise the quantizer leaves those convolutions in float.
+consumer, otherwise the quantizer leaves those convolutions in float. The
+nodes that compute gather indices (sampling coordinates of the flow lookup
+and of disparity warping) always stay float32: an 8-bit index is a wrong
+gather (``effiscene.nn.common.quantization_exclude`` finds them), and they
+read float inputs (``float_inputs_for`` undoes the quantizer's habit of
+feeding every consumer of a quantized tensor its dequantized copy).
 
 The accuracy change is measured against the fp32 graph on frames that were
 not used for calibration: mean end-point error between the int8 and fp32
@@ -35,14 +40,14 @@ import numpy as np
 
 from effiscene.errors import InputError
 
-from .metadata import format_hw, set_metadata
-from .onnx_export import _public_mode
+from .metadata import _public_mode, format_hw, set_metadata
 from .verify import make_inputs, run_onnx, smooth_texture
 
 __all__ = [
     "INT8_BARS",
     "Int8Result",
     "restore_identity_initializers",
+    "float_inputs_for",
     "FeedReader",
     "calibration_frames",
     "feeds_from_frames",
@@ -246,6 +251,50 @@ def output_error(kind: str, a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a64 - b64).mean())
 
 
+def float_inputs_for(model: Any, keep: set[str]) -> int:
+    """Give the nodes named in ``keep`` their float inputs back (in place); returns how many.
+
+    onnxruntime's QDQ quantizer routes *every* consumer of a quantized tensor
+    through its ``DequantizeLinear``, excluded nodes included, so an excluded
+    node can still see 8-bit values. Here each input of a kept node that is
+    ``DequantizeLinear(QuantizeLinear(x))`` is rewired to ``x``, and Q/DQ nodes
+    left without consumers are removed.
+    """
+    graph = model.graph
+    producer = {o: n for n in graph.node for o in n.output}
+    rewired = 0
+    for node in graph.node:
+        if node.name not in keep:
+            continue
+        for i, name in enumerate(node.input):
+            dq = producer.get(name)
+            if dq is None or dq.op_type != "DequantizeLinear":
+                continue
+            q = producer.get(dq.input[0])
+            if q is not None and q.op_type == "QuantizeLinear":
+                node.input[i] = q.input[0]
+                rewired += 1
+    outputs = {o.name for o in graph.output}
+    while True:
+        used = {i for n in graph.node for i in n.input} | outputs
+        dead = [n for n in graph.node
+                if n.op_type in ("QuantizeLinear", "DequantizeLinear") and not any(o in used for o in n.output)]
+        if not dead:
+            break
+        for n in dead:
+            graph.node.remove(n)
+    return rewired
+
+
+def _index_path_nodes(model: Any) -> list[str]:
+    """Nodes that compute gather indices (``effiscene.nn.common.quantization_exclude``)."""
+    try:
+        from effiscene.nn.common import quantization_exclude
+    except ImportError:  # pragma: no cover - networks package without the helper
+        return []
+    return list(quantization_exclude(model))
+
+
 def quantize_model(
     kind: str,
     fp32_model: Any,
@@ -270,8 +319,9 @@ def quantize_model(
         calib_feeds: feeds used to calibrate activation ranges.
         eval_feeds: other feeds, on which int8 is compared with fp32.
         op_types: op types to quantize.
-        exclude: predicate on an ``onnx.NodeProto``; matching nodes stay fp32
-            (e.g. the correlation/lookup part of a flow network).
+        exclude: predicate on an ``onnx.NodeProto``; matching nodes stay fp32.
+            Whatever the predicate, the nodes computing gather indices
+            (``effiscene.nn.common.quantization_exclude``) always stay fp32.
         metadata: metadata to write into the int8 file (the fp32 model's own
             metadata is kept, int8 keys are added).
         preprocess: run ``quant_pre_process`` (symbolic shape inference +
@@ -290,7 +340,10 @@ def quantize_model(
     model = onnx.ModelProto()
     model.CopyFrom(fp32_model)
     restore_identity_initializers(model)
-    excluded = [n.name for n in model.graph.node if exclude is not None and exclude(n)]
+    # Sampling coordinates (everything upstream of a gather's index input) stay
+    # float32 always: an 8-bit index is a wrong gather (effiscene.nn's rule).
+    excluded = _index_path_nodes(model)
+    excluded += [n.name for n in model.graph.node if exclude is not None and exclude(n) and n.name not in excluded]
     feed0 = calib_feeds[0]
     calib_size = tuple(int(s) for s in next(iter(feed0.values())).shape[-2:])
 
@@ -328,6 +381,7 @@ def quantize_model(
         finally:
             root.setLevel(level)
         qmodel = onnx.load(str(dst))
+        float_inputs_for(qmodel, set(excluded))
         qbytes = qmodel.SerializeToString()
         fbytes = model.SerializeToString()
         errs = [

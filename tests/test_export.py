@@ -275,6 +275,14 @@ def test_int8_flow(tmp_path, exported, nets):
     n_convs = sum(1 for n in fp32.graph.node if n.op_type == "Conv")
     assert len(int8_weights) >= n_convs  # every conv weight quantized (per-channel s8)
     assert any(numpy_helper.to_array(t).ndim == 4 for t in int8_weights)
+    # the sampling-coordinate path (gather indices) stays float: no DequantizeLinear feeds it
+    from effiscene.nn.common import quantization_exclude
+
+    keep = set(quantization_exclude(fp32))
+    assert keep and res.excluded_nodes >= len(keep)
+    dq_out = {o for n in q.graph.node if n.op_type == "DequantizeLinear" for o in n.output}
+    kept = [n for n in q.graph.node if n.name in keep]
+    assert kept and not any(i in dq_out for n in kept for i in n.input)
     got = read_metadata(dst)
     assert got["effiscene.kind"] == "flow" and got["effiscene.int8_calib_size"] == "64x128"
     assert float(got["effiscene.int8_epe_vs_fp32"]) == pytest.approx(res.error, rel=1e-4)
