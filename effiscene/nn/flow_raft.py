@@ -231,7 +231,9 @@ class CorrBlock(nn.Module):
 
     def build(self, f1: Tensor, f2: Tensor) -> tuple[Tensor, Tensor]:
         b, c = f1.shape[0], f1.shape[1]
-        q = f1.reshape(b, c, -1) * (1.0 / float(c) ** 0.5)  # (B, C, N)
+        # queries as (B, N, C) by an explicit permute: onnxruntime's MatMul with a
+        # fused transposed operand (FusedMatMul transA) measured 1.4x slower
+        q = f1.permute(0, 2, 3, 1).reshape(b, -1, c) * (1.0 / float(c) ** 0.5)  # (B, N, C)
         targets = []
         hs, ws = [], []
         t = f2
@@ -244,7 +246,7 @@ class CorrBlock(nn.Module):
         # one matmul for all levels: (B, N, C) @ (B, C, S). Query-major layout:
         # every query's window lies in its own contiguous row, which makes the
         # lookup gather cache-friendly (7x faster than target-major in ORT)
-        corr = torch.matmul(q.transpose(1, 2), torch.cat(targets, dim=2))
+        corr = torch.matmul(q, torch.cat(targets, dim=2))
         h_l = torch.cat(hs)
         w_l = torch.cat(ws)
         sizes = h_l * w_l
@@ -277,7 +279,9 @@ class CorrBlock(nn.Module):
         cyc = torch.minimum(torch.clamp(cy, min=0.0), hl - 1.0)
         # (+0.5 so that the float → int cast, which truncates, rounds)
         terms = torch.cat([cyc * wl + off, cxc + 0.5], dim=1).reshape(b, 2 * L * (k + 1), -1)  # (B, 2·L·K1, N)
-        idx = torch.matmul(terms.transpose(1, 2), self.expand).to(torch.int64)  # (B, N, L·K1²)
+        # (the reshape keeps onnxruntime from fusing the transpose into a slower FusedMatMul)
+        terms_t = terms.transpose(1, 2).reshape(b, -1, 2 * L * (k + 1))  # (B, N, 2·L·K1)
+        idx = torch.matmul(terms_t, self.expand).to(torch.int64)  # (B, N, L·K1²)
         n = idx.shape[1]
         g = torch.gather(corr, 2, idx)  # (B, N, L·K1²)
         g = g.transpose(1, 2).reshape(b, L, k + 1, k + 1, n)
