@@ -19,6 +19,16 @@ ort = pytest.importorskip("onnxruntime")
 from effiscene.nn import BoundaryNet, DepthCNN, FlowCNN, PoseNet, build_flow_net  # noqa: E402
 from effiscene.nn.flow_raft import quantization_exclude  # noqa: E402
 
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: on a shared machine it avoids OpenMP spin collapse (restored afterwards)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 EXPORT_HW = (64, 160)
 CHECK_HW = (96, 128)  # different from the export size, H != W
 
@@ -69,7 +79,7 @@ def _pair(b, hw, seed):
     "make",
     [
         lambda: build_flow_net("raft", "small", iters=12),
-        lambda: build_flow_net("pwc", "small"),
+        lambda: build_flow_net("pwc", "small", pyramid=(8, 16, 16, 24, 24, 32), estimator=(32, 16), context=(16, 16), context_dilations=(1, 4)),
     ],
     ids=["raft_small_12iters", "pwc_small"],
 )
