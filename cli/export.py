@@ -28,7 +28,7 @@ def export_cmd(
     ckpt: Annotated[Path, typer.Option("--ckpt", help="Trainer checkpoint (or an exported weights.pt).")],
     out: Annotated[Path, typer.Option("-o", "--out", help="Models folder to write.")],
     size: Annotated[
-        str, typer.Option("--size", help="HxW the graphs are traced at (and the int8 graphs fixed to).")
+        str, typer.Option("--size", help="HxW the graphs are traced at (and int8 calibration frames resized to).")
     ] = "256x832",
     verify_size: Annotated[
         Optional[str],
@@ -93,10 +93,29 @@ def export_cmd(
         )
         progress.advance(task)
     report.out_dir = Path(out)
+    report.notes.extend(_remove_stale(Path(out), set(report.files.values())))
     info = report.as_dict()
     _print_report(info)
     if json_out is not None:
         write_json(json_out, info)
+
+
+def _remove_stale(out: Path, written: set[str]) -> list[str]:
+    """Delete model files of an earlier export that this one did not rewrite.
+
+    A folder must never mix generations: e.g. an old ``flow.int8.onnx`` beside a
+    new ``flow.onnx`` would be picked up by ``--int8`` runs with other weights.
+    """
+    from effiscene.export.metadata import INT8_FILES, MODEL_FILES
+    from effiscene.export.onnx_export import WEIGHTS_FILE
+
+    notes = []
+    for name in sorted({*MODEL_FILES.values(), *INT8_FILES.values(), WEIGHTS_FILE} - written):
+        path = out / name
+        if path.is_file():
+            path.unlink()
+            notes.append(f"removed {name}: left from an earlier export, not rewritten by this one")
+    return notes
 
 
 def _print_report(info: dict) -> None:

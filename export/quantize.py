@@ -257,8 +257,8 @@ def float_inputs_for(model: Any, keep: set[str]) -> int:
     onnxruntime's QDQ quantizer routes *every* consumer of a quantized tensor
     through its ``DequantizeLinear``, excluded nodes included, so an excluded
     node can still see 8-bit values. Here each input of a kept node that is
-    ``DequantizeLinear(QuantizeLinear(x))`` is rewired to ``x``, and Q/DQ nodes
-    left without consumers are removed.
+    ``DequantizeLinear(QuantizeLinear(x))`` is rewired to ``x``; Q/DQ nodes left
+    without consumers, and their scale / zero-point initializers, are removed.
     """
     graph = model.graph
     producer = {o: n for n in graph.node for o in n.output}
@@ -283,6 +283,10 @@ def float_inputs_for(model: Any, keep: set[str]) -> int:
             break
         for n in dead:
             graph.node.remove(n)
+    used = {i for n in graph.node for i in n.input}
+    orphans = [t for t in graph.initializer if t.name not in used and t.name not in outputs]
+    for t in orphans:  # the scales / zero points of removed pairs
+        graph.initializer.remove(t)
     return rewired
 
 

@@ -389,6 +389,11 @@ def test_export_int8_cli(tmp_path, exported):
     r = pipe(big[0], big[1], big[2], K, 0.5)
     assert r.flow.shape == (64, 192, 2) and np.isfinite(r.flow).all()
     assert r.models["flow"]["file"] == "flow.int8.onnx"
+    # re-export without --int8 into the same folder: the old int8 twins are removed
+    res = CliRunner().invoke(app, ["export", "--ckpt", str(exported[0]), "-o", str(out), "--size", "64x128"])
+    assert res.exit_code == 0, res.output
+    assert not list(out.glob("*.int8.onnx")) and (out / "flow.onnx").is_file()
+    assert "removed flow.int8.onnx" in " ".join(res.output.split())
 
 
 def test_calibration_frames_errors(tmp_path):
@@ -401,3 +406,37 @@ def test_calibration_frames_errors(tmp_path):
     (tmp_path / "training" / "image_3").mkdir(parents=True)
     with pytest.raises(InputError, match="triples"):
         calibration_frames(tmp_path, (64, 128))
+
+
+def test_float_inputs_for_excluded_consumers():
+    """An excluded node reading a quantized tensor gets the float tensor back; dead Q/DQ go."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    from effiscene.export.quantize import float_inputs_for
+
+    def graph(with_other_consumer: bool):
+        inits = [numpy_helper.from_array(np.array(0.1, np.float32), "s"),
+                 numpy_helper.from_array(np.array(128, np.uint8), "z")]
+        nodes = [helper.make_node("QuantizeLinear", ["x", "s", "z"], ["xq"], name="q"),
+                 helper.make_node("DequantizeLinear", ["xq", "s", "z"], ["xd"], name="dq"),
+                 helper.make_node("Floor", ["xd"], ["idx"], name="floor")]
+        outs = [helper.make_tensor_value_info("idx", TensorProto.FLOAT, [4])]
+        if with_other_consumer:
+            nodes.append(helper.make_node("Relu", ["xd"], ["r"], name="relu"))
+            outs.append(helper.make_tensor_value_info("r", TensorProto.FLOAT, [4]))
+        g = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [4])], outs, inits)
+        return helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+
+    m = graph(True)
+    assert float_inputs_for(m, {"floor"}) == 1
+    by = {n.name: n for n in m.graph.node}
+    assert list(by["floor"].input) == ["x"] and list(by["relu"].input) == ["xd"]  # others stay quantized
+    assert {"q", "dq"} <= set(by)
+    m = graph(False)
+    float_inputs_for(m, {"floor"})
+    assert [n.name for n in m.graph.node] == ["floor"] and len(m.graph.initializer) == 0
+    onnx.checker.check_model(m)
+    from effiscene.export.verify import run_onnx
+
+    x = np.array([0.26, 1.97, -0.5, 3.04], np.float32)  # 8-bit (step 0.1) would round these
+    np.testing.assert_array_equal(run_onnx(m.SerializeToString(), {"x": x}), np.floor(x))
