@@ -376,6 +376,17 @@ def test_rfm_fuse_equals_the_runtime_sequence():
         rfm_fuse(fo, fr, valid, mlp, g=0.5)
 
 
+def test_soft_histogram_huge_and_non_finite_values():
+    C = np.array([[1e38, -1e38, np.inf, np.nan, 0.5, 3e37]], np.float32)
+    h = soft_histogram(C)  # inf / NaN left out; huge finite values clip to 1 and 0
+    expect = np.zeros(100)
+    expect[99] = 2 / 4
+    expect[0] = 1 / 4
+    expect[[49, 50]] = 0.5 / 4  # 0.5·99 = 49.5
+    np.testing.assert_allclose(h, expect, atol=1e-7)
+    np.testing.assert_allclose(h, _ref_soft_histogram(C, np.ones(C.shape, bool)), atol=1e-7)
+
+
 def test_rfm_ops_accept_non_contiguous_inputs():
     rng = np.random.default_rng(14)
     fo, fr, valid = _random_flows(rng, (30, 50), np.float32)

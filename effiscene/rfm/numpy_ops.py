@@ -80,7 +80,8 @@ class RfmWorkspace:
     Not thread-safe: use one per thread. The functions of this module take
     ``workspace=None`` to mean a per-thread default one, so callers never need
     to create one; pass your own only to control its lifetime. Returned arrays
-    never alias a workspace buffer.
+    never alias a workspace buffer. About 50 bytes per pixel of the last size
+    used (≈ 10 MB at 256×832); :meth:`clear` frees them.
     """
 
     def __init__(self) -> None:
@@ -304,18 +305,20 @@ def soft_histogram(
     dt = _work_dtype(C)
     x = ws.get("hist_x", (C.size,), dt)
     xs = x.reshape(C.shape)
-    np.multiply(C, bins - 1, out=xs, dtype=dt)
-    if valid is not None:
-        np.multiply(xs, valid, out=xs)  # 0 where invalid (inf/NaN stay non-finite)
-    with np.errstate(over="ignore", invalid="ignore"):
-        total = np.add.reduce(x, dtype=np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        if valid is None:
+            np.copyto(xs, C, casting="same_kind")
+        else:
+            np.multiply(C, valid, out=xs, dtype=dt)  # 0 where invalid (inf/NaN stay non-finite)
+        total = np.add.reduce(x)  # finite => all finite (an overflow only takes the slow way)
     if np.isfinite(total):
         n_valid = C.size if valid is None else int(np.count_nonzero(valid))
     else:
         fin = np.isfinite(x)
         x[~fin] = 0.0
         n_valid = int(np.count_nonzero(fin if valid is None else fin & valid.reshape(-1)))
-    np.clip(x, 0.0, bins - 1, out=x)
+    np.clip(x, 0.0, 1.0, out=x)
+    x *= bins - 1
     return _hist_from_x(x, n_valid, bins, ws)
 
 
