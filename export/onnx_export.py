@@ -42,7 +42,16 @@ from torch import nn
 
 from effiscene.errors import InputError, ModelError
 
-from .metadata import INPUT_NAMES, KINDS, MODEL_FILES, OUTPUT_NAMES, build_metadata, format_hw, set_metadata
+from .metadata import (
+    INPUT_NAMES,
+    KINDS,
+    MODEL_FILES,
+    OUTPUT_NAMES,
+    _public_mode,
+    build_metadata,
+    format_hw,
+    set_metadata,
+)
 from .verify import VerifyResult, make_inputs, verify_export, verify_size_for
 
 __all__ = [
@@ -230,13 +239,6 @@ def export_to_model(
     _postprocess(model, metadata or {})
     onnx.checker.check_model(model)
     return model
-
-
-def _public_mode(path: str) -> None:
-    """Give a ``mkstemp`` file (0600) the usual permissions (0666 minus umask)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
 
 
 def save_model_atomic(model: Any, path: str | PathLike[str]) -> Path:

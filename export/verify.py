@@ -29,7 +29,7 @@ import numpy as np
 
 from effiscene.errors import ModelError
 
-from .metadata import INPUT_NAMES, OUTPUT_NAMES
+from .metadata import INPUT_NAMES
 
 __all__ = [
     "Tolerance",
