@@ -8,7 +8,9 @@ boxes, 15 % invalid rigid flow), each op the runtime calls and the whole stage
 - ``old``: the implementation before the speed-up (float64, ``np.quantile``,
   fresh temporaries), kept below for comparison;
 - ``new``: the current separate functions;
-- ``rfm_fuse``: the one-call fast path.
+- ``rfm_fuse``: the one-call fast path (also with caller-owned outputs, and
+  alone: back to back with warm caches; the rows above take turns with the
+  old code, whose ~30 MB of temporaries evict the caches and churn the heap).
 
 Prints medians [p10, p90] of ``--runs`` runs after warm-up, in milliseconds
 (old and new take turns run by run, so both see the same load), with the load
@@ -179,6 +181,13 @@ def main() -> None:
     o, n = timeit(rows[-1][1], fast, runs=args.runs)
     cols = f"{o[0]:8.3f} [{o[1]:5.2f},{o[2]:5.2f}]{n[0]:8.3f} [{n[1]:5.2f},{n[2]:5.2f}]"
     print(f"{'rfm_fuse (1 call)':<18}{cols}{o[0] / n[0]:9.1f}x   (old: the 5 old calls)")
+    bufs = (np.empty((H, W), np.float32), np.empty((H, W), np.float32), np.empty((H, W, 2), np.float32))
+    fast_out = lambda: R.rfm_fuse(fo, fr, valid, mlp, alpha=alpha, q=q, floor_px=floor_px, out=bufs)  # noqa: E731
+    o, n = timeit(rows[-1][1], fast_out, runs=args.runs)
+    cols = f"{o[0]:8.3f} [{o[1]:5.2f},{o[2]:5.2f}]{n[0]:8.3f} [{n[1]:5.2f},{n[2]:5.2f}]"
+    print(f"{'rfm_fuse out=':<18}{cols}{o[0] / n[0]:9.1f}x   (caller-owned output arrays)")
+    (n,) = timeit(fast, runs=args.runs)
+    print(f"{'rfm_fuse alone':<18}{'':>22}{n[0]:8.3f} [{n[1]:5.2f},{n[2]:5.2f}]   (warm caches: nothing in between)")
     print(f"loadavg at end {os.getloadavg()[0]:.2f}")
 
 

@@ -370,6 +370,14 @@ def test_rfm_fuse_equals_the_runtime_sequence():
     residual_map(fo * 3, fr, valid)
     for a, b in zip((first.C, first.hist, first.M_R, first.fused), keep):
         assert np.array_equal(a, b)
+    # caller-owned outputs
+    bufs = (np.empty(fo.shape[:2], np.float32), np.empty(fo.shape[:2], np.float32), np.empty(fo.shape, np.float32))
+    res4 = rfm_fuse(fo, fr, valid, mlp, out=bufs)
+    assert all(a is b for a, b in zip((res4.C, res4.M_R, res4.fused), bufs))
+    for a, b in zip((res4.C, res4.hist, res4.M_R, res4.fused), keep):
+        assert np.array_equal(a, b)
+    with pytest.raises(ValueError, match="out fused"):
+        rfm_fuse(fo, fr, valid, mlp, out=(bufs[0], bufs[1], np.empty(fo.shape, np.float64)))
     with pytest.raises(ValueError, match="exactly one"):
         rfm_fuse(fo, fr, valid)
     with pytest.raises(ValueError, match="exactly one"):

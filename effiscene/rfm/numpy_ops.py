@@ -16,14 +16,14 @@ uses it (M_R = 1 and F = F^o where ``valid`` is False)::
 Flows are ``(H, W, 2)`` (u, v) in pixels; maps ``(H, W)``. The torch twins in
 :mod:`effiscene.rfm.torch_ops` compute the same numbers on ``B×C×H×W``.
 
-Speed (``benchmarks/bench_rfm.py``; about 2.4 ms for :func:`rfm_fuse` at
-256×832 on one core, 12 ms before): float32 work for float32 inputs (float64
+Speed (``benchmarks/bench_rfm.py``; :func:`rfm_fuse` at 256×832 on one core:
+about 2.3 ms with warm caches, 3 ms cold, against 12 ms before): float32 work for float32 inputs (float64
 inputs are worked in float64); each (u, v) pair viewed as one complex number, so
 the norm is ``abs`` and an (H, W) map scales both components without numpy's
 slow length-2 broadcast loop; the exact quantile from a partition of only the
 top values (invalid pixels are set to 0, below every valid residual; a
 threshold from a strided sample picks the candidates, with a full partition
-as fallback); the histogram from two ``np.bincount`` calls; scratch buffers
+as fallback); the histogram from two ``np.bincount`` calls (counts and Σx per bin); scratch buffers
 reused between calls (a fresh multi-megabyte temporary costs its page faults
 on every call, about as much as the arithmetic).
 """
@@ -243,26 +243,24 @@ def residual_map(
 
 
 def _hist_from_x(x: np.ndarray, n_valid: int, bins: int, ws: RfmWorkspace) -> np.ndarray:
-    """Histogram from ``x = clip(C, 0, 1)·(bins − 1)`` (1-D scratch, float32 or float64)
-    where the ``x.size − n_valid`` pixels not counted hold exactly 0."""
+    """Histogram from ``x = clip(C, 0, 1)·(bins − 1)`` (float64, 1-D) where the
+    ``x.size − n_valid`` pixels not counted hold exactly 0."""
     h = np.zeros(bins, np.float64)
     if n_valid == 0:
         h[0] = 1.0
         return h.astype(np.float32)
-    f = ws.get("hist_floor", x.shape, x.dtype)
     i0 = ws.get("hist_i0", x.shape, np.intp)
-    np.floor(x, out=f)
-    np.copyto(i0, f, casting="unsafe")
-    # bincount sums float64 weights: write frac (exact: x − floor(x)) as float64 in one pass.
-    frac = x if x.dtype == np.float64 else ws.get("hist_frac", x.shape, np.float64)
-    np.subtract(x, f, out=frac)
-    # Weight (1 − frac) to bin i0 and frac to bin i0 + 1. x = bins − 1 gives i0 = bins − 1,
-    # frac = 0: all of it to the last bin, as the kernel says.
+    np.copyto(i0, x, casting="unsafe")  # truncation = floor, as x >= 0
+    # Bin k = i0 gets Σ(1 − frac) = cnt_k − fsum_k and bin k + 1 gets fsum_k = Σ frac, with
+    # fsum_k = Σ_{i0 = k} x − k·cnt_k: one weighted bincount of x, no frac array (rounding
+    # ~1e-16 of Σ x, far below float32). x = bins − 1 gives i0 = bins − 1, frac = 0: all
+    # to the last bin, as the kernel says.
     cnt = np.bincount(i0, minlength=bins).astype(np.float64)
-    wfr = np.bincount(i0, weights=frac, minlength=bins)
+    fsum = np.bincount(i0, weights=x, minlength=bins)
+    fsum -= np.arange(bins) * cnt
     cnt[0] -= x.size - n_valid  # the uncounted pixels: x = 0 put exactly 1 each into bin 0
-    h = cnt - wfr
-    h[1:] += wfr[:-1]
+    h = cnt - fsum
+    h[1:] += fsum[:-1]
     h /= n_valid
     return h.astype(np.float32)
 
@@ -281,9 +279,8 @@ def soft_histogram(
     split linearly between its two neighbouring centres (weights sum to 1).
     Non-finite values count as invalid. With no valid pixel the histogram is
     all in bin 0 (as if C = 0 everywhere, which is what :func:`residual_map`
-    writes at invalid pixels). ``x·(bins − 1)`` is worked in float32 for
-    float32 C (as the torch twin does for float32), else float64; the bin sums
-    are float64.
+    writes at invalid pixels). ``x·(bins − 1)`` and the bin sums are float64
+    (the product is exact for float32 C).
 
     Args:
         C: ``(H, W)`` values in [0, 1] (any shape is accepted).
@@ -318,8 +315,9 @@ def soft_histogram(
         x[~fin] = 0.0
         n_valid = int(np.count_nonzero(fin if valid is None else fin & valid.reshape(-1)))
     np.clip(x, 0.0, 1.0, out=x)
-    x *= bins - 1
-    return _hist_from_x(x, n_valid, bins, ws)
+    x64 = x if dt == np.float64 else ws.get("hist_x64", (C.size,), np.float64)
+    np.multiply(x, bins - 1, out=x64, dtype=np.float64)  # exact for float32 C (24 + 7 bits)
+    return _hist_from_x(x64, n_valid, bins, ws)
 
 
 def _sigmoid_neg(z: np.ndarray) -> np.ndarray:
@@ -418,6 +416,7 @@ def rfm_fuse(
     floor_px: float = 1.0,
     bins: int = N_BINS,
     workspace: RfmWorkspace | None = None,
+    out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> RfmResult:
     """The whole RfM + fusion stage in one pass over shared scratch buffers.
 
@@ -446,6 +445,10 @@ def rfm_fuse(
         g: the boundary itself, instead of ``boundary`` (then ``hist`` is still computed).
         alpha, q, floor_px, bins: as in :func:`rigid_map`, :func:`residual_map`, :func:`soft_histogram`.
         workspace: scratch buffers (default: a per-thread one).
+        out: optional caller-owned ``(C, M_R, fused)`` float32 C-contiguous arrays
+            ``(H, W)``, ``(H, W)``, ``(H, W, 2)`` to write into (and return) instead
+            of fresh ones: saves the page faults of ~3.4 MB of new memory per call
+            (~0.4 ms at 256×832 when other stages churn the heap).
 
     Returns:
         :class:`RfmResult` ``(C, hist, g, M_R, fused)``.
@@ -464,8 +467,14 @@ def rfm_fuse(
     H, W = flow_o.shape[:2]
     valid = _valid_or_none(valid, (H, W))
     ws = _ws(workspace)
+    if out is None:
+        C, M, fused = np.empty((H, W), np.float32), np.empty((H, W), np.float32), np.empty((H, W, 2), np.float32)
+    else:
+        C, M, fused = out
+        for a, shp, name in ((C, (H, W), "C"), (M, (H, W), "M_R"), (fused, (H, W, 2), "fused")):
+            if not (isinstance(a, np.ndarray) and a.shape == shp and a.dtype == np.float32 and a.flags.c_contiguous):
+                raise ValueError(f"out {name} must be a C-contiguous float32 array of shape {shp}")
 
-    C = np.empty((H, W), np.float32)
     Cw, d = _residual(flow_o, flow_r, valid, q, floor_px, ws, out=C)
     if Cw is not C:
         np.copyto(C, Cw, casting="same_kind")
@@ -473,12 +482,11 @@ def rfm_fuse(
     # C is finite, in [0, 1] and 0 where invalid. Like soft_histogram(C, valid), count every
     # valid pixel (one whose residual was not finite has C = 0 and counts in bin 0).
     n_hist = H * W if valid is None else int(np.count_nonzero(valid))
-    x = ws.get("hist_x", (H * W,), np.float32)
-    np.multiply(C.reshape(-1), bins - 1, out=x)
+    x = ws.get("hist_x64", (H * W,), np.float64)
+    np.multiply(C.reshape(-1), bins - 1, out=x, dtype=np.float64)
     hist = _hist_from_x(x, n_hist, bins, ws)
     g = float(boundary(hist)) if g is None else float(g)
 
-    M = np.empty((H, W), np.float32)
     np.subtract(C, g, out=M)
     M *= float(alpha)
     _sigmoid_neg(M)
@@ -487,7 +495,6 @@ def rfm_fuse(
     # F = F^o there). Equal to M·F^r + (1 − M)·F^o up to float rounding. As complex
     # numbers (u + iv) the (H, W) map multiplies both components without a broadcast.
     ct = np.complex64 if d.dtype == np.float32 else np.complex128
-    fused = np.empty((H, W, 2), np.float32)
     prod = fused if d.dtype == np.float32 else ws.get("prod", (H, W, 2), d.dtype)
     np.multiply(d.view(ct)[..., 0], M, out=prod.view(ct)[..., 0])
     np.subtract(flow_o, prod, out=fused, dtype=d.dtype)
