@@ -588,3 +588,41 @@ class BoundaryMLP:
         z = a @ self.w2.T + self.b2
         g = 0.5 * (1.0 + np.tanh(0.5 * z[..., 0]))
         return float(g) if h.ndim == 1 else g
+
+
+def otsu_boundary(hist: np.ndarray) -> float:
+    """Boundary g from a soft histogram h_F by Otsu's criterion.
+
+    The classical, parameter-free stand-in for the learned boundary net: the
+    threshold between bin centres ``c_k = k/(bins−1)`` that maximises the
+    between-class variance ``w0·w1·(μ0 − μ1)²`` of h_F. Used when no trained
+    ``rfm_boundary`` model is available (the OpenCV peer pipeline) and as a
+    reference in tests. A histogram with all its mass in one bin returns the
+    midpoint above that bin (everything on the static side).
+
+    Args:
+        hist: ``(bins,)`` non-negative histogram (need not sum to 1).
+
+    Returns:
+        g in (0, 1).
+    """
+    h = np.asarray(hist, dtype=np.float64)
+    if h.ndim != 1 or h.shape[0] < 2:
+        raise ValueError(f"hist must be (bins,) with bins >= 2, got shape {h.shape}")
+    bins = h.shape[0]
+    total = h.sum()
+    centres = np.arange(bins, dtype=np.float64) / (bins - 1)
+    if not np.isfinite(total) or total <= 0:
+        return float(0.5 / (bins - 1))
+    p = h / total
+    w0 = np.cumsum(p)[:-1]  # class 0 = bins 0..k, threshold between k and k+1
+    m0 = np.cumsum(p * centres)[:-1]
+    mu_t = m0[-1] + p[-1] * centres[-1]
+    w1 = 1.0 - w0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        between = (mu_t * w0 - m0) ** 2 / (w0 * w1)
+    between[~np.isfinite(between)] = -1.0
+    k = int(np.argmax(between))
+    if between[k] <= 0:  # one populated bin: everything is one class
+        k = int(np.argmax(p))
+    return float(min(0.5 * (centres[k] + centres[min(k + 1, bins - 1)]), 1.0 - 1e-6))
