@@ -29,6 +29,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from effiscene.errors import InputError
+from effiscene.progress import reporter as _reporter
 
 __all__ = ["SUBMISSION_DIRS", "predict_kitti", "predict_odometry", "chain_poses", "odometry_frames"]
 
@@ -36,18 +37,6 @@ __all__ = ["SUBMISSION_DIRS", "predict_kitti", "predict_odometry", "chain_poses"
 SUBMISSION_DIRS = ("flow", "disp_0", "flow_optical", "flow_rigid", "motion", "pose")
 
 Progress = Optional[Any]
-
-
-def _reporter(progress: Progress, description: str, total: int) -> Callable[[int, int, str], None]:
-    """A ``(done, total, name)`` callable over a rich Progress, a callable, or None."""
-    if progress is None:
-        return lambda done, n, name: None
-    if hasattr(progress, "add_task"):
-        task = progress.add_task(description, total=total, status="")
-        return lambda done, n, name: progress.update(task, completed=done, total=n, status=name)
-    if callable(progress):
-        return progress
-    raise TypeError(f"progress must be a rich Progress, a callable or None, got {type(progress).__name__}")
 
 
 def _stem(name: str) -> str:

@@ -29,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from effiscene.synth.render import SynthPair, render_pair
+from effiscene.progress import reporter
 
 __all__ = ["write_kitti2015", "write_pair", "projection_matrices", "parse_size", "reporter"]
 
@@ -61,18 +62,6 @@ def projection_matrices(K: np.ndarray, baseline: float) -> tuple[np.ndarray, np.
     P3 = P2.copy()
     P3[0, 3] = -K[0, 0] * baseline
     return P2, P3
-
-
-def reporter(progress: Any, description: str, total: int) -> Callable[[int, int, str], None]:
-    """``progress`` (None, a rich ``Progress`` or ``f(done, total, name)``) as ``f(done, total, name)``."""
-    if progress is None:
-        return lambda done, n, name: None
-    if hasattr(progress, "add_task"):
-        task = progress.add_task(description, total=total, status="")
-        return lambda done, n, name: progress.update(task, completed=done, total=n, status=name)
-    if callable(progress):
-        return progress
-    raise TypeError(f"progress must be a rich Progress, a callable or None, got {type(progress).__name__}")
 
 
 def write_pair(base: PathArg, name: str, p: SynthPair) -> None:

@@ -1,0 +1,99 @@
+"""Real-image checks on the Middlebury motorcycle pair that ships in scikit-image.
+
+Two checks, each for the learned networks (ONNX, through the torch-free
+runtime backends) beside the OpenCV peers, on the same inputs:
+
+1. **Stereo**: DepthCNN disparity vs SGBM vs the ground-truth disparity
+   (``skimage.data.stereo_motorcycle``; invalid GT pixels are ``inf``).
+2. **Flow**: the same left/right pair used as a flow pair (left → right).
+   For a rectified pair the ground truth is ``u = −disparity, v = 0``.
+   FlowCNN F^o vs OpenCV DIS (medium).
+
+Both are run at a working size that keeps the aspect ratio
+(``effiscene.data.transforms.fit_size`` to about 256×832's area, sides a
+multiple of the models' divisor) and resized back to the full 500×741 before
+scoring, exactly as the runtime does. Scores: EPE (px) over valid GT pixels
+and the bad-3 rate (EPE > 3 px and > 5 % of |GT|, the KITTI D1/Fl rule), in
+percent.
+
+The motorcycle pair has disparities of 7–60 px at 741 px width; the shipped
+models were trained on synthetic street scenes only, so this is a
+domain-transfer check, not a benchmark.
+
+Usage::
+
+    python benchmarks/real_motorcycle.py [--models models/] [--json FILE]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def _score(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dict:
+    err = np.abs(pred - gt) if pred.ndim == 2 else np.linalg.norm(pred - gt, axis=-1)
+    mag = np.abs(gt) if gt.ndim == 2 else np.linalg.norm(gt, axis=-1)
+    e = err[valid]
+    bad = (e > 3.0) & (e > 0.05 * mag[valid])
+    return {"epe": float(e.mean()), "bad3_pct": float(100.0 * bad.mean()), "pixels": int(valid.sum())}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--models", type=Path, default=Path(__file__).resolve().parent.parent / "models")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args(argv)
+
+    from skimage import data as skdata
+
+    from effiscene.data.transforms import fit_size
+    from effiscene.runtime.backends import OnnxBackend, resize_disp, resize_flow, resize_image
+    from effiscene.runtime.classical import ClassicalBackend
+
+    left_u8, right_u8, disp_gt = skdata.stereo_motorcycle()
+    left = left_u8.astype(np.float32) / 255.0
+    right = right_u8.astype(np.float32) / 255.0
+    H, W = disp_gt.shape
+    valid = np.isfinite(disp_gt) & (disp_gt > 0)
+    disp_gt = np.where(valid, disp_gt, 0).astype(np.float32)
+    flow_gt = np.stack([-disp_gt, np.zeros_like(disp_gt)], axis=-1)
+
+    backends = {"opencv": ClassicalBackend(dis_preset="medium", threads=args.threads)}
+    try:
+        backends["effiscene"] = OnnxBackend.from_dir(args.models, threads=args.threads)
+    except Exception as exc:  # noqa: BLE001 - report and go on with the peer
+        print(f"note: no learned models ({exc}); only the OpenCV row", file=sys.stderr)
+
+    rows = {}
+    for name, be in backends.items():
+        hw = fit_size(H, W, (256, 832), be.size_divisor)
+        lw, rw = resize_image(left, hw), resize_image(right, hw)
+        disp = resize_disp(be.disparity(lw, rw), (H, W))
+        flow = resize_flow(be.flow(lw, rw), (H, W))
+        rows[name] = {
+            "working_size": list(hw),
+            "disparity": _score(disp, disp_gt, valid & (disp > 0)) | {"coverage_pct": float(100 * (valid & (disp > 0)).sum() / valid.sum())},
+            "flow_left_to_right": _score(flow, flow_gt, valid),
+        }
+
+    print(f"Middlebury motorcycle (skimage), {H}x{W}, GT valid {valid.mean():.1%}")
+    print(f"{'method':<10} {'size':>9} {'disp EPE':>9} {'disp bad3%':>10} {'cover%':>7} {'flow EPE':>9} {'flow bad3%':>10}")
+    for name, r in rows.items():
+        d, f = r["disparity"], r["flow_left_to_right"]
+        print(
+            f"{name:<10} {r['working_size'][0]:>4}x{r['working_size'][1]:<4} {d['epe']:>9.2f} {d['bad3_pct']:>10.1f} "
+            f"{d['coverage_pct']:>7.1f} {f['epe']:>9.2f} {f['bad3_pct']:>10.1f}"
+        )
+    if args.json:
+        args.json.write_text(json.dumps(rows, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
