@@ -6,7 +6,9 @@ boxes, 15 % invalid rigid flow), each op the runtime calls and the whole stage
 ``runtime/pipeline.py`` step 7–8), for
 
 - ``old``: the implementation before the speed-up (float64, ``np.quantile``,
-  fresh temporaries), kept below for comparison;
+  fresh temporaries), kept below for comparison (computing the current
+  formula, ``C_F = r / (r + max(quantile_q(r), floor_px))`` with the defaults
+  q = 0.5, floor 0.5 px, so the results can be compared);
 - ``new``: the current separate functions;
 - ``rfm_fuse``: the one-call fast path (also with caller-owned outputs, and
   alone: back to back with warm caches; the rows above take turns with the
@@ -32,7 +34,7 @@ from effiscene.rfm import numpy_ops as R
 # ---------------------------------------------------------------- the implementation before
 
 
-def old_residual_map(flow_o, flow_r, valid=None, q=0.99, floor_px=1.0):
+def old_residual_map(flow_o, flow_r, valid=None, q=0.5, floor_px=0.5):
     valid = np.ones(flow_o.shape[:2], bool) if valid is None else valid.astype(bool, copy=False)
     d = flow_o.astype(np.float64) - flow_r.astype(np.float64)
     r = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
@@ -40,8 +42,8 @@ def old_residual_map(flow_o, flow_r, valid=None, q=0.99, floor_px=1.0):
     scale = float(floor_px)
     if valid.any():
         scale = max(float(np.quantile(r[valid], q)), scale)
-    c = np.clip(np.where(valid, r, 0.0) / scale, 0.0, 1.0)
-    return c.astype(np.float32)
+    r = np.where(valid, r, 0.0)
+    return (r / (r + scale)).astype(np.float32)
 
 
 def old_soft_histogram(C, valid=None, bins=100):
@@ -115,7 +117,7 @@ def main() -> None:
     H, W = (int(v) for v in args.size.split("x"))
     fo, fr, valid = scene(H, W)
     mlp = boundary_fn()
-    alpha, q, floor_px = 20.0, 0.99, 1.0
+    alpha, q, floor_px = 20.0, 0.5, 0.5  # the defaults (C_F = r / (r + max(median r, 0.5 px)))
 
     # results and equality old == new == rfm_fuse
     C0 = old_residual_map(fo, fr, valid, q, floor_px)

@@ -41,6 +41,7 @@ import torch
 from torch import nn
 
 from effiscene.errors import InputError, ModelError
+from effiscene.runtime.backends import DEFAULT_FLOOR_PX, DEFAULT_RESIDUAL_Q
 
 from .metadata import (
     INPUT_NAMES,
@@ -438,8 +439,8 @@ def _metadata_for(kind: str, net: Any, cfg: Mapping[str, Any], train_size: tuple
     if kind == "rfm_boundary":
         extra = {
             "alpha": float(getattr(net, "alpha", _lookup(cfg, "model.rfm_alpha", default=20.0))),
-            "residual_q": float(getattr(net, "q", 0.99)),
-            "floor_px": float(getattr(net, "floor_px", 1.0)),
+            "residual_q": float(getattr(net, "q", DEFAULT_RESIDUAL_Q)),
+            "floor_px": float(getattr(net, "floor_px", DEFAULT_FLOOR_PX)),
         }
     return build_metadata(
         kind,

@@ -113,7 +113,7 @@ def test_metadata_read_back(exported, nets):
     assert depth["effiscene.size_divisor"] == str(nets["depth"].size_divisor)
     rfm = read_metadata(model_path(out, "rfm_boundary"))
     assert float(rfm["effiscene.alpha"]) == 20.0
-    assert float(rfm["effiscene.residual_q"]) == 0.99 and float(rfm["effiscene.floor_px"]) == 1.0
+    assert float(rfm["effiscene.residual_q"]) == 0.5 and float(rfm["effiscene.floor_px"]) == 0.5
     # opset and dynamic axes
     m = onnx.load(str(model_path(out, "flow")), load_external_data=False)
     assert max(o.version for o in m.opset_import if o.domain in ("", "ai.onnx")) >= 17

@@ -4,12 +4,13 @@ Scenes are rendered at 128×416 (H ≠ W, and fx ≠ fy because the aspect
 differs from KITTI's) from seed 0. Scene indices used:
 
 - 0: three moving cars (flow / PnP consistency with many outliers in the scene);
-- 1 and 4: moving objects whose residual is well above the normaliser, used for
-  the fixed-boundary (g = 0.5) RfM check. With a *fixed* g, C_F's per-image
-  normalisation by the 99th percentile puts slower movers below 0.5 when a
-  fast mover dominates the percentile — that is what the learned g is for —
-  so the g = 0.5 check runs where it is meaningful, and an exact check
-  (residual > 1e-3 px ⇔ obj_map > 0) runs on every scene.
+- 0–4: the fixed-boundary (g = 0.5) RfM check and the exact check (residual >
+  1e-3 px ⇔ obj_map > 0). C_F = r / (r + s) is normalised by the image's
+  median residual (at least 0.5 px), so g = 0.5 means "residual above that
+  scale" and works on every scene, slow movers included (IoU 0.97–1.0). The
+  earlier normaliser, the 99th percentile, let one fast mover push slower
+  ones below 0.5 (IoU 0.63–0.84), which is why this check used to run on
+  scenes 1 and 4 only.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ SEED = 0
 
 @pytest.fixture(scope="module")
 def scenes():
-    return {i: render_pair(i, SEED, SIZE) for i in (0, 1, 4)}
+    return {i: render_pair(i, SEED, SIZE) for i in (0, 1, 2, 3, 4)}
 
 
 def _epe(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -88,7 +89,7 @@ def _iou(a: np.ndarray, b: np.ndarray) -> float:
     return float((a & b).sum() / max(1, (a | b).sum()))
 
 
-@pytest.mark.parametrize("i", [1, 4])
+@pytest.mark.parametrize("i", [0, 1, 2, 3, 4])
 def test_rigid_map_from_gt_flows_separates_moving_objects(scenes, i):
     p = scenes[i]
     fr, valid_r = rigid_flow(p.depth_t, p.T_t1_t, p.K)
@@ -100,7 +101,7 @@ def test_rigid_map_from_gt_flows_separates_moving_objects(scenes, i):
     assert _iou(moving_pred, gt) > 0.9
 
 
-@pytest.mark.parametrize("i", [0, 1, 4])
+@pytest.mark.parametrize("i", [0, 1, 2, 3, 4])
 def test_obj_map_is_exactly_where_flow_departs_from_rigid(scenes, i):
     p = scenes[i]
     fr, _ = rigid_flow(p.depth_t, p.T_t1_t, p.K)

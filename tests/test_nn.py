@@ -273,7 +273,8 @@ def test_rfm_layer_matches_formula_and_alpha():
         M, g, C = rfm(fo, fr)
         expect = 1.0 - torch.sigmoid(7.0 * (C - g.view(1, 1, 1, 1)))
     torch.testing.assert_close(M, expect)
-    assert C[0, 0, 3, 4] == 1.0 and C[0, 0, 0, 0] == 0.0
+    # C = r / (r + s): median residual 0 (12 of 96 pixels move), so s = floor 0.5 px.
+    assert C[0, 0, 3, 4].item() == pytest.approx(10.0 / 10.5) and C[0, 0, 0, 0] == 0.0
 
 
 def test_pose_vec_to_mat_is_rotation_and_rodrigues():

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from effiscene.geometry import exp_so3, from_rt, rigid_flow
-from effiscene.rfm import BoundaryMLP, fuse, residual_map, rigid_map, soft_histogram
+from effiscene.rfm import BoundaryMLP, fuse, otsu_boundary, residual_map, rigid_map, soft_histogram
 
 torch = pytest.importorskip("torch")
 from effiscene.rfm import torch_ops as RT  # noqa: E402
@@ -27,20 +27,29 @@ def to_t(a, chw=True):
 
 
 def test_residual_map_hand_values():
+    # C = r / (r + s), s = max(quantile_q(r over valid), floor_px); residuals (2×3):
+    #   [[5, 2, 0], [0, 0, 0.5]]
     fo = np.zeros((2, 3, 2), np.float32)
     fr = np.zeros_like(fo)
     fo[0, 0] = [3.0, 4.0]  # residual 5
     fo[0, 1] = [0.0, 2.0]  # residual 2
     fo[1, 2] = [0.3, 0.4]  # residual 0.5
-    c = residual_map(fo, fr, q=1.0)  # normaliser = max = 5
-    np.testing.assert_allclose(c, [[1.0, 0.4, 0.0], [0.0, 0.0, 0.1]], rtol=1e-6)
+    c = residual_map(fo, fr, q=1.0)  # s = max = 5
+    np.testing.assert_allclose(c, [[5 / 10, 2 / 7, 0.0], [0.0, 0.0, 0.5 / 5.5]], rtol=1e-6)
     valid = np.ones((2, 3), bool)
-    valid[0, 0] = False  # max among valid is now 2
+    valid[0, 0] = False  # s = max among valid = 2; C = 0 at the invalid pixel
     c = residual_map(fo, fr, valid, q=1.0)
-    np.testing.assert_allclose(c, [[0.0, 1.0, 0.0], [0.0, 0.0, 0.25]], rtol=1e-6)
-    # All residuals below the floor: divide by floor_px, not by the tiny max.
+    np.testing.assert_allclose(c, [[0.0, 2 / 4, 0.0], [0.0, 0.0, 0.5 / 2.5]], rtol=1e-6)
+    # Defaults q = 0.5, floor 0.5: sorted residuals [0, 0, 0, 0.5, 2, 5], median = 0.25
+    # (halfway between 0 and 0.5) < floor, so s = 0.5.
+    c = residual_map(fo, fr)
+    np.testing.assert_allclose(c, [[5 / 5.5, 2 / 2.5, 0.0], [0.0, 0.0, 0.5 / 1.0]], rtol=1e-6)
+    # Residuals × 4: [0, 0, 0, 2, 8, 20], median 1 > floor, so s = 1.
+    c = residual_map(fo * 4, fr)
+    np.testing.assert_allclose(c, [[20 / 21, 8 / 9, 0.0], [0.0, 0.0, 2 / 3]], rtol=1e-6)
+    # All residuals small: s = floor_px, not the tiny max (0.5 / (0.5 + 1) = 1/3).
     c = residual_map(fo * 0.1, fr, q=1.0, floor_px=1.0)
-    np.testing.assert_allclose(c[0, 0], 0.5, rtol=1e-6)
+    np.testing.assert_allclose(c[0, 0], 1 / 3, rtol=1e-6)
 
 
 def test_residual_map_robust_to_one_huge_residual():
@@ -48,10 +57,15 @@ def test_residual_map_robust_to_one_huge_residual():
     fr = np.zeros((H, W, 2), np.float32)
     fo = np.zeros_like(fr)
     fo[..., 0] = rng.uniform(0, 4, (H, W))
+    c_clean = residual_map(fo, fr)
     fo[0, 0, 0] = 1e4
-    c = residual_map(fo, fr, q=0.99)
-    assert c[0, 0] == 1.0
-    assert np.median(c) > 0.4  # not squashed to ~0 by the outlier
+    c = residual_map(fo, fr)
+    assert 0.999 < c[0, 0] < 1.0  # saturates below 1, no clip
+    assert np.median(c) == pytest.approx(0.5, abs=1e-2)  # g = 0.5 at the median residual
+    rest = np.ones((H, W), bool)
+    rest[0, 0] = False
+    np.testing.assert_allclose(c[rest], c_clean[rest], atol=5e-3)  # the outlier barely moves s
+    assert np.all((c >= 0) & (c < 1))
 
 
 def test_residual_map_torch_matches_numpy_and_has_finite_grad():
@@ -202,15 +216,22 @@ def test_rigid_map_separates_moving_rectangle():
     moving[20:45, 55:85] = True
     fo[moving] += np.array([4.0, -1.5], np.float32)
     C = residual_map(fo, fr, valid)
-    M = rigid_map(C, 0.5)
+    # s = max(median, 0.5 px) = the 0.5 px floor here, so a fixed g = 0.5 calls r > 0.5 px
+    # moving: the Rayleigh tail of 0.2 px noise, exp(−0.5²/(2·0.2²)) ≈ 4 % of the static
+    # pixels (IoU ≈ 0.76). Otsu's boundary of h_F (g ≈ 0.6, r > 0.75 px) is clean.
+    iou_fixed = ((C > 0.5) & moving).sum() / ((C > 0.5) | moving).sum()
+    assert 0.6 < iou_fixed < 0.9, iou_fixed
+    g = otsu_boundary(soft_histogram(C, valid))
+    assert 0.5 < g < 0.9, g
+    M = rigid_map(C, g)
     pred = M < 0.5
     iou = (pred & moving).sum() / (pred | moving).sum()
-    assert iou > 0.9, iou
+    assert iou > 0.95, iou
     fused = fuse(M, fr, fo)
     np.testing.assert_allclose(fused[moving], fo[moving], atol=0.02)  # moving: optical flow kept
     assert np.abs(fused[~moving] - fr[~moving]).mean() < 0.01  # static: rigid flow
     # torch gives the same mask
-    Mt = RT.rigid_map(RT.residual_map(to_t(fo), to_t(fr), to_t(valid.astype(float))), 0.5)
+    Mt = RT.rigid_map(RT.residual_map(to_t(fo), to_t(fr), to_t(valid.astype(float))), g)
     np.testing.assert_allclose(Mt[0, 0].numpy(), M, atol=1e-5)
 
 
@@ -225,10 +246,11 @@ def test_shape_errors():
 
 def test_rigid_map_on_synthetic_ground_truth_flows():
     # F^o = ground-truth flow, F^r = rigid flow from ground-truth depth + pose:
-    # moving objects (obj_map > 0) are exactly where they differ. With a fixed
-    # boundary g = 0.05 the pooled IoU is ~0.98 on these scenes (g = 0.5 gives
-    # only ~0.63: slow objects have residuals far below the q99 normaliser, so a
-    # learned g must end up well below 0.5 for clean flows).
+    # moving objects (obj_map > 0) are exactly where they differ. C_F = r / (r + s)
+    # with s = max(median r, 0.5 px) = 0.5 px here (most pixels are static, r ≈ 0), so
+    # the fixed boundary g = 0.5 calls r > 0.5 px moving: per-scene IoU 0.95–1.0,
+    # pooled ~0.99 (the earlier q99 normaliser gave ~0.63 at g = 0.5: one fast mover
+    # pushed the slow ones below it).
     render = pytest.importorskip("effiscene.synth.render")
     inter = union = 0
     for idx in range(4):
@@ -236,24 +258,26 @@ def test_rigid_map_on_synthetic_ground_truth_flows():
         fr, valid = rigid_flow(p.depth_t, p.T_t1_t, p.K)
         val = valid & p.valid_occ
         C = residual_map(p.flow, fr, val)
-        pred = (rigid_map(C, 0.05) < 0.5) & val
+        pred = (rigid_map(C, 0.5) < 0.5) & val
         gt = (p.obj_map > 0) & val
+        assert (pred & gt).sum() / (pred | gt).sum() > 0.9, idx
         inter += (pred & gt).sum()
         union += (pred | gt).sum()
-    assert union > 0 and inter / union > 0.9, inter / union
+    assert union > 0 and inter / union > 0.97, inter / union
 
 
 # ---------------------------------------------------------------- fast paths == straightforward reference
 
 
-def _ref_residual_map(flow_o, flow_r, valid, q=0.99, floor_px=1.0):
+def _ref_residual_map(flow_o, flow_r, valid, q=0.5, floor_px=0.5):
     d = np.asarray(flow_o, np.float64) - np.asarray(flow_r, np.float64)
     r = np.sqrt(d[..., 0] ** 2 + d[..., 1] ** 2)
     valid = valid & np.isfinite(r)
     scale = floor_px
     if valid.any():
         scale = max(float(np.quantile(r[valid], q)), scale)
-    return np.clip(np.where(valid, r, 0.0) / scale, 0.0, 1.0)
+    r = np.where(valid, r, 0.0)
+    return r / (r + scale)
 
 
 def _ref_soft_histogram(C, valid, bins=100):

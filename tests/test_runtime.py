@@ -425,15 +425,16 @@ def test_ground_truth_backend_exact_without_resizing(scene):
     np.testing.assert_allclose(r.flow_rigid[static], p.flow[static], atol=1e-2)
     np.testing.assert_allclose(r.flow[static], p.flow[static], atol=1e-2)
     np.testing.assert_array_equal(r.flow_optical, p.flow)
-    # moving objects: where the residual |F - F^r| is well above g times its 99th percentile
-    # (C_F's normaliser), RfM marks them moving; static pixels stay static
+    # moving objects: where C_F = r / (r + s) (r = |F - F^r|, s = max(median r, 0.5 px))
+    # is well above g, RfM marks them moving; static pixels stay static
     from effiscene.geometry.flow import rigid_flow
 
-    fr, _ = rigid_flow(p.depth_t, p.T_t1_t, p.K)
+    fr, vr = rigid_flow(p.depth_t, p.T_t1_t, p.K)
     res = np.linalg.norm(p.flow - fr, axis=2)
-    scale = max(np.quantile(res, 0.99), 1.0)
-    strong = (p.obj_map > 0) & (res > (r.g + 0.15) * scale)
-    weak = (p.obj_map > 0) & (res < (r.g - 0.15) * scale)
+    scale = max(np.median(res[vr]), 0.5)
+    c = res / (res + scale)
+    strong = (p.obj_map > 0) & vr & (c > r.g + 0.15)
+    weak = (p.obj_map > 0) & vr & (c < r.g - 0.15)
     assert strong.sum() > 50
     assert r.motion[strong].mean() > 0.9 and r.motion[static].mean() < 0.05
     if weak.sum() > 20:

@@ -7,11 +7,13 @@ Interface:
   is what gets exported to ONNX (input ``hist``, output ``g``); its state-dict
   names (``0.weight`` …) are the ones :class:`effiscene.rfm.numpy_ops.BoundaryMLP`
   reads.
-- ``RfMLayer(alpha=20.0, q=0.99, floor_px=1.0, bins=100)``;
+- ``RfMLayer(alpha=20.0, q=0.5, floor_px=0.5, bins=100)``;
   ``forward(flow_o, flow_r, valid) -> (M_R (B, 1, H, W), g (B, 1), C_F (B, 1, H, W))``
   with ``flow_o, flow_r (B, 2, H, W)`` (pixels) and ``valid (B, 1, H, W)``
   (where the rigid flow is defined; ``None`` = everywhere):
-  ``C_F = residual_map(F^o, F^r, valid)``, ``h = soft_histogram(C_F, valid)``,
+  ``C_F = residual_map(F^o, F^r, valid)`` = ``r / (r + s)`` with
+  ``r = ‖F^o − F^r‖`` and ``s = max(quantile_q(r), floor_px)`` (q = 0.5: the
+  image's median residual), ``h = soft_histogram(C_F, valid)``,
   ``g = BoundaryNet(h)``, ``M_R = 1 − sigmoid(α (C_F − g))`` — the math of
   :mod:`effiscene.rfm.torch_ops`. M_R = 1 means static.
 - ``fuse(M_R, flow_r, flow_o)``: the fused flow ``M_R·F^r + (1 − M_R)·F^o``.
@@ -42,7 +44,7 @@ class BoundaryNet(nn.Sequential):
 class RfMLayer(nn.Module):
     """Residual map → soft histogram → learned boundary → rigid map; see the module docstring."""
 
-    def __init__(self, alpha: float = 20.0, q: float = 0.99, floor_px: float = 1.0, bins: int = N_BINS) -> None:
+    def __init__(self, alpha: float = 20.0, q: float = 0.5, floor_px: float = 0.5, bins: int = N_BINS) -> None:
         super().__init__()
         if alpha <= 0:
             raise ValueError(f"RfMLayer: alpha must be > 0, got {alpha}")

@@ -2,7 +2,7 @@
 
 Pipeline (DESIGN §1, §3)::
 
-    C_F = residual_map(F^o, F^r, valid)        # (H, W) in [0, 1]
+    C_F = residual_map(F^o, F^r, valid)        # (H, W) in [0, 1): r / (r + s), s = max(median r, 0.5 px)
     h_F = soft_histogram(C_F, valid)           # (100,), sums to 1
     g   = BoundaryMLP(weights)(h_F)            # scalar in (0, 1)
     M_R = rigid_map(C_F, g, alpha)             # (H, W), 1 = static
@@ -16,14 +16,19 @@ uses it (M_R = 1 and F = F^o where ``valid`` is False)::
 Flows are ``(H, W, 2)`` (u, v) in pixels; maps ``(H, W)``. The torch twins in
 :mod:`effiscene.rfm.torch_ops` compute the same numbers on ``B×C×H×W``.
 
-Speed (``benchmarks/bench_rfm.py``; :func:`rfm_fuse` at 256×832 on one core:
-about 2.3 ms with warm caches, 3 ms cold, against 12 ms before): float32 work for float32 inputs (float64
+Speed (``benchmarks/bench_rfm.py``; :func:`rfm_fuse` at 256×832 on one core,
+q = 0.5, a 2-core machine busy with a training job: 2.5 ms with warm caches,
+2.7 ms with ``out=``, 3.3 ms cold (taking turns with the old code), against
+11 ms for the five calls before the speed-up; the q = 0.99 clip formula
+measured 2.2 / 2.6 / 3.0 ms in the same run, the difference being the full
+median partition and the ``r + s`` buffer): float32 work for float32 inputs (float64
 inputs are worked in float64); each (u, v) pair viewed as one complex number, so
 the norm is ``abs`` and an (H, W) map scales both components without numpy's
-slow length-2 broadcast loop; the exact quantile from a partition of only the
-top values (invalid pixels are set to 0, below every valid residual; a
-threshold from a strided sample picks the candidates, with a full partition
-as fallback); the histogram from two ``np.bincount`` calls (counts and Σx per bin); scratch buffers
+slow length-2 broadcast loop; the exact quantile from one ``np.partition``
+(invalid pixels are set to 0, below every valid residual, so they are the
+smallest ranks; ~0.19 ms for the median at 256×832; a high quantile such as
+0.99 partitions only the top values, picked by a threshold from a strided
+sample, with the full partition as fallback); the histogram from two ``np.bincount`` calls (counts and Σx per bin); scratch buffers
 reused between calls (a fresh multi-megabyte temporary costs its page faults
 on every call, about as much as the arithmetic).
 """
@@ -121,10 +126,13 @@ def _work_dtype(*arrays: np.ndarray) -> np.dtype:
 def _order_stats(r: np.ndarray, k: int, two: bool, ws: RfmWorkspace) -> tuple[float, float]:
     """The k-th and (if ``two``) (k+1)-th smallest of the 1-D ``r`` (not modified), exactly.
 
-    A high k (the 0.99 quantile) is found without partitioning all of ``r``: a
+    A high k (e.g. the 0.99 quantile) is found without partitioning all of ``r``: a
     threshold t below the k-th value, estimated from a strided sample, leaves
     about 1 % of the values >= t, and only those are partitioned. If the
-    sample misjudged t, or k is not high, all of ``r`` is partitioned instead.
+    sample misjudged t, or k is not high (the default median), all of ``r`` is
+    partitioned instead: numpy's SIMD introselect does the median of 256×832
+    float32 in ~0.19 ms, faster than selecting a band around it (two
+    thresholds, masks, a gather: ~0.5 ms, measured).
     """
     N = r.size
     if k + 1 >= N:
@@ -195,8 +203,9 @@ def _residual(flow_o, flow_r, valid, q, floor_px, ws, out=None) -> tuple[np.ndar
     if n_valid > 0:
         # Invalid pixels hold 0 <= every valid residual: they are the r.size − n_valid smallest.
         scale = max(_linear_quantile(r.reshape(-1), r.size - n_valid, n_valid, q, ws), scale)
-    np.divide(r, scale, out=r)
-    np.minimum(r, 1.0, out=r)
+    # C = r / (r + s): 0 where invalid (r = 0 there), 0.5 at r = s, below 1 (s > 0).
+    den = np.add(r, scale, out=ws.get("den", (H, W), dt))
+    np.divide(r, den, out=r)
     return r, d
 
 
@@ -204,16 +213,24 @@ def residual_map(
     flow_o: np.ndarray,
     flow_r: np.ndarray,
     valid: np.ndarray | None = None,
-    q: float = 0.99,
-    floor_px: float = 1.0,
+    q: float = 0.5,
+    floor_px: float = 0.5,
     *,
     workspace: RfmWorkspace | None = None,
 ) -> np.ndarray:
-    """Normalised flow residual ``C_F = clip(‖F^o − F^r‖₂ / s, 0, 1)``.
+    """Normalised flow residual ``C_F = r / (r + s)``, ``r = ‖F^o − F^r‖₂``.
 
-    ``s = max(quantile_q(‖F^o − F^r‖ over valid pixels), floor_px)``: a high
-    percentile keeps a few huge residuals from squashing the rest; the floor
-    keeps sub-pixel noise of a fully static scene from being stretched to 1.
+    ``s = max(quantile_q(r over valid pixels), floor_px)``: the residual in
+    units of the image's typical residual (q = 0.5: the median), mapped
+    saturating into [0, 1): C_F = 0.5 exactly where r = s, so a fixed boundary
+    g = 0.5 means "residual above the image's median (and >= floor_px)".
+    Why not ``clip(r / quantile_0.99, 0, 1)`` (the earlier reading): one fast
+    mover dominates the 99th percentile and pushes slower movers below any
+    fixed g (IoU with the moving-object map 0.63–0.84 at g = 0.5 on synthetic
+    scenes with ground-truth flows, against 0.97–1.0 with this one). A few huge
+    residuals do not move the median, and ``r / (r + s)`` saturates them
+    smoothly instead of clipping (differentiable everywhere). The floor keeps
+    sub-pixel noise of a fully static scene from being stretched to 0.5.
     The quantile is exact (numpy's / torch's 'linear' interpolation); pixels
     with a non-finite residual count as invalid.
 
@@ -221,12 +238,12 @@ def residual_map(
         flow_o: ``(H, W, 2)`` optical flow F^o (pixels).
         flow_r: ``(H, W, 2)`` rigid flow F^r (pixels).
         valid: optional ``(H, W)`` bool (e.g. rigid-flow validity); C_F = 0 elsewhere.
-        q: quantile in [0, 1] used for the normaliser.
-        floor_px: smallest normaliser, pixels (> 0).
+        q: quantile in [0, 1] of the valid residuals used as the scale s (0.5: median).
+        floor_px: smallest scale s, pixels (> 0).
         workspace: scratch buffers (default: a per-thread one).
 
     Returns:
-        ``(H, W)`` float32 C_F in [0, 1].
+        ``(H, W)`` float32 C_F in [0, 1) (0 where invalid).
     """
     flow_o = _check_flow(flow_o, "flow_o")
     flow_r = _check_flow(flow_r, "flow_r")
@@ -397,7 +414,7 @@ def fuse(
 class RfmResult(NamedTuple):
     """What :func:`rfm_fuse` returns (fresh arrays, never workspace buffers)."""
 
-    C: np.ndarray  #: (H, W) float32 C_F in [0, 1], 0 where invalid
+    C: np.ndarray  #: (H, W) float32 C_F = r / (r + s) in [0, 1), 0 where invalid
     hist: np.ndarray  #: (bins,) float32 soft histogram of C_F over valid pixels
     g: float  #: boundary
     M_R: np.ndarray  #: (H, W) float32 rigid map, 1 where invalid
@@ -412,8 +429,8 @@ def rfm_fuse(
     *,
     g: float | None = None,
     alpha: float = 20.0,
-    q: float = 0.99,
-    floor_px: float = 1.0,
+    q: float = 0.5,
+    floor_px: float = 0.5,
     bins: int = N_BINS,
     workspace: RfmWorkspace | None = None,
     out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,

@@ -35,20 +35,28 @@ def residual_map(
     flow_o: torch.Tensor,
     flow_r: torch.Tensor,
     valid: torch.Tensor | None = None,
-    q: float = 0.99,
-    floor_px: float = 1.0,
+    q: float = 0.5,
+    floor_px: float = 0.5,
 ) -> torch.Tensor:
-    """``C_F = clip(‖F^o − F^r‖₂ / max(quantile_q(residual over valid), floor_px), 0, 1)``, 0 where invalid.
+    """``C_F = r / (r + s)``, ``r = ‖F^o − F^r‖₂``, ``s = max(quantile_q(r over valid), floor_px)``; 0 where invalid.
+
+    The residual in units of the image's typical residual (q = 0.5: the
+    median), saturating into [0, 1) and differentiable everywhere; C_F = 0.5
+    where r = s. See :func:`effiscene.rfm.numpy_ops.residual_map` for why
+    (a 99th-percentile normaliser lets one fast mover push the slower ones
+    below a fixed boundary).
 
     Args:
         flow_o, flow_r: ``(B, 2, H, W)`` optical and rigid flow.
         valid: optional ``(B, 1, H, W)`` mask (bool or 0/1 float; > 0.5 counts
             as valid for the quantile).
-        q, floor_px: normaliser quantile and floor (pixels), as in numpy.
+        q, floor_px: scale quantile and floor (pixels), as in numpy.
 
     Returns:
-        ``(B, 1, H, W)`` C_F in [0, 1]; differentiable w.r.t. both flows (also
-        through the per-image quantile).
+        ``(B, 1, H, W)`` C_F in [0, 1); differentiable w.r.t. both flows, also
+        through the per-image quantile s (``torch.quantile`` passes gradients to
+        the one or two order statistics it interpolates; where the floor is
+        active s is a constant).
     """
     _check(flow_o, "flow_o", 2)
     _check(flow_r, "flow_r", 2)
@@ -67,7 +75,7 @@ def residual_map(
         s = torch.quantile(rb, q) if rb.numel() > 0 else r.new_tensor(0.0)
         scales.append(torch.clamp(s, min=floor_px))
     scale = torch.stack(scales).view(B, 1, 1, 1)
-    return torch.clamp(r / scale, 0.0, 1.0) * vb.to(r.dtype)
+    return r / (r + scale) * vb.to(r.dtype)
 
 
 def soft_histogram(C: torch.Tensor, valid: torch.Tensor | None = None, bins: int = N_BINS) -> torch.Tensor:

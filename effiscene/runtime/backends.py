@@ -58,11 +58,11 @@ __all__ = [
 
 #: RfM constants used when no rfm_boundary model declares its own (DESIGN §3).
 DEFAULT_ALPHA = 20.0
-DEFAULT_RESIDUAL_Q = 0.99
-DEFAULT_FLOOR_PX = 1.0
-#: The boundary g used when a backend has no learned boundary model. C_F is the
-#: residual divided by its 99th percentile (at least 1 px) and clipped to 1, so
-#: g = 0.5 calls a pixel moving when its residual exceeds half of that scale.
+DEFAULT_RESIDUAL_Q = 0.5
+DEFAULT_FLOOR_PX = 0.5
+#: The boundary g used when a backend has no learned boundary model. C_F is
+#: ``r / (r + s)`` with s the image's median residual (at least 0.5 px), so
+#: g = 0.5 calls a pixel moving when its residual exceeds that scale.
 FIXED_G = 0.5
 
 

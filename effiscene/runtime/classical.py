@@ -10,8 +10,28 @@ any model exists, and it is the peer row of ``effiscene bench``.
   uniqueness 10, speckle filter 100 px / 2 disparities. Invalid pixels
   (no match, the left band without a full disparity range) are 0.
 - RfM boundary: the ``rfm_boundary`` ONNX model when one is given (``models_dir``
-  containing ``rfm_boundary.onnx``), else the fixed g = 0.5
-  (:data:`~effiscene.runtime.backends.FIXED_G`).
+  containing ``rfm_boundary.onnx``), else Otsu's threshold of the soft
+  histogram h_F (:func:`effiscene.rfm.otsu_boundary`), parameter-free.
+
+  Why Otsu and not the fixed g = 0.5 (:data:`~effiscene.runtime.backends.FIXED_G`,
+  which with C_F = r / (r + s), s = max(median residual, 0.5 px), means
+  "residual above the image's median"): measured through this pipeline on
+  ``effiscene.synth.render_pair(i, 0, (256, 832))``, i = 0..5, working size
+  256×832, moving-object IoU of ``motion > 0.5`` with ``obj_map > 0``:
+
+  ========  =====  =====  =====  =====  =====  =====  ======
+  g         0      1      2      3      4      5      pooled
+  ========  =====  =====  =====  =====  =====  =====  ======
+  0.5       0.235  0.047  0.139  0.135  0.052  0.007  0.091
+  Otsu      0.249  0.053  0.140  0.146  0.062  0.008  0.101
+  ========  =====  =====  =====  =====  =====  =====  ======
+
+  Otsu is better on every scene, by little: both are low because DIS + SGBM +
+  PnP leave large residuals on static pixels of these scenes (median 0.2–1.5
+  px, 90th percentile 1.3–46 px), so about 40 % of the valid pixels sit above
+  the median-based scale with either boundary. (The earlier normalisation,
+  ``clip(r / max(q99, 1 px), 0, 1)``, gave pooled 0.091 with g = 0.5 and 0.112
+  with Otsu on the same flows, with IoU 0 on 3–4 of the 6 scenes.)
 """
 
 from __future__ import annotations
@@ -50,7 +70,7 @@ class ClassicalBackend(Backend):
     Args:
         dis_preset: ``"ultrafast"``, ``"fast"`` or ``"medium"``.
         threads: OpenCV threads (``cv2.setNumThreads``); ``None`` leaves OpenCV's default.
-        rfm_boundary: optional loaded ``rfm_boundary`` model for g (else the fixed g).
+        rfm_boundary: optional loaded ``rfm_boundary`` model for g (else Otsu's threshold of h_F).
     """
 
     name = "opencv-classical"
@@ -87,7 +107,7 @@ class ClassicalBackend(Backend):
             self.rfm_q = rfm_boundary.info.residual_q
             self.rfm_floor_px = rfm_boundary.info.floor_px
         else:
-            self.models["rfm_boundary"] = {"name": "fixed g", "g": self.fixed_g}
+            self.models["rfm_boundary"] = {"name": "Otsu threshold of h_F (no learned boundary)"}
 
     def flow(self, img1: np.ndarray, img2: np.ndarray) -> np.ndarray:
         """DIS flow ``(H, W, 2)`` float32 from ``img1`` to ``img2`` (``(H, W, 3)`` RGB in [0, 1])."""
@@ -127,8 +147,11 @@ class ClassicalBackend(Backend):
         return d
 
     def boundary(self, hist: np.ndarray) -> float:
+        """g from the ``rfm_boundary`` model, else :func:`effiscene.rfm.otsu_boundary` of ``hist``."""
         if self.rfm_model is None:
-            return super().boundary(hist)
+            from effiscene.rfm import otsu_boundary
+
+            return otsu_boundary(hist)
         (g,) = self.rfm_model.run(np.asarray(hist, dtype=np.float32).reshape(1, -1))
         return float(np.asarray(g).reshape(-1)[0])
 

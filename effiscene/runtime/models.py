@@ -158,13 +158,13 @@ class ModelInfo:
 
     @property
     def residual_q(self) -> float:
-        """Percentile (as a fraction) normalising the RfM residual (0.99 if not declared)."""
-        return _as_float(self.meta.get("residual_q"), 0.99)
+        """Quantile (as a fraction) of the RfM residual used as its scale s (0.5 if not declared)."""
+        return _as_float(self.meta.get("residual_q"), 0.5)
 
     @property
     def floor_px(self) -> float:
-        """Floor (pixels) of the RfM residual normaliser (1.0 if not declared)."""
-        return _as_float(self.meta.get("floor_px"), 1.0)
+        """Floor (pixels) of the RfM residual scale s (0.5 if not declared)."""
+        return _as_float(self.meta.get("floor_px"), 0.5)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (for ``report.json``)."""

@@ -24,11 +24,13 @@ Steps (DESIGN §1), with the stage names of ``timings_ms``:
      1128 ms with ``"fb"`` against 606 ms with ``"photometric"``), so it is opt-in;
    - ``"none"``: every pixel with valid depth (RANSAC alone rejects outliers).
 6. ``rigid``: F^r from depth, pose and K (eq. 2);
-7. ``rfm``: C_F = residual_map(F^o, F^r), h = soft_histogram(C_F), g = boundary(h),
+7. ``rfm``: C_F = residual_map(F^o, F^r) = r / (r + s) (s = the q-quantile of the
+   residual r, at least floor_px), h = soft_histogram(C_F), g = boundary(h),
    M_R = rigid_map(C_F, g, α) with the boundary model's α, q and floor;
 8. ``fusion``: F = M_R·F^r + (1 − M_R)·F^o. Where F^r is undefined (no depth, or
    the point would be behind camera t+1) F = F^o and M_R is reported as 1
-   (no evidence of motion);
+   (no evidence of motion). Steps 7 and 8 are one ``rfm_fuse`` call, timed as
+   ``rfm`` (``fusion`` ≈ 0 is kept as a key);
 9. ``resize`` back to the input size: flow values × (1/sx, 1/sy), disparity × 1/sx,
    depth recomputed as fx_in·B / disp_in (so depth and disparity agree exactly),
    M_R bilinearly; S = 1 − M_R.
@@ -288,18 +290,16 @@ class Pipeline:
         valid_r = np.asarray(valid_r, dtype=bool)
         t0 = lap("rigid", t0)
 
-        # 7. RfM
+        # 7.–8. RfM and fusion in one pass (numpy_ops.rfm_fuse): F = F^o where F^r is
+        # undefined, M_R reported 1 there. Fresh output arrays (no out=), so nothing
+        # below can alias a buffer reused by the next call. The "rfm" lap is the whole
+        # call; "fusion" (≈ 0) is kept so the timing keys stay the same.
         b = self.backend
-        C = rfm.residual_map(flow_o, flow_r, valid=valid_r, q=b.rfm_q, floor_px=b.rfm_floor_px)
-        hist = rfm.soft_histogram(C, valid=valid_r)
-        g = float(b.boundary(hist))
-        M_R = np.asarray(rfm.rigid_map(C, g, alpha=b.rfm_alpha), dtype=np.float32)
+        res = rfm.rfm_fuse(
+            flow_o, flow_r, valid_r, b.boundary, alpha=b.rfm_alpha, q=b.rfm_q, floor_px=b.rfm_floor_px
+        )
         t0 = lap("rfm", t0)
-
-        # 8. fusion (F^o where F^r is undefined; M_R reported 1 there)
-        # F^r is 0 where invalid, so fusing with M_R·valid gives F^o there in one pass.
-        fused = np.asarray(rfm.fuse(M_R * valid_r, flow_r, flow_o), dtype=np.float32)
-        M_R[~valid_r] = 1.0
+        g, M_R, fused = res.g, res.M_R, res.fused
         t0 = lap("fusion", t0)
 
         # 9. back to the input size
