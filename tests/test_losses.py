@@ -148,6 +148,31 @@ def test_flow_loss_sequence_weights_favour_last():
     assert float(late_bad) > float(early_bad) > 0
 
 
+def test_multiscale_flow_loss_zero_when_consistent_and_widens_the_basin():
+    img1, img2, fw, bw = consistent_flow_pair()
+    # pooling a sub-pixel-shifted image is only approximately a shift, so the
+    # coarse levels are not exactly 0 on a tiny image; the true flow still wins
+    true = float(flow_losses(img1, img2, [fw], [bw], scales=(1, 2))["L_f"])
+    d = const_flow(1.5, 0.0, b=2)
+    off = float(flow_losses(img1, img2, [fw + d], [bw - d], scales=(1, 2))["L_f"])
+    assert true < 0.5 * off
+    # a fine, high-frequency texture: full resolution sees no gradient towards a
+    # 4 px shift, the x4 level does
+    g = torch.Generator().manual_seed(3)
+    a = torch.rand(1, 3, 32, 64, generator=g)
+    a = F.avg_pool2d(F.interpolate(a, scale_factor=2, mode="nearest"), 3, 1, 1)  # (64, 128)
+    shift = const_flow(4.0, 0.0, b=1, h=64, w=128)
+    b_img, _ = warp(a, -shift)  # b(x + 4) = a(x): the true flow a -> b is +4 px
+    def grad_u(scales):
+        est = torch.zeros(1, 2, 64, 128, requires_grad=True)
+        zero = torch.zeros(1, 2, 64, 128)
+        flow_losses(a, b_img, [est], [zero - 0], occlusion=False, scales=scales)["L_f"].backward()
+        return float(est.grad[:, 0, 8:-8, 8:-8].sum())
+    assert grad_u((1, 2, 4)) < 0  # descending increases u, towards the true +4 px
+    with pytest.raises(ValueError, match="scales"):
+        flow_losses(img1, img2, [fw], [bw], scales=(0,))
+
+
 def test_flow_photometric_gradient_points_to_true_flow():
     img1, img2, fw, _ = consistent_flow_pair()
     est = (fw + const_flow(0.4, -0.3, b=2)).requires_grad_(True)

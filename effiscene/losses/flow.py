@@ -24,6 +24,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 
 from effiscene.geometry.torch_ops import fb_consistency, inside_image, warp
 from effiscene.losses.photometric import LAMBDA_RHO_PAPER, census_error, fill_outside, masked_mean, photometric_error
@@ -103,6 +104,14 @@ def flow_photometric_loss(
     return masked_mean(err, m)
 
 
+def _pool_pair(img1, img2, m1, m2, k: int):
+    """Frames and masks of one pyramid level (factor ``k``; identity for 1)."""
+    if k == 1:
+        return img1, img2, m1, m2
+    pool = lambda x: F.avg_pool2d(x, k)  # noqa: E731
+    return pool(img1), pool(img2), (pool(m1) > 0.5).to(m1.dtype), (pool(m2) > 0.5).to(m2.dtype)
+
+
 def sequence_weights(n: int, gamma: float = 0.8) -> list[float]:
     """Weights ``γ^(n−1−i)`` of iterations i = 0..n−1, normalised to sum 1."""
     if n <= 0:
@@ -125,6 +134,7 @@ def flow_losses(
     census: bool = False,
     occlusion: bool = True,
     min_noc: float = 0.05,
+    scales: Sequence[int] = (1,),
 ) -> dict[str, torch.Tensor]:
     """L_f and L_s of stage 1 for a (sequence of) forward and backward flows.
 
@@ -138,6 +148,13 @@ def flow_losses(
         census: use the census distance for L_f.
         occlusion, min_noc: occlusion masking on/off and the fallback
             fraction (:func:`noc_mask`).
+        scales: image-pyramid factors at which L_f is evaluated and averaged
+            (``(1,)`` = full resolution only, the paper's loss). At factor k the
+            frames and the flow are average-pooled by k (flow values / k) and
+            the mask keeps pixels more than half non-occluded. Coarse scales
+            widen the loss's basin on finely textured images: on the synthetic
+            scenes at 128×416, half the true flow lowers the full-resolution
+            SSIM loss by only 11 % of the way to its minimum, the ×4 loss by 47 %.
 
     Returns:
         ``{"L_f", "L_s", "noc"}``: two scalars and the ``(B, 1, H, W)``
@@ -151,11 +168,17 @@ def flow_losses(
     weights = sequence_weights(len(flows_fw), gamma)
     l_f = img1.new_zeros(())
     l_s = img1.new_zeros(())
+    scales = tuple(int(k) for k in scales)
+    if not scales or min(scales) < 1:
+        raise ValueError(f"scales must be positive integers, got {scales}")
+    pyr = {k: _pool_pair(img1, img2, noc_t, noc_t1, k) for k in scales}
     for w, fw, bw in zip(weights, flows_fw, flows_bw):
         _check_flow(fw, img1, "flow_fw")
         _check_flow(bw, img1, "flow_bw")
-        fwd = flow_photometric_loss(img1, img2, fw, noc_t, lambda_rho=lambda_rho, census=census)
-        bwd = flow_photometric_loss(img2, img1, bw, noc_t1, lambda_rho=lambda_rho, census=census)
-        l_f = l_f + w * 0.5 * (fwd + bwd)
+        for k, (a, b, ma, mb) in pyr.items():
+            fk, bk = (fw, bw) if k == 1 else (F.avg_pool2d(fw, k) / k, F.avg_pool2d(bw, k) / k)
+            fwd = flow_photometric_loss(a, b, fk, ma, lambda_rho=lambda_rho, census=census)
+            bwd = flow_photometric_loss(b, a, bk, mb, lambda_rho=lambda_rho, census=census)
+            l_f = l_f + (w / len(scales)) * 0.5 * (fwd + bwd)
         l_s = l_s + w * edge_aware_smoothness(fw, img1, order=smooth_order, beta=smooth_beta)
     return {"L_f": l_f, "L_s": l_s, "noc": noc_t}

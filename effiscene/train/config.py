@@ -81,7 +81,9 @@ class LossConfig:
     inside L_d; ``occ_after``: steps before the forward-backward occlusion
     mask is used (until then, and for any image where fewer than ``min_noc``
     of the pixels pass the check, the loss uses every pixel whose target is
-    inside the image — an untrained net's flows are not yet consistent).
+    inside the image — an untrained net's flows are not yet consistent);
+    ``photo_scales``: pyramid factors at which L_f is averaged (``[1]`` = the
+    paper's full-resolution loss; see :func:`effiscene.losses.flow_losses`).
     """
 
     lambda_f: float = 0.0
@@ -98,6 +100,7 @@ class LossConfig:
     depth_lr: float = 1.0
     occ_after: int = 1000
     min_noc: float = 0.05
+    photo_scales: list[int] = field(default_factory=lambda: [1])
 
     def weights(self) -> LossWeights:
         """The six λ as a :class:`~effiscene.losses.LossWeights`."""

@@ -222,7 +222,7 @@ class StageModel(nn.Module):
         fw, bw = self._flows_train(b["img1"], b["img2"])
         out = flow_losses(
             b["img1"], b["img2"], fw, bw, lambda_rho=lc.lambda_rho, gamma=lc.gamma, smooth_beta=lc.smooth_beta, census=lc.census,
-            occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc,
+            occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc, scales=lc.photo_scales,
         )
         noc = out.pop("noc")
         disp_l, disp_r = self._disp_both(b["img1"], b["right"])
@@ -284,7 +284,7 @@ class StageModel(nn.Module):
         if lc.lambda_f or lc.lambda_s:
             fl = flow_losses(
                 b["img1"], b["img2"], fw, bw, lambda_rho=lc.lambda_rho, gamma=lc.gamma, smooth_beta=lc.smooth_beta,
-                census=lc.census, occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc,
+                census=lc.census, occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc, scales=lc.photo_scales,
             )
             out["L_f"], out["L_s"] = fl["L_f"], fl["L_s"]
         out["pnp_valid"] = ok.float().mean()
