@@ -578,3 +578,26 @@ def test_pipeline_on_exported_networks(tmp_path):
         wh, ww = r.working_size
         assert wh % pl.backend.size_divisor == 0 and ww % pl.backend.size_divisor == 0
     assert set(r.models) == {"flow", "depth", "rfm_boundary", "pose"}
+
+
+def test_photometric_mask_on_the_pnp_grid_equals_the_full_mask_there():
+    from effiscene.runtime.pipeline import _photometric_mask, pnp_grid_step
+
+    rng = np.random.default_rng(4)
+    H, W = 48, 136  # H != W
+    a = rng.random((H, W, 3), dtype=np.float32)
+    b = np.roll(a, 2, axis=1)  # b(x + 2) = a(x)
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[..., 0] = 2.0
+    flow[:10, :20, 0] = -5.0  # wrong flow in one corner
+    full = _photometric_mask(a, b, flow, 0.1, step=1)
+    step = pnp_grid_step((H, W), step=4, max_points=100)
+    assert step == 9  # ceil(sqrt(48·136 / 100)) = ceil(8.08)
+    assert pnp_grid_step((H, W), step=4, max_points=10_000) == 4  # never below the asked step
+    grid = _photometric_mask(a, b, flow, 0.1, step=step)
+    o = step // 2
+    np.testing.assert_array_equal(grid[o::step, o::step], full[o::step, o::step])
+    off = np.ones((H, W), bool)
+    off[o::step, o::step] = False
+    assert not grid[off].any()
+    assert full[20:, 30:-5].all() and not full[:10, :20].any()  # right flow passes, wrong flow fails

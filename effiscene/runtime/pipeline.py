@@ -16,7 +16,8 @@ Steps (DESIGN §1), with the stage names of ``timings_ms``:
    variant ``"dnn"``. The PnP points are restricted by ``pnp_mask``:
 
    - ``"photometric"`` (default): pixels whose flow target in I_t+1 matches
-     I_t photometrically (mean |ΔRGB| < ``photo_thresh``) — costs ~1 ms;
+     I_t photometrically (mean |ΔRGB| < ``photo_thresh``), evaluated only on
+     the PnP grid (``pnp_grid_step``: step 8 at 256×832, 3,328 points);
    - ``"fb"``: the forward-backward check of DESIGN §3 — needs a second flow
      pass (the backward flow), which nearly doubles the flow stage, by far the
      most costly one (measured with an untrained RAFT-small export at 256×832,
@@ -37,6 +38,8 @@ Steps (DESIGN §1), with the stage names of ``timings_ms``:
 """
 
 from __future__ import annotations
+
+import math
 
 import os
 import time
@@ -82,17 +85,37 @@ def _fit_size(h: int, w: int, target_hw: tuple[int, int], divisor: int) -> tuple
     return int(out[0]), int(out[1])
 
 
-def _photometric_mask(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, thresh: float) -> np.ndarray:
-    """``(H, W)`` bool: I_t+1 sampled at x + F (cv2.remap, bilinear) is within ``thresh`` of I_t."""
+def pnp_grid_step(hw: tuple[int, int], step: int = 4, max_points: int = 4000) -> int:
+    """The PnP grid step for an image of ``hw``: at least ``step``, coarse enough
+    that the grid alone holds at most ``max_points`` pixels (so
+    ``pnp_from_flow`` never has to enlarge it, and a mask evaluated on this
+    grid is the one it reads)."""
+    h, w = hw
+    return max(int(step), int(math.ceil(math.sqrt(h * w / max(1, int(max_points))))))
+
+
+def _photometric_mask(
+    img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, thresh: float, step: int = 1
+) -> np.ndarray:
+    """``(H, W)`` bool: I_t+1 sampled at x + F (cv2.remap, bilinear) is within ``thresh`` of I_t.
+
+    Evaluated only on the grid ``[step//2::step, step//2::step]`` that
+    ``pnp_from_flow(step=step)`` reads (False elsewhere): at 256×832 and step 8
+    this is 1/64 of the full-image cost.
+    """
     import cv2
 
     H, W = flow.shape[:2]
-    gx = np.arange(W, dtype=np.float32)[None, :] + flow[..., 0]
-    gy = np.arange(H, dtype=np.float32)[:, None] + flow[..., 1]
+    o = step // 2
+    f = flow[o::step, o::step]
+    gx = (np.arange(o, W, step, dtype=np.float32)[None, :] + f[..., 0]).astype(np.float32)
+    gy = (np.arange(o, H, step, dtype=np.float32)[:, None] + f[..., 1]).astype(np.float32)
     warped = cv2.remap(img_t1, gx, gy, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
     inside = (gx >= 0) & (gx <= W - 1) & (gy >= 0) & (gy <= H - 1)
-    err = np.mean(np.abs(warped - img_t), axis=2)
-    return inside & (err < thresh)
+    err = np.mean(np.abs(warped - img_t[o::step, o::step]), axis=2)
+    out = np.zeros((H, W), dtype=bool)
+    out[o::step, o::step] = inside & (err < thresh)
+    return out
 
 
 class Pipeline:
@@ -273,13 +296,15 @@ class Pipeline:
             if not pose_valid:
                 T = np.eye(4)
         else:
+            kw = dict(self.pnp_kwargs)
+            kw["step"] = pnp_grid_step((wh, ww), kw.get("step", 4), kw.get("max_points", 4000))
             if self.pnp_mask == "fb":
                 mask = fb_consistency(flow_o, flow_bw)
             elif self.pnp_mask == "photometric":
-                mask = _photometric_mask(I_t, I_t1, flow_o, self.photo_thresh)
+                mask = _photometric_mask(I_t, I_t1, flow_o, self.photo_thresh, kw["step"])
             else:
                 mask = None
-            res = pnp_from_flow(flow_o, depth_w, Kw, mask=mask, **self.pnp_kwargs)
+            res = pnp_from_flow(flow_o, depth_w, Kw, mask=mask, **kw)
             T = np.asarray(res.T_t1_t, dtype=np.float64)
             pose_valid, inliers = bool(res.valid), int(res.inliers)
         t0 = lap("pose", t0)
