@@ -601,3 +601,14 @@ def test_photometric_mask_on_the_pnp_grid_equals_the_full_mask_there():
     off[o::step, o::step] = False
     assert not grid[off].any()
     assert full[20:, 30:-5].all() and full[:10, :20].mean() < 0.1  # right flow passes, wrong flow fails
+
+
+def test_pipeline_working_size_defaults_to_the_flow_models_train_size(models_dir):
+    from effiscene.runtime import Pipeline
+
+    pipe = Pipeline.from_dir(models_dir)
+    assert pipe.working_size == (64, 208)  # the tiny flow model declares train_size 64x208
+    # an input of another aspect ratio keeps its own aspect at about that area
+    h, w = pipe.working_size_for(375, 500)
+    assert h % 8 == 0 and w % 8 == 0 and abs(h * w - 64 * 208) / (64 * 208) < 0.25 and w < 208
+    assert Pipeline.from_dir(models_dir, working_size=(32, 96)).working_size == (32, 96)

@@ -152,6 +152,16 @@ class ModelInfo:
         return self.meta.get("version", "unknown")
 
     @property
+    def train_size(self) -> tuple[int, int] | None:
+        """``(H, W)`` the network was trained at (``None`` if not declared or malformed)."""
+        v = self.meta.get("train_size", "")
+        try:
+            h, w = (int(x) for x in v.lower().split("x"))
+        except ValueError:
+            return None
+        return (h, w) if h > 0 and w > 0 else None
+
+    @property
     def alpha(self) -> float:
         """RfM hardness α (``rfm_boundary`` only; 20 if not declared)."""
         return _as_float(self.meta.get("alpha"), 20.0)

@@ -177,7 +177,9 @@ class Pipeline:
                 (and ``pose.onnx`` for ``variant="dnn"``).
             threads: onnxruntime intra-op threads (``None``: ``$EFFISCENE_THREADS`` or 2).
             variant: ``"pnp"`` or ``"dnn"``.
-            working_size: target working size (H, W), default 256×832.
+            working_size: target working size (H, W). Default: the size the
+                flow model declares it was trained at (``effiscene.train_size``;
+                a network runs best at the resolution it learned), else 256×832.
             int8: use the ``*.int8.onnx`` twins where they exist.
             providers: onnxruntime providers (default CPU).
             **kwargs: passed to :class:`Pipeline` (``pnp_mask``, ``pnp_kwargs``, …).
@@ -190,6 +192,8 @@ class Pipeline:
         backend = OnnxBackend.from_dir(
             models_dir, threads=threads, need_pose=variant == "dnn", int8=int8, providers=providers
         )
+        if working_size is None:
+            working_size = backend.flow_model.info.train_size
         return cls(backend, variant=variant, working_size=working_size, **kwargs)
 
     # ------------------------------------------------------------------ properties
