@@ -12,7 +12,7 @@ STEPS1A=${STEPS1A:-1000}; STEPS1=${STEPS1:-600}; STEPS2=${STEPS2:-400}; STEPS3=$
 run() {  # run STAGE CONFIG OUT STEPS [--init CKPT]
   local n=$1 cfg=$2 out=$3 steps=$4; shift 4
   if [ -f "$out/last.ckpt" ]; then
-    effiscene train --stage "$n" --data data/synth_train --config "$cfg" --out "$out" --steps "$steps" --resume
+    effiscene train --stage "$n" --data data/synth_train --out "$out" --steps "$steps" --resume  # saved config
   else
     effiscene train --stage "$n" --data data/synth_train --config "$cfg" --out "$out" --steps "$steps" "$@"
   fi
