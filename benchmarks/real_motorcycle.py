@@ -10,8 +10,9 @@ runtime backends) beside the OpenCV peers, on the same inputs:
    FlowCNN F^o vs OpenCV DIS (medium).
 
 Both are run at a working size that keeps the aspect ratio
-(``effiscene.data.transforms.fit_size`` to about 256×832's area, sides a
-multiple of the models' divisor) and resized back to the full 500×741 before
+(``effiscene.data.transforms.fit_size`` to about the area the pipeline
+works at: the flow model's training size, else 256×832; sides a multiple of
+the models' divisor) and resized back to the full 500×741 before
 scoring, exactly as the runtime does. Scores: EPE (px) over valid GT pixels
 and the bad-3 rate (EPE > 3 px and > 5 % of |GT|, the KITTI D1/Fl rule), in
 percent.
@@ -72,7 +73,10 @@ def main(argv: list[str] | None = None) -> int:
 
     rows = {}
     for name, be in backends.items():
-        hw = fit_size(H, W, (256, 832), be.size_divisor)
+        # the runtime's working size: the flow model's training size when it declares one
+        target = getattr(getattr(be, "flow_model", None), "info", None)
+        target = (target.train_size if target is not None else None) or (256, 832)
+        hw = fit_size(H, W, target, be.size_divisor)
         lw, rw = resize_image(left, hw), resize_image(right, hw)
         disp = resize_disp(be.disparity(lw, rw), (H, W))
         flow = resize_flow(be.flow(lw, rw), (H, W))
