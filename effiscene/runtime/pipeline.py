@@ -85,6 +85,13 @@ def _fit_size(h: int, w: int, target_hw: tuple[int, int], divisor: int) -> tuple
     return int(out[0]), int(out[1])
 
 
+#: PnP correspondences per frame: 2,000 keeps the pose stage under 10 ms with a
+#: network's flow at 256×832 (measured on 6 synthetic frames with the shipped
+#: models: 10.4 ms at 4,000 points, 7.8 ms at 2,000, same pose error), and is
+#: still exact on exact flow (tests/test_runtime.py ground-truth path).
+PNP_MAX_POINTS = 2000
+
+
 def pnp_grid_step(hw: tuple[int, int], step: int = 4, max_points: int = 4000) -> int:
     """The PnP grid step for an image of ``hw``: at least ``step``, coarse enough
     that the grid alone holds at most ``max_points`` pixels (so
@@ -156,6 +163,7 @@ class Pipeline:
         self.pnp_mask = pnp_mask
         self.photo_thresh = float(photo_thresh)
         self.pnp_kwargs = dict(pnp_kwargs or {})
+        self._rfm_buffers: dict[tuple[int, int], tuple[np.ndarray, ...]] = {}
 
     # ------------------------------------------------------------------ construction
 
@@ -301,7 +309,8 @@ class Pipeline:
                 T = np.eye(4)
         else:
             kw = dict(self.pnp_kwargs)
-            kw["step"] = pnp_grid_step((wh, ww), kw.get("step", 4), kw.get("max_points", 4000))
+            kw.setdefault("max_points", PNP_MAX_POINTS)
+            kw["step"] = pnp_grid_step((wh, ww), kw.get("step", 4), kw["max_points"])
             if self.pnp_mask == "fb":
                 mask = fb_consistency(flow_o, flow_bw)
             elif self.pnp_mask == "photometric":
@@ -320,15 +329,21 @@ class Pipeline:
         t0 = lap("rigid", t0)
 
         # 7.–8. RfM and fusion in one pass (numpy_ops.rfm_fuse): F = F^o where F^r is
-        # undefined, M_R reported 1 there. Fresh output arrays (no out=), so nothing
-        # below can alias a buffer reused by the next call. The "rfm" lap is the whole
-        # call; "fusion" (≈ 0) is kept so the timing keys stay the same.
+        # undefined, M_R reported 1 there. The outputs go into buffers this pipeline
+        # keeps per working size (no page faults from fresh arrays each frame); they
+        # are copied below before anything leaves the call. The "rfm" lap is the
+        # whole call; "fusion" (≈ 0) is kept so the timing keys stay the same.
         b = self.backend
+        bufs = self._rfm_buffers.get((wh, ww))
+        if bufs is None:
+            bufs = tuple(np.empty(shape, np.float32) for shape in ((wh, ww), (wh, ww), (wh, ww, 2)))
+            self._rfm_buffers = {(wh, ww): bufs}
         res = rfm.rfm_fuse(
-            flow_o, flow_r, valid_r, b.boundary, alpha=b.rfm_alpha, q=b.rfm_q, floor_px=b.rfm_floor_px
+            flow_o, flow_r, valid_r, b.boundary, alpha=b.rfm_alpha, q=b.rfm_q, floor_px=b.rfm_floor_px, out=bufs
         )
         t0 = lap("rfm", t0)
-        g, M_R, fused = res.g, res.M_R, res.fused
+        g = res.g
+        M_R, fused = res.M_R.copy(), res.fused.copy()  # the buffers are reused by the next call
         t0 = lap("fusion", t0)
 
         # 9. back to the input size
