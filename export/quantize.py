@@ -28,7 +28,6 @@ for pose. The result goes into the int8 model's metadata
 from __future__ import annotations
 
 import logging
-import os
 import tempfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
@@ -40,7 +39,7 @@ import numpy as np
 
 from effiscene.errors import InputError
 
-from .metadata import _public_mode, format_hw, set_metadata
+from .metadata import format_hw, set_metadata
 from .verify import make_inputs, run_onnx, smooth_texture
 
 __all__ = [
@@ -409,17 +408,9 @@ def quantize_model(
                 }
             )
             set_metadata(qmodel, meta)
-            out_path.parent.mkdir(parents=True, exist_ok=True)
-            fd, part = tempfile.mkstemp(prefix=f".{out_path.name}.", suffix=".partial", dir=out_path.parent)
-            os.close(fd)
-            _public_mode(part)
-            try:
-                onnx.save(qmodel, part)
-                os.replace(part, out_path)
-            except BaseException:
-                Path(part).unlink(missing_ok=True)
-                raise
-            written = out_path
+            from .onnx_export import save_model_atomic
+
+            written = save_model_atomic(qmodel, out_path)
     return Int8Result(
         kind=kind,
         path=written,
