@@ -23,7 +23,6 @@ int8 twins only: ``effiscene.quantization``, ``effiscene.int8_epe_vs_fp32``,
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping
 from os import PathLike
 from pathlib import Path
@@ -64,13 +63,6 @@ OUTPUT_NAMES: dict[str, str] = {k: v[0] for k, v in _OUTPUT_NAMES_TUPLES.items()
 def int8_file(kind: str) -> str:
     """File name of the int8 twin of ``kind`` (``flow`` -> ``flow.int8.onnx``)."""
     return INT8_FILES[kind]
-
-
-def _public_mode(path: str) -> None:
-    """Give a ``mkstemp`` file (0600) the usual permissions (0666 minus umask)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
 
 
 def format_hw(hw: tuple[int, int]) -> str:

@@ -28,8 +28,6 @@ config, no optimiser), readable by :func:`load_networks_from_checkpoint`.
 from __future__ import annotations
 
 import io
-import os
-import tempfile
 import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -41,6 +39,7 @@ import torch
 from torch import nn
 
 from effiscene.errors import InputError, ModelError
+from effiscene.io import atomic_write_bytes
 from effiscene.runtime.backends import DEFAULT_FLOOR_PX, DEFAULT_RESIDUAL_Q
 
 from .metadata import (
@@ -48,7 +47,6 @@ from .metadata import (
     KINDS,
     MODEL_FILES,
     OUTPUT_NAMES,
-    _public_mode,
     build_metadata,
     format_hw,
     set_metadata,
@@ -243,21 +241,10 @@ def export_to_model(
 
 
 def save_model_atomic(model: Any, path: str | PathLike[str]) -> Path:
-    """Write an ``onnx.ModelProto`` to ``path`` via a temporary file + rename."""
-    import onnx
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, part = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent)
-    os.close(fd)
-    _public_mode(part)
-    try:
-        onnx.save(model, part)
-        os.replace(part, path)
-    except BaseException:
-        Path(part).unlink(missing_ok=True)
-        raise
-    return path
+    """Write an ``onnx.ModelProto`` to ``path`` via a temporary file + rename
+    (:func:`effiscene.io.atomic_write_bytes`; the models are a few MB, far from
+    protobuf's 2 GB limit)."""
+    return atomic_write_bytes(path, model.SerializeToString())
 
 
 def export_network(
@@ -365,16 +352,9 @@ def save_weights(path_in: str | PathLike[str], path_out: str | PathLike[str]) ->
     path_out = Path(path_out)
     ckpt = load_checkpoint(path_in)
     slim = {k: v for k, v in ckpt.items() if k not in ("optimizer", "scheduler", "rng")}
-    fd, part = tempfile.mkstemp(prefix=f".{path_out.name}.", suffix=".partial", dir=path_out.parent)
-    os.close(fd)
-    _public_mode(part)
-    try:
-        torch.save(slim, part)
-        os.replace(part, path_out)
-    except BaseException:
-        Path(part).unlink(missing_ok=True)
-        raise
-    return path_out
+    buf = io.BytesIO()
+    torch.save(slim, buf)
+    return atomic_write_bytes(path_out, buf.getvalue())
 
 
 def _lookup(cfg: Mapping[str, Any], *paths: str, default: Any = None) -> Any:

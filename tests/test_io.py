@@ -416,3 +416,18 @@ def test_stereo_calib_equality_and_rgba(tmp_path):
     bgra[2, 3] = (255, 0, 0, 7)  # pure blue, almost transparent
     cv2.imwrite(str(tmp_path / "a.png"), bgra)
     np.testing.assert_array_equal(read_image(tmp_path / "a.png")[2, 3], [0, 0, 1])
+
+
+def test_atomic_writes_get_umask_permissions_not_mkstemps_0600(tmp_path):
+    import os
+    import stat
+
+    from effiscene.io import atomic_write_bytes
+
+    old = os.umask(0o022)
+    try:
+        p = atomic_write_bytes(tmp_path / "x.bin", b"abc")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(os.stat(p).st_mode) == 0o644
+    assert p.read_bytes() == b"abc"

@@ -57,11 +57,16 @@ def read_text(path: PathArg) -> str:
 def atomic_write_bytes(path: PathArg, data: bytes) -> Path:
     """Write ``data`` to ``path`` atomically (temp file in the same folder + ``os.replace``).
 
-    Creates missing parent folders. Returns the final path.
+    Creates missing parent folders. The file gets the permissions a plain
+    ``open()`` would give it (0666 minus the umask), not ``mkstemp``'s 0600.
+    Returns the final path.
     """
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=f".{p.name}.", suffix=".tmp")
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
     try:
         with os.fdopen(fd, "wb") as f:
             f.write(data)
