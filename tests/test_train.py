@@ -331,3 +331,23 @@ def test_cli_help_and_two_step_run(scenes, tmp_path):
     assert r.exit_code == 2 and "no such folder" in r.output
     r = runner.invoke(app, ["train", "--out", str(out), "--resume", "--steps", "3", "--batch", "3"])
     assert r.exit_code == 2 and "cannot change" in r.output
+
+
+def test_seq_stride_keeps_the_last_iteration_and_its_weights(scenes):
+    """seq_stride=k: iterations n−1, n−1−k, … with the same γ^(n−1−i) weights (renormalised)."""
+    from effiscene.losses.flow import sequence_weights
+
+    cfg = tiny_config(1, scenes, loss__seq_stride=3)
+    model = StageModel(cfg)
+    fw = [torch.full((1, 2, 4, 4), float(i)) for i in range(8)]
+    bw = [-f for f in fw]
+    sel_fw, sel_bw, gamma = model._seq_loss_inputs(fw, bw)
+    assert [int(f[0, 0, 0, 0]) for f in sel_fw] == [1, 4, 7]
+    assert [int(-f[0, 0, 0, 0]) for f in sel_bw] == [1, 4, 7]
+    g = cfg.loss.gamma
+    full = sequence_weights(8, g)
+    kept = [full[i] for i in (1, 4, 7)]
+    np.testing.assert_allclose(sequence_weights(3, gamma), np.array(kept) / sum(kept), rtol=1e-12)
+    cfg.loss.seq_stride = 0
+    with pytest.raises(ValueError, match="seq_stride"):
+        StageModel(cfg)._seq_loss_inputs(fw, bw)

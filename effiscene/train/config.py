@@ -83,7 +83,10 @@ class LossConfig:
     of the pixels pass the check, the loss uses every pixel whose target is
     inside the image — an untrained net's flows are not yet consistent);
     ``photo_scales``: pyramid factors at which L_f is averaged (``[1]`` = the
-    paper's full-resolution loss; see :func:`effiscene.losses.flow_losses`).
+    paper's full-resolution loss; see :func:`effiscene.losses.flow_losses`);
+    ``seq_stride``: L_f's sequence loss uses every ``seq_stride``-th RAFT
+    iteration counted back from the last (1 = all, as in RAFT/SMURF), each
+    still weighted γ^(n−1−i) — the loss is most of a CPU training step.
     """
 
     lambda_f: float = 0.0
@@ -101,6 +104,7 @@ class LossConfig:
     occ_after: int = 1000
     min_noc: float = 0.05
     photo_scales: list[int] = field(default_factory=lambda: [1])
+    seq_stride: int = 1
 
     def weights(self) -> LossWeights:
         """The six λ as a :class:`~effiscene.losses.LossWeights`."""

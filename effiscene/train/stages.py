@@ -189,6 +189,14 @@ class StageModel(nn.Module):
         seq = self.flow.forward_train(torch.cat([img1, img2]), torch.cat([img2, img1]))
         return [f[:B] for f in seq], [f[B:] for f in seq]
 
+    def _seq_loss_inputs(self, fw: list[Tensor], bw: list[Tensor]) -> tuple[list[Tensor], list[Tensor], float]:
+        """Every ``loss.seq_stride``-th iteration back from the last, and the γ that keeps γ^(n−1−i)."""
+        k = int(self.loss_cfg.seq_stride)
+        if k < 1:
+            raise ValueError(f"loss.seq_stride must be >= 1, got {k}")
+        idx = list(range(len(fw) - 1, -1, -k))[::-1]
+        return [fw[i] for i in idx], [bw[i] for i in idx], float(self.loss_cfg.gamma) ** k
+
     def _disp_both(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
         return self.depth.forward_both(left, right)
 
@@ -220,8 +228,9 @@ class StageModel(nn.Module):
     def _stage1(self, b: dict[str, Tensor]) -> dict[str, Tensor]:
         lc = self.loss_cfg
         fw, bw = self._flows_train(b["img1"], b["img2"])
+        fw_l, bw_l, gamma = self._seq_loss_inputs(fw, bw)
         out = flow_losses(
-            b["img1"], b["img2"], fw, bw, lambda_rho=lc.lambda_rho, gamma=lc.gamma, smooth_beta=lc.smooth_beta, census=lc.census,
+            b["img1"], b["img2"], fw_l, bw_l, lambda_rho=lc.lambda_rho, gamma=gamma, smooth_beta=lc.smooth_beta, census=lc.census,
             occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc, scales=lc.photo_scales,
         )
         noc = out.pop("noc")
@@ -282,8 +291,9 @@ class StageModel(nn.Module):
             )
         )
         if lc.lambda_f or lc.lambda_s:
+            fw_l, bw_l, gamma = self._seq_loss_inputs(fw, bw)
             fl = flow_losses(
-                b["img1"], b["img2"], fw, bw, lambda_rho=lc.lambda_rho, gamma=lc.gamma, smooth_beta=lc.smooth_beta,
+                b["img1"], b["img2"], fw_l, bw_l, lambda_rho=lc.lambda_rho, gamma=gamma, smooth_beta=lc.smooth_beta,
                 census=lc.census, occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc, scales=lc.photo_scales,
             )
             out["L_f"], out["L_s"] = fl["L_f"], fl["L_s"]
