@@ -16,21 +16,25 @@ uses it (M_R = 1 and F = F^o where ``valid`` is False)::
 Flows are ``(H, W, 2)`` (u, v) in pixels; maps ``(H, W)``. The torch twins in
 :mod:`effiscene.rfm.torch_ops` compute the same numbers on ``B×C×H×W``.
 
-Speed (``benchmarks/bench_rfm.py``; :func:`rfm_fuse` at 256×832 on one core,
-q = 0.5, a 2-core machine busy with a training job: 2.5 ms with warm caches,
-2.7 ms with ``out=``, 3.3 ms cold (taking turns with the old code), against
-11 ms for the five calls before the speed-up; the q = 0.99 clip formula
-measured 2.2 / 2.6 / 3.0 ms in the same run, the difference being the full
-median partition and the ``r + s`` buffer): float32 work for float32 inputs (float64
-inputs are worked in float64); each (u, v) pair viewed as one complex number, so
-the norm is ``abs`` and an (H, W) map scales both components without numpy's
-slow length-2 broadcast loop; the exact quantile from one ``np.partition``
-(invalid pixels are set to 0, below every valid residual, so they are the
-smallest ranks; ~0.19 ms for the median at 256×832; a high quantile such as
-0.99 partitions only the top values, picked by a threshold from a strided
-sample, with the full partition as fallback); the histogram from two ``np.bincount`` calls (counts and Σx per bin); scratch buffers
-reused between calls (a fresh multi-megabyte temporary costs its page faults
-on every call, about as much as the arithmetic).
+Speed (``benchmarks/bench_rfm.py``; :func:`rfm_fuse` at 256×832 on one core):
+about 2.5–2.9 ms with warm caches; inside the pipeline, where FlowCNN and
+DepthCNN have just evicted the flows from the caches, the ``rfm`` lap of
+``effiscene bench --size 256x832`` measured 3.7 ms (4.6 ms before the blocked
+passes below; 11 ms for the first version's five calls). How: float32 work
+for float32 inputs (float64 inputs are worked in float64); each (u, v) pair
+viewed as one complex number, so the norm is ``abs`` and an (H, W) map scales
+both components without numpy's slow length-2 broadcast loop; the exact
+quantile from one ``np.partition`` (invalid pixels are set to 0, below every
+valid residual, so they are the smallest ranks; ~0.2–0.4 ms for the median at
+256×832; a high quantile such as 0.99 partitions only the top values, picked
+by a threshold from a strided sample, with the full partition as fallback);
+the histogram from two ``np.bincount`` calls (counts and Σx per bin);
+elementwise work in blocks of :data:`CHUNK` pixels whose scratch stays in L2
+(whole-image temporaries went out to memory and back: ~0.5–0.9 ms of the
+in-pipeline time); scratch buffers reused between calls. Tried and not kept:
+numexpr (its fused norm pass was slower than numpy's three, 1.1 vs 0.7 ms) and
+two Python threads over halves of the image (``np.bincount`` holds the GIL;
+thread hand-offs cost more than they saved on this 2-core machine).
 """
 
 from __future__ import annotations
@@ -259,27 +263,53 @@ def residual_map(
     return out
 
 
-def _hist_from_x(x: np.ndarray, n_valid: int, bins: int, ws: RfmWorkspace) -> np.ndarray:
-    """Histogram from ``x = clip(C, 0, 1)·(bins − 1)`` (float64, 1-D) where the
-    ``x.size − n_valid`` pixels not counted hold exactly 0."""
-    h = np.zeros(bins, np.float64)
-    if n_valid == 0:
-        h[0] = 1.0
-        return h.astype(np.float32)
-    i0 = ws.get("hist_i0", x.shape, np.intp)
+#: Pixels per block of the blocked passes (:func:`rfm_fuse`, the histogram): a block's
+#: float64 / complex64 scratch (256 KB) stays in L2, where a whole-image temporary
+#: (1.7 MB each at 256×832) goes out to memory and back.
+CHUNK = 32768
+
+
+def _hist_accumulate(x: np.ndarray, cnt: np.ndarray, fsum: np.ndarray, ws: RfmWorkspace) -> None:
+    """Add one block's counts and Σx per bin ``floor(x)`` (``x`` float64, 1-D, >= 0) into
+    ``cnt`` / ``fsum``. Every histogram of this module accumulates block by block (of
+    :data:`CHUNK` values, in order), so all paths sum in the same order, bit for bit."""
+    i0 = ws.get("hist_i0", (CHUNK,), np.intp)[: x.size]
     np.copyto(i0, x, casting="unsafe")  # truncation = floor, as x >= 0
+    bins = cnt.size
+    cnt += np.bincount(i0, minlength=bins)
+    fsum += np.bincount(i0, weights=x, minlength=bins)
+
+
+def _hist_finish(cnt: np.ndarray, fsum: np.ndarray, n_total: int, n_valid: int) -> np.ndarray:
+    """The soft histogram from the per-bin counts and Σx over ``n_total`` values of which
+    the ``n_total − n_valid`` not counted hold exactly 0."""
+    bins = cnt.size
+    if n_valid == 0:
+        h = np.zeros(bins, np.float32)
+        h[0] = 1.0
+        return h
     # Bin k = i0 gets Σ(1 − frac) = cnt_k − fsum_k and bin k + 1 gets fsum_k = Σ frac, with
     # fsum_k = Σ_{i0 = k} x − k·cnt_k: one weighted bincount of x, no frac array (rounding
     # ~1e-16 of Σ x, far below float32). x = bins − 1 gives i0 = bins − 1, frac = 0: all
     # to the last bin, as the kernel says.
-    cnt = np.bincount(i0, minlength=bins).astype(np.float64)
-    fsum = np.bincount(i0, weights=x, minlength=bins)
-    fsum -= np.arange(bins) * cnt
-    cnt[0] -= x.size - n_valid  # the uncounted pixels: x = 0 put exactly 1 each into bin 0
+    fsum = fsum - np.arange(bins) * cnt
+    cnt = cnt.copy()
+    cnt[0] -= n_total - n_valid  # the uncounted pixels: x = 0 put exactly 1 each into bin 0
     h = cnt - fsum
     h[1:] += fsum[:-1]
     h /= n_valid
     return h.astype(np.float32)
+
+
+def _hist_from_x(x: np.ndarray, n_valid: int, bins: int, ws: RfmWorkspace) -> np.ndarray:
+    """Histogram from ``x = clip(C, 0, 1)·(bins − 1)`` (float64, 1-D) where the
+    ``x.size − n_valid`` pixels not counted hold exactly 0."""
+    cnt = np.zeros(bins, np.float64)
+    fsum = np.zeros(bins, np.float64)
+    if n_valid > 0:
+        for a in range(0, x.size, CHUNK):
+            _hist_accumulate(x[a : a + CHUNK], cnt, fsum, ws)
+    return _hist_finish(cnt, fsum, x.size, n_valid)
 
 
 def soft_histogram(
@@ -492,31 +522,95 @@ def rfm_fuse(
             if not (isinstance(a, np.ndarray) and a.shape == shp and a.dtype == np.float32 and a.flags.c_contiguous):
                 raise ValueError(f"out {name} must be a C-contiguous float32 array of shape {shp}")
 
-    Cw, d = _residual(flow_o, flow_r, valid, q, floor_px, ws, out=C)
-    if Cw is not C:
-        np.copyto(C, Cw, casting="same_kind")
+    # Three blocked passes (blocks of CHUNK pixels, so the scratch stays in cache; the
+    # whole-image version made a 1.7 MB temporary per step): (1) r = ‖F^o − F^r‖ (0 where
+    # invalid); the exact quantile over all of r; (2) C = r / (r + s) and its histogram;
+    # g; (3) M_R and F = F^o − M·(F^o − F^r), the difference recomputed per block.
+    dt = _work_dtype(flow_o, flow_r)
+    ct = np.complex64 if dt == np.float32 else np.complex128
+    N = H * W
+    fo1, fr1 = flow_o.reshape(N, 2), flow_r.reshape(N, 2)
+    v1 = None if valid is None else valid.reshape(N)
+    C1, M1, F1 = C.reshape(N), M.reshape(N), fused.reshape(N, 2)
+    dbuf = ws.get("blk_d", (CHUNK, 2), dt)
+    vbuf = ws.get("blk_v", (CHUNK,), dt)
+
+    def diff(a: int, b: int, masked: bool) -> np.ndarray:
+        """F^o − F^r of pixels a..b as complex (u + iv); 0 where invalid if ``masked``."""
+        d = dbuf[: b - a]
+        np.subtract(fo1[a:b], fr1[a:b], out=d, dtype=dt)
+        dc = d.view(ct)[:, 0]
+        if masked and v1 is not None:
+            with np.errstate(invalid="ignore"):  # inf·0: NaN, caught below
+                np.multiply(dc, v1[a:b], out=dc)
+        return dc
+
+    # Fast path: F^o − F^r finite everywhere (the runtime's case), r masked after the norm
+    # (one real pass instead of a complex one) and M·valid used in the fusion. Otherwise
+    # (a non-finite difference, maybe where invalid) the difference is masked first.
+    r = C1 if dt == np.float32 else ws.get("r", (N,), dt)
+    for a in range(0, N, CHUNK):
+        b = min(a + CHUNK, N)
+        np.abs(diff(a, b, masked=False), out=r[a:b])
+    finite_d = bool(np.isfinite(np.add.reduce(r)))
+    masked = not finite_d
+    if finite_d:
+        if v1 is not None:
+            np.multiply(r, v1, out=r)
+        n_valid = N if v1 is None else int(np.count_nonzero(v1))
+    else:
+        for a in range(0, N, CHUNK):
+            b = min(a + CHUNK, N)
+            np.abs(diff(a, b, masked=True), out=r[a:b])
+        fin = np.isfinite(r)
+        r[~fin] = 0.0
+        n_valid = int(np.count_nonzero(fin if v1 is None else fin & v1))
+    scale = float(floor_px)
+    if n_valid > 0:
+        # Invalid pixels hold 0 <= every valid residual: they are the N − n_valid smallest.
+        scale = max(_linear_quantile(r, N - n_valid, n_valid, q, ws), scale)
 
     # C is finite, in [0, 1] and 0 where invalid. Like soft_histogram(C, valid), count every
     # valid pixel (one whose residual was not finite has C = 0 and counts in bin 0).
-    n_hist = H * W if valid is None else int(np.count_nonzero(valid))
-    x = ws.get("hist_x64", (H * W,), np.float64)
-    np.multiply(C.reshape(-1), bins - 1, out=x, dtype=np.float64)
-    hist = _hist_from_x(x, n_hist, bins, ws)
+    n_hist = N if v1 is None else int(np.count_nonzero(v1))
+    cnt, fsum = np.zeros(bins, np.float64), np.zeros(bins, np.float64)
+    xbuf = ws.get("blk_x", (CHUNK,), np.float64)
+    den = ws.get("blk_den", (CHUNK,), dt)
+    for a in range(0, N, CHUNK):
+        b = min(a + CHUNK, N)
+        rb, cb = r[a:b], C1[a:b]
+        # C = r / (r + s): 0 where invalid (r = 0 there), 0.5 at r = s, below 1 (s > 0).
+        dn = np.add(rb, scale, out=den[: b - a])
+        if dt == np.float32:
+            np.divide(rb, dn, out=cb)
+        else:
+            np.divide(rb, dn, out=dn)
+            np.copyto(cb, dn, casting="same_kind")
+        if n_hist > 0:
+            x = xbuf[: b - a]
+            np.multiply(cb, bins - 1, out=x, dtype=np.float64)
+            _hist_accumulate(x, cnt, fsum, ws)
+    hist = _hist_finish(cnt, fsum, N, n_hist)
     g = float(boundary(hist)) if g is None else float(g)
 
-    np.subtract(C, g, out=M)
-    M *= float(alpha)
-    _sigmoid_neg(M)
-
-    # F = F^o − M·(F^o − F^r) with the residual's F^o − F^r, which is 0 where invalid (so
-    # F = F^o there). Equal to M·F^r + (1 − M)·F^o up to float rounding. As complex
-    # numbers (u + iv) the (H, W) map multiplies both components without a broadcast.
-    ct = np.complex64 if d.dtype == np.float32 else np.complex128
-    prod = fused if d.dtype == np.float32 else ws.get("prod", (H, W, 2), d.dtype)
-    np.multiply(d.view(ct)[..., 0], M, out=prod.view(ct)[..., 0])
-    np.subtract(flow_o, prod, out=fused, dtype=d.dtype)
-    if valid is not None:
-        np.maximum(M, ~valid, out=M)  # M where valid, exactly 1 elsewhere (M <= 1)
+    # F = F^o − M·(F^o − F^r) with the difference 0 where invalid (so F = F^o there). Equal
+    # to M·F^r + (1 − M)·F^o up to float rounding. As complex numbers (u + iv) the map
+    # multiplies both components without a broadcast.
+    for a in range(0, N, CHUNK):
+        b = min(a + CHUNK, N)
+        mb = M1[a:b]
+        np.subtract(C1[a:b], g, out=mb)
+        mb *= float(alpha)
+        _sigmoid_neg(mb)
+        dc = diff(a, b, masked)
+        if masked or v1 is None:
+            np.multiply(dc, mb, out=dc)
+        else:  # M·valid: F = F^o exactly where invalid (the difference is finite there)
+            mv = np.multiply(mb, v1[a:b], out=vbuf[: b - a])
+            np.multiply(dc, mv, out=dc)
+        np.subtract(fo1[a:b], dbuf[: b - a], out=F1[a:b], dtype=dt, casting="same_kind")
+        if v1 is not None:
+            np.maximum(mb, ~v1[a:b], out=mb)  # M where valid, exactly 1 elsewhere (M <= 1)
     return RfmResult(C, hist, g, M, fused)
 
 
