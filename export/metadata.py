@@ -16,7 +16,8 @@ Every exported file carries string ``metadata_props``:
 ``effiscene.params``          parameter count (integer as text)
 ``effiscene.normalisation``   what happens to the [0, 1] RGB input inside the graph
 ``effiscene.train_data``      what the weights were trained on
-rfm_boundary only: ``effiscene.alpha``, ``effiscene.residual_q``, ``effiscene.floor_px``
+rfm_boundary only: ``effiscene.alpha``, ``effiscene.residual_q``, ``effiscene.floor_px``,
+``effiscene.evidence_tau``, ``effiscene.evidence_delta`` (the motion-evidence rule; tau 0 = off)
 int8 twins only: ``effiscene.quantization``, ``effiscene.int8_epe_vs_fp32``,
 ``effiscene.int8_error_metric``, ``effiscene.int8_calib_size`` (``"HxW"``).
 """

@@ -430,3 +430,124 @@ def test_rfm_ops_accept_non_contiguous_inputs():
     M = rigid_map(C, 0.3)
     assert np.array_equal(fuse(np.asfortranarray(M), fr_f, fo_t), fuse(M, fr, fo))
     assert np.array_equal(soft_histogram(np.asfortranarray(C), np.asfortranarray(valid)), soft_histogram(C, valid))
+
+
+# ------------------------------------------------------------------ motion evidence
+
+
+@pytest.mark.parametrize("shape,nonfinite", [((48, 72), False), ((256, 320), False), ((48, 72), True)])
+def test_rfm_fuse_with_evidence_equals_the_reference(shape, nonfinite):
+    """Without evidence a valid pixel is out of the statistics, static, and fused to F^r."""
+    from effiscene.rfm.numpy_ops import rfm_fuse
+
+    rng = np.random.default_rng(21)
+    mlp = BoundaryMLP(rng.normal(0, 0.1, (32, 100)), np.zeros(32), rng.normal(0, 0.1, (1, 32)), np.zeros(1))
+    fo, fr, valid = _random_flows(rng, shape, np.float32)
+    ev = rng.random(shape) > 0.4
+    if nonfinite:
+        fr[~valid] = np.inf  # F^r undefined where invalid: the masked path
+    stats = valid & ev
+    C = residual_map(fo, fr, stats)
+    h = soft_histogram(C, stats)
+    g = float(mlp(h))
+    M = rigid_map(C, g)
+    M[~stats] = 1.0
+    res = rfm_fuse(fo, fr, valid, mlp, evidence=ev)
+    assert np.array_equal(res.C, C) and np.array_equal(res.hist, h) and res.g == g
+    assert np.array_equal(res.M_R, M)
+    ro = valid & ~ev
+    np.testing.assert_allclose(res.fused[ro], fr[ro], rtol=0, atol=1e-5)  # the rigid flow
+    assert np.array_equal(res.fused[~valid], fo[~valid])  # exactly F^o where F^r is undefined
+    np.testing.assert_allclose(res.fused[stats], _ref_fuse(M, fr, fo)[stats], rtol=0, atol=4e-6)
+    # evidence everywhere = no evidence argument; and evidence without a valid mask
+    full = rfm_fuse(fo, np.where(valid[..., None], fr, 0), valid, mlp, evidence=np.ones(shape, bool))
+    base = rfm_fuse(fo, np.where(valid[..., None], fr, 0), valid, mlp)
+    assert np.array_equal(full.M_R, base.M_R) and np.array_equal(full.fused, base.fused)
+    res2 = rfm_fuse(fo, np.where(valid[..., None], fr, 0), None, g=0.5, evidence=ev)
+    assert np.array_equal(res2.M_R[~ev], np.ones(int((~ev).sum()), np.float32))
+    with pytest.raises(ValueError, match="evidence"):
+        rfm_fuse(fo, fr, valid, mlp, evidence=ev[:-1])
+
+
+def _shifted_pair(rng, H=40, W=64, shift=3):
+    """I_t1(x) = I_t(x − shift·e_u): the true flow is (shift, 0) everywhere it stays inside."""
+    big = rng.random((H, W + shift, 3)).astype(np.float32)
+    img_t = big[:, shift:].copy()
+    img_t1 = big[:, :W].copy()
+    return img_t, img_t1
+
+
+def test_photometric_error_zero_for_the_true_flow_and_inside_mask():
+    from effiscene.rfm.evidence import photometric_error
+
+    rng = np.random.default_rng(5)
+    img_t, img_t1 = _shifted_pair(rng)
+    H, W = img_t.shape[:2]
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[..., 0] = 3.0
+    e, inside = photometric_error(img_t, img_t1, flow)
+    assert e.shape == (H, W) and e.dtype == np.float32
+    assert inside[:, : W - 3].all() and not inside[:, W - 3 :].any()
+    assert e[inside].max() < 1e-5
+    e0, _ = photometric_error(img_t, img_t1, np.zeros_like(flow))
+    assert e0.mean() > 0.2  # uniform noise: mean |a − b| = 1/3
+    with pytest.raises(ValueError, match="flow"):
+        photometric_error(img_t, img_t1, flow[:, :-1])
+
+
+def test_motion_evidence_only_where_the_optical_flow_beats_the_rigid_one():
+    from effiscene.rfm.evidence import motion_evidence
+
+    rng = np.random.default_rng(6)
+    img_t, img_t1 = _shifted_pair(rng)
+    H, W = img_t.shape[:2]
+    fo = np.zeros((H, W, 2), np.float32)
+    fo[..., 0] = 3.0  # the true flow
+    fr = fo.copy()
+    fr[:, W // 2 :, 0] = 0.0  # rigid flow wrong on the right half: F^o explains, F^r does not
+    fr[:H // 4, W // 2 :, 0] = -100.0  # and leaves the image at the top right
+    ev = motion_evidence(img_t, img_t1, fo, fr)
+    inside = np.zeros((H, W), bool)
+    inside[:, : W - 3] = True
+    assert not ev[:, : W // 2].any()  # F^r explains as well as F^o: no evidence
+    assert ev[:, W // 2 : W - 3].all()  # F^o explains, F^r does not (or leaves the frame)
+    assert not ev[:, W - 3 :].any()  # F^o leaves the frame
+    bad = fo + rng.normal(0, 8, fo.shape).astype(np.float32)  # wrong optical flow: never evidence
+    assert motion_evidence(img_t, img_t1, bad, fr).mean() < 0.05
+    with pytest.raises(ValueError, match="tau"):
+        motion_evidence(img_t, img_t1, fo, fr, tau=0.0)
+
+
+def test_motion_evidence_torch_twin_and_rfm_layer_match_numpy():
+    """The training twin agrees with the runtime's evidence, and RfMLayer(evidence) with rfm_fuse."""
+    from effiscene.nn.rfm import RfMLayer
+    from effiscene.rfm.evidence import motion_evidence
+    from effiscene.rfm.numpy_ops import rfm_fuse
+
+    rng = np.random.default_rng(8)
+    img_t, img_t1 = _shifted_pair(rng, H=36, W=52, shift=2)
+    H, W = img_t.shape[:2]
+    fo = np.zeros((H, W, 2), np.float32)
+    fo[..., 0] = 2.0
+    fo[10:20, 10:30] += rng.normal(0, 3, (10, 20, 2)).astype(np.float32)  # a wrong patch
+    fr = fo.copy()
+    fr[:, W // 2 :, 0] = 0.3  # F^r explains the right half worse (a "mover")
+    ev_np = motion_evidence(img_t, img_t1, fo, fr)
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))[None]
+    ev_t = RT.motion_evidence(t(img_t), t(img_t1), t(fo), t(fr))[0, 0].numpy() > 0.5
+    assert ev_np.any() and (~ev_np).any()
+    assert (ev_np == ev_t).mean() > 0.99  # cv2.remap's 1/32-px weights vs grid_sample
+    valid = np.ones((H, W), bool)
+    valid[:3] = False
+    layer = RfMLayer(alpha=20.0).double()
+    ev = torch.from_numpy(ev_np.astype(np.float64))[None, None]
+    vt = torch.from_numpy(valid.astype(np.float64))[None, None]
+    with torch.no_grad():
+        M, g, C = layer(t(fo).double(), t(fr).double(), vt, ev)
+    mlp = BoundaryMLP(layer.boundary.state_dict())
+    res = rfm_fuse(fo, fr, valid, mlp, evidence=ev_np)
+    assert abs(float(g) - res.g) < 1e-5
+    np.testing.assert_allclose(C[0, 0].numpy(), res.C, atol=1e-5)
+    ro = valid & ~ev_np
+    assert (M[0, 0].numpy()[ro] == 1.0).all()
+    np.testing.assert_allclose(M[0, 0].numpy()[valid], res.M_R[valid], atol=1e-4)

@@ -612,3 +612,12 @@ def test_pipeline_working_size_defaults_to_the_flow_models_train_size(models_dir
     h, w = pipe.working_size_for(375, 500)
     assert h % 8 == 0 and w % 8 == 0 and abs(h * w - 64 * 208) / (64 * 208) < 0.25 and w < 208
     assert Pipeline.from_dir(models_dir, working_size=(32, 96)).working_size == (32, 96)
+
+
+def test_boundary_metadata_declares_the_motion_evidence_rule(tmp_path):
+    base = {"effiscene.kind": "rfm_boundary", "effiscene.format_version": str(FORMAT_VERSION)}
+    assert parse_metadata(tmp_path / "b.onnx", base).evidence is None  # first-round models: off
+    off = parse_metadata(tmp_path / "b.onnx", {**base, "effiscene.evidence_tau": "0.0"})
+    assert off.evidence is None
+    on = parse_metadata(tmp_path / "b.onnx", {**base, "effiscene.evidence_tau": "0.05", "effiscene.evidence_delta": "0.03"})
+    assert on.evidence == (0.05, 0.03)

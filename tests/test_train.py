@@ -351,3 +351,20 @@ def test_seq_stride_keeps_the_last_iteration_and_its_weights(scenes):
     cfg.loss.seq_stride = 0
     with pytest.raises(ValueError, match="seq_stride"):
         StageModel(cfg)._seq_loss_inputs(fw, bw)
+
+
+def test_stage2_with_motion_evidence_trains_the_boundary(scenes):
+    torch.manual_seed(0)
+    cfg = tiny_config(2, scenes, model__rfm_evidence_tau=0.05)
+    model = StageModel(cfg)
+    assert model.rfm.evidence_tau == 0.05
+    batch = _batch(scenes, cfg)
+    out = model(batch)
+    assert torch.isfinite(out["loss"])
+    out["loss"].backward()
+    grads = [p.grad for p in model.rfm.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert sum(float(g.abs().sum()) for g in grads) > 0
+    ev = model._evidence(batch, torch.zeros_like(batch["img1"][:, :2]), torch.zeros_like(batch["img1"][:, :2]))
+    assert ev is not None and ev.shape == (batch["img1"].shape[0], 1) + tuple(batch["img1"].shape[2:])
+    assert float(ev.max()) == 0.0  # F^r = F^o: the rigid flow explains as well, never evidence

@@ -16,11 +16,15 @@ Interface:
   image's median residual), ``h = soft_histogram(C_F, valid)``,
   ``g = BoundaryNet(h)``, ``M_R = 1 − sigmoid(α (C_F − g))`` — the math of
   :mod:`effiscene.rfm.torch_ops`. M_R = 1 means static.
+  With ``evidence`` (``torch_ops.motion_evidence``; see :mod:`effiscene.rfm.evidence`)
+  only pixels where F^o is evidence of motion enter C_F's statistics; the others
+  are static (M_R = 1) and fuse to F^r.
 - ``fuse(M_R, flow_r, flow_o)``: the fused flow ``M_R·F^r + (1 − M_R)·F^o``.
 """
 
 from __future__ import annotations
 
+import torch
 from torch import Tensor, nn
 
 __all__ = ["BoundaryNet", "RfMLayer", "N_BINS"]
@@ -44,8 +48,20 @@ class BoundaryNet(nn.Sequential):
 class RfMLayer(nn.Module):
     """Residual map → soft histogram → learned boundary → rigid map; see the module docstring."""
 
-    def __init__(self, alpha: float = 20.0, q: float = 0.5, floor_px: float = 0.5, bins: int = N_BINS) -> None:
+    def __init__(
+        self,
+        alpha: float = 20.0,
+        q: float = 0.5,
+        floor_px: float = 0.5,
+        bins: int = N_BINS,
+        evidence_tau: float = 0.0,
+        evidence_delta: float = 0.02,
+    ) -> None:
         super().__init__()
+        #: the motion-evidence rule the layer is trained with (tau 0 = off); the caller
+        #: computes the mask (``torch_ops.motion_evidence``), the exporter records both
+        self.evidence_tau = float(evidence_tau)
+        self.evidence_delta = float(evidence_delta)
         if alpha <= 0:
             raise ValueError(f"RfMLayer: alpha must be > 0, got {alpha}")
         self.alpha = float(alpha)
@@ -54,13 +70,25 @@ class RfMLayer(nn.Module):
         self.bins = int(bins)
         self.boundary = BoundaryNet(self.bins)
 
-    def forward(self, flow_o: Tensor, flow_r: Tensor, valid: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    def forward(
+        self, flow_o: Tensor, flow_r: Tensor, valid: Tensor | None = None, evidence: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``evidence`` ``(B, 1, H, W)`` 0/1 (``torch_ops.motion_evidence``): valid pixels
+        without it are left out of the residual statistics (C_F = 0) and get M_R = 1
+        exactly, so the fusion takes F^r there (the runtime's ``rfm_fuse(evidence=)``)."""
         from effiscene.rfm import torch_ops
 
-        C = torch_ops.residual_map(flow_o, flow_r, valid, q=self.q, floor_px=self.floor_px)
-        h = torch_ops.soft_histogram(C, valid, bins=self.bins)
+        stats = valid
+        if evidence is not None:
+            ev = (evidence > 0.5).to(flow_o.dtype)
+            stats = ev if valid is None else (valid > 0.5).to(flow_o.dtype) * ev
+        C = torch_ops.residual_map(flow_o, flow_r, stats, q=self.q, floor_px=self.floor_px)
+        h = torch_ops.soft_histogram(C, stats, bins=self.bins)
         g = self.boundary(h)
         M = torch_ops.rigid_map(C, g, alpha=self.alpha)
+        if evidence is not None:
+            rigid_only = (stats < 0.5) if valid is None else ((valid > 0.5) & (stats < 0.5))
+            M = torch.where(rigid_only, torch.ones_like(M), M)
         return M, g, C
 
     @staticmethod

@@ -464,6 +464,7 @@ def rfm_fuse(
     bins: int = N_BINS,
     workspace: RfmWorkspace | None = None,
     out: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    evidence: np.ndarray | None = None,
 ) -> RfmResult:
     """The whole RfM + fusion stage in one pass over shared scratch buffers.
 
@@ -492,6 +493,10 @@ def rfm_fuse(
         g: the boundary itself, instead of ``boundary`` (then ``hist`` is still computed).
         alpha, q, floor_px, bins: as in :func:`rigid_map`, :func:`residual_map`, :func:`soft_histogram`.
         workspace: scratch buffers (default: a per-thread one).
+        evidence: optional ``(H, W)`` bool: where the residual is evidence of motion
+            (:func:`effiscene.rfm.evidence.motion_evidence`). A valid pixel without
+            evidence is left out of the quantile and histogram (C = 0), reported static
+            (M_R = 1) and fused to F^r. None = every pixel (the paper's layer).
         out: optional caller-owned ``(C, M_R, fused)`` float32 C-contiguous arrays
             ``(H, W)``, ``(H, W)``, ``(H, W, 2)`` to write into (and return) instead
             of fresh ones: saves the page faults of ~3.4 MB of new memory per call
@@ -513,6 +518,15 @@ def rfm_fuse(
         raise ValueError("pass exactly one of boundary (hist -> g) and g")
     H, W = flow_o.shape[:2]
     valid = _valid_or_none(valid, (H, W))
+    rigid_only = None  # valid pixels without evidence: M_R = 1, F = F^r
+    if evidence is not None:
+        evidence = _check_valid(evidence, (H, W), "evidence")
+        if valid is None:
+            rigid_only, valid = ~evidence, evidence
+        else:
+            rigid_only, valid = valid & ~evidence, valid & evidence
+        if not rigid_only.any():
+            rigid_only = None
     ws = _ws(workspace)
     if out is None:
         C, M, fused = np.empty((H, W), np.float32), np.empty((H, W), np.float32), np.empty((H, W, 2), np.float32)
@@ -531,18 +545,20 @@ def rfm_fuse(
     N = H * W
     fo1, fr1 = flow_o.reshape(N, 2), flow_r.reshape(N, 2)
     v1 = None if valid is None else valid.reshape(N)
+    ro1 = None if rigid_only is None else rigid_only.reshape(N)
+    vm1 = v1 if ro1 is None else v1 | ro1  # where F^r is defined (the caller's valid)
     C1, M1, F1 = C.reshape(N), M.reshape(N), fused.reshape(N, 2)
     dbuf = ws.get("blk_d", (CHUNK, 2), dt)
     vbuf = ws.get("blk_v", (CHUNK,), dt)
 
     def diff(a: int, b: int, masked: bool) -> np.ndarray:
-        """F^o − F^r of pixels a..b as complex (u + iv); 0 where invalid if ``masked``."""
+        """F^o − F^r of pixels a..b as complex (u + iv); 0 where invalid if ``masked`` (the
+        slow path, for a non-finite difference somewhere)."""
         d = dbuf[: b - a]
         np.subtract(fo1[a:b], fr1[a:b], out=d, dtype=dt)
         dc = d.view(ct)[:, 0]
-        if masked and v1 is not None:
-            with np.errstate(invalid="ignore"):  # inf·0: NaN, caught below
-                np.multiply(dc, v1[a:b], out=dc)
+        if masked and vm1 is not None:
+            dc[~vm1[a:b]] = 0.0  # exactly 0 where F^r is undefined, whatever it holds there
         return dc
 
     # Fast path: F^o − F^r finite everywhere (the runtime's case), r masked after the norm
@@ -564,6 +580,8 @@ def rfm_fuse(
             np.abs(diff(a, b, masked=True), out=r[a:b])
         fin = np.isfinite(r)
         r[~fin] = 0.0
+        if ro1 is not None:
+            np.multiply(r, v1, out=r)
         n_valid = int(np.count_nonzero(fin if v1 is None else fin & v1))
     scale = float(floor_px)
     if n_valid > 0:
@@ -603,10 +621,12 @@ def rfm_fuse(
         mb *= float(alpha)
         _sigmoid_neg(mb)
         dc = diff(a, b, masked)
-        if masked or v1 is None:
+        if v1 is None or (masked and ro1 is None):  # the difference is 0 where invalid
             np.multiply(dc, mb, out=dc)
-        else:  # M·valid: F = F^o exactly where invalid (the difference is finite there)
+        else:  # M·valid: F = F^o exactly where invalid (the difference is 0 or finite there)
             mv = np.multiply(mb, v1[a:b], out=vbuf[: b - a])
+            if ro1 is not None:  # 1 where only the rigid flow counts: F = F^o − (F^o − F^r)
+                np.maximum(mv, ro1[a:b], out=mv)
             np.multiply(dc, mv, out=dc)
         np.subtract(fo1[a:b], dbuf[: b - a], out=F1[a:b], dtype=dt, casting="same_kind")
         if v1 is not None:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["residual_map", "soft_histogram", "rigid_map", "fuse", "N_BINS"]
+__all__ = ["residual_map", "soft_histogram", "rigid_map", "fuse", "photometric_error", "motion_evidence", "N_BINS"]
 
 N_BINS = 100
 
@@ -143,3 +143,42 @@ def fuse(M_R: torch.Tensor, flow_r: torch.Tensor, flow_o: torch.Tensor) -> torch
             f"M_R {tuple(M_R.shape)}, flow_r {tuple(flow_r.shape)}, flow_o {tuple(flow_o.shape)} must agree in B, H, W"
         )
     return M_R * flow_r + (1.0 - M_R) * flow_o
+
+
+def photometric_error(img1: torch.Tensor, img2: torch.Tensor, flow: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(e, inside)`` ``(B, 1, H, W)``: ``e = mean_RGB |I_t − I_t+1(x + F)|`` (bilinear,
+    zero padding) and the 0/1 inside-the-image mask of the target; the twin of
+    :func:`effiscene.rfm.evidence.photometric_error`. No gradient.
+
+    Args:
+        img1, img2: ``(B, 3, H, W)`` images in [0, 1] (t, t+1); flow: ``(B, 2, H, W)`` t → t+1.
+    """
+    from effiscene.geometry.torch_ops import warp
+
+    _check(flow, "flow", 2)
+    with torch.no_grad():
+        warped, inside = warp(img2.detach(), flow.detach())
+        e = (warped - img1.detach().to(warped.dtype)).abs().mean(1, keepdim=True)
+    return e, inside
+
+
+def motion_evidence(
+    img1: torch.Tensor,
+    img2: torch.Tensor,
+    flow_o: torch.Tensor,
+    flow_r: torch.Tensor,
+    tau: float = 0.05,
+    delta: float = 0.02,
+) -> torch.Tensor:
+    """``(B, 1, H, W)`` 0/1 float, no gradient: where ‖F^o − F^r‖ is evidence of motion.
+
+    ``inside_o & e_o < tau & (e_r > e_o + delta or x + F^r outside)``; the twin of
+    :func:`effiscene.rfm.evidence.motion_evidence` (see its module for why).
+    """
+    if not tau > 0 or not delta >= 0:
+        raise ValueError(f"need tau > 0 and delta >= 0, got tau={tau}, delta={delta}")
+    fr = torch.nan_to_num(flow_r.detach(), nan=-1e6, posinf=-1e6, neginf=-1e6)
+    e_o, in_o = photometric_error(img1, img2, flow_o)
+    e_r, in_r = photometric_error(img1, img2, fr)
+    ok = (in_o > 0.5) & (e_o < tau) & ((e_r > e_o + delta) | (in_r < 0.5))
+    return ok.to(flow_o.dtype)

@@ -187,6 +187,8 @@ class Backend:
         self.rfm_alpha = DEFAULT_ALPHA
         self.rfm_q = DEFAULT_RESIDUAL_Q
         self.rfm_floor_px = DEFAULT_FLOOR_PX
+        #: (tau, delta) of the motion-evidence rule (effiscene.rfm.evidence), None = off
+        self.rfm_evidence: tuple[float, float] | None = None
         self.fixed_g = FIXED_G
         self.threads = 0  # CPU threads the backend runs with (0: not applicable)
 
@@ -248,6 +250,7 @@ class OnnxBackend(Backend):
             self.rfm_alpha = rfm_boundary.info.alpha
             self.rfm_q = rfm_boundary.info.residual_q
             self.rfm_floor_px = rfm_boundary.info.floor_px
+            self.rfm_evidence = rfm_boundary.info.evidence
 
     @classmethod
     def from_dir(

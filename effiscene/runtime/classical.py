@@ -9,6 +9,8 @@ any model exists, and it is the peer row of ``effiscene bench``.
   reach ~0.19·W for the nearest cars), block size 5, P1 = 8·3·5², P2 = 32·3·5²,
   uniqueness 10, speckle filter 100 px / 2 disparities. Invalid pixels
   (no match, the left band without a full disparity range) are 0.
+- RfM motion evidence (:mod:`effiscene.rfm.evidence`): on, with the default tau and
+  delta (or the ones a given ``rfm_boundary`` model declares).
 - RfM boundary: the ``rfm_boundary`` ONNX model when one is given (``models_dir``
   containing ``rfm_boundary.onnx``), else Otsu's threshold of the soft
   histogram h_F (:func:`effiscene.rfm.otsu_boundary`), parameter-free.
@@ -42,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from effiscene.rfm.evidence import EVIDENCE_DELTA, EVIDENCE_TAU
 from effiscene.runtime.backends import Backend
 from effiscene.runtime.models import LoadedModel, load_model, model_path
 from effiscene.runtime.pipeline import Pipeline
@@ -106,7 +109,9 @@ class ClassicalBackend(Backend):
             self.rfm_alpha = rfm_boundary.info.alpha
             self.rfm_q = rfm_boundary.info.residual_q
             self.rfm_floor_px = rfm_boundary.info.floor_px
+            self.rfm_evidence = rfm_boundary.info.evidence
         else:
+            self.rfm_evidence = (EVIDENCE_TAU, EVIDENCE_DELTA)
             self.models["rfm_boundary"] = {"name": "Otsu threshold of h_F (no learned boundary)"}
 
     def flow(self, img1: np.ndarray, img2: np.ndarray) -> np.ndarray:

@@ -96,7 +96,7 @@ META_KEYS = (
     "train_data",
 )
 #: Extra metadata keys of the ``rfm_boundary`` model.
-RFM_META_KEYS = ("alpha", "residual_q", "floor_px")
+RFM_META_KEYS = ("alpha", "residual_q", "floor_px", "evidence_tau", "evidence_delta")
 #: Length of the RfM histogram (``hist`` input).
 HIST_BINS = 100
 
@@ -175,6 +175,15 @@ class ModelInfo:
     def floor_px(self) -> float:
         """Floor (pixels) of the RfM residual scale s (0.5 if not declared)."""
         return _as_float(self.meta.get("floor_px"), 0.5)
+
+    @property
+    def evidence(self) -> tuple[float, float] | None:
+        """``(tau, delta)`` of the motion-evidence rule the boundary was trained with
+        (:mod:`effiscene.rfm.evidence`), or None (not declared, or tau 0: the paper's layer)."""
+        tau = _as_float(self.meta.get("evidence_tau"), 0.0)
+        if not tau > 0:
+            return None
+        return tau, max(_as_float(self.meta.get("evidence_delta"), 0.02), 0.0)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (for ``report.json``)."""

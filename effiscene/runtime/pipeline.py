@@ -25,9 +25,14 @@ Steps (DESIGN §1), with the stage names of ``timings_ms``:
      1128 ms with ``"fb"`` against 606 ms with ``"photometric"``), so it is opt-in;
    - ``"none"``: every pixel with valid depth (RANSAC alone rejects outliers).
 6. ``rigid``: F^r from depth, pose and K (eq. 2);
-7. ``rfm``: C_F = residual_map(F^o, F^r) = r / (r + s) (s = the q-quantile of the
-   residual r, at least floor_px), h = soft_histogram(C_F), g = boundary(h),
-   M_R = rigid_map(C_F, g, α) with the boundary model's α, q and floor;
+7. ``rfm``: where the backend declares a motion-evidence rule (the boundary
+   model's ``evidence_tau`` / ``evidence_delta``; always for the OpenCV peer),
+   ``evidence = motion_evidence(I_t, I_t+1, F^o, F^r)`` (:mod:`effiscene.rfm.evidence`:
+   F^o explains the pixel photometrically and better than F^r); then
+   C_F = residual_map(F^o, F^r) = r / (r + s) over the evidence pixels (s = the
+   q-quantile of the residual r, at least floor_px), h = soft_histogram(C_F),
+   g = boundary(h), M_R = rigid_map(C_F, g, α) with the boundary model's α, q and
+   floor; valid pixels without evidence are static (M_R = 1, F = F^r);
 8. ``fusion``: F = M_R·F^r + (1 − M_R)·F^o. Where F^r is undefined (no depth, or
    the point would be behind camera t+1) F = F^o and M_R is reported as 1
    (no evidence of motion). Steps 7 and 8 are one ``rfm_fuse`` call, timed as
@@ -247,6 +252,7 @@ class Pipeline:
         from effiscene.geometry.flow import fb_consistency, rigid_flow
         from effiscene.geometry.pnp import pnp_from_flow
         from effiscene.rfm import numpy_ops as rfm
+        from effiscene.rfm.evidence import motion_evidence
 
         t_start = time.perf_counter()
         tm = {k: 0.0 for k in TIMING_KEYS}
@@ -333,8 +339,12 @@ class Pipeline:
         # 256x832), since the results must be copied before they leave the call.
         # The "rfm" lap is the whole call; "fusion" (≈ 0) keeps the timing keys.
         b = self.backend
+        evidence = None
+        if b.rfm_evidence is not None:  # where F^o is evidence of motion (effiscene.rfm.evidence)
+            evidence = motion_evidence(I_t, I_t1, flow_o, flow_r, *b.rfm_evidence)
         res = rfm.rfm_fuse(
-            flow_o, flow_r, valid_r, b.boundary, alpha=b.rfm_alpha, q=b.rfm_q, floor_px=b.rfm_floor_px
+            flow_o, flow_r, valid_r, b.boundary, alpha=b.rfm_alpha, q=b.rfm_q, floor_px=b.rfm_floor_px,
+            evidence=evidence,
         )
         t0 = lap("rfm", t0)
         g, M_R, fused = res.g, res.M_R, res.fused

@@ -52,7 +52,9 @@ class ModelConfig:
 
     ``flow_kind``: ``"raft"`` or ``"pwc"``; ``flow_preset`` / ``depth_preset``:
     ``"small"`` or ``"full"``; ``flow_iters``: RAFT refinements (None = the
-    preset's); ``rfm_alpha``: hardness α of M_R; ``pose``: ``"pnp"`` (PnP-RANSAC
+    preset's); ``rfm_alpha``: hardness α of M_R; ``rfm_evidence_tau`` /
+    ``rfm_evidence_delta``: the motion-evidence rule of :mod:`effiscene.rfm.evidence`
+    (tau 0 = off, the paper's layer; the second-round models use 0.05 / 0.02); ``pose``: ``"pnp"`` (PnP-RANSAC
     on detached F^o and D, as in the paper) or ``"posenet"`` (the −dnn
     variant: PoseNet, trained jointly); ``pnp_*``: PnP sampling step,
     inlier threshold (px) and RANSAC iterations.
@@ -63,6 +65,8 @@ class ModelConfig:
     flow_iters: int | None = None
     depth_preset: str = "small"
     rfm_alpha: float = 20.0
+    rfm_evidence_tau: float = 0.0
+    rfm_evidence_delta: float = 0.02
     pose: str = "pnp"
     pnp_step: int = 4
     pnp_reproj_px: float = 1.0

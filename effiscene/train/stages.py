@@ -91,7 +91,11 @@ def build_nets(model_cfg: Any) -> dict[str, nn.Module]:
     nets: dict[str, nn.Module] = {
         "flow": build_flow_net(model_cfg.flow_kind, model_cfg.flow_preset, **kw),
         "depth": build_depth_net(model_cfg.depth_preset),
-        "rfm": build_rfm(alpha=float(model_cfg.rfm_alpha)),
+        "rfm": build_rfm(
+            alpha=float(model_cfg.rfm_alpha),
+            evidence_tau=float(model_cfg.rfm_evidence_tau),
+            evidence_delta=float(model_cfg.rfm_evidence_delta),
+        ),
     }
     if model_cfg.pose == "posenet":
         nets["pose"] = build_pose_net()
@@ -197,6 +201,15 @@ class StageModel(nn.Module):
         idx = list(range(len(fw) - 1, -1, -k))[::-1]
         return [fw[i] for i in idx], [bw[i] for i in idx], float(self.loss_cfg.gamma) ** k
 
+    def _evidence(self, b: dict[str, Tensor], flow_o: Tensor, flow_r: Tensor) -> Tensor | None:
+        """The motion-evidence mask (``model.rfm_evidence_tau`` > 0) or None (the paper's layer)."""
+        tau = float(self.model_cfg.rfm_evidence_tau)
+        if not tau > 0:
+            return None
+        from effiscene.rfm.torch_ops import motion_evidence
+
+        return motion_evidence(b["img1"], b["img2"], flow_o, flow_r, tau, float(self.model_cfg.rfm_evidence_delta))
+
     def _disp_both(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
         return self.depth.forward_both(left, right)
 
@@ -263,7 +276,7 @@ class StageModel(nn.Module):
             flow_o, flow_bw = flows[:B], flows[B:]
             disp_l = self.depth(b["img1"], b["right"])
             noc, flow_r, valid_r, ok = self._rigid_inputs(b, flow_o, flow_bw, disp_l)
-        m_r, _g, _c = self.rfm(flow_o, flow_r, valid_r)
+        m_r, _g, _c = self.rfm(flow_o, flow_r, valid_r, self._evidence(b, flow_o, flow_r))
         return {
             "L_r": rigid_photometric_loss(b["img1"], b["img2"], flow_r, m_r, valid_r, lambda_rho=lc.lambda_rho),
             "L_bnd": boundary_loss(m_r, valid_r),
@@ -277,7 +290,7 @@ class StageModel(nn.Module):
         flow_o, flow_bw = fw[-1], bw[-1]
         disp_l, disp_r = self._disp_both(b["img1"], b["right"])
         noc, flow_r, valid_r, ok = self._rigid_inputs(b, flow_o, flow_bw, disp_l)
-        m_r, _g, _c = self.rfm(flow_o, flow_r, valid_r)
+        m_r, _g, _c = self.rfm(flow_o, flow_r, valid_r, self._evidence(b, flow_o, flow_r))
         fused = fuse(m_r, flow_r, flow_o)
         out: dict[str, Tensor] = {
             "L_r": rigid_photometric_loss(b["img1"], b["img2"], fused, None, noc, lambda_rho=lc.lambda_rho),
