@@ -422,7 +422,7 @@ def _metadata_for(kind: str, net: Any, cfg: Mapping[str, Any], train_size: tuple
             "residual_q": float(getattr(net, "q", DEFAULT_RESIDUAL_Q)),
             "floor_px": float(getattr(net, "floor_px", DEFAULT_FLOOR_PX)),
             "evidence_tau": float(getattr(net, "evidence_tau", 0.0)),
-            "evidence_delta": float(getattr(net, "evidence_delta", 0.02)),
+            "evidence_delta": float(getattr(net, "evidence_delta", 0.01)),
         }
     return build_metadata(
         kind,

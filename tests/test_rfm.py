@@ -510,7 +510,9 @@ def test_motion_evidence_only_where_the_optical_flow_beats_the_rigid_one():
     inside = np.zeros((H, W), bool)
     inside[:, : W - 3] = True
     assert not ev[:, : W // 2].any()  # F^r explains as well as F^o: no evidence
-    assert ev[:, W // 2 : W - 3].all()  # F^o explains, F^r does not (or leaves the frame)
+    assert ev[: H // 4, W // 2 : W - 3].all()  # F^r leaves the frame, F^o explains
+    # F^o explains, F^r does not, unless the luma it points at happens to match (random RGB)
+    assert ev[H // 4 :, W // 2 : W - 3].mean() > 0.9
     assert not ev[:, W - 3 :].any()  # F^o leaves the frame
     bad = fo + rng.normal(0, 8, fo.shape).astype(np.float32)  # wrong optical flow: never evidence
     assert motion_evidence(img_t, img_t1, bad, fr).mean() < 0.05

@@ -55,7 +55,7 @@ class RfMLayer(nn.Module):
         floor_px: float = 0.5,
         bins: int = N_BINS,
         evidence_tau: float = 0.0,
-        evidence_delta: float = 0.02,
+        evidence_delta: float = 0.01,
     ) -> None:
         super().__init__()
         #: the motion-evidence rule the layer is trained with (tau 0 = off); the caller

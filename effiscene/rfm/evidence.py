@@ -8,7 +8,7 @@ pipeline called 33 % of the pixels moving where 4 % move (mean IoU 0.47).
 So the residual counts only where the optical flow is itself trustworthy
 and explains the pixel better than the rigid flow does::
 
-    e_o = mean_RGB |I_t(x) − I_t+1(x + F^o(x))|      (bilinear, x + F^o inside the image)
+    e_o = |Y_t(x) − Y_t+1(x + F^o(x))|      (luma Y, bilinear; x + F^o inside the image)
     e_r = the same for F^r
     evidence = inside_o  &  e_o < tau  &  (e_r > e_o + delta  or  x + F^r outside)
 
@@ -16,15 +16,18 @@ Elsewhere there is no evidence of motion: :func:`effiscene.rfm.rfm_fuse`
 leaves those pixels out of the residual statistics (quantile, histogram),
 reports them static (M_R = 1) and fuses them to F^r — the rigid explanation,
 which is what the paper's uncover loss trusts on occluded pixels too.
-Defaults tau = 0.05, delta = 0.02 were picked on the tuning split (OpenCV
-flows: mean IoU 0.47 → 0.69, fused EPE-all 9.3 → 5.4 px; shipped networks:
-0.30 → 0.57, 13.5 → 10.0 px) and then measured on the held-aside validation
-set (models/README.md). The torch twin is
-:func:`effiscene.rfm.torch_ops.motion_evidence`.
+Defaults tau = 0.03, delta = 0.01 were picked on the tuning split (OpenCV
+flows: mean IoU 0.47 → 0.70, fused EPE-all 9.3 → 5.2 px; first-round
+networks: 0.30 → 0.57, 13.5 → 9.6 px) and then measured on the held-aside
+validation set (models/README.md). Luma instead of the mean RGB error (tau
+0.05, delta 0.02 there) scored the same on that split (IoU 0.699 vs 0.689 and
+0.570 vs 0.570) at half the cost: 3 vs 6.5 ms at 256×832 on this machine. The
+torch twin is :func:`effiscene.rfm.torch_ops.motion_evidence`.
 
-Images are ``(H, W, 3)`` float32 RGB in [0, 1]; flows ``(H, W, 2)`` pixels.
-Sampling is cv2.remap (bilinear, pixel centres at integers), whose 1/32-pixel
-interpolation weights differ from torch's grid_sample by far less than tau.
+Images are ``(H, W, 3)`` float32 RGB in [0, 1] (luma Y = 0.299 R + 0.587 G +
+0.114 B, OpenCV's weights); flows ``(H, W, 2)`` pixels. Sampling is cv2.remap
+(bilinear, pixel centres at integers), whose 1/32-pixel interpolation weights
+differ from torch's grid_sample by far less than tau.
 """
 
 from __future__ import annotations
@@ -33,41 +36,46 @@ import numpy as np
 
 __all__ = ["EVIDENCE_TAU", "EVIDENCE_DELTA", "photometric_error", "motion_evidence"]
 
-#: Largest mean absolute RGB difference at which a flow explains a pixel.
-EVIDENCE_TAU = 0.05
+#: Largest absolute luma difference (images in [0, 1]) at which a flow explains a pixel.
+EVIDENCE_TAU = 0.03
 #: How much better F^o must explain a pixel than F^r for its residual to count.
-EVIDENCE_DELTA = 0.02
+EVIDENCE_DELTA = 0.01
 
 
-def _check(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, name: str) -> None:
-    if img_t.ndim != 3 or img_t.shape[2] != 3 or img_t1.shape != img_t.shape:
-        raise ValueError(f"images must be (H, W, 3) alike, got {img_t.shape} and {img_t1.shape}")
-    if flow.shape != img_t.shape[:2] + (2,):
-        raise ValueError(f"{name} must have shape {img_t.shape[:2] + (2,)} (H, W, 2), got {flow.shape}")
+def _luma(img: np.ndarray, name: str) -> np.ndarray:
+    import cv2
+
+    img = np.asarray(img, dtype=np.float32)
+    if img.ndim == 2:
+        return img
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"{name} must be (H, W, 3) RGB or (H, W) luma, got {img.shape}")
+    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
 
 
 def photometric_error(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(e, inside)``: ``e = mean_RGB |I_t − I_t+1(x + F)|`` ``(H, W)`` float32 and
-    ``inside`` ``(H, W)`` bool (the target lies in ``[0, W−1] × [0, H−1]``).
+    """``(e, inside)``: ``e = |Y_t − Y_t+1(x + F)|`` ``(H, W)`` float32 (luma, bilinear,
+    zero padding) and ``inside`` ``(H, W)`` bool (the target lies in ``[0, W−1] × [0, H−1]``).
 
     Args:
-        img_t, img_t1: ``(H, W, 3)`` float32 images in [0, 1].
+        img_t, img_t1: ``(H, W, 3)`` float32 RGB in [0, 1], or their ``(H, W)`` luma.
         flow: ``(H, W, 2)`` flow t → t+1, pixels.
     """
     import cv2
 
-    img_t = np.asarray(img_t, dtype=np.float32)
-    img_t1 = np.asarray(img_t1, dtype=np.float32)
+    y_t, y_t1 = _luma(img_t, "img_t"), _luma(img_t1, "img_t1")
     flow = np.asarray(flow, dtype=np.float32)
-    _check(img_t, img_t1, flow, "flow")
-    H, W = flow.shape[:2]
+    if y_t1.shape != y_t.shape:
+        raise ValueError(f"images must have one size, got {y_t.shape} and {y_t1.shape}")
+    if flow.shape != y_t.shape + (2,):
+        raise ValueError(f"flow must have shape {y_t.shape + (2,)} (H, W, 2), got {flow.shape}")
+    H, W = y_t.shape
     gx = flow[..., 0] + np.arange(W, dtype=np.float32)[None, :]
     gy = flow[..., 1] + np.arange(H, dtype=np.float32)[:, None]
-    warped = cv2.remap(img_t1, gx, gy, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    cv2.absdiff(warped, img_t, dst=warped)
-    e = cv2.transform(warped, np.full((1, 3), 1.0 / 3.0, np.float32))  # per-pixel mean over RGB
+    warped = cv2.remap(y_t1, gx, gy, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    cv2.absdiff(warped, y_t, dst=warped)
     inside = (gx >= 0) & (gx <= W - 1) & (gy >= 0) & (gy <= H - 1)
-    return e.reshape(H, W), inside
+    return warped, inside
 
 
 def motion_evidence(
@@ -81,20 +89,18 @@ def motion_evidence(
     """``(H, W)`` bool: pixels whose residual ‖F^o − F^r‖ is evidence of motion (module docstring).
 
     Args:
-        img_t, img_t1: ``(H, W, 3)`` float32 images in [0, 1].
-        flow_o: ``(H, W, 2)`` optical flow; flow_r: ``(H, W, 2)`` rigid flow (any finite
-            value where it is undefined: those pixels are the RfM's ``valid`` = False).
-        tau: largest mean absolute RGB error at which F^o explains a pixel (> 0).
+        img_t, img_t1: ``(H, W, 3)`` float32 RGB images in [0, 1] (or their luma).
+        flow_o: ``(H, W, 2)`` optical flow; flow_r: ``(H, W, 2)`` rigid flow (any value
+            where it is undefined: those pixels are the RfM's ``valid`` = False).
+        tau: largest absolute luma error at which F^o explains a pixel (> 0).
         delta: margin by which F^o must beat F^r (>= 0).
     """
     if not tau > 0 or not delta >= 0:
         raise ValueError(f"need tau > 0 and delta >= 0, got tau={tau}, delta={delta}")
-    img_t = np.asarray(img_t, dtype=np.float32)
-    img_t1 = np.asarray(img_t1, dtype=np.float32)
-    _check(img_t, img_t1, np.asarray(flow_r), "flow_r")
-    e_o, in_o = photometric_error(img_t, img_t1, flow_o)
+    y_t, y_t1 = _luma(img_t, "img_t"), _luma(img_t1, "img_t1")
+    e_o, in_o = photometric_error(y_t, y_t1, flow_o)
     fr = np.nan_to_num(np.asarray(flow_r, dtype=np.float32), nan=-1e6, posinf=-1e6, neginf=-1e6)
-    e_r, in_r = photometric_error(img_t, img_t1, fr)
+    e_r, in_r = photometric_error(y_t, y_t1, fr)
     ok = in_o & (e_o < tau)
     e_o += delta
     return ok & ((e_r > e_o) | ~in_r)

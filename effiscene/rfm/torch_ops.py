@@ -145,20 +145,32 @@ def fuse(M_R: torch.Tensor, flow_r: torch.Tensor, flow_o: torch.Tensor) -> torch
     return M_R * flow_r + (1.0 - M_R) * flow_o
 
 
+def _luma(img: torch.Tensor) -> torch.Tensor:
+    """``(B, 1, H, W)`` luma 0.299 R + 0.587 G + 0.114 B of ``(B, 3, H, W)`` RGB (OpenCV's weights)."""
+    if img.dim() != 4 or img.shape[1] not in (1, 3):
+        raise ValueError(f"image must be (B, 3, H, W) RGB or (B, 1, H, W) luma, got {tuple(img.shape)}")
+    if img.shape[1] == 1:
+        return img
+    w = torch.tensor([0.299, 0.587, 0.114], dtype=img.dtype, device=img.device).view(1, 3, 1, 1)
+    return (img * w).sum(1, keepdim=True)
+
+
 def photometric_error(img1: torch.Tensor, img2: torch.Tensor, flow: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(e, inside)`` ``(B, 1, H, W)``: ``e = mean_RGB |I_t − I_t+1(x + F)|`` (bilinear,
-    zero padding) and the 0/1 inside-the-image mask of the target; the twin of
+    """``(e, inside)`` ``(B, 1, H, W)``: ``e = |Y_t − Y_t+1(x + F)|`` (luma, bilinear, zero
+    padding) and the 0/1 inside-the-image mask of the target; the twin of
     :func:`effiscene.rfm.evidence.photometric_error`. No gradient.
 
     Args:
-        img1, img2: ``(B, 3, H, W)`` images in [0, 1] (t, t+1); flow: ``(B, 2, H, W)`` t → t+1.
+        img1, img2: ``(B, 3, H, W)`` images in [0, 1] (t, t+1), or their luma;
+        flow: ``(B, 2, H, W)`` t → t+1.
     """
     from effiscene.geometry.torch_ops import warp
 
     _check(flow, "flow", 2)
     with torch.no_grad():
-        warped, inside = warp(img2.detach(), flow.detach())
-        e = (warped - img1.detach().to(warped.dtype)).abs().mean(1, keepdim=True)
+        y1 = _luma(img1.detach().to(flow.dtype))
+        warped, inside = warp(_luma(img2.detach().to(flow.dtype)), flow.detach())
+        e = (warped - y1).abs()
     return e, inside
 
 
@@ -167,8 +179,8 @@ def motion_evidence(
     img2: torch.Tensor,
     flow_o: torch.Tensor,
     flow_r: torch.Tensor,
-    tau: float = 0.05,
-    delta: float = 0.02,
+    tau: float = 0.03,
+    delta: float = 0.01,
 ) -> torch.Tensor:
     """``(B, 1, H, W)`` 0/1 float, no gradient: where ‖F^o − F^r‖ is evidence of motion.
 
@@ -178,7 +190,8 @@ def motion_evidence(
     if not tau > 0 or not delta >= 0:
         raise ValueError(f"need tau > 0 and delta >= 0, got tau={tau}, delta={delta}")
     fr = torch.nan_to_num(flow_r.detach(), nan=-1e6, posinf=-1e6, neginf=-1e6)
-    e_o, in_o = photometric_error(img1, img2, flow_o)
-    e_r, in_r = photometric_error(img1, img2, fr)
+    y1, y2 = _luma(img1.detach().to(flow_o.dtype)), _luma(img2.detach().to(flow_o.dtype))
+    e_o, in_o = photometric_error(y1, y2, flow_o)
+    e_r, in_r = photometric_error(y1, y2, fr)
     ok = (in_o > 0.5) & (e_o < tau) & ((e_r > e_o + delta) | (in_r < 0.5))
     return ok.to(flow_o.dtype)

@@ -183,7 +183,7 @@ class ModelInfo:
         tau = _as_float(self.meta.get("evidence_tau"), 0.0)
         if not tau > 0:
             return None
-        return tau, max(_as_float(self.meta.get("evidence_delta"), 0.02), 0.0)
+        return tau, max(_as_float(self.meta.get("evidence_delta"), 0.01), 0.0)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (for ``report.json``)."""

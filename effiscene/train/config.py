@@ -54,7 +54,7 @@ class ModelConfig:
     ``"small"`` or ``"full"``; ``flow_iters``: RAFT refinements (None = the
     preset's); ``rfm_alpha``: hardness α of M_R; ``rfm_evidence_tau`` /
     ``rfm_evidence_delta``: the motion-evidence rule of :mod:`effiscene.rfm.evidence`
-    (tau 0 = off, the paper's layer; the second-round models use 0.05 / 0.02); ``pose``: ``"pnp"`` (PnP-RANSAC
+    (tau 0 = off, the paper's layer; the second-round models use 0.03 / 0.01); ``pose``: ``"pnp"`` (PnP-RANSAC
     on detached F^o and D, as in the paper) or ``"posenet"`` (the −dnn
     variant: PoseNet, trained jointly); ``pnp_*``: PnP sampling step,
     inlier threshold (px) and RANSAC iterations.
@@ -66,7 +66,7 @@ class ModelConfig:
     depth_preset: str = "small"
     rfm_alpha: float = 20.0
     rfm_evidence_tau: float = 0.0
-    rfm_evidence_delta: float = 0.02
+    rfm_evidence_delta: float = 0.01
     pose: str = "pnp"
     pnp_step: int = 4
     pnp_reproj_px: float = 1.0
