@@ -40,6 +40,10 @@ def export_cmd(
         typer.Option("--calib-data", help="KITTI-layout folder (e.g. from `effiscene synth`) for int8 calibration."),
     ] = None,
     calib_frames: Annotated[int, typer.Option("--calib-frames", min=2, help="Frames for int8 calibration + check.")] = 8,
+    flow_iters: Annotated[
+        Optional[int],
+        typer.Option("--flow-iters", min=1, help="RAFT refinement iterations to export (default: the checkpoint's)."),
+    ] = None,
     json_out: JsonOpt = None,
 ) -> None:
     """Export FlowCNN, DepthCNN, the RfM boundary MLP (and PoseNet) to ONNX, verified.
@@ -55,7 +59,7 @@ def export_cmd(
     assert hw is not None
     from effiscene.export.onnx_export import export_all, load_networks_from_checkpoint
 
-    nets = load_networks_from_checkpoint(ckpt)
+    nets = load_networks_from_checkpoint(ckpt, flow_iters=flow_iters)
     cfg = nets.pop("_config", {})
     frames = None
     if int8 and calib_data is not None:

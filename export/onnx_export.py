@@ -305,7 +305,7 @@ def load_checkpoint(path: str | PathLike[str]) -> dict[str, Any]:
     return _load(path)
 
 
-def load_networks_from_checkpoint(path: str | PathLike[str]) -> dict[str, Any]:
+def load_networks_from_checkpoint(path: str | PathLike[str], flow_iters: int | None = None) -> dict[str, Any]:
     """Build the networks stored in a trainer checkpoint (or an exported ``weights.pt``).
 
     The format is the trainer's (``effiscene.train.checkpoint``): ``ckpt["nets"]``
@@ -316,7 +316,9 @@ def load_networks_from_checkpoint(path: str | PathLike[str]) -> dict[str, Any]:
     Returns:
         ``{"flow": FlowCNN, "depth": DepthCNN, "rfm": RfMLayer[, "pose": PoseNet]}``
         in eval mode (only the networks whose weights the checkpoint holds),
-        plus ``"_config"``: the config dict.
+        plus ``"_config"``: the config dict. ``flow_iters`` overrides the RAFT
+        FlowCNN's refinement count (the weights are shared by all iterations; the
+        config returned records it).
 
     Raises:
         InputError / ModelError: missing or unreadable file, not an effiscene
@@ -333,6 +335,12 @@ def load_networks_from_checkpoint(path: str | PathLike[str]) -> dict[str, Any]:
     if missing:
         raise ModelError(path, f"checkpoint holds no weights for {', '.join(missing)} (has {sorted(recorded)})")
     cfg = config_from_dict(dict(ckpt.get("config") or {}))
+    if flow_iters is not None:
+        if int(flow_iters) < 1:
+            raise ValueError(f"flow_iters must be >= 1, got {flow_iters}")
+        if cfg.model.flow_kind != "raft":
+            raise ModelError(path, f"--flow-iters applies to the RAFT FlowCNN, this one is {cfg.model.flow_kind!r}")
+        cfg.model.flow_iters = int(flow_iters)
     if "pose" in recorded and cfg.model.pose != "posenet":
         cfg.model.pose = "posenet"  # weights present: build the network that takes them
     nets = build_nets(cfg.model)
@@ -342,16 +350,22 @@ def load_networks_from_checkpoint(path: str | PathLike[str]) -> dict[str, Any]:
     return out
 
 
-def save_weights(path_in: str | PathLike[str], path_out: str | PathLike[str]) -> Path:
+def save_weights(
+    path_in: str | PathLike[str], path_out: str | PathLike[str], config: Mapping[str, Any] | None = None
+) -> Path:
     """Copy a trainer checkpoint without optimiser, scheduler and RNG states (atomically).
 
     The result (``weights.pt`` beside the ONNX files) is still a valid trainer
     checkpoint, so :func:`load_networks_from_checkpoint` and the trainer's
     ``--init`` read it; the benchmark builds its torch-eager rows from it.
+    ``config`` (the exported networks' config, e.g. with ``flow_iters``
+    overridden) replaces the recorded one, so the torch rows run what the ONNX runs.
     """
     path_out = Path(path_out)
     ckpt = load_checkpoint(path_in)
     slim = {k: v for k, v in ckpt.items() if k not in ("optimizer", "scheduler", "rng")}
+    if config:
+        slim["config"] = dict(config)
     buf = io.BytesIO()
     torch.save(slim, buf)
     return atomic_write_bytes(path_out, buf.getvalue())
@@ -516,7 +530,7 @@ def export_all(
     if int8:
         _export_int8(nets, report, cfg, train_size, calib_frames, int8_size or tuple(size), on_step)
     if weights_from is not None:
-        save_weights(weights_from, out_dir / WEIGHTS_FILE)
+        save_weights(weights_from, out_dir / WEIGHTS_FILE, config=config)
         report.files["weights"] = WEIGHTS_FILE
     return report
 

@@ -440,3 +440,23 @@ def test_float_inputs_for_excluded_consumers():
 
     x = np.array([0.26, 1.97, -0.5, 3.04], np.float32)  # 8-bit (step 0.1) would round these
     np.testing.assert_array_equal(run_onnx(m.SerializeToString(), {"x": x}), np.floor(x))
+
+
+def test_flow_iters_override_reaches_onnx_metadata_and_weights(tmp_path, exported):
+    """--flow-iters exports a different RAFT iteration count, recorded in flow.onnx and weights.pt."""
+    from effiscene.export.metadata import read_metadata
+    from effiscene.export.onnx_export import load_networks_from_checkpoint
+
+    out = tmp_path / "models"
+    res = CliRunner().invoke(
+        app, ["export", "--ckpt", str(exported[0]), "-o", str(out), "--size", "64x128", "--flow-iters", "3"]
+    )
+    assert res.exit_code == 0, res.output
+    assert read_metadata(out / "flow.onnx")["effiscene.iters"] == "3"
+    assert read_metadata(exported[1] / "flow.onnx")["effiscene.iters"] == "2"  # the checkpoint's
+    back = load_networks_from_checkpoint(out / "weights.pt")
+    assert back["flow"].iters == 3 and back["_config"]["model"]["flow_iters"] == 3
+    res = CliRunner().invoke(
+        app, ["export", "--ckpt", str(exported[0]), "-o", str(tmp_path / "m0"), "--flow-iters", "0"]
+    )
+    assert res.exit_code != 0 and not (tmp_path / "m0").exists()
