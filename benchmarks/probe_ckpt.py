@@ -22,6 +22,7 @@ def main() -> None:
     ap.add_argument("data")
     ap.add_argument("--n", type=int, default=8)
     ap.add_argument("--size", default="128x416")
+    ap.add_argument("--iters", type=int, default=None, help="RAFT iterations (default: the checkpoint's)")
     a = ap.parse_args()
     H, W = (int(v) for v in a.size.lower().split("x"))
     torch.set_num_threads(2)
@@ -31,6 +32,8 @@ def main() -> None:
 
     nets = load_nets(a.ckpt)
     flow_net, depth_net = nets["flow"].eval(), nets["depth"].eval()
+    if a.iters is not None:
+        flow_net.iters = a.iters
     ds = Kitti2015(a.data)
     cl = ClassicalBackend("medium", threads=2)
     rows = []

@@ -96,9 +96,16 @@ def run_bench(
     classical_only: bool = False,
     torch_rows: bool = True,
     int8_rows: bool = True,
+    working_size: tuple[int, int] | str | None = None,
     log: Any = None,
 ) -> dict[str, Any]:
     """Build every pipeline, time it, and return the bench JSON (DESIGN §6 + extras).
+
+    ``working_size``: where the EffiScene rows run their networks: None = ``size``
+    (input and working size alike, the paper's setting), ``"model"`` = the size the
+    flow model declares it was trained at (what ``effiscene infer`` does by default),
+    or an ``(H, W)``. The OpenCV row always works at ``size``. Each row reports its
+    ``working_size``.
 
     Raises:
         ModelError: the models folder lacks a required model (unless ``classical_only``).
@@ -119,6 +126,7 @@ def run_bench(
     left_t, left_t1, right_t, K, baseline = bench_frames(size)
     pipelines: list[tuple[dict[str, Any], Any]] = []
     models = Path(models_dir) if models_dir is not None else default_models_dir()
+    ws = None if working_size == "model" else (size if working_size is None else tuple(working_size))
 
     if not classical_only:
         missing = [model_path(models, k).name for k in REQUIRED_KINDS if not model_path(models, k).is_file()]
@@ -133,14 +141,15 @@ def run_bench(
         if not has_pose:
             notes.append(f"{models}: no pose.onnx, so no EffiScene (-dnn) rows")
         for method, variant in variants:
-            pipe = Pipeline.from_dir(models, threads=threads, variant=variant, working_size=size)
+            pipe = Pipeline.from_dir(models, threads=threads, variant=variant, working_size=ws)
+            ws = pipe.working_size  # "model": the declared size, for the int8 and torch rows too
             pm, sm = _params_from_models(pipe.models, variant)
             pipelines.append(({"method": method, "backend": "onnxruntime", "precision": "fp32",
                                "params_m": pm, "seg_params_m": sm, "providers": pipe.providers}, pipe))
         int8_present = [k for k in ("flow", "depth", "pose") if model_path(models, k, int8=True).is_file()]
         if int8_rows and int8_present:
             for method, variant in variants:
-                pipe = Pipeline.from_dir(models, threads=threads, variant=variant, working_size=size, int8=True)
+                pipe = Pipeline.from_dir(models, threads=threads, variant=variant, working_size=ws, int8=True)
                 pm, sm = _params_from_models(pipe.models, variant)
                 used = [k for k in int8_present if variant == "dnn" or k != "pose"]
                 pipelines.append(({"method": method, "backend": "onnxruntime-int8",
@@ -169,7 +178,7 @@ def run_bench(
                     pm, sm = count_params_m(tb, variant)
                     pipelines.append(({"method": method, "backend": "torch", "precision": "fp32",
                                        "params_m": pm, "seg_params_m": sm, "providers": tb.providers},
-                                      Pipeline(tb, variant=variant, working_size=size)))
+                                      Pipeline(tb, variant=variant, working_size=ws)))
             else:
                 notes.append(f"no torch weights ({src} missing; pass --ckpt): no torch rows")
     classical = ClassicalPipeline(threads=threads, models_dir=models if models.is_dir() else None, working_size=size)
@@ -199,7 +208,7 @@ def run_bench(
             walls[j].append(wall)
             stages[j].append(st)
     rows = []
-    for j, (info, _) in enumerate(pipelines):
+    for j, (info, pipe) in enumerate(pipelines):
         med = float(np.median(walls[j]))
         row = {
             "method": info["method"],
@@ -213,6 +222,7 @@ def run_bench(
             "stages_ms": {k: round(float(np.median([s[k] for s in stages[j]])), 2) for k in STAGES},
             "precision": info["precision"],
             "providers": info["providers"],
+            "working_size": [int(v) for v in pipe.working_size_for(*size)],
         }
         rows.append(row)
     providers: list[str] = []
@@ -244,7 +254,9 @@ def _print_table(result: dict[str, Any]) -> None:
     from rich.table import Table
 
     h, w = result["size"]
-    title = (f"EffiScene complexity (paper Table 5) at {h}x{w}, {result['threads']} threads, "
+    wss = sorted({tuple(r.get("working_size", (h, w))) for r in result["rows"]} - {(h, w)})
+    at = f"{h}x{w}" + (" input, networks at " + ", ".join(f"{a}x{b}" for a, b in wss) if wss else "")
+    title = (f"EffiScene complexity (paper Table 5) at {at}, {result['threads']} threads, "
              f"median of {result['runs']} runs after {result['warmup']} warm-up")
     table = Table(title=title)
 
@@ -283,7 +295,12 @@ def _print_table(result: dict[str, Any]) -> None:
 @guarded
 def bench_cmd(
     fps: Annotated[bool, typer.Option("--fps", help="Measure run time / FPS (Table 5; the default mode).")] = True,
-    size: Annotated[str, typer.Option("--size", help="Input and working size HxW.")] = "256x832",
+    size: Annotated[str, typer.Option("--size", help="Input (and by default working) size HxW.")] = "256x832",
+    working_size: Annotated[
+        Optional[str],
+        typer.Option("--working-size", help="HxW the EffiScene networks run at, or 'model' (the size the "
+                     "flow model was trained at, as `infer` does); default: --size."),
+    ] = None,
     runs: Annotated[int, typer.Option("--runs", min=1, help="Timed runs per row (median reported).")] = 10,
     warmup: Annotated[int, typer.Option("--warmup", min=0, help="Untimed warm-up runs per row.")] = 2,
     threads: ThreadsOpt = 2,
@@ -306,6 +323,12 @@ def bench_cmd(
         hw = parse_hw(size)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--size") from None
+    wsz: tuple[int, int] | str | None = None
+    if working_size is not None:
+        try:
+            wsz = "model" if working_size.strip().lower() == "model" else parse_hw(working_size)
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc), param_hint="--working-size") from None
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch's pool starts (CPU_NOTES)
     la = _load_avg()
     if la and la[0] > max(0.5, 0.25 * (os.cpu_count() or 1)):
@@ -314,6 +337,7 @@ def bench_cmd(
     with err_console.status("benchmarking") as status:
         result = run_bench(size=hw, runs=runs, warmup=warmup, threads=threads, models_dir=models, ckpt=ckpt,
                            classical_only=classical_only, torch_rows=not no_torch, int8_rows=not no_int8,
+                           working_size=wsz,
                            log=lambda m: status.update(f"benchmarking: {m}"))
     _print_table(result)
     if json_out is not None:

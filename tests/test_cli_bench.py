@@ -44,6 +44,7 @@ def test_bench_json(models, tmp_path):
         assert all(v >= 0 for v in r["stages_ms"].values())
         # stages are parts of the whole call (medians of parts may not add up exactly)
         assert sum(r["stages_ms"].values()) <= 2.0 * r["runtime_ms_max"] + 1.0
+        assert r["working_size"] == [64, 192]  # --size is input and working size by default
     # parameters from the model metadata; the torch rows count the same weights
     ort, tch = rows[("EffiScene", "onnxruntime")], rows[("EffiScene", "torch")]
     assert ort["params_m"] == pytest.approx(tch["params_m"]) and ort["params_m"] > 0.5
@@ -97,3 +98,18 @@ def test_bench_int8_rows(models, tmp_path):
 def test_bench_bad_size():
     res = CliRunner().invoke(app, ["bench", "--size", "big"])
     assert res.exit_code != 0 and "HxW" in res.output
+    res = CliRunner().invoke(app, ["bench", "--working-size", "big"])
+    assert res.exit_code != 0 and "HxW" in res.output
+
+
+def test_bench_at_the_models_working_size(models, tmp_path):
+    """--working-size model: the EffiScene rows run at the flow model's declared size (64x128)."""
+    ckpt, out = models
+    js = tmp_path / "bench.json"
+    res = CliRunner().invoke(app, ["bench", "--runs", "1", "--warmup", "0", "--size", "128x256", "--no-torch",
+                                   "--working-size", "model", "--models", str(out), "--threads", "1", "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    rows = {(r["method"], r["backend"]): r for r in json.loads(js.read_text())["rows"]}
+    assert rows[("EffiScene", "onnxruntime")]["working_size"] == [64, 128]
+    assert rows[("OpenCV (DIS + SGBM)", "opencv")]["working_size"] == [128, 256]
+    assert "networks at 64x128" in res.output

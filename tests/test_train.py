@@ -368,3 +368,29 @@ def test_stage2_with_motion_evidence_trains_the_boundary(scenes):
     ev = model._evidence(batch, torch.zeros_like(batch["img1"][:, :2]), torch.zeros_like(batch["img1"][:, :2]))
     assert ev is not None and ev.shape == (batch["img1"].shape[0], 1) + tuple(batch["img1"].shape[2:])
     assert float(ev.max()) == 0.0  # F^r = F^o: the rigid flow explains as well, never evidence
+
+
+def test_depth_only_stage1_and_partial_init_into_a_finer_depthcnn(scenes, tmp_path):
+    """λf = λs = 0 trains DepthCNN alone (no flow forward); init_partial grows out_level 2 → 1."""
+    torch.manual_seed(0)
+    base = tiny_config(1, scenes)
+    src = StageModel(base)
+    from effiscene.train.checkpoint import init_from_checkpoint, net_record
+
+    ckpt = {"nets": {n: net_record(n, net, base.model) for n, net in src.nets().items()}}
+    cfg = tiny_config(1, scenes, model__depth_out_level=1, loss__lambda_f=0.0, loss__lambda_s=0.0)
+    model = StageModel(cfg)
+    with pytest.raises(Exception, match="depth"):
+        init_from_checkpoint(model.nets(), ckpt, source="x")  # strict: the finer level is missing
+    assert init_from_checkpoint(model.nets(), ckpt, source="x", partial=True) == ["flow", "depth", "rfm"]
+    shared = [k for k, v in src.depth.state_dict().items() if k in model.depth.state_dict()]
+    assert len(shared) < len(model.depth.state_dict())  # the new level's estimator is fresh
+    for k in shared:
+        assert torch.equal(model.depth.state_dict()[k], src.depth.state_dict()[k])
+    out = model(_batch(scenes, cfg))
+    assert "L_f" not in out and torch.isfinite(out["L_d"])
+    out["loss"].backward()
+    assert all(p.grad is None for p in model.flow.parameters())  # the flow net never ran
+    assert all(p.grad is not None for p in model.depth.parameters())
+    d = model.depth(_batch(scenes, cfg)["img1"], _batch(scenes, cfg)["right"])
+    assert d.shape[-2:] == tuple(cfg.data.size)

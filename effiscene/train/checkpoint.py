@@ -158,18 +158,32 @@ def load_nets(ckpt: dict[str, Any] | str | PathLike[str]) -> dict[str, nn.Module
     return nets
 
 
-def init_from_checkpoint(nets: dict[str, nn.Module], ckpt: dict[str, Any], source: str = "checkpoint") -> list[str]:
+def init_from_checkpoint(
+    nets: dict[str, nn.Module], ckpt: dict[str, Any], source: str = "checkpoint", partial: bool = False
+) -> list[str]:
     """Load the weights of every network present in ``ckpt`` into ``nets`` (``--init``).
 
     Networks the checkpoint lacks keep their fresh weights (e.g. RfM when
     starting stage 2 from a stage-1 run that did not save it). A shape or
-    key mismatch (another kind or preset) raises ``ModelError`` naming it.
-    Returns the names loaded.
+    key mismatch (another kind or preset) raises ``ModelError`` naming it,
+    unless ``partial`` (config ``init_partial``, for a grown architecture such
+    as DepthCNN with one more output level): then every tensor whose name and
+    shape match is loaded, the rest keep their fresh weights, and at least
+    half of each network's tensors must match. Returns the names loaded.
     """
     loaded = []
     for name, net in nets.items():
         rec = ckpt.get("nets", {}).get(name)
         if rec is None:
+            continue
+        if partial:
+            own = net.state_dict()
+            take = {k: v for k, v in rec["state_dict"].items() if k in own and tuple(own[k].shape) == tuple(v.shape)}
+            if len(take) < len(own) / 2:
+                raise ModelError(source, f"the {name} network shares only {len(take)} of {len(own)} tensors with this config")
+            own.update(take)
+            net.load_state_dict(own)
+            loaded.append(name)
             continue
         try:
             net.load_state_dict(rec["state_dict"])

@@ -52,7 +52,8 @@ class ModelConfig:
 
     ``flow_kind``: ``"raft"`` or ``"pwc"``; ``flow_preset`` / ``depth_preset``:
     ``"small"`` or ``"full"``; ``flow_iters``: RAFT refinements (None = the
-    preset's); ``rfm_alpha``: hardness α of M_R; ``rfm_evidence_tau`` /
+    preset's); ``depth_out_level``: finest pyramid level DepthCNN estimates
+    (None = the preset's 2 = 1/4 resolution; 1 = 1/2); ``rfm_alpha``: hardness α of M_R; ``rfm_evidence_tau`` /
     ``rfm_evidence_delta``: the motion-evidence rule of :mod:`effiscene.rfm.evidence`
     (tau 0 = off, the paper's layer; the second-round models use 0.03 / 0.01); ``pose``: ``"pnp"`` (PnP-RANSAC
     on detached F^o and D, as in the paper) or ``"posenet"`` (the −dnn
@@ -64,6 +65,7 @@ class ModelConfig:
     flow_preset: str = "small"
     flow_iters: int | None = None
     depth_preset: str = "small"
+    depth_out_level: int | None = None
     rfm_alpha: float = 20.0
     rfm_evidence_tau: float = 0.0
     rfm_evidence_delta: float = 0.01
@@ -177,6 +179,7 @@ class TrainConfig:
     seed: int = 0
     device: str = "auto"
     init: str | None = None
+    init_partial: bool = False
     threads: int = 0
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)

@@ -90,7 +90,10 @@ def build_nets(model_cfg: Any) -> dict[str, nn.Module]:
     kw = {} if model_cfg.flow_iters is None or model_cfg.flow_kind != "raft" else {"iters": int(model_cfg.flow_iters)}
     nets: dict[str, nn.Module] = {
         "flow": build_flow_net(model_cfg.flow_kind, model_cfg.flow_preset, **kw),
-        "depth": build_depth_net(model_cfg.depth_preset),
+        "depth": build_depth_net(
+            model_cfg.depth_preset,
+            **({} if model_cfg.depth_out_level is None else {"out_level": int(model_cfg.depth_out_level)}),
+        ),
         "rfm": build_rfm(
             alpha=float(model_cfg.rfm_alpha),
             evidence_tau=float(model_cfg.rfm_evidence_tau),
@@ -240,6 +243,12 @@ class StageModel(nn.Module):
 
     def _stage1(self, b: dict[str, Tensor]) -> dict[str, Tensor]:
         lc = self.loss_cfg
+        if not (lc.lambda_f or lc.lambda_s) and self.pose is None:  # DepthCNN alone: skip the flow net
+            disp_l, disp_r = self._disp_both(b["img1"], b["right"])
+            return depth_losses(
+                b["img1"], b["right"], disp_l, disp_r, lambda_rho=lc.lambda_rho,
+                smooth_weight=lc.depth_smooth, lr_weight=lc.depth_lr, smooth_beta=lc.smooth_beta,
+            )
         fw, bw = self._flows_train(b["img1"], b["img2"])
         fw_l, bw_l, gamma = self._seq_loss_inputs(fw, bw)
         out = flow_losses(

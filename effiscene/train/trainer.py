@@ -188,7 +188,7 @@ def _train(config, out: Path, resume: bool, on_step, on_val, info: DistInfo) -> 
     _seed_all(config.seed)
     nets = build_nets(config.model)
     if config.init and ckpt is None:
-        init_from_checkpoint(nets, load_checkpoint(config.init), source=config.init)
+        init_from_checkpoint(nets, load_checkpoint(config.init), source=config.init, partial=bool(config.init_partial))
     model = StageModel(config, nets).to(device)
     opt = make_optimizer(model, config)
     sched = make_scheduler(opt, config)
