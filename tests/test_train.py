@@ -394,3 +394,25 @@ def test_depth_only_stage1_and_partial_init_into_a_finer_depthcnn(scenes, tmp_pa
     assert all(p.grad is not None for p in model.depth.parameters())
     d = model.depth(_batch(scenes, cfg)["img1"], _batch(scenes, cfg)["right"])
     assert d.shape[-2:] == tuple(cfg.data.size)
+
+
+def test_merge_checkpoints_takes_a_network_and_its_config(scenes, tmp_path):
+    from effiscene.train.checkpoint import load_checkpoint, load_nets, merge_checkpoints, save_checkpoint
+
+    torch.manual_seed(0)
+    a_cfg = tiny_config(1, scenes)
+    b_cfg = tiny_config(1, scenes, model__depth_out_level=1)
+    a, b = StageModel(a_cfg), StageModel(b_cfg)
+    save_checkpoint(tmp_path / "a.ckpt", nets=a.nets(), config=a_cfg, step=3)
+    save_checkpoint(tmp_path / "b.ckpt", nets=b.nets(), config=b_cfg, step=5)
+    out = merge_checkpoints(tmp_path / "a.ckpt", {"depth": tmp_path / "b.ckpt"}, tmp_path / "m.ckpt")
+    m = load_checkpoint(out)
+    assert m["config"]["model"]["depth_out_level"] == 1 and "optimizer" not in m
+    nets = load_nets(m)
+    for k, v in nets["depth"].state_dict().items():
+        assert torch.equal(v, b.depth.state_dict()[k])
+    for k, v in nets["flow"].state_dict().items():
+        assert torch.equal(v, a.flow.state_dict()[k])
+    with pytest.raises(ValueError, match="unknown network"):
+        merge_checkpoints(tmp_path / "a.ckpt", {"nope": tmp_path / "b.ckpt"}, tmp_path / "x.ckpt")
+    assert not (tmp_path / "x.ckpt").exists()

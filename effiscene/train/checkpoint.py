@@ -192,3 +192,48 @@ def init_from_checkpoint(
             raise ModelError(source, f"the {name} network does not match this config ({first})") from None
         loaded.append(name)
     return loaded
+
+
+#: Model-config keys that belong to each network (copied with it by :func:`merge_checkpoints`).
+NET_CONFIG_KEYS = {
+    "flow": ("flow_kind", "flow_preset", "flow_iters"),
+    "depth": ("depth_preset", "depth_out_level"),
+    "rfm": ("rfm_alpha", "rfm_evidence_tau", "rfm_evidence_delta"),
+    "pose": ("pose",),
+}
+
+
+def merge_checkpoints(
+    base: str | PathLike[str], take: dict[str, str | PathLike[str]], out: str | PathLike[str]
+) -> Path:
+    """Write ``out``: checkpoint ``base`` with some networks taken from others (atomically).
+
+    ``take`` maps a network name (``"flow"``, ``"depth"``, ``"rfm"``, ``"pose"``) to the
+    checkpoint it comes from; its weights and its model-config keys
+    (:data:`NET_CONFIG_KEYS`) replace the base's. Optimiser, scheduler and RNG states
+    are dropped (the result is meant for ``--init``). E.g. the second round's flow from
+    one run and its DepthCNN from a depth-only run. The result loads with
+    :func:`load_nets` (checked before writing).
+    """
+    ckpt = load_checkpoint(base)
+    merged = {k: v for k, v in ckpt.items() if k not in ("optimizer", "scheduler", "rng")}
+    merged["nets"] = dict(ckpt["nets"])
+    merged["config"] = dict(ckpt["config"])
+    merged["config"]["model"] = dict(ckpt["config"].get("model", {}))
+    merged["merged_from"] = {"base": str(base), **{k: str(v) for k, v in take.items()}}
+    for name, src in take.items():
+        if name not in NET_CONFIG_KEYS:
+            raise ValueError(f"unknown network {name!r}; expected one of {sorted(NET_CONFIG_KEYS)}")
+        other = load_checkpoint(src)
+        rec = other.get("nets", {}).get(name)
+        if rec is None:
+            raise ModelError(src, f"holds no {name} network")
+        merged["nets"][name] = rec
+        om = other.get("config", {}).get("model", {})
+        for key in NET_CONFIG_KEYS[name]:
+            if key in om:
+                merged["config"]["model"][key] = om[key]
+    load_nets(merged)  # refuse a merge whose networks do not fit the merged config
+    buf = io.BytesIO()
+    torch.save(merged, buf)
+    return atomic_write_bytes(Path(out), buf.getvalue())
