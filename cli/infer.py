@@ -101,6 +101,7 @@ def build_pipeline(
     int8: bool = False,
     size: tuple[int, int] | None = None,
     pnp_mask: str = "photometric",
+    evidence: bool | None = None,
 ):
     """The ONNX pipeline from ``models`` (default models folder), or the OpenCV classical one."""
     if variant not in ("pnp", "dnn"):
@@ -110,7 +111,9 @@ def build_pipeline(
             raise InputError(None, "--classical has no pose network: use --variant pnp")
         from effiscene.runtime import ClassicalPipeline
 
-        return ClassicalPipeline(threads=threads, models_dir=models, working_size=size, pnp_mask=pnp_mask)
+        return ClassicalPipeline(
+            threads=threads, models_dir=models, working_size=size, pnp_mask=pnp_mask, evidence=evidence
+        )
     from effiscene.runtime import Pipeline
 
     return Pipeline.from_dir(
@@ -120,6 +123,7 @@ def build_pipeline(
         working_size=size,
         int8=int8,
         pnp_mask=pnp_mask,
+        evidence=evidence,
     )
 
 
@@ -185,6 +189,11 @@ def infer(
     pnp_mask: Annotated[
         str, typer.Option("--pnp-mask", help="PnP point filter: photometric, fb (2nd flow pass) or none.")
     ] = "photometric",
+    rfm_evidence: Annotated[
+        Optional[bool],
+        typer.Option("--rfm-evidence/--no-rfm-evidence", help="RfM motion-evidence rule on / off (paper's layer); "
+                     "default: as the rfm_boundary model declares (always on for --classical)."),
+    ] = None,
     json_path: JsonOpt = None,
 ) -> None:
     """Flow, depth, camera pose and motion segmentation of a stereo frame pair.
@@ -211,7 +220,7 @@ def infer(
         kitti = Path(kitti)
         if not kitti.is_dir():
             raise InputError(kitti, "no such dataset folder")
-        pipeline = build_pipeline(models, threads, variant, classical, int8, work, pnp_mask)
+        pipeline = build_pipeline(models, threads, variant, classical, int8, work, pnp_mask, rfm_evidence)
         from effiscene.runtime import predict_kitti
 
         with staged_output(out) as tmp:
@@ -243,7 +252,7 @@ def infer(
         raise InputError(None, f"missing {' '.join(missing)}: give LEFT_T LEFT_T1 RIGHT_T, or --kitti ROOT")
     K, B = resolve_calibration(calib, fx, fy, cx, cy, baseline)
     imgs = _read_pair(left_t, left_t1, right_t)  # type: ignore[arg-type]
-    pipeline = build_pipeline(models, threads, variant, classical, int8, work, pnp_mask)
+    pipeline = build_pipeline(models, threads, variant, classical, int8, work, pnp_mask, rfm_evidence)
     result = pipeline(imgs[0], imgs[1], imgs[2], K, B)
     from effiscene.runtime.writer import build_report, write_result
 

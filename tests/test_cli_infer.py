@@ -228,3 +228,20 @@ def test_kitti_layout_with_progress(scene, tmp_path):
 def test_kitti_missing_root(tmp_path):
     res = runner.invoke(app, ["infer", "--kitti", str(tmp_path / "none"), "-o", str(tmp_path / "o"), "--classical"])
     assert res.exit_code != 0 and "none" in res.output and _no_output_left(tmp_path / "o")
+
+
+def test_rfm_evidence_switch_reaches_the_report(tmp_path):
+    """--classical applies the motion-evidence rule by default; --no-rfm-evidence is the paper's layer."""
+    ex = Path(__file__).resolve().parents[1] / "examples"
+    args = [str(ex / "left_t.png"), str(ex / "left_t1.png"), str(ex / "right_t.png"), "--calib", str(ex / "calib.txt"),
+            "--classical", "--size", "128x416"]
+    reps = {}
+    for flag in ("--rfm-evidence", "--no-rfm-evidence"):
+        out = tmp_path / flag.strip("-")
+        res = CliRunner().invoke(app, ["infer", *args, flag, "-o", str(out)])
+        assert res.exit_code == 0, res.output
+        reps[flag] = json.loads((out / "report.json").read_text())
+    on, off = reps["--rfm-evidence"], reps["--no-rfm-evidence"]
+    assert on["rfm_evidence"]["tau"] == 0.03 and 0.0 < on["rfm_evidence"]["fraction"] < 1.0
+    assert off["rfm_evidence"] is None
+    assert on["moving_fraction"] < off["moving_fraction"]  # occlusions no longer read as motion

@@ -142,6 +142,10 @@ class Pipeline:
         photo_thresh: mean absolute RGB difference accepted by the photometric mask.
         pnp_kwargs: extra keyword arguments of ``effiscene.geometry.pnp.pnp_from_flow``
             (``step``, ``reproj_px``, ``iterations``, ``min_inliers``, ``max_depth``, ``seed``).
+        evidence: the RfM motion-evidence rule (:mod:`effiscene.rfm.evidence`): None = as
+            the backend declares (the boundary model's ``evidence_tau``; on for the OpenCV
+            peer), False = off (the paper's layer, for ablations), True = on (the
+            backend's tau / delta, else the defaults).
     """
 
     def __init__(
@@ -152,6 +156,7 @@ class Pipeline:
         pnp_mask: str = "photometric",
         photo_thresh: float = 0.1,
         pnp_kwargs: dict[str, Any] | None = None,
+        evidence: bool | None = None,
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
@@ -168,6 +173,19 @@ class Pipeline:
         self.pnp_mask = pnp_mask
         self.photo_thresh = float(photo_thresh)
         self.pnp_kwargs = dict(pnp_kwargs or {})
+        self.evidence = evidence
+
+    @property
+    def evidence_rule(self) -> tuple[float, float] | None:
+        """``(tau, delta)`` of the motion-evidence rule this pipeline applies, or None."""
+        declared = getattr(self.backend, "rfm_evidence", None)
+        if self.evidence is None:
+            return declared
+        if not self.evidence:
+            return None
+        from effiscene.rfm.evidence import EVIDENCE_DELTA, EVIDENCE_TAU
+
+        return declared or (EVIDENCE_TAU, EVIDENCE_DELTA)
 
     # ------------------------------------------------------------------ construction
 
@@ -339,9 +357,9 @@ class Pipeline:
         # 256x832), since the results must be copied before they leave the call.
         # The "rfm" lap is the whole call; "fusion" (≈ 0) keeps the timing keys.
         b = self.backend
-        evidence = None
-        if b.rfm_evidence is not None:  # where F^o is evidence of motion (effiscene.rfm.evidence)
-            evidence = motion_evidence(I_t, I_t1, flow_o, flow_r, *b.rfm_evidence)
+        evidence, rule = None, self.evidence_rule
+        if rule is not None:  # where F^o is evidence of motion (effiscene.rfm.evidence)
+            evidence = motion_evidence(I_t, I_t1, flow_o, flow_r, *rule)
         res = rfm.rfm_fuse(
             flow_o, flow_r, valid_r, b.boundary, alpha=b.rfm_alpha, q=b.rfm_q, floor_px=b.rfm_floor_px,
             evidence=evidence,
@@ -379,6 +397,8 @@ class Pipeline:
             rigidity=rig_in,
             motion=(1.0 - rig_in).astype(np.float32),
             g=g,
+            rfm_evidence=rule,
+            evidence_fraction=1.0 if evidence is None else float(np.count_nonzero(evidence)) / evidence.size,
             timings_ms=tm,
             providers=self.providers,
             models=self.models,

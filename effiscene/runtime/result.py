@@ -32,6 +32,9 @@ class SceneResult:
         rigidity: ``(H, W)`` float32 rigid map ``M_R`` in [0, 1] (1 = static).
         motion: ``(H, W)`` float32 motion map ``S = 1 − M_R`` (1 = moving).
         g: the RfM boundary value used for this pair.
+        rfm_evidence: ``(tau, delta)`` of the motion-evidence rule applied, or None (the
+            paper's layer); ``evidence_fraction``: share of working-size pixels with
+            evidence of motion (1.0 without the rule).
         timings_ms: milliseconds per stage, keys :data:`TIMING_KEYS`.
         providers: onnxruntime execution providers actually used (empty for non-ONNX backends).
         models: per model kind, its metadata (name, version, …) for the report.
@@ -54,6 +57,8 @@ class SceneResult:
     rigidity: np.ndarray
     motion: np.ndarray
     g: float
+    rfm_evidence: tuple[float, float] | None = None
+    evidence_fraction: float = 1.0
     timings_ms: dict[str, float] = field(default_factory=dict)
     providers: list[str] = field(default_factory=list)
     models: dict[str, dict[str, Any]] = field(default_factory=dict)
@@ -82,6 +87,9 @@ class SceneResult:
             "pose_valid": bool(self.pose_valid),
             "pnp_inliers": int(self.pnp_inliers),
             "g": float(self.g),
+            "rfm_evidence": None if self.rfm_evidence is None else {
+                "tau": float(self.rfm_evidence[0]), "delta": float(self.rfm_evidence[1]),
+                "fraction": round(float(self.evidence_fraction), 4)},
             "moving_fraction": float(np.mean(self.moving)) if self.motion.size else 0.0,
             "timings_ms": {k: round(float(v), 3) for k, v in self.timings_ms.items()},
             "providers": list(self.providers),
