@@ -38,8 +38,8 @@ __all__ = ["register", "bench_cmd", "run_bench", "bench_frames", "PAPER_ROW", "S
 PAPER_ROW = {"method": "EffiScene (paper)", "device": "P40 GPU", "runtime_ms": 93.0, "fps": 10.74,
              "params_m": None, "seg_params_m": 0.0032}
 #: Stage keys of ``stages_ms`` (DESIGN §6, plus ``io``).
-STAGES = ("flow", "depth", "pose", "rigid", "rfm", "fusion", "io")
-_PIPE_STAGES = ("flow", "depth", "pose", "rigid", "rfm", "fusion")
+STAGES = ("flow", "depth", "pose", "rigid", "evidence", "rfm", "fusion", "io")
+_PIPE_STAGES = ("flow", "depth", "pose", "rigid", "evidence", "rfm", "fusion")
 
 
 def bench_frames(size: tuple[int, int], seed: int = 7) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:

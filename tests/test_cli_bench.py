@@ -15,7 +15,7 @@ from test_export import build_models  # noqa: E402  (same session cache: one exp
 
 ROW_KEYS = {"method", "backend", "runtime_ms", "runtime_ms_min", "runtime_ms_max", "fps", "params_m",
             "seg_params_m", "stages_ms"}
-STAGE_KEYS = {"flow", "depth", "pose", "rigid", "rfm", "fusion"}
+STAGE_KEYS = {"flow", "depth", "pose", "rigid", "evidence", "rfm", "fusion"}
 
 
 @pytest.fixture(scope="module")

@@ -25,10 +25,11 @@ Steps (DESIGN §1), with the stage names of ``timings_ms``:
      1128 ms with ``"fb"`` against 606 ms with ``"photometric"``), so it is opt-in;
    - ``"none"``: every pixel with valid depth (RANSAC alone rejects outliers).
 6. ``rigid``: F^r from depth, pose and K (eq. 2);
-7. ``rfm``: where the backend declares a motion-evidence rule (the boundary
-   model's ``evidence_tau`` / ``evidence_delta``; always for the OpenCV peer),
-   ``evidence = motion_evidence(I_t, I_t+1, F^o, F^r)`` (:mod:`effiscene.rfm.evidence`:
-   F^o explains the pixel photometrically and better than F^r); then
+7. ``evidence`` (its own timing key): where the backend declares a motion-evidence
+   rule (the boundary model's ``evidence_tau`` / ``evidence_delta``; always for the
+   OpenCV peer), ``evidence = motion_evidence(I_t, I_t+1, F^o, F^r)``
+   (:mod:`effiscene.rfm.evidence`: F^o explains the pixel photometrically and better
+   than F^r); then ``rfm``:
    C_F = residual_map(F^o, F^r) = r / (r + s) over the evidence pixels (s = the
    q-quantile of the residual r, at least floor_px), h = soft_histogram(C_F),
    g = boundary(h), M_R = rigid_map(C_F, g, α) with the boundary model's α, q and
@@ -360,6 +361,7 @@ class Pipeline:
         evidence, rule = None, self.evidence_rule
         if rule is not None:  # where F^o is evidence of motion (effiscene.rfm.evidence)
             evidence = motion_evidence(I_t, I_t1, flow_o, flow_r, *rule)
+        t0 = lap("evidence", t0)
         res = rfm.rfm_fuse(
             flow_o, flow_r, valid_r, b.boundary, alpha=b.rfm_alpha, q=b.rfm_q, floor_px=b.rfm_floor_px,
             evidence=evidence,

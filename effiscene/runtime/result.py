@@ -10,7 +10,7 @@ import numpy as np
 __all__ = ["SceneResult", "TIMING_KEYS"]
 
 #: Keys of :attr:`SceneResult.timings_ms`, in pipeline order ("total" is the wall time of the call).
-TIMING_KEYS = ("flow", "depth", "pose", "rigid", "rfm", "fusion", "resize", "total")
+TIMING_KEYS = ("flow", "depth", "pose", "rigid", "evidence", "rfm", "fusion", "resize", "total")
 
 
 @dataclass
