@@ -30,4 +30,4 @@ run 1 configs/ship/stage1_depth.toml runs/r2_depth2 "$STEPSD"  --init runs/r2_s1
 [ -f runs/r2_merged.ckpt ] || python configs/ship/merge_nets.py runs/r2_merged.ckpt runs/r2_s1/last.ckpt depth=runs/r2_depth2/last.ckpt
 run 2 configs/ship/stage2_ev.toml    runs/r2_s2     "$STEPS2"  --init runs/r2_merged.ckpt
 run 3 configs/ship/stage3_ev.toml    runs/r2_s3     "$STEPS3"  --init runs/r2_s2/last.ckpt
-effiscene export --ckpt runs/r2_s3/last.ckpt -o models/ --size 128x416 --int8 --calib-data data/synth_val
+effiscene export --ckpt runs/r2_s3/last.ckpt -o models/ --size 128x416 --int8 --calib-data data/synth_train  # calibration images from training data, never validation
