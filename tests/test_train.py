@@ -416,3 +416,19 @@ def test_merge_checkpoints_takes_a_network_and_its_config(scenes, tmp_path):
     with pytest.raises(ValueError, match="unknown network"):
         merge_checkpoints(tmp_path / "a.ckpt", {"nope": tmp_path / "b.ckpt"}, tmp_path / "x.ckpt")
     assert not (tmp_path / "x.ckpt").exists()
+
+
+def test_depth_pyramid_override_builds_a_shallower_depthcnn_and_inits_partially(scenes):
+    from effiscene.train.checkpoint import init_from_checkpoint, net_record
+
+    torch.manual_seed(0)
+    base = tiny_config(1, scenes)
+    src = StageModel(base)
+    ckpt = {"nets": {"depth": net_record("depth", src.depth, base.model)}}
+    cfg = tiny_config(1, scenes, model__depth_pyramid=[16, 32, 48], model__depth_coarse_disp=6)
+    model = StageModel(cfg)
+    assert model.depth.config.pyramid == (16, 32, 48) and model.depth.config.coarse_disp == 6
+    assert model.depth.size_divisor == 8
+    assert init_from_checkpoint(model.nets(), ckpt, partial=True) == ["depth"]
+    k = next(k for k in model.depth.state_dict() if k.startswith("pyramid") or "features" in k or "fpn" in k)
+    assert torch.equal(model.depth.state_dict()[k], src.depth.state_dict()[k])

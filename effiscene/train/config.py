@@ -53,7 +53,10 @@ class ModelConfig:
     ``flow_kind``: ``"raft"`` or ``"pwc"``; ``flow_preset`` / ``depth_preset``:
     ``"small"`` or ``"full"``; ``flow_iters``: RAFT refinements (None = the
     preset's); ``depth_out_level``: finest pyramid level DepthCNN estimates
-    (None = the preset's 2 = 1/4 resolution; 1 = 1/2); ``rfm_alpha``: hardness α of M_R; ``rfm_evidence_tau`` /
+    (None = the preset's 2 = 1/4 resolution; 1 = 1/2); ``depth_pyramid`` /
+    ``depth_coarse_disp``: DepthCNN's feature channels per level and the largest
+    disparity of its coarsest level, in that level's pixels (None = the preset's
+    5 levels, 10); ``rfm_alpha``: hardness α of M_R; ``rfm_evidence_tau`` /
     ``rfm_evidence_delta``: the motion-evidence rule of :mod:`effiscene.rfm.evidence`
     (tau 0 = off, the paper's layer; the second-round models use 0.03 / 0.01); ``pose``: ``"pnp"`` (PnP-RANSAC
     on detached F^o and D, as in the paper) or ``"posenet"`` (the −dnn
@@ -66,6 +69,8 @@ class ModelConfig:
     flow_iters: int | None = None
     depth_preset: str = "small"
     depth_out_level: int | None = None
+    depth_pyramid: list[int] | None = None
+    depth_coarse_disp: int | None = None
     rfm_alpha: float = 20.0
     rfm_evidence_tau: float = 0.0
     rfm_evidence_delta: float = 0.01

@@ -83,6 +83,18 @@ def trainable_names(stage: int, pose: str = "pnp") -> tuple[str, ...]:
     raise ValueError(f"stage must be 1, 2 or 3, got {stage}")
 
 
+def _depth_overrides(model_cfg: Any) -> dict[str, Any]:
+    """DepthConfig overrides from the model config's ``depth_*`` keys (None = the preset's)."""
+    kw: dict[str, Any] = {}
+    if getattr(model_cfg, "depth_out_level", None) is not None:
+        kw["out_level"] = int(model_cfg.depth_out_level)
+    if getattr(model_cfg, "depth_pyramid", None) is not None:
+        kw["pyramid"] = tuple(int(c) for c in model_cfg.depth_pyramid)
+    if getattr(model_cfg, "depth_coarse_disp", None) is not None:
+        kw["coarse_disp"] = int(model_cfg.depth_coarse_disp)
+    return kw
+
+
 def build_nets(model_cfg: Any) -> dict[str, nn.Module]:
     """The networks of a :class:`~effiscene.train.config.ModelConfig` (fresh weights)."""
     from effiscene.nn.factory import build_depth_net, build_flow_net, build_pose_net, build_rfm
@@ -90,10 +102,7 @@ def build_nets(model_cfg: Any) -> dict[str, nn.Module]:
     kw = {} if model_cfg.flow_iters is None or model_cfg.flow_kind != "raft" else {"iters": int(model_cfg.flow_iters)}
     nets: dict[str, nn.Module] = {
         "flow": build_flow_net(model_cfg.flow_kind, model_cfg.flow_preset, **kw),
-        "depth": build_depth_net(
-            model_cfg.depth_preset,
-            **({} if model_cfg.depth_out_level is None else {"out_level": int(model_cfg.depth_out_level)}),
-        ),
+        "depth": build_depth_net(model_cfg.depth_preset, **_depth_overrides(model_cfg)),
         "rfm": build_rfm(
             alpha=float(model_cfg.rfm_alpha),
             evidence_tau=float(model_cfg.rfm_evidence_tau),
