@@ -432,3 +432,18 @@ def test_depth_pyramid_override_builds_a_shallower_depthcnn_and_inits_partially(
     assert init_from_checkpoint(model.nets(), ckpt, partial=True) == ["depth"]
     k = next(k for k in model.depth.state_dict() if k.startswith("pyramid") or "features" in k or "fpn" in k)
     assert torch.equal(model.depth.state_dict()[k], src.depth.state_dict()[k])
+
+
+def test_depth_update_linear_is_configurable_and_keeps_disparities_positive(scenes):
+    torch.manual_seed(0)
+    cfg = tiny_config(1, scenes, model__depth_update="linear")
+    model = StageModel(cfg)
+    assert model.depth.config.update == "linear"
+    b = _batch(scenes, cfg)
+    levels = model.depth.forward_train(b["img1"], b["right"])
+    assert float(levels[-1].min()) > 0  # the output stays positive
+    default = StageModel(tiny_config(1, scenes))
+    assert default.depth.config.update == "softplus"  # the first round's networks load unchanged
+    cfg.model.depth_update = "cubic"
+    with pytest.raises(ValueError, match="depth_update"):
+        StageModel(cfg)

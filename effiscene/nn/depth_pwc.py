@@ -58,7 +58,14 @@ class DepthConfig:
     ``pyramid``: channels at levels 1..L; ``out_level``: finest level
     estimated (2 = 1/4); ``coarse_disp``: largest disparity searched at the
     coarsest level, in that level's pixels (8 at 1/32 = 256 input pixels);
-    ``search_radius``: ± residual search at finer levels.
+    ``search_radius``: ± residual search at finer levels; ``update``: how a level's
+    residual is applied, ``"softplus"`` (``softplus(d + Δ)`` at every level: the first
+    round's networks) or ``"linear"`` (``d + Δ``; only the output goes through a
+    sharp ``softplus(β = 20)``, ≈ ReLU but positive with no dead units).
+    ``softplus`` is at least 0.69 level pixels (22 input pixels at 1/32) and its
+    gradient vanishes below that, so small (far) disparities could only be reached
+    through saturated units: trained DepthCNNs stalled at a photometric loss 7× the
+    ground truth's; ``linear`` has a unit gradient everywhere.
 
     Channel counts are chosen so every convolution's input is a multiple of 4
     (``coarse_disp + 1 + C + 1`` and ``2·search_radius + 1 + C + 1`` with C a
@@ -73,6 +80,7 @@ class DepthConfig:
     estimator: tuple[int, ...] = (48, 32, 32)
     context: tuple[int, ...] = (32, 32, 32)
     context_dilations: tuple[int, ...] = (1, 2, 4)
+    update: str = "softplus"
     preset: str = field(default="small", compare=False)
 
     @staticmethod
@@ -141,11 +149,16 @@ class DepthCNN(nn.Module):
                 cost = correlation_1d(fl, warped, self.fine_disps)
             cost = F.leaky_relu(cost, 0.1)
             feat, delta = self.estimators[i](torch.cat([cost, fl, disp_in], dim=1))
-            disp = F.softplus(disp_in + delta)
+            disp = self._update(disp_in + delta, last=False)
             disps.append(disp)
-        disp = F.softplus(disp + self.context(feat))
+        disp = self._update(disp + self.context(feat), last=True)
         disps.append(disp)
         return disps
+
+    def _update(self, x: Tensor, last: bool) -> Tensor:
+        if self.config.update == "softplus":
+            return F.softplus(x)
+        return F.softplus(x, beta=20.0) if last else x  # ≈ ReLU, > 0, no dead units
 
     def forward_train(self, left: Tensor, right: Tensor) -> list[Tensor]:
         """Left disparity of every level (coarsest first, last = final), each ``(B, 1, H, W)``, input pixels."""

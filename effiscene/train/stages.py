@@ -92,6 +92,10 @@ def _depth_overrides(model_cfg: Any) -> dict[str, Any]:
         kw["pyramid"] = tuple(int(c) for c in model_cfg.depth_pyramid)
     if getattr(model_cfg, "depth_coarse_disp", None) is not None:
         kw["coarse_disp"] = int(model_cfg.depth_coarse_disp)
+    if getattr(model_cfg, "depth_update", None) is not None:
+        if model_cfg.depth_update not in ("softplus", "linear"):
+            raise ValueError(f"model.depth_update must be 'softplus' or 'linear', got {model_cfg.depth_update!r}")
+        kw["update"] = str(model_cfg.depth_update)
     return kw
 
 
