@@ -60,12 +60,14 @@ class DepthConfig:
     coarsest level, in that level's pixels (8 at 1/32 = 256 input pixels);
     ``search_radius``: ± residual search at finer levels; ``update``: how a level's
     residual is applied, ``"softplus"`` (``softplus(d + Δ)`` at every level: the first
-    round's networks) or ``"linear"`` (``d + Δ``; only the output goes through a
-    sharp ``softplus(β = 20)``, ≈ ReLU but positive with no dead units).
+    round's networks) or ``"linear"`` (``d + Δ``; only the output goes through the
+    softplus, at 1/4 resolution where the disparities are 0.5–6 level pixels).
     ``softplus`` is at least 0.69 level pixels (22 input pixels at 1/32) and its
     gradient vanishes below that, so small (far) disparities could only be reached
     through saturated units: trained DepthCNNs stalled at a photometric loss 7× the
-    ground truth's; ``linear`` has a unit gradient everywhere.
+    ground truth's; ``linear`` has a unit gradient through the levels. (A sharp
+    softplus(β = 20) on the output too killed a network started from softplus
+    weights: every output went to 0 in 10 steps.)
 
     Channel counts are chosen so every convolution's input is a multiple of 4
     (``coarse_disp + 1 + C + 1`` and ``2·search_radius + 1 + C + 1`` with C a
@@ -158,7 +160,7 @@ class DepthCNN(nn.Module):
     def _update(self, x: Tensor, last: bool) -> Tensor:
         if self.config.update == "softplus":
             return F.softplus(x)
-        return F.softplus(x, beta=20.0) if last else x  # ≈ ReLU, > 0, no dead units
+        return F.softplus(x) if last else x
 
     def forward_train(self, left: Tensor, right: Tensor) -> list[Tensor]:
         """Left disparity of every level (coarsest first, last = final), each ``(B, 1, H, W)``, input pixels."""
