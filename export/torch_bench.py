@@ -79,6 +79,8 @@ class TorchBackend(Backend):
         self.rfm_alpha = float(getattr(rfm, "alpha", DEFAULT_ALPHA))
         self.rfm_q = float(getattr(rfm, "q", getattr(rfm, "residual_q", DEFAULT_RESIDUAL_Q)))
         self.rfm_floor_px = float(getattr(rfm, "floor_px", DEFAULT_FLOOR_PX))
+        tau = float(getattr(rfm, "evidence_tau", 0.0))  # the same RfM as the exported model's metadata
+        self.rfm_evidence = (tau, float(getattr(rfm, "evidence_delta", 0.01))) if tau > 0 else None
         self.providers = [f"torch {torch.__version__} CPU ({torch.get_num_threads()} threads)"]
         self.params = {
             "flow": count_params(nets["flow"]),

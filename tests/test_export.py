@@ -338,6 +338,7 @@ def test_torch_backend_matches_onnx_backend(exported):
     assert tb.boundary(h) == pytest.approx(ob.boundary(h), abs=1e-5)
     assert tb.size_divisor == ob.size_divisor and tb.has_pose
     assert tb.params["rfm_boundary"] == 3265
+    assert tb.rfm_evidence == ob.rfm_evidence  # the same RfM rule in both rows (off for this checkpoint)
 
 
 def _kitti_layout(root: Path, n: int, size: tuple[int, int]) -> Path:

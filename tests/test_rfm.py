@@ -553,3 +553,18 @@ def test_motion_evidence_torch_twin_and_rfm_layer_match_numpy():
     ro = valid & ~ev_np
     assert (M[0, 0].numpy()[ro] == 1.0).all()
     np.testing.assert_allclose(M[0, 0].numpy()[valid], res.M_R[valid], atol=1e-4)
+
+
+def test_quantile_exact_with_a_block_of_invalid_zeros():
+    """Many invalid pixels in one block (the degenerate introselect case) keep the exact quantile."""
+    from effiscene.rfm.numpy_ops import RfmWorkspace, _linear_quantile
+
+    rng = np.random.default_rng(4)
+    N = 256 * 320
+    r = np.abs(rng.normal(0, 1, N)).astype(np.float32)
+    r[rng.random(N) < 0.01] = 0.0  # a few valid exact zeros too
+    n_inv = int(0.69 * N)
+    r[:n_inv] = 0.0
+    vals = np.sort(r[n_inv:]).astype(np.float64)
+    for q in (0.0, 0.001, 0.5, 0.99, 1.0):
+        assert _linear_quantile(r, n_inv, N - n_inv, q, RfmWorkspace()) == float(np.quantile(vals, q)), q

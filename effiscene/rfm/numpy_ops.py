@@ -127,8 +127,9 @@ def _work_dtype(*arrays: np.ndarray) -> np.dtype:
     return np.dtype(np.float64 if np.result_type(*arrays, np.float32) == np.float64 else np.float32)
 
 
-def _order_stats(r: np.ndarray, k: int, two: bool, ws: RfmWorkspace) -> tuple[float, float]:
-    """The k-th and (if ``two``) (k+1)-th smallest of the 1-D ``r`` (not modified), exactly.
+def _order_stats(r: np.ndarray, k: int, two: bool, ws: RfmWorkspace, inplace: bool = False) -> tuple[float, float]:
+    """The k-th and (if ``two``) (k+1)-th smallest of the 1-D ``r``, exactly (``r`` is not
+    modified unless ``inplace``: then it may be partitioned in place, saving a copy).
 
     A high k (e.g. the 0.99 quantile) is found without partitioning all of ``r``: a
     threshold t below the k-th value, estimated from a strided sample, leaves
@@ -157,8 +158,11 @@ def _order_stats(r: np.ndarray, k: int, two: bool, ws: RfmWorkspace) -> tuple[fl
                 kc = k - n_lt
                 cand.partition(kc)
                 return float(cand[kc]), (float(cand[kc + 1 :].min()) if two else 0.0)
-    part = ws.get("part", (N,), r.dtype)
-    np.copyto(part, r)
+    if inplace:
+        part = r
+    else:
+        part = ws.get("part", (N,), r.dtype)
+        np.copyto(part, r)
     part.partition(k)
     return float(part[k]), (float(part[k + 1 :].min()) if two else 0.0)
 
@@ -175,7 +179,22 @@ def _linear_quantile(r: np.ndarray, offset: int, n: int, q: float, ws: RfmWorksp
         lo = max(int(np.floor(virtual)), 0)
         gamma = virtual - lo
     two = gamma != 0.0
-    a, b = _order_stats(r, offset + lo, two, ws)
+    k = offset + lo
+    if offset > 0 and r.size >= 4096:
+        # The invalid pixels are zeros, often in large blocks (no depth, no evidence), and
+        # introselect degrades on those: 5.5 ms instead of 0.4 for the median of 256×832
+        # with 69 % zeros in one block (measured). Select among the positive values
+        # instead, exactly: ranks below the number of zeros z are 0.
+        pos = r[r > 0]
+        z = r.size - pos.size
+        if k + (1 if two else 0) < z:
+            a, b = 0.0, 0.0
+        elif k < z:  # k is a zero, k + 1 the smallest positive value
+            a, b = 0.0, float(pos.min())
+        else:
+            a, b = _order_stats(pos, k - z, two, ws, inplace=True)
+    else:
+        a, b = _order_stats(r, k, two, ws)
     if not two:
         return a
     diff = b - a
