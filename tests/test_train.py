@@ -441,7 +441,7 @@ def test_depth_update_linear_is_configurable_and_keeps_disparities_positive(scen
     assert model.depth.config.update == "linear"
     b = _batch(scenes, cfg)
     levels = model.depth.forward_train(b["img1"], b["right"])
-    assert float(levels[-1].min()) > 0  # the output stays positive
+    assert float(levels[-1].detach().min()) > 0  # the output stays positive
     default = StageModel(tiny_config(1, scenes))
     assert default.depth.config.update == "softplus"  # the first round's networks load unchanged
     cfg.model.depth_update = "cubic"
