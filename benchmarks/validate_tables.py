@@ -29,6 +29,15 @@ def _load(folder: Path, name: str) -> dict | None:
     return json.loads(p.read_text()) if p.is_file() else None
 
 
+def _evals(sets: list[tuple[Path, str]]):
+    """``(label, eval JSON)`` of every row present, in table order."""
+    for folder, tag in sets:
+        for name, label in ROWS:
+            d = _load(folder, name)
+            if d is not None:
+                yield label + tag, d
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("folder", nargs="?", default="runs/validate")
@@ -37,30 +46,21 @@ def main() -> None:
     sets = [(Path(a.folder), "")] + ([(Path(a.compare), " (previous)")] if a.compare else [])
     print("| pipeline | flow | EPE-all | EPE-noc | EPE-occ | EPE-move | EPE-static | Fl-all |")
     print("|---|---|---|---|---|---|---|---|")
-    for folder, tag in sets:
-        for name, label in ROWS:
-            d = _load(folder, name)
-            if d is None:
-                continue
-            for i, (key, fl) in enumerate(FLOWS):
-                f = d.get(key)
-                if f is None:
-                    continue
-                print(f"| {label + tag if i == 0 else ''} | {fl} | {f['epe_all']:.2f} | {f['epe_noc']:.2f} | "
+    for label, d in _evals(sets):
+        for i, (key, fl) in enumerate(FLOWS):
+            f = d.get(key)
+            if f is not None:
+                print(f"| {label if i == 0 else ''} | {fl} | {f['epe_all']:.2f} | {f['epe_noc']:.2f} | "
                       f"{f['epe_occ']:.2f} | {f['epe_move']:.2f} | {f['epe_static']:.2f} | {f['fl_all']:.1f} |")
     print()
     print("| pipeline | AbsRel | SqRel | RMSE (m) | RMSlog | δ<1.25 | D1-all % | seg pixel acc | mean IoU | rot err ° | trans err m (rel.) |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
-    for folder, tag in sets:
-        for name, label in ROWS:
-            d = _load(folder, name)
-            if d is None:
-                continue
-            dp, sg, po = d.get("depth", {}), d.get("seg", {}), d.get("pose", {})
-            print(f"| {label + tag} | {dp.get('abs_rel', 0):.3f} | {dp.get('sq_rel', 0):.2f} | {dp.get('rmse', 0):.2f} | "
-                  f"{dp.get('rmse_log', 0):.3f} | {dp.get('a1', 0):.3f} | {dp.get('d1_all', 0):.1f} | "
-                  f"{sg.get('pixel_acc', 0):.3f} | {sg.get('mean_iou', 0):.3f} | {po.get('rot_err_deg', 0):.3f} | "
-                  f"{po.get('trans_err_m', 0):.3f} ({100 * po.get('trans_err_rel', 0):.1f} %) |")
+    for label, d in _evals(sets):
+        dp, sg, po = d.get("depth", {}), d.get("seg", {}), d.get("pose", {})
+        print(f"| {label} | {dp.get('abs_rel', 0):.3f} | {dp.get('sq_rel', 0):.2f} | {dp.get('rmse', 0):.2f} | "
+              f"{dp.get('rmse_log', 0):.3f} | {dp.get('a1', 0):.3f} | {dp.get('d1_all', 0):.1f} | "
+              f"{sg.get('pixel_acc', 0):.3f} | {sg.get('mean_iou', 0):.3f} | {po.get('rot_err_deg', 0):.3f} | "
+              f"{po.get('trans_err_m', 0):.3f} ({100 * po.get('trans_err_rel', 0):.1f} %) |")
     for bname in ("bench.json", "bench_model.json"):
         b = _load(Path(a.folder), bname)
         if b is None:
