@@ -447,3 +447,19 @@ def test_depth_update_linear_is_configurable_and_keeps_disparities_positive(scen
     cfg.model.depth_update = "cubic"
     with pytest.raises(ValueError, match="depth_update"):
         StageModel(cfg)
+
+
+def test_depth_cosine_cost_volume_is_configurable(scenes):
+    torch.manual_seed(0)
+    cfg = tiny_config(1, scenes, model__depth_corr="cosine")
+    model = StageModel(cfg)
+    assert model.depth.config.corr == "cosine"
+    b = _batch(scenes, cfg)
+    with torch.no_grad():
+        d = model.depth(b["img1"], b["right"])
+        d_same = model.depth(b["img1"], b["img1"])
+    assert d.shape == b["img1"][:, :1].shape and float(d.min()) > 0
+    assert float((d - d_same).abs().mean()) > 0  # the right image reaches the output
+    cfg.model.depth_corr = "dot"
+    with pytest.raises(ValueError, match="depth_corr"):
+        StageModel(cfg)

@@ -67,7 +67,13 @@ class DepthConfig:
     through saturated units: trained DepthCNNs stalled at a photometric loss 7× the
     ground truth's; ``linear`` has a unit gradient through the levels. (A sharp
     softplus(β = 20) on the output too killed a network started from softplus
-    weights: every output went to 0 in 10 steps.)
+    weights: every output went to 0 in 10 steps.) ``corr``: the cost volume,
+    ``"mean"`` (mean over channels of fl·fr: the first round's) or ``"cosine"``
+    (features L2-normalised over channels first, so costs lie in [−1, 1]). With
+    ``"mean"`` the trained first-round net's costs varied across disparities by a
+    standard deviation of only 0.0004–0.014 at 1/4–1/16 against features of
+    0.04–0.16, and it ignored the right image: right = left changed its disparity
+    by 0.01 px on average (``models/README.md``).
 
     Channel counts are chosen so every convolution's input is a multiple of 4
     (``coarse_disp + 1 + C + 1`` and ``2·search_radius + 1 + C + 1`` with C a
@@ -83,6 +89,7 @@ class DepthConfig:
     context: tuple[int, ...] = (32, 32, 32)
     context_dilations: tuple[int, ...] = (1, 2, 4)
     update: str = "softplus"
+    corr: str = "mean"
     preset: str = field(default="small", compare=False)
 
     @staticmethod
@@ -142,13 +149,15 @@ class DepthCNN(nn.Module):
         feat = None
         for i, lvl in enumerate(self.levels):
             fl, fr = feats[lvl - 1]
+            cl, cr = (F.normalize(fl, dim=1), F.normalize(fr, dim=1)) if self.config.corr == "cosine" else (fl, fr)
+            k = float(fl.shape[1]) if self.config.corr == "cosine" else 1.0  # mean → sum: the cosine
             if disp is None:
-                cost = correlation_1d(fl, fr, self.coarse_disps)
+                cost = correlation_1d(cl, cr, self.coarse_disps) * k
                 disp_in = torch.zeros_like(fl[:, :1])
             else:
                 disp_in = upsample_bilinear(disp, 2)
-                warped = linear_sample_x(fr, coords_x(fl) - disp_in)
-                cost = correlation_1d(fl, warped, self.fine_disps)
+                warped = linear_sample_x(cr, coords_x(fl) - disp_in)
+                cost = correlation_1d(cl, warped, self.fine_disps) * k
             cost = F.leaky_relu(cost, 0.1)
             feat, delta = self.estimators[i](torch.cat([cost, fl, disp_in], dim=1))
             disp = self._update(disp_in + delta, last=False)

@@ -57,7 +57,8 @@ class ModelConfig:
     ``depth_coarse_disp``: DepthCNN's feature channels per level and the largest
     disparity of its coarsest level, in that level's pixels (None = the preset's
     5 levels, 10); ``depth_update``: ``"softplus"`` / ``"linear"`` residual updates
-    (:class:`effiscene.nn.depth_pwc.DepthConfig`; None = softplus); ``rfm_alpha``: hardness α of M_R; ``rfm_evidence_tau`` /
+    (:class:`effiscene.nn.depth_pwc.DepthConfig`; None = softplus); ``depth_corr``:
+    ``"mean"`` / ``"cosine"`` cost volume (None = mean); ``rfm_alpha``: hardness α of M_R; ``rfm_evidence_tau`` /
     ``rfm_evidence_delta``: the motion-evidence rule of :mod:`effiscene.rfm.evidence`
     (tau 0 = off, the paper's layer; the second-round models use 0.03 / 0.01); ``pose``: ``"pnp"`` (PnP-RANSAC
     on detached F^o and D, as in the paper) or ``"posenet"`` (the −dnn
@@ -73,6 +74,7 @@ class ModelConfig:
     depth_pyramid: list[int] | None = None
     depth_coarse_disp: int | None = None
     depth_update: str | None = None
+    depth_corr: str | None = None
     rfm_alpha: float = 20.0
     rfm_evidence_tau: float = 0.0
     rfm_evidence_delta: float = 0.01

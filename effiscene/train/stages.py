@@ -96,6 +96,10 @@ def _depth_overrides(model_cfg: Any) -> dict[str, Any]:
         if model_cfg.depth_update not in ("softplus", "linear"):
             raise ValueError(f"model.depth_update must be 'softplus' or 'linear', got {model_cfg.depth_update!r}")
         kw["update"] = str(model_cfg.depth_update)
+    if getattr(model_cfg, "depth_corr", None) is not None:
+        if model_cfg.depth_corr not in ("mean", "cosine"):
+            raise ValueError(f"model.depth_corr must be 'mean' or 'cosine', got {model_cfg.depth_corr!r}")
+        kw["corr"] = str(model_cfg.depth_corr)
     return kw
 
 
