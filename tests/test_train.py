@@ -434,32 +434,20 @@ def test_depth_pyramid_override_builds_a_shallower_depthcnn_and_inits_partially(
     assert torch.equal(model.depth.state_dict()[k], src.depth.state_dict()[k])
 
 
-def test_depth_update_linear_is_configurable_and_keeps_disparities_positive(scenes):
+@pytest.mark.parametrize("key,value,default,bad", [("update", "linear", "softplus", "cubic"), ("corr", "cosine", "mean", "dot")])
+def test_depthcnn_variants_are_configurable(scenes, key, value, default, bad):
+    """model.depth_update / depth_corr build the variant; the defaults are the shipped network's."""
     torch.manual_seed(0)
-    cfg = tiny_config(1, scenes, model__depth_update="linear")
+    cfg = tiny_config(1, scenes, **{f"model__depth_{key}": value})
     model = StageModel(cfg)
-    assert model.depth.config.update == "linear"
-    b = _batch(scenes, cfg)
-    levels = model.depth.forward_train(b["img1"], b["right"])
-    assert float(levels[-1].detach().min()) > 0  # the output stays positive
-    default = StageModel(tiny_config(1, scenes))
-    assert default.depth.config.update == "softplus"  # the first round's networks load unchanged
-    cfg.model.depth_update = "cubic"
-    with pytest.raises(ValueError, match="depth_update"):
-        StageModel(cfg)
-
-
-def test_depth_cosine_cost_volume_is_configurable(scenes):
-    torch.manual_seed(0)
-    cfg = tiny_config(1, scenes, model__depth_corr="cosine")
-    model = StageModel(cfg)
-    assert model.depth.config.corr == "cosine"
+    assert getattr(model.depth.config, key) == value
+    assert getattr(StageModel(tiny_config(1, scenes)).depth.config, key) == default
     b = _batch(scenes, cfg)
     with torch.no_grad():
         d = model.depth(b["img1"], b["right"])
         d_same = model.depth(b["img1"], b["img1"])
-    assert d.shape == b["img1"][:, :1].shape and float(d.min()) > 0
+    assert d.shape == b["img1"][:, :1].shape and float(d.min()) > 0  # positive disparities
     assert float((d - d_same).abs().mean()) > 0  # the right image reaches the output
-    cfg.model.depth_corr = "dot"
-    with pytest.raises(ValueError, match="depth_corr"):
+    setattr(cfg.model, f"depth_{key}", bad)
+    with pytest.raises(ValueError, match=f"depth_{key}"):
         StageModel(cfg)
