@@ -21,7 +21,8 @@ flows: mean IoU 0.47 → 0.70, fused EPE-all 9.3 → 5.2 px; first-round
 networks: 0.30 → 0.57, 13.5 → 9.6 px) and then measured on the held-aside
 validation set (models/README.md). Luma instead of the mean RGB error (tau
 0.05, delta 0.02 there) scored the same on that split (IoU 0.699 vs 0.689 and
-0.570 vs 0.570) at half the cost: 3 vs 6.5 ms at 256×832 on this machine. The
+0.570 vs 0.570) and is cheaper: 2.9 ms at 256×832 on a quiet machine (the RGB
+version measured 6.5 ms, but under a training load, so the two are not a fair pair). The
 torch twin is :func:`effiscene.rfm.torch_ops.motion_evidence`.
 
 Images are ``(H, W, 3)`` float32 RGB in [0, 1] (luma Y = 0.299 R + 0.587 G +

@@ -89,8 +89,8 @@ class RfmWorkspace:
     Not thread-safe: use one per thread. The functions of this module take
     ``workspace=None`` to mean a per-thread default one, so callers never need
     to create one; pass your own only to control its lifetime. Returned arrays
-    never alias a workspace buffer. About 50 bytes per pixel of the last size
-    used (≈ 10 MB at 256×832); :meth:`clear` frees them.
+    never alias a workspace buffer. Up to about 25 bytes per pixel of the last
+    size used (the quantile's copy, soft_histogram's float64 values); :meth:`clear` frees them.
     """
 
     def __init__(self) -> None:
@@ -202,34 +202,89 @@ def _linear_quantile(r: np.ndarray, offset: int, n: int, q: float, ws: RfmWorksp
     return b - diff * (1.0 - gamma) if gamma >= 0.5 else a + diff * gamma
 
 
-def _residual(flow_o, flow_r, valid, q, floor_px, ws, out=None) -> tuple[np.ndarray, np.ndarray]:
-    """``(C, d)`` in the work dtype: C ``(H, W)`` (``out`` when that is float32) and the
-    scratch ``d = F^o − F^r`` ``(H, W, 2)``, 0 where ``valid`` is False."""
-    H, W = flow_o.shape[:2]
-    dt = _work_dtype(flow_o, flow_r)
-    ct = np.complex64 if dt == np.float32 else np.complex128
-    d = ws.get("d", (H, W, 2), dt)
-    np.subtract(flow_o, flow_r, out=d, dtype=dt)
-    dc = d.view(ct)[..., 0]  # u + iv
-    if valid is not None:
-        with np.errstate(invalid="ignore"):  # inf·0: NaN, caught below
-            np.multiply(dc, valid, out=dc)  # 0 where invalid (NaN/inf stay non-finite)
-    r = out if out is not None and out.dtype == dt else ws.get("r", (H, W), dt)
-    np.abs(dc, out=r)  # ‖(u, v)‖
-    if np.isfinite(np.add.reduce(r, axis=None)):  # r >= 0: a finite sum means all finite
-        n_valid = r.size if valid is None else int(np.count_nonzero(valid))
-    else:
-        fin = np.isfinite(r)
-        r[~fin] = 0.0
-        n_valid = int(np.count_nonzero(fin if valid is None else fin & valid))
-    scale = float(floor_px)
-    if n_valid > 0:
-        # Invalid pixels hold 0 <= every valid residual: they are the r.size − n_valid smallest.
-        scale = max(_linear_quantile(r.reshape(-1), r.size - n_valid, n_valid, q, ws), scale)
-    # C = r / (r + s): 0 where invalid (r = 0 there), 0.5 at r = s, below 1 (s > 0).
-    den = np.add(r, scale, out=ws.get("den", (H, W), dt))
-    np.divide(r, den, out=r)
-    return r, d
+class _Blocks:
+    """The passes :func:`residual_map` and :func:`rfm_fuse` share, in blocks of :data:`CHUNK`
+    pixels (each block's scratch stays in L2; whole-image temporaries went out to memory).
+
+    ``valid``: where the residual counts (None = everywhere); ``rigid_only``: valid pixels
+    of the caller left out of the statistics (no evidence of motion), or None.
+    """
+
+    def __init__(self, flow_o, flow_r, valid, rigid_only, ws: RfmWorkspace) -> None:
+        H, W = flow_o.shape[:2]
+        self.N = N = H * W
+        self.dt = _work_dtype(flow_o, flow_r)
+        self.ct = np.complex64 if self.dt == np.float32 else np.complex128
+        self.fo1, self.fr1 = flow_o.reshape(N, 2), flow_r.reshape(N, 2)
+        self.v1 = None if valid is None else valid.reshape(N)
+        self.ro1 = None if rigid_only is None else rigid_only.reshape(N)
+        self.vm1 = self.v1 if self.ro1 is None else self.v1 | self.ro1  # where F^r is defined
+        self.dbuf = ws.get("blk_d", (CHUNK, 2), self.dt)
+        self.ws = ws
+        self.masked = False
+
+    def diff(self, a: int, b: int, masked: bool) -> np.ndarray:
+        """F^o − F^r of pixels a..b as complex (u + iv); 0 where F^r is undefined if
+        ``masked`` (the slow path, for a non-finite difference somewhere)."""
+        d = self.dbuf[: b - a]
+        np.subtract(self.fo1[a:b], self.fr1[a:b], out=d, dtype=self.dt)
+        dc = d.view(self.ct)[:, 0]
+        if masked and self.vm1 is not None:
+            dc[~self.vm1[a:b]] = 0.0  # exactly 0 there, whatever F^r holds
+        return dc
+
+    def residual(self, r: np.ndarray, q: float, floor_px: float) -> float:
+        """Fill the 1-D ``r`` (work dtype) with ‖F^o − F^r‖, 0 outside ``valid``; return the
+        scale s = max(quantile_q(r over valid), floor_px). Sets :attr:`masked`.
+
+        Fast path: the difference finite everywhere (the runtime's case), r masked after
+        the norm (one real pass instead of a complex one). Otherwise the difference is
+        masked first and pixels with a non-finite residual count as invalid.
+        """
+        N, v1 = self.N, self.v1
+        for a in range(0, N, CHUNK):
+            b = min(a + CHUNK, N)
+            np.abs(self.diff(a, b, masked=False), out=r[a:b])
+        self.masked = not bool(np.isfinite(np.add.reduce(r)))  # r >= 0: finite sum = all finite
+        if not self.masked:
+            if v1 is not None:
+                np.multiply(r, v1, out=r)
+            n_valid = N if v1 is None else int(np.count_nonzero(v1))
+        else:
+            for a in range(0, N, CHUNK):
+                b = min(a + CHUNK, N)
+                np.abs(self.diff(a, b, masked=True), out=r[a:b])
+            fin = np.isfinite(r)
+            r[~fin] = 0.0
+            if self.ro1 is not None:
+                np.multiply(r, v1, out=r)
+            n_valid = int(np.count_nonzero(fin if v1 is None else fin & v1))
+        scale = float(floor_px)
+        if n_valid > 0:
+            # Invalid pixels hold 0 <= every valid residual: they are the N − n_valid smallest.
+            scale = max(_linear_quantile(r, N - n_valid, n_valid, q, self.ws), scale)
+        return scale
+
+    def normalise(self, r: np.ndarray, C1: np.ndarray, scale: float, hist: tuple | None = None) -> None:
+        """``C1 = r / (r + s)`` (float32; 0 where invalid, 0.5 at r = s, below 1), and with
+        ``hist = (cnt, fsum)`` the histogram sums of ``C·(bins − 1)``, block by block."""
+        dt, N = self.dt, self.N
+        den = self.ws.get("blk_den", (CHUNK,), dt)
+        xbuf = self.ws.get("blk_x", (CHUNK,), np.float64) if hist is not None else None
+        for a in range(0, N, CHUNK):
+            b = min(a + CHUNK, N)
+            rb, cb = r[a:b], C1[a:b]
+            dn = np.add(rb, scale, out=den[: b - a])
+            if dt == np.float32:
+                np.divide(rb, dn, out=cb)
+            else:
+                np.divide(rb, dn, out=dn)
+                np.copyto(cb, dn, casting="same_kind")
+            if hist is not None:
+                cnt, fsum = hist
+                x = xbuf[: b - a]
+                np.multiply(cb, cnt.size - 1, out=x, dtype=np.float64)
+                _hist_accumulate(x, cnt, fsum, self.ws)
 
 
 def residual_map(
@@ -275,10 +330,12 @@ def residual_map(
     if not 0.0 <= q <= 1.0 or floor_px <= 0:
         raise ValueError(f"need 0 <= q <= 1 and floor_px > 0, got q={q}, floor_px={floor_px}")
     valid = _valid_or_none(valid, flow_o.shape[:2])
+    ws = _ws(workspace)
+    blk = _Blocks(flow_o, flow_r, valid, None, ws)
     out = np.empty(flow_o.shape[:2], np.float32)
-    C, _ = _residual(flow_o, flow_r, valid, q, floor_px, _ws(workspace), out=out)
-    if C is not out:  # worked in float64
-        np.copyto(out, C, casting="same_kind")
+    C1 = out.reshape(-1)
+    r = C1 if blk.dt == np.float32 else ws.get("r", (blk.N,), blk.dt)
+    blk.normalise(r, C1, blk.residual(r, q, floor_px))
     return out
 
 
@@ -555,78 +612,22 @@ def rfm_fuse(
             if not (isinstance(a, np.ndarray) and a.shape == shp and a.dtype == np.float32 and a.flags.c_contiguous):
                 raise ValueError(f"out {name} must be a C-contiguous float32 array of shape {shp}")
 
-    # Three blocked passes (blocks of CHUNK pixels, so the scratch stays in cache; the
-    # whole-image version made a 1.7 MB temporary per step): (1) r = ‖F^o − F^r‖ (0 where
-    # invalid); the exact quantile over all of r; (2) C = r / (r + s) and its histogram;
-    # g; (3) M_R and F = F^o − M·(F^o − F^r), the difference recomputed per block.
-    dt = _work_dtype(flow_o, flow_r)
-    ct = np.complex64 if dt == np.float32 else np.complex128
-    N = H * W
-    fo1, fr1 = flow_o.reshape(N, 2), flow_r.reshape(N, 2)
-    v1 = None if valid is None else valid.reshape(N)
-    ro1 = None if rigid_only is None else rigid_only.reshape(N)
-    vm1 = v1 if ro1 is None else v1 | ro1  # where F^r is defined (the caller's valid)
-    C1, M1, F1 = C.reshape(N), M.reshape(N), fused.reshape(N, 2)
-    dbuf = ws.get("blk_d", (CHUNK, 2), dt)
+    # Three blocked passes (_Blocks): (1) r = ‖F^o − F^r‖ (0 where invalid) and the exact
+    # quantile; (2) C = r / (r + s) and its histogram; g; (3) M_R and
+    # F = F^o − M·(F^o − F^r), the difference recomputed per block.
+    blk = _Blocks(flow_o, flow_r, valid, rigid_only, ws)
+    dt, N, v1, ro1 = blk.dt, blk.N, blk.v1, blk.ro1
+    fo1, C1, M1, F1 = blk.fo1, C.reshape(N), M.reshape(N), fused.reshape(N, 2)
     vbuf = ws.get("blk_v", (CHUNK,), dt)
-
-    def diff(a: int, b: int, masked: bool) -> np.ndarray:
-        """F^o − F^r of pixels a..b as complex (u + iv); 0 where invalid if ``masked`` (the
-        slow path, for a non-finite difference somewhere)."""
-        d = dbuf[: b - a]
-        np.subtract(fo1[a:b], fr1[a:b], out=d, dtype=dt)
-        dc = d.view(ct)[:, 0]
-        if masked and vm1 is not None:
-            dc[~vm1[a:b]] = 0.0  # exactly 0 where F^r is undefined, whatever it holds there
-        return dc
-
-    # Fast path: F^o − F^r finite everywhere (the runtime's case), r masked after the norm
-    # (one real pass instead of a complex one) and M·valid used in the fusion. Otherwise
-    # (a non-finite difference, maybe where invalid) the difference is masked first.
     r = C1 if dt == np.float32 else ws.get("r", (N,), dt)
-    for a in range(0, N, CHUNK):
-        b = min(a + CHUNK, N)
-        np.abs(diff(a, b, masked=False), out=r[a:b])
-    finite_d = bool(np.isfinite(np.add.reduce(r)))
-    masked = not finite_d
-    if finite_d:
-        if v1 is not None:
-            np.multiply(r, v1, out=r)
-        n_valid = N if v1 is None else int(np.count_nonzero(v1))
-    else:
-        for a in range(0, N, CHUNK):
-            b = min(a + CHUNK, N)
-            np.abs(diff(a, b, masked=True), out=r[a:b])
-        fin = np.isfinite(r)
-        r[~fin] = 0.0
-        if ro1 is not None:
-            np.multiply(r, v1, out=r)
-        n_valid = int(np.count_nonzero(fin if v1 is None else fin & v1))
-    scale = float(floor_px)
-    if n_valid > 0:
-        # Invalid pixels hold 0 <= every valid residual: they are the N − n_valid smallest.
-        scale = max(_linear_quantile(r, N - n_valid, n_valid, q, ws), scale)
+    scale = blk.residual(r, q, floor_px)
+    masked = blk.masked
 
     # C is finite, in [0, 1] and 0 where invalid. Like soft_histogram(C, valid), count every
     # valid pixel (one whose residual was not finite has C = 0 and counts in bin 0).
     n_hist = N if v1 is None else int(np.count_nonzero(v1))
     cnt, fsum = np.zeros(bins, np.float64), np.zeros(bins, np.float64)
-    xbuf = ws.get("blk_x", (CHUNK,), np.float64)
-    den = ws.get("blk_den", (CHUNK,), dt)
-    for a in range(0, N, CHUNK):
-        b = min(a + CHUNK, N)
-        rb, cb = r[a:b], C1[a:b]
-        # C = r / (r + s): 0 where invalid (r = 0 there), 0.5 at r = s, below 1 (s > 0).
-        dn = np.add(rb, scale, out=den[: b - a])
-        if dt == np.float32:
-            np.divide(rb, dn, out=cb)
-        else:
-            np.divide(rb, dn, out=dn)
-            np.copyto(cb, dn, casting="same_kind")
-        if n_hist > 0:
-            x = xbuf[: b - a]
-            np.multiply(cb, bins - 1, out=x, dtype=np.float64)
-            _hist_accumulate(x, cnt, fsum, ws)
+    blk.normalise(r, C1, scale, hist=(cnt, fsum) if n_hist > 0 else None)
     hist = _hist_finish(cnt, fsum, N, n_hist)
     g = float(boundary(hist)) if g is None else float(g)
 
@@ -639,7 +640,7 @@ def rfm_fuse(
         np.subtract(C1[a:b], g, out=mb)
         mb *= float(alpha)
         _sigmoid_neg(mb)
-        dc = diff(a, b, masked)
+        dc = blk.diff(a, b, masked)
         if v1 is None or (masked and ro1 is None):  # the difference is 0 where invalid
             np.multiply(dc, mb, out=dc)
         else:  # M·valid: F = F^o exactly where invalid (the difference is 0 or finite there)
@@ -647,7 +648,7 @@ def rfm_fuse(
             if ro1 is not None:  # 1 where only the rigid flow counts: F = F^o − (F^o − F^r)
                 np.maximum(mv, ro1[a:b], out=mv)
             np.multiply(dc, mv, out=dc)
-        np.subtract(fo1[a:b], dbuf[: b - a], out=F1[a:b], dtype=dt, casting="same_kind")
+        np.subtract(fo1[a:b], blk.dbuf[: b - a], out=F1[a:b], dtype=dt, casting="same_kind")
         if v1 is not None:
             np.maximum(mb, ~v1[a:b], out=mb)  # M where valid, exactly 1 elsewhere (M <= 1)
     return RfmResult(C, hist, g, M, fused)
