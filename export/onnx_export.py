@@ -420,7 +420,8 @@ def _metadata_for(kind: str, net: Any, cfg: Mapping[str, Any], train_size: tuple
         fkind = _lookup(cfg, "model.flow_kind", default="raft")
         name = f"{type(net).__name__} ({fkind}-{_lookup(cfg, 'model.flow_preset', default='small')})"
     elif kind == "depth":
-        name = f"{type(net).__name__} (pwc-{_lookup(cfg, 'model.depth_preset', default='small')})"
+        dkind = _lookup(cfg, "model.depth_kind", default="pwc")
+        name = f"{type(net).__name__} ({dkind}-{_lookup(cfg, 'model.depth_preset', default='small')})"
     elif kind == "rfm_boundary":
         name = "RfM boundary MLP (Linear(100,32)-ReLU-Linear(32,1)-Sigmoid)"
     iters = getattr(net, "iters", None) if kind == "flow" else None

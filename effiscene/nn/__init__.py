@@ -4,7 +4,8 @@
   ``small`` / ``full``) and :class:`PWCFlowCNN` (:mod:`.flow_pwc`), both with
   ``size_divisor``, ``forward(image1, image2) -> (B, 2, H, W)`` and
   ``forward_train(image1, image2, iters=None) -> list[Tensor]``;
-- :class:`DepthCNN` (:mod:`.depth_pwc`): ``forward(left, right) -> (B, 1, H, W)``,
+- :class:`DepthCNN` (:mod:`.depth_pwc`) and :class:`VolumeDepthCNN`
+  (:mod:`.depth_volume`): ``forward(left, right) -> (B, 1, H, W)``,
   ``forward_both(left, right) -> (disp_left, disp_right)``;
 - :class:`RfMLayer` / :class:`BoundaryNet` (:mod:`.rfm`);
 - :class:`PoseNet` and :func:`pose_vec_to_mat` (:mod:`.posenet`);
@@ -17,6 +18,7 @@ inside (so normalisation is inside the ONNX graph).
 
 from .common import count_parameters, pad_to, unpad
 from .depth_pwc import DepthCNN, DepthConfig
+from .depth_volume import VolumeDepthCNN, VolumeDepthConfig
 from .factory import build_depth_net, build_flow_net, build_pose_net, build_rfm, flow_config
 from .flow_pwc import PWCConfig, PWCFlowCNN
 from .flow_raft import FlowCNN, RAFTConfig
@@ -30,6 +32,8 @@ __all__ = [
     "PWCConfig",
     "DepthCNN",
     "DepthConfig",
+    "VolumeDepthCNN",
+    "VolumeDepthConfig",
     "RfMLayer",
     "BoundaryNet",
     "PoseNet",

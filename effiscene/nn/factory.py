@@ -3,7 +3,8 @@
 - ``build_flow_net(kind="raft"|"pwc", preset="small"|"full", **kw) -> FlowNetBase``
   (``kw`` overrides fields of :class:`~effiscene.nn.flow_raft.RAFTConfig` /
   :class:`~effiscene.nn.flow_pwc.PWCConfig`, e.g. ``iters=6``).
-- ``build_depth_net(preset="small"|"full", **kw) -> DepthCNN``
+- ``build_depth_net(preset="small"|"full", kind="pwc"|"volume", **kw)`` → :class:`DepthCNN`
+  (PWC-style, the first two rounds') or :class:`VolumeDepthCNN` (cost volume + soft-argmin)
 - ``build_pose_net(**kw) -> PoseNet``
 - ``build_rfm(alpha=20.0, **kw) -> RfMLayer``
 - ``flow_config(kind, preset, **kw)`` returns the config dataclass alone.
@@ -41,13 +42,21 @@ def build_flow_net(kind: str = "raft", preset: str = "small", **kw) -> nn.Module
     return PWCFlowCNN(cfg)
 
 
-def build_depth_net(preset: str = "small", **kw) -> nn.Module:
-    """A :class:`~effiscene.nn.depth_pwc.DepthCNN` at ``preset`` with config overrides ``kw``."""
-    from .depth_pwc import PRESETS, DepthCNN
+def build_depth_net(preset: str = "small", kind: str = "pwc", **kw) -> nn.Module:
+    """A depth network of ``kind`` at ``preset`` with config overrides ``kw``.
 
+    ``"pwc"``: :class:`~effiscene.nn.depth_pwc.DepthCNN`; ``"volume"``:
+    :class:`~effiscene.nn.depth_volume.VolumeDepthCNN`.
+    """
+    if kind == "pwc":
+        from .depth_pwc import PRESETS, DepthCNN as cls
+    elif kind == "volume":
+        from .depth_volume import VOLUME_PRESETS as PRESETS, VolumeDepthCNN as cls
+    else:
+        raise ValueError(f"unknown depth network kind {kind!r}; expected 'pwc' or 'volume'")
     if preset not in PRESETS:
         raise ValueError(f"unknown depth preset {preset!r}; expected one of {sorted(PRESETS)}")
-    return DepthCNN(PRESETS[preset](**kw))
+    return cls(PRESETS[preset](**kw))
 
 
 def build_pose_net(**kw) -> nn.Module:

@@ -90,7 +90,7 @@ def net_record(name: str, net: nn.Module, model_cfg: Any) -> dict[str, Any]:
     if name == "flow":
         rec.update(kind=model_cfg.flow_kind, preset=model_cfg.flow_preset, iters=model_cfg.flow_iters)
     elif name == "depth":
-        rec.update(preset=model_cfg.depth_preset)
+        rec.update(kind=getattr(model_cfg, "depth_kind", "pwc"), preset=model_cfg.depth_preset)
     elif name == "rfm":
         rec.update(alpha=float(model_cfg.rfm_alpha))
     return rec
@@ -197,7 +197,7 @@ def init_from_checkpoint(
 #: Model-config keys that belong to each network (copied with it by :func:`merge_checkpoints`).
 NET_CONFIG_KEYS = {
     "flow": ("flow_kind", "flow_preset", "flow_iters"),
-    "depth": ("depth_preset", "depth_out_level", "depth_pyramid", "depth_coarse_disp", "depth_update", "depth_corr"),
+    "depth": ("depth_kind", "depth_preset", "depth_max_disp", "depth_out_level", "depth_pyramid", "depth_coarse_disp", "depth_update", "depth_corr"),
     "rfm": ("rfm_alpha", "rfm_evidence_tau", "rfm_evidence_delta"),
     "pose": ("pose",),
 }

@@ -58,7 +58,10 @@ class ModelConfig:
     disparity of its coarsest level, in that level's pixels (None = the preset's
     5 levels, 10); ``depth_update``: ``"softplus"`` / ``"linear"`` residual updates
     (:class:`effiscene.nn.depth_pwc.DepthConfig`; None = softplus); ``depth_corr``:
-    ``"mean"`` / ``"cosine"`` cost volume (None = mean); ``rfm_alpha``: hardness α of M_R; ``rfm_evidence_tau`` /
+    ``"mean"`` / ``"cosine"`` cost volume (None = mean); ``depth_kind``: ``"pwc"``
+    (:class:`~effiscene.nn.depth_pwc.DepthCNN`, which the ``depth_*`` keys above
+    configure) or ``"volume"`` (:class:`~effiscene.nn.depth_volume.VolumeDepthCNN`,
+    configured by ``depth_max_disp``, None = 32); ``rfm_alpha``: hardness α of M_R; ``rfm_evidence_tau`` /
     ``rfm_evidence_delta``: the motion-evidence rule of :mod:`effiscene.rfm.evidence`
     (tau 0 = off, the paper's layer; the second-round models use 0.03 / 0.01); ``pose``: ``"pnp"`` (PnP-RANSAC
     on detached F^o and D, as in the paper) or ``"posenet"`` (the −dnn
@@ -69,7 +72,9 @@ class ModelConfig:
     flow_kind: str = "raft"
     flow_preset: str = "small"
     flow_iters: int | None = None
+    depth_kind: str = "pwc"
     depth_preset: str = "small"
+    depth_max_disp: int | None = None
     depth_out_level: int | None = None
     depth_pyramid: list[int] | None = None
     depth_coarse_disp: int | None = None
@@ -211,6 +216,8 @@ class TrainConfig:
         for key in ("flow_preset", "depth_preset"):
             if getattr(self.model, key) not in ("small", "full"):
                 bad(f"model.{key}", f"must be small or full, got {getattr(self.model, key)!r}")
+        if self.model.depth_kind not in ("pwc", "volume"):
+            bad("model.depth_kind", f"must be pwc or volume, got {self.model.depth_kind!r}")
         if self.model.pose not in ("pnp", "posenet"):
             bad("model.pose", f"must be pnp or posenet, got {self.model.pose!r}")
         if self.data.format not in ("auto", "kitti2015", "raw"):

@@ -86,6 +86,10 @@ def trainable_names(stage: int, pose: str = "pnp") -> tuple[str, ...]:
 def _depth_overrides(model_cfg: Any) -> dict[str, Any]:
     """DepthConfig overrides from the model config's ``depth_*`` keys (None = the preset's)."""
     kw: dict[str, Any] = {}
+    if getattr(model_cfg, "depth_kind", "pwc") == "volume":
+        if getattr(model_cfg, "depth_max_disp", None) is not None:
+            kw["max_disp"] = int(model_cfg.depth_max_disp)
+        return kw
     if getattr(model_cfg, "depth_out_level", None) is not None:
         kw["out_level"] = int(model_cfg.depth_out_level)
     if getattr(model_cfg, "depth_pyramid", None) is not None:
@@ -110,7 +114,9 @@ def build_nets(model_cfg: Any) -> dict[str, nn.Module]:
     kw = {} if model_cfg.flow_iters is None or model_cfg.flow_kind != "raft" else {"iters": int(model_cfg.flow_iters)}
     nets: dict[str, nn.Module] = {
         "flow": build_flow_net(model_cfg.flow_kind, model_cfg.flow_preset, **kw),
-        "depth": build_depth_net(model_cfg.depth_preset, **_depth_overrides(model_cfg)),
+        "depth": build_depth_net(
+            model_cfg.depth_preset, getattr(model_cfg, "depth_kind", "pwc"), **_depth_overrides(model_cfg)
+        ),
         "rfm": build_rfm(
             alpha=float(model_cfg.rfm_alpha),
             evidence_tau=float(model_cfg.rfm_evidence_tau),
