@@ -182,3 +182,19 @@ def test_shipped_depth_model_uses_the_right_image(d):
     left, right = shifted_pair(128, 416, d, seed=11)
     out = sess.run(None, {"left": left.numpy(), "right": right.numpy()})[0][0, 0, 8:-8, 48:-8]
     assert abs(float(np.median(out)) - d) < 1.0, float(np.median(out))
+
+
+@pytest.mark.parametrize("shape,D", [((2, 8, 5, 19), 7), ((1, 4, 3, 6), 9), ((1, 32, 16, 52), 32)])
+def test_band_correlation_equals_the_stacked_views(shape, D):
+    """correlation_1d_band (matmul + skew) == correlation_1d (stacked shifts), zeros left of x − d < 0
+    included, also when D exceeds the width."""
+    from effiscene.nn.common import correlation_1d, correlation_1d_band
+
+    g = torch.Generator().manual_seed(sum(shape) + D)
+    fl, fr = torch.randn(*shape, generator=g), torch.randn(*shape, generator=g)
+    band = correlation_1d_band(fl, fr, D)
+    assert band.shape == (shape[0], D, shape[2], shape[3])
+    torch.testing.assert_close(band, correlation_1d(fl, fr, list(range(D))), atol=1e-5, rtol=1e-5)
+    # one value by hand: pixel (y=1, x=4) at d=3 pairs left x=4 with right x=1
+    assert float(band[0, 3, 1, 4]) == pytest.approx(float((fl[0, :, 1, 4] * fr[0, :, 1, 1]).mean()), abs=1e-5)
+    assert float(band[0, 5, 1, 4].abs()) == 0.0  # x − d = −1: outside

@@ -13,8 +13,8 @@ the disparity:
   features are dominated by the biases, every cosine is ≈ 1 and the soft-argmin
   is uniform (measured: 62 px everywhere for any shift);
 - a full 1-D cosine cost volume at 1/4 over disparities ``0..max_disp−1`` (level
-  pixels): ``c_d(x) = <f_l(x), f_r(x − d)>`` (:func:`~effiscene.nn.common.correlation_1d`;
-  0 where ``x − d`` leaves the image);
+  pixels): ``c_d(x) = <f_l(x), f_r(x − d)>`` (:func:`~effiscene.nn.common.correlation_1d_band`,
+  one matmul per row; 0 where ``x − d`` leaves the image);
 - cost aggregation by dilated 2-D convolutions that see **only the cost volume**
   (no image features, so no monocular route), added to ``β·c`` (β learned, started
   at 10); the last layer starts at zero, so an untrained net is a plain
@@ -39,7 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .common import check_divisible, check_pair, conv, coords_x, correlation_1d, linear_sample_x, upsample_bilinear
+from .common import check_divisible, check_pair, conv, coords_x, correlation_1d_band, linear_sample_x, upsample_bilinear
 
 __all__ = ["VolumeDepthConfig", "VOLUME_PRESETS", "VolumeDepthCNN"]
 
@@ -131,7 +131,6 @@ class VolumeDepthCNN(nn.Module):
             if isinstance(m, nn.Conv2d):
                 nn.init.kaiming_normal_(m.weight, a=0.1, nonlinearity="leaky_relu")
                 nn.init.zeros_(m.bias)
-        self.disparities = list(range(cfg.max_disp))
         self.aggregate = _stack(cfg.max_disp, cfg.aggregation, cfg.aggregation_dilations, cfg.max_disp)
         self.log_beta = nn.Parameter(torch.tensor(float(cfg.beta)).log())
         self.refine = _stack(c2 + 4, cfg.refine, cfg.refine_dilations, 1)
@@ -148,7 +147,7 @@ class VolumeDepthCNN(nn.Module):
         f = f - f.mean(dim=(2, 3), keepdim=True)
         fl, fr = torch.chunk(F.normalize(f, dim=1), 2, dim=0)
         k = float(fl.shape[1])  # correlation_1d averages over channels: × C = the cosine
-        cost = correlation_1d(fl, fr, self.disparities) * k
+        cost = correlation_1d_band(fl, fr, self.config.max_disp) * k
         logits = self.log_beta.exp() * cost + self.aggregate(cost)
         prob = torch.softmax(logits, dim=1)
         d4 = (prob * self.disp_values).sum(dim=1, keepdim=True)
