@@ -3,14 +3,16 @@
 # shipped weights, which ran some of these steps side by side). Every step resumes: rerun
 # after an interruption and it continues. STEPS* set each run's total steps.
 #   Round 1: stage 1 at 64x224 (1a), then 128x416; round 2: stage 1 continued, stage 2
-#   and 3 with the RfM motion-evidence rule; export with the int8 flow twin. (The
+#   and 3 with the RfM motion-evidence rule; round 3: the cost-volume DepthCNN; export
+#   with the int8 twins. (The
 #   depth-only runs of configs/ship/stage1_depth*.toml were tried beside it and not kept:
 #   models/README.md.)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
 STEPS1A=${STEPS1A:-850}; STEPS1=${STEPS1:-300}; STEPS1L=${STEPS1L:-1000}
-STEPS2=${STEPS2:-150}; STEPS3=${STEPS3:-150}
+STEPS2=${STEPS2:-150}; STEPS3=${STEPS3:-150}; STEPSV=${STEPSV:-4000}
+SHIP=${SHIP:-runs/r3_s3/last.ckpt}  # the checkpoint exported to models/ (models/README.md says which shipped)
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 [ -d data/synth_val ]   || effiscene synth data/synth_val -n 40 --seed 9001 --size 256x832
 
@@ -28,5 +30,11 @@ run 1 configs/ship/stage1.toml      runs/ship_s1c  "$STEPS1"  --init runs/ship_s
 # round 2
 run 1 configs/ship/stage1_long.toml  runs/r2_s1     "$STEPS1L" --init runs/ship_s1c/last.ckpt
 run 2 configs/ship/stage2_ev.toml    runs/r2_s2     "$STEPS2"  --init runs/r2_s1/last.ckpt
-run 3 configs/ship/stage3_ev.toml    runs/r2_s3     "$STEPS3"  --init runs/r2_s2/last.ckpt
-effiscene export --ckpt runs/r2_s3/last.ckpt -o models/ --size 128x416 --int8 --calib-data data/synth_train  # calibration images from training data, never validation
+run 3 configs/ship/stage3_ev.toml    runs/r2_s3     "$STEPS3"  --init runs/r2_s2/last.ckpt  # measured, not shipped
+# round 3: the cost-volume DepthCNN from scratch (depth only), merged with round 2's FlowCNN,
+# then RfM (stage 2) and the joint stage 3 on the new F^r
+run 1 configs/ship/stage1_volume.toml runs/r3_vol   "$STEPSV"
+[ -f runs/r3_merged.ckpt ] || python configs/ship/merge_nets.py runs/r3_merged.ckpt runs/r2_s2/last.ckpt depth=runs/r3_vol/last.ckpt
+run 2 configs/ship/stage2_vol.toml   runs/r3_s2     "$STEPS2"  --init runs/r3_merged.ckpt
+run 3 configs/ship/stage3_vol.toml   runs/r3_s3     "$STEPS3"  --init runs/r3_s2/last.ckpt
+effiscene export --ckpt "$SHIP" -o models/ --size 128x416 --int8 --calib-data data/synth_train  # calibration images from training data, never validation
