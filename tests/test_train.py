@@ -396,6 +396,18 @@ def test_depth_only_stage1_and_partial_init_into_a_finer_depthcnn(scenes, tmp_pa
     assert d.shape[-2:] == tuple(cfg.data.size)
 
 
+def test_flow_only_stage1_skips_the_depth_net(scenes):
+    """λd = 0 in stage 1 trains FlowCNN alone: no L_d, and DepthCNN gets no gradient (never ran)."""
+    torch.manual_seed(0)
+    cfg = tiny_config(1, scenes, model__depth_kind="volume", loss__lambda_d=0.0)
+    model = StageModel(cfg)
+    out = model(_batch(scenes, cfg))
+    assert "L_d" not in out and torch.isfinite(out["L_f"]) and torch.isfinite(out["L_s"])
+    out["loss"].backward()
+    assert all(p.grad is None for p in model.depth.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.flow.parameters())
+
+
 def test_merge_checkpoints_takes_a_network_and_its_config(scenes, tmp_path):
     from effiscene.train.checkpoint import load_checkpoint, load_nets, merge_checkpoints, save_checkpoint
 

@@ -279,6 +279,8 @@ class StageModel(nn.Module):
             occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc, scales=lc.photo_scales,
         )
         noc = out.pop("noc")
+        if not lc.lambda_d and self.pose is None:  # FlowCNN alone: skip the depth net
+            return out
         disp_l, disp_r = self._disp_both(b["img1"], b["right"])
         out.update(
             depth_losses(
