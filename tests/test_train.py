@@ -17,7 +17,7 @@ from torch.utils.data import default_collate
 from typer.testing import CliRunner
 
 from effiscene.data import FrameSample
-from effiscene.errors import InputError
+from effiscene.errors import InputError, ModelError
 from effiscene.geometry.camera import resize_intrinsics
 from effiscene.train.checkpoint import load_checkpoint, load_nets
 from effiscene.train.config import (
@@ -277,6 +277,21 @@ def test_resume_continues_the_same_loss_curve(scenes, tmp_path):
     assert b[-1]["seconds"] >= b[2]["seconds"]  # time accumulates over the resume
     with pytest.raises(InputError, match="checkpoint"):
         train(cfg6, tmp_path / "empty", resume=True)
+
+
+def test_resume_of_a_checkpoint_written_before_newer_model_keys(scenes, tmp_path):
+    """A checkpoint whose saved model config lacks keys added since (round 2's has no
+    model.depth_kind) resumes; a real model change is still refused."""
+    train(tiny_config(1, scenes, steps=1), tmp_path / "old")
+    path = tmp_path / "old" / "last.ckpt"
+    ckpt = torch.load(path, weights_only=False)
+    for key in ("depth_kind", "depth_max_disp"):
+        ckpt["config"]["model"].pop(key)
+    torch.save(ckpt, path)
+    train(tiny_config(1, scenes, steps=2), tmp_path / "old", resume=True)
+    assert [r["step"] for r in read_log(tmp_path / "old" / "log.jsonl")] == [1, 2]
+    with pytest.raises(ModelError, match="another stage or model config"):
+        train(tiny_config(1, scenes, steps=3, model__depth_kind="volume"), tmp_path / "old", resume=True)
 
 
 def test_stage2_from_stage1_trains_rfm_only(scenes, tmp_path):

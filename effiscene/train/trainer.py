@@ -50,7 +50,7 @@ from torch.utils.data import DataLoader
 from effiscene.errors import InputError, ModelError
 from effiscene.io.atomic import atomic_write_text
 from effiscene.train.checkpoint import init_from_checkpoint, load_checkpoint, restore_rng, save_checkpoint
-from effiscene.train.config import TrainConfig, dump_config
+from effiscene.train.config import TrainConfig, config_from_dict, dump_config
 from effiscene.train.dataset import EpochSampler, PairDataset, open_dataset, split_indices
 from effiscene.train.distributed import (
     DistInfo,
@@ -182,7 +182,10 @@ def _train(config, out: Path, resume: bool, on_step, on_val, info: DistInfo) -> 
             raise InputError(last_path, "no checkpoint to resume from")
         ckpt = load_checkpoint(last_path)
         saved = ckpt["config"]
-        if int(saved["stage"]) != config.stage or saved["model"] != config.to_dict()["model"]:
+        # through the config class, so model keys added since the checkpoint was written
+        # compare at their defaults (a round-2 checkpoint has no model.depth_kind)
+        saved_model = config_from_dict(saved).to_dict()["model"]
+        if int(saved["stage"]) != config.stage or saved_model != config.to_dict()["model"]:
             raise ModelError(last_path, "was written by a run with another stage or model config; resume with the same config")
 
     _seed_all(config.seed)
