@@ -11,8 +11,8 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
 STEPS1A=${STEPS1A:-850}; STEPS1=${STEPS1:-300}; STEPS1L=${STEPS1L:-1000}
-STEPS2=${STEPS2:-150}; STEPS3=${STEPS3:-150}; STEPSV=${STEPSV:-4000}
-SHIP=${SHIP:-runs/r3_s2/last.ckpt}  # exported to models/: stage 3 (runs/r3_s3) was measured and not shipped (models/README.md)
+STEPS2=${STEPS2:-150}; STEPS3=${STEPS3:-150}; STEPSV=${STEPSV:-4000}; STEPS1C=${STEPS1C:-2000}
+SHIP=${SHIP:-runs/r3_s2b/last.ckpt}  # exported to models/: stage 3 (runs/r3_s3) was measured and not shipped (models/README.md)
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 [ -d data/synth_val ]   || effiscene synth data/synth_val -n 40 --seed 9001 --size 256x832
 
@@ -37,4 +37,10 @@ run 1 configs/ship/stage1_volume.toml runs/r3_vol   "$STEPSV"
 [ -f runs/r3_merged.ckpt ] || python configs/ship/merge_nets.py runs/r3_merged.ckpt runs/r2_s2/last.ckpt depth=runs/r3_vol/last.ckpt
 run 2 configs/ship/stage2_vol.toml   runs/r3_s2     "$STEPS2"  --init runs/r3_merged.ckpt
 run 3 configs/ship/stage3_vol.toml   runs/r3_s3     "$STEPS3"  --init runs/r3_s2/last.ckpt  # measured, not shipped
+# FlowCNN: round 2's stage 1 resumed with its own optimizer state (a fresh Adam state from
+# --init set F^o back: configs/ship/stage1_flow_r3.toml), then RfM again on the new F^o
+[ -d runs/r3_s1c ] || cp -r runs/r2_s1 runs/r3_s1c
+effiscene train --stage 1 --data data/synth_train --out runs/r3_s1c --steps "$STEPS1C" --resume
+[ -f runs/r3_merged2.ckpt ] || python configs/ship/merge_nets.py runs/r3_merged2.ckpt runs/r3_merged.ckpt flow=runs/r3_s1c/last.ckpt
+run 2 configs/ship/stage2_vol.toml   runs/r3_s2b    "$STEPS2"  --init runs/r3_merged2.ckpt
 effiscene export --ckpt "$SHIP" -o models/ --size 128x416 --int8 --calib-data data/synth_train  # calibration images from training data, never validation
