@@ -670,6 +670,24 @@ def rfm_fuse(
     # F = F^o − M·(F^o − F^r) with the difference 0 where invalid (so F = F^o there). Equal
     # to M·F^r + (1 − M)·F^o up to float rounding. As complex numbers (u + iv) the map
     # multiplies both components without a broadcast.
+    if ro1 is not None and not masked:
+        # The evidence rule, finite difference (the runtime's case): the output map
+        # M = max(sigmoid, ~stats) is already 1 where only F^r counts, so it is the fusion
+        # weight itself wherever F^r is defined, and 0 elsewhere (F = F^o). Two ufunc
+        # passes per block fewer than the general loop below; the same numbers.
+        not_v = np.logical_not(v1, out=ws.get("not_v1", (N,), bool))
+        vm1 = None if bool(blk.vm1.all()) else blk.vm1
+        for a in range(0, N, CHUNK):
+            b = min(a + CHUNK, N)
+            mb = M1[a:b]
+            np.subtract(C1[a:b], g, out=mb)
+            mb *= float(alpha)
+            _sigmoid_neg(mb)
+            np.maximum(mb, not_v[a:b], out=mb)
+            dc = blk.diff(a, b, False)
+            np.multiply(dc, mb if vm1 is None else np.multiply(mb, vm1[a:b], out=vbuf[: b - a]), out=dc)
+            np.subtract(fo1[a:b], blk.dbuf[: b - a], out=F1[a:b], dtype=dt, casting="same_kind")
+        return RfmResult(C, hist, g, M, fused)
     for a in range(0, N, CHUNK):
         b = min(a + CHUNK, N)
         mb = M1[a:b]
