@@ -219,6 +219,7 @@ class _Blocks:
         self.v1 = None if valid is None else valid.reshape(N)
         self.ro1 = None if rigid_only is None else rigid_only.reshape(N)
         self.vm1 = self.v1 if self.ro1 is None else self.v1 | self.ro1  # where F^r is defined
+        self.n_v1 = N if self.v1 is None else int(np.count_nonzero(self.v1))  # counted once
         self.dbuf = ws.get("blk_d", (CHUNK, 2), self.dt)
         self.ws = ws
         self.masked = False
@@ -245,7 +246,7 @@ class _Blocks:
         # Few valid pixels (the evidence rule): their residuals are compressed out block by
         # block while the block is in cache, and the quantile selects among them in place
         # (instead of a compression of the whole masked r from memory afterwards).
-        sparse = v1 is not None and int(np.count_nonzero(v1)) < SPARSE_HIST * N
+        sparse = v1 is not None and self.n_v1 < SPARSE_HIST * N
         rv = self.ws.get("res_valid", (N,), self.dt) if sparse else None
         nv = 0
         for a in range(0, N, CHUNK):
@@ -263,7 +264,7 @@ class _Blocks:
         if not self.masked:
             if v1 is not None and not sparse:
                 np.multiply(r, v1, out=r)
-            n_valid = N if v1 is None else int(np.count_nonzero(v1))
+            n_valid = self.n_v1
             if sparse and n_valid > 0:
                 scale = max(_linear_quantile(rv[:nv], 0, nv, q, self.ws, inplace=True), float(floor_px))
                 return scale
@@ -297,7 +298,7 @@ class _Blocks:
         dt, N = self.dt, self.N
         den = self.ws.get("blk_den", (CHUNK,), dt)
         xbuf = self.ws.get("blk_x", (CHUNK,), np.float64) if hist is not None else None
-        sparse = hist is not None and self.v1 is not None and int(np.count_nonzero(self.v1)) < SPARSE_HIST * N
+        sparse = hist is not None and self.v1 is not None and self.n_v1 < SPARSE_HIST * N
         for a in range(0, N, CHUNK):
             b = min(a + CHUNK, N)
             rb, cb = r[a:b], C1[a:b]
@@ -661,7 +662,7 @@ def rfm_fuse(
 
     # C is finite, in [0, 1] and 0 where invalid. Like soft_histogram(C, valid), count every
     # valid pixel (one whose residual was not finite has C = 0 and counts in bin 0).
-    n_hist = N if v1 is None else int(np.count_nonzero(v1))
+    n_hist = blk.n_v1
     cnt, fsum = np.zeros(bins, np.float64), np.zeros(bins, np.float64)
     sparse = blk.normalise(r, C1, scale, hist=(cnt, fsum) if n_hist > 0 else None)
     hist = _hist_finish(cnt, fsum, n_hist if sparse else N, n_hist)
