@@ -20,7 +20,10 @@ Speed (``benchmarks/bench_rfm.py``; :func:`rfm_fuse` at 256×832 on one core):
 about 2.5–2.9 ms with warm caches; inside the pipeline, where FlowCNN and
 DepthCNN have just evicted the flows from the caches, the ``rfm`` lap of
 ``effiscene bench --size 256x832`` measured 3.7 ms (4.6 ms before the blocked
-passes below; 11 ms for the first version's five calls). How: float32 work
+passes below; 11 ms for the first version's five calls). With the evidence rule
+(~10 % of the pixels in the statistics) the histogram and the quantile work on
+the valid pixels only and the fusion pass reuses the output map: 2.1 ms warm on
+a pipeline's own flows, 2.9–3.2 ms in-pipeline (three 20-run benches). How: float32 work
 for float32 inputs (float64 inputs are worked in float64); each (u, v) pair
 viewed as one complex number, so the norm is ``abs`` and an (H, W) map scales
 both components without numpy's slow length-2 broadcast loop; the exact
