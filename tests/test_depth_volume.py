@@ -19,12 +19,7 @@ from effiscene.nn import DepthCNN, VolumeDepthCNN, VolumeDepthConfig, build_dept
 MODELS = Path(__file__).resolve().parents[1] / "models"
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def texture(h: int, w: int, seed: int = 0) -> torch.Tensor:

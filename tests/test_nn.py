@@ -35,13 +35,7 @@ from effiscene.nn.flow_raft import CorrBlock
 torch.manual_seed(0)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: on a shared machine it avoids OpenMP spin collapse (restored afterwards)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # two sizes, H != W, divisible by 64 (the largest divisor used)

@@ -20,13 +20,7 @@ from effiscene.nn import BoundaryNet, DepthCNN, FlowCNN, PoseNet, build_flow_net
 from effiscene.nn.flow_raft import quantization_exclude  # noqa: E402
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: on a shared machine it avoids OpenMP spin collapse (restored afterwards)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 EXPORT_HW = (64, 160)

@@ -492,6 +492,13 @@ def _sigmoid_neg(z: np.ndarray) -> np.ndarray:
     return z
 
 
+def _rigid_block(cb: np.ndarray, mb: np.ndarray, g: float, alpha: float) -> np.ndarray:
+    """``mb ← 1 / (1 + exp(alpha·(cb − g)))`` in place (a block of :func:`rigid_map`); returns ``mb``."""
+    np.subtract(cb, g, out=mb)
+    mb *= float(alpha)
+    return _sigmoid_neg(mb)
+
+
 def rigid_map(C: np.ndarray, g, alpha: float = 20.0) -> np.ndarray:
     """Rigid map ``M_R = 1 − sigmoid(alpha·(C − g))`` (DESIGN §3); 1 = static, 0.5 at C = g.
 
@@ -683,10 +690,7 @@ def rfm_fuse(
         vm1 = None if bool(blk.vm1.all()) else blk.vm1
         for a in range(0, N, CHUNK):
             b = min(a + CHUNK, N)
-            mb = M1[a:b]
-            np.subtract(C1[a:b], g, out=mb)
-            mb *= float(alpha)
-            _sigmoid_neg(mb)
+            mb = _rigid_block(C1[a:b], M1[a:b], g, alpha)
             np.maximum(mb, not_v[a:b], out=mb)
             dc = blk.diff(a, b, False)
             np.multiply(dc, mb if vm1 is None else np.multiply(mb, vm1[a:b], out=vbuf[: b - a]), out=dc)
@@ -694,10 +698,7 @@ def rfm_fuse(
         return RfmResult(C, hist, g, M, fused)
     for a in range(0, N, CHUNK):
         b = min(a + CHUNK, N)
-        mb = M1[a:b]
-        np.subtract(C1[a:b], g, out=mb)
-        mb *= float(alpha)
-        _sigmoid_neg(mb)
+        mb = _rigid_block(C1[a:b], M1[a:b], g, alpha)
         dc = blk.diff(a, b, masked)
         if v1 is None or (masked and ro1 is None):  # the difference is 0 where invalid
             np.multiply(dc, mb, out=dc)
