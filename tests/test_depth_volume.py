@@ -124,6 +124,9 @@ def test_factory_and_training_config(tmp_path):
     back = load_nets(path)["depth"]
     assert isinstance(back, VolumeDepthCNN) and back.config.max_disp == 24
     assert float(back.refine[-1].bias.detach()) == pytest.approx(0.3)
+    cfg.model.depth_pyramid = [8, 8, 8]  # a PWC-only key: refused, not ignored
+    with pytest.raises(ValueError, match="depth_pyramid"):
+        build_nets(cfg.model)
     cfg.model.depth_kind = "cubic"
     from effiscene.errors import InputError
 
@@ -190,6 +193,7 @@ def test_band_correlation_equals_the_stacked_views(shape, D):
     band = correlation_1d_band(fl, fr, D)
     assert band.shape == (shape[0], D, shape[2], shape[3])
     torch.testing.assert_close(band, correlation_1d(fl, fr, list(range(D))), atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(correlation_1d_band(fl, fr, D, mean=False), band * shape[1], atol=1e-4, rtol=1e-5)
     # one value by hand: pixel (y=1, x=4) at d=3 pairs left x=4 with right x=1
     assert float(band[0, 3, 1, 4]) == pytest.approx(float((fl[0, :, 1, 4] * fr[0, :, 1, 1]).mean()), abs=1e-5)
     assert float(band[0, 5, 1, 4].abs()) == 0.0  # x − d = −1: outside

@@ -51,6 +51,7 @@ __all__ = [
     "FlowNetBase",
     "quantization_exclude",
     "correlation_1d_band",
+    "stereo_both",
 ]
 
 
@@ -340,18 +341,19 @@ def correlation_1d(fl: Tensor, fr: Tensor, disparities: list[int]) -> Tensor:
     return (fl.unsqueeze(2) * st).sum(dim=1) * (1.0 / fl.shape[1])
 
 
-def correlation_1d_band(fl: Tensor, fr: Tensor, max_disp: int) -> Tensor:
+def correlation_1d_band(fl: Tensor, fr: Tensor, max_disp: int, mean: bool = True) -> Tensor:
     """:func:`correlation_1d` over disparities ``0..max_disp−1``, by one batched matmul per image row.
 
-    Same numbers (up to float rounding): ``out[:, d, y, x] = mean_c fl[c, y, x] · fr[c, y, x − d]``,
+    Same numbers (up to float rounding): ``out[:, d, y, x] = mean_c fl[c, y, x] · fr[c, y, x − d]``
+    (``mean=False``: the sum over channels, e.g. the cosine of L2-normalised features),
     0 where ``x − d < 0``. All-pairs products of a row, ``A[x, x'] = fl(x)·fr(x')``
     (``(B, H, W, W)``), then the band ``A[x, x − d]`` is cut out by the skew trick (pad
     each row of A with ``max_disp`` zeros on the left and the flat row by W at the end:
     viewed as ``(W, W + max_disp + 1)``, column ``max_disp − d`` holds ``A[x, x − d]``) —
     pads, reshapes and a slice, no gather. The stacked-views version materialises a
     ``(B, C, D, H, W)`` tensor: 64 ms in onnxruntime for 32 disparities of 32 channels at
-    64×208 against 11 ms for this one (2 threads; torch 75 vs 16 ms), though it multiplies
-    W/D times more pairs.
+    64×208 against 11 ms for this one (2 threads, with a training run beside both; torch
+    75 vs 16 ms), though it multiplies W/D times more pairs.
     """
     if fl.dim() != 4 or fl.shape != fr.shape:
         raise ValueError(f"correlation_1d_band: expected two equal (B, C, H, W), got {tuple(fl.shape)}, {tuple(fr.shape)}")
@@ -361,7 +363,20 @@ def correlation_1d_band(fl: Tensor, fr: Tensor, max_disp: int) -> Tensor:
     P = F.pad(A, (D, 0))  # (B, H, W, W + D)
     P = F.pad(P.reshape(B, H, W * (W + D)), (0, W))  # (B, H, W·(W + D + 1))
     P = P.reshape(B, H, W, W + D + 1)[..., 1 : D + 1]  # column j holds d = D − j
-    return torch.flip(P, dims=[3]).permute(0, 3, 1, 2) * (1.0 / C)
+    out = torch.flip(P, dims=[3]).permute(0, 3, 1, 2)
+    return out * (1.0 / C) if mean else out
+
+
+def stereo_both(net: nn.Module, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
+    """``(disp_left, disp_right)`` of a stereo network ``net(left, right) -> (B, 1, H, W)``,
+    in one batched pass: the right disparity by the horizontal-flip trick
+    ``disp_r = flip(net(flip(right), flip(left)))`` (right pixel x matches left x + d)."""
+    check_pair(type(net).__name__, left, right)
+    b = left.shape[0]
+    a = torch.cat([left, torch.flip(right, dims=[3])], dim=0)
+    c = torch.cat([right, torch.flip(left, dims=[3])], dim=0)
+    d = net(a, c)
+    return d[:b], torch.flip(d[b:], dims=[3])
 
 
 def upsample_bilinear(x: Tensor, factor: int, scale_values: bool = True) -> Tensor:

@@ -44,6 +44,7 @@ from .common import (
     coords_x,
     correlation_1d,
     linear_sample_x,
+    stereo_both,
     upsample_bilinear,
 )
 from .flow_pwc import ContextNetwork, FeaturePyramid, FlowEstimator
@@ -183,9 +184,4 @@ class DepthCNN(nn.Module):
 
     def forward_both(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
         """``(disp_left, disp_right)``, each ``(B, 1, H, W)``; the right one by the flip trick, one batched pass."""
-        check_pair("DepthCNN", left, right)
-        b = left.shape[0]
-        a = torch.cat([left, torch.flip(right, dims=[3])], dim=0)
-        c = torch.cat([right, torch.flip(left, dims=[3])], dim=0)
-        d = self(a, c)
-        return d[:b], torch.flip(d[b:], dims=[3])
+        return stereo_both(self, left, right)

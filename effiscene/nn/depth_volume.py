@@ -39,7 +39,16 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .common import check_divisible, check_pair, conv, coords_x, correlation_1d_band, linear_sample_x, upsample_bilinear
+from .common import (
+    check_divisible,
+    check_pair,
+    conv,
+    coords_x,
+    correlation_1d_band,
+    linear_sample_x,
+    stereo_both,
+    upsample_bilinear,
+)
 
 __all__ = ["VolumeDepthConfig", "VOLUME_PRESETS", "VolumeDepthCNN"]
 
@@ -146,8 +155,7 @@ class VolumeDepthCNN(nn.Module):
         f = self.features(x)
         f = f - f.mean(dim=(2, 3), keepdim=True)
         fl, fr = torch.chunk(F.normalize(f, dim=1), 2, dim=0)
-        k = float(fl.shape[1])  # correlation_1d averages over channels: × C = the cosine
-        cost = correlation_1d_band(fl, fr, self.config.max_disp) * k
+        cost = correlation_1d_band(fl, fr, self.config.max_disp, mean=False)  # the cosine
         logits = self.log_beta.exp() * cost + self.aggregate(cost)
         prob = torch.softmax(logits, dim=1)
         d4 = (prob * self.disp_values).sum(dim=1, keepdim=True)
@@ -168,9 +176,4 @@ class VolumeDepthCNN(nn.Module):
 
     def forward_both(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
         """``(disp_left, disp_right)``; the right one by the flip trick, one batched pass."""
-        check_pair("VolumeDepthCNN", left, right)
-        b = left.shape[0]
-        a = torch.cat([left, torch.flip(right, dims=[3])], dim=0)
-        c = torch.cat([right, torch.flip(left, dims=[3])], dim=0)
-        d = self(a, c)
-        return d[:b], torch.flip(d[b:], dims=[3])
+        return stereo_both(self, left, right)

@@ -223,6 +223,8 @@ class _Blocks:
         self.ro1 = None if rigid_only is None else rigid_only.reshape(N)
         self.vm1 = self.v1 if self.ro1 is None else self.v1 | self.ro1  # where F^r is defined
         self.n_v1 = N if self.v1 is None else int(np.count_nonzero(self.v1))  # counted once
+        #: few statistics pixels (the evidence rule): quantile and histogram on those only
+        self.sparse = self.v1 is not None and self.n_v1 < SPARSE_HIST * N
         self.dbuf = ws.get("blk_d", (CHUNK, 2), self.dt)
         self.ws = ws
         self.masked = False
@@ -249,7 +251,7 @@ class _Blocks:
         # Few valid pixels (the evidence rule): their residuals are compressed out block by
         # block while the block is in cache, and the quantile selects among them in place
         # (instead of a compression of the whole masked r from memory afterwards).
-        sparse = v1 is not None and self.n_v1 < SPARSE_HIST * N
+        sparse = self.sparse
         rv = self.ws.get("res_valid", (N,), self.dt) if sparse else None
         nv = 0
         for a in range(0, N, CHUNK):
@@ -301,7 +303,7 @@ class _Blocks:
         dt, N = self.dt, self.N
         den = self.ws.get("blk_den", (CHUNK,), dt)
         xbuf = self.ws.get("blk_x", (CHUNK,), np.float64) if hist is not None else None
-        sparse = hist is not None and self.v1 is not None and self.n_v1 < SPARSE_HIST * N
+        sparse = hist is not None and self.sparse
         for a in range(0, N, CHUNK):
             b = min(a + CHUNK, N)
             rb, cb = r[a:b], C1[a:b]

@@ -87,6 +87,9 @@ def _depth_overrides(model_cfg: Any) -> dict[str, Any]:
     """DepthConfig overrides from the model config's ``depth_*`` keys (None = the preset's)."""
     kw: dict[str, Any] = {}
     if getattr(model_cfg, "depth_kind", "pwc") == "volume":
+        for key in ("depth_out_level", "depth_pyramid", "depth_coarse_disp", "depth_update", "depth_corr"):
+            if getattr(model_cfg, key, None) is not None:
+                raise ValueError(f"model.{key} configures the PWC DepthCNN; it has no meaning with depth_kind = 'volume'")
         if getattr(model_cfg, "depth_max_disp", None) is not None:
             kw["max_disp"] = int(model_cfg.depth_max_disp)
         return kw
