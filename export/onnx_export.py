@@ -425,12 +425,15 @@ def _metadata_for(kind: str, net: Any, cfg: Mapping[str, Any], train_size: tuple
     elif kind == "rfm_boundary":
         name = "RfM boundary MLP (Linear(100,32)-ReLU-Linear(32,1)-Sigmoid)"
     iters = getattr(net, "iters", None) if kind == "flow" else None
+    extra: dict[str, Any] = {}
+    up = getattr(getattr(net, "config", None), "upsample", None) if kind == "flow" else None
+    if up is not None:  # RAFT: how its 1/8-resolution flow is brought to full size
+        extra["upsample"] = str(up)
     root = _lookup(cfg, "data.root", default="")
     stage = _lookup(cfg, "stage")
     train_data = f"{root or 'unknown'} ({_lookup(cfg, 'data.format', default='auto')} layout)" + (
         f", stage {stage}" if stage is not None else ""
     )
-    extra: dict[str, Any] = {}
     if kind == "rfm_boundary":
         extra = {
             "alpha": float(getattr(net, "alpha", _lookup(cfg, "model.rfm_alpha", default=20.0))),

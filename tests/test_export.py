@@ -109,6 +109,7 @@ def test_metadata_read_back(exported, nets):
         assert info.kind == kind
     flow = read_metadata(model_path(out, "flow"))
     assert flow["effiscene.iters"] == "2" and flow["effiscene.size_divisor"] == "8"
+    assert flow["effiscene.upsample"] == "bilinear"
     depth = read_metadata(model_path(out, "depth"))
     assert depth["effiscene.size_divisor"] == str(nets["depth"].size_divisor)
     rfm = read_metadata(model_path(out, "rfm_boundary"))
@@ -461,3 +462,39 @@ def test_flow_iters_override_reaches_onnx_metadata_and_weights(tmp_path, exporte
         app, ["export", "--ckpt", str(exported[0]), "-o", str(tmp_path / "m0"), "--flow-iters", "0"]
     )
     assert res.exit_code != 0 and not (tmp_path / "m0").exists()
+
+
+def test_convex_upsampling_flow_exports_with_parity(tmp_path):
+    """A small-preset FlowCNN with a trained-looking convex mask head exports and matches torch at a 2nd size."""
+    from effiscene.export.metadata import read_metadata
+    from effiscene.export.onnx_export import load_networks_from_checkpoint
+    from effiscene.runtime.backends import OnnxBackend
+    from effiscene.train.checkpoint import save_checkpoint
+    from effiscene.train.config import default_config
+    from effiscene.train.stages import build_nets
+
+    cfg = default_config(stage=1)
+    cfg.model.flow_iters = 2
+    cfg.model.flow_upsample = "convex"
+    cfg.model.flow_mask_dim = 32
+    cfg.data.size = [64, 128]
+    torch.manual_seed(3)
+    nets = build_nets(cfg.model)
+    with torch.no_grad():  # a mask far from the bilinear start, and a non-zero flow
+        for p in nets["flow"].update.mask_head.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+        for p in nets["flow"].update.flow_head.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    ckpt = save_checkpoint(tmp_path / "ckpt.pt", nets=nets, config=cfg, step=1)
+    out = tmp_path / "models"
+    res = CliRunner().invoke(app, ["export", "--ckpt", str(ckpt), "-o", str(out), "--size", "64x128"])
+    assert res.exit_code == 0, res.output
+    assert read_metadata(out / "flow.onnx")["effiscene.upsample"] == "convex"
+    back = load_networks_from_checkpoint(out / "weights.pt")["flow"].eval()
+    rng = np.random.default_rng(0)
+    a, b = (rng.random((72, 104, 3), dtype=np.float32) for _ in range(2))  # neither export size
+    with torch.no_grad():
+        ref = back(*(torch.from_numpy(x.transpose(2, 0, 1).copy())[None] for x in (a, b)))[0].permute(1, 2, 0).numpy()
+    got = OnnxBackend.from_dir(out, threads=1).flow(a, b)
+    assert got.shape == (72, 104, 2) and np.abs(ref).max() > 0.05
+    np.testing.assert_allclose(got, ref, atol=1e-3)

@@ -307,3 +307,31 @@ def test_presets_parameter_counts():
     assert isinstance(build_flow_net("pwc", "small"), PWCFlowCNN)
     with pytest.raises(ValueError, match="kind"):
         build_flow_net("lstm")
+
+
+def test_convex_upsampler_starts_as_bilinear_and_learns_away_from_it():
+    """bilinear_mask_logits make ConvexUpsampler equal bilinear ×8 (half-pixel centres, edges replicated)."""
+    import torch.nn.functional as F
+
+    from effiscene.nn.flow_raft import ConvexUpsampler, bilinear_mask_logits
+
+    torch.manual_seed(0)
+    flow = torch.randn(2, 2, 5, 7)
+    logits = bilinear_mask_logits().reshape(1, -1, 1, 1).expand(2, -1, 5, 7)
+    up = ConvexUpsampler()(flow, logits)
+    ref = 8.0 * F.interpolate(flow, scale_factor=8.0, mode="bilinear", align_corners=False)
+    assert up.shape == (2, 2, 40, 56)
+    torch.testing.assert_close(up, ref, atol=1e-3, rtol=0)
+    # a fresh small-preset FlowCNN with the convex head gives what bilinear-×8-half-pixel would
+    net = FlowCNN(RAFTConfig.small(iters=2, upsample="convex", mask_dim=16)).eval()
+    assert net.update.mask_head[0][0].out_channels == 16
+    a, b = imgs(1, 64, 96)
+    with torch.no_grad():
+        corr, meta, h, czr, cq, gx, gy, f0 = net._prepare(a, b)
+        f, h, m = net._step((corr, meta, czr, cq, gx, gy), f0, h)
+        f, h, m = net._step((corr, meta, czr, cq, gx, gy), f, h)
+        ref_net = 8.0 * F.interpolate(f, scale_factor=8.0, mode="bilinear", align_corners=False)
+        torch.testing.assert_close(net(a, b), ref_net, atol=1e-3, rtol=0)
+    # another mask gives another upsampling (the weights are the mask's, not fixed)
+    other = ConvexUpsampler()(flow, logits + 3.0 * torch.randn(2, 576, 5, 7))
+    assert (other - ref).abs().max() > 0.5

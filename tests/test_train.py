@@ -478,3 +478,44 @@ def test_depthcnn_variants_are_configurable(scenes, key, value, default, bad):
     setattr(cfg.model, f"depth_{key}", bad)
     with pytest.raises(ValueError, match=f"depth_{key}"):
         StageModel(cfg)
+
+
+def test_train_only_grows_a_convex_head_on_a_bilinear_flowcnn_and_trains_it_alone(scenes):
+    """init_partial adds the convex mask head; train_only trains it alone, frozen BatchNorms in eval mode."""
+    from effiscene.train.checkpoint import init_from_checkpoint, net_record
+
+    torch.manual_seed(0)
+    base = tiny_config(1, scenes, model__depth_kind="volume", loss__lambda_d=0.0)
+    src = StageModel(base)
+    ckpt = {"nets": {n: net_record(n, net, base.model) for n, net in src.nets().items()}}
+    cfg = tiny_config(
+        1, scenes, model__depth_kind="volume", loss__lambda_d=0.0, model__flow_upsample="convex",
+        model__flow_mask_dim=16, train_only=["flow.update.mask_head"],
+    )
+    model = StageModel(cfg)
+    with pytest.raises(ModelError, match="flow"):
+        init_from_checkpoint(model.nets(), ckpt, source="x")  # strict: the mask head is missing
+    init_from_checkpoint(model.nets(), ckpt, source="x", partial=True)
+    batch = _batch(scenes, cfg)
+    with torch.no_grad():  # the grown net starts where the bilinear one was, up to the half-pixel grid
+        a = src.flow.eval()(batch["img1"], batch["img2"])
+        b = model.flow.eval()(batch["img1"], batch["img2"])
+        assert (a - b).abs().mean() < 0.1 * a.abs().mean() + 1e-3
+    model.train()
+    bn = [m for m in model.flow.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert bn and not any(m.training for m in bn) and model.flow.update.mask_head.training
+    out = model(batch)
+    out["loss"].backward()
+    for pname, p in model.flow.named_parameters():
+        if pname.startswith("update.mask_head."):
+            assert p.requires_grad and p.grad is not None, pname
+        else:
+            assert not p.requires_grad and p.grad is None, pname
+    assert float(model.flow.update.mask_head[-1].weight.grad.abs().sum()) > 0
+    with pytest.raises(ValueError, match="names no parameter"):
+        StageModel(tiny_config(1, scenes, train_only=["flow.no_such_module"]))
+    for key, value in (("model__flow_upsample", "nearest"), ("train_only", [])):
+        with pytest.raises(InputError):
+            tiny_config(1, scenes, **{key: value})
+    with pytest.raises(InputError, match="flow_upsample"):
+        tiny_config(1, scenes, model__flow_kind="pwc", model__flow_upsample="convex")

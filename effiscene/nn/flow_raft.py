@@ -83,7 +83,8 @@ class RAFTConfig:
     ``context_dim``: ConvGRU state and context channels; ``corr_levels`` /
     ``corr_radius``: pyramid depth and lookup radius (window ``2r+1``);
     ``motion_*``: widths of the motion encoder; ``head_dim``: flow head width;
-    ``upsample``: ``"bilinear"`` or ``"convex"``; ``iters``: refinements run by
+    ``upsample``: ``"bilinear"`` or ``"convex"``; ``mask_dim``: hidden width of
+    the convex-upsampling mask head (convex only); ``iters``: refinements run by
     ``forward`` (the unrolled count of the ONNX graph); ``fnet_norm`` /
     ``cnet_norm``: ``"batch"`` (folded into the convolutions at export: free
     in onnxruntime, int8-friendly), ``"instance"`` (RAFT's fnet) or ``"none"``.
@@ -108,6 +109,7 @@ class RAFTConfig:
     gru_kernel: int = 3
     head_dim: int = 64
     upsample: str = "bilinear"
+    mask_dim: int = 256
     iters: int = 8
     preset: str = field(default="small", compare=False)
 
@@ -358,8 +360,15 @@ class UpdateBlock(nn.Module):
         self.context_conv = nn.Conv2d(cfg.context_dim, 3 * hd, 3, padding=1)
         self.flow_head = nn.Sequential(conv(hd, cfg.head_dim, 3), nn.Conv2d(cfg.head_dim, 2, 3, padding=1))
         self.mask_head = (
-            nn.Sequential(conv(hd, 256, 3), nn.Conv2d(256, 64 * 9, 1)) if with_mask else None
+            nn.Sequential(conv(hd, cfg.mask_dim, 3), nn.Conv2d(cfg.mask_dim, 64 * 9, 1)) if with_mask else None
         )
+        if self.mask_head is not None:
+            # zero weights + bilinear logits: the untrained convex upsampler is bilinear ×8
+            # (half-pixel centres), so adding it to a trained bilinear FlowCNN changes nothing yet
+            last = self.mask_head[-1]
+            nn.init.zeros_(last.weight)
+            with torch.no_grad():
+                last.bias.copy_(bilinear_mask_logits() / MASK_SCALE)
         self.hidden_dim = hd
 
     def context(self, ctx: Tensor) -> tuple[Tensor, Tensor]:
@@ -370,8 +379,28 @@ class UpdateBlock(nn.Module):
         m = self.encoder(corr, flow)
         h = self.gru(h, m, czr, cq)
         delta = self.flow_head(h)
-        mask = 0.25 * self.mask_head(h) if self.mask_head is not None else None
+        mask = MASK_SCALE * self.mask_head(h) if self.mask_head is not None else None
         return h, delta, mask
+
+
+#: RAFT scales the mask head's output by 0.25 (gentler gradients into the GRU state).
+MASK_SCALE = 0.25
+
+
+def bilinear_mask_logits(factor: int = 8) -> Tensor:
+    """``(9·factor²,)`` convex-upsampling logits that reproduce bilinear interpolation.
+
+    Laid out as :class:`ConvexUpsampler` reads them: neighbour ``(dy, dx)`` of the
+    3×3 coarse window, then the fine row / column ``(i, j)`` inside the cell. Fine
+    pixel ``i`` sits at coarse offset ``(i + 0.5) / factor − 0.5`` (half-pixel
+    centres); its tent weights over the neighbours at −1, 0, +1 are the bilinear
+    ones, and ``log`` of them (zero weights at ``log 1e-6``) through the softmax gives
+    them back to 1e-5.
+    """
+    pos = (torch.arange(factor, dtype=torch.float64) + 0.5) / factor - 0.5
+    tent = (1.0 - (pos[None, :] - torch.tensor([-1.0, 0.0, 1.0], dtype=torch.float64)[:, None]).abs()).clamp(min=0.0)
+    w = tent[:, None, :, None] * tent[None, :, None, :]  # (dy, dx, i, j)
+    return w.clamp(min=1e-6).log().reshape(-1).float()
 
 
 class BilinearUpsampler(nn.Module):
@@ -387,7 +416,9 @@ class ConvexUpsampler(nn.Module):
     """RAFT's convex upsampling: each fine pixel is a softmax-weighted mix of its 3×3 coarse neighbours.
 
     ``(flow (B, 2, h, w), mask (B, 9·64, h, w)) -> (B, 2, 8h, 8w)``, values ×8.
-    The 3×3 neighbourhood is built by nine shifted slices (no ``unfold``).
+    The 3×3 neighbourhood is built by nine shifted slices (no ``unfold``) of the
+    edge-replicated coarse flow (RAFT pads with zeros, which pulls border pixels
+    towards zero flow unless the mask learns to avoid them).
     """
 
     needs_mask = True
@@ -397,7 +428,7 @@ class ConvexUpsampler(nn.Module):
             raise ValueError("ConvexUpsampler needs the mask from the update block")
         b, _, h, w = flow.shape
         m = torch.softmax(mask.reshape(b, 1, 9, 8, 8, h, w), dim=2)
-        fp = F.pad(8.0 * flow, (1, 1, 1, 1))
+        fp = F.pad(8.0 * flow, (1, 1, 1, 1), mode="replicate")  # border pixels mix real neighbours only
         nb = []
         for dy in range(3):
             for dx in range(3):

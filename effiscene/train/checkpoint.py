@@ -196,7 +196,7 @@ def init_from_checkpoint(
 
 #: Model-config keys that belong to each network (copied with it by :func:`merge_checkpoints`).
 NET_CONFIG_KEYS = {
-    "flow": ("flow_kind", "flow_preset", "flow_iters"),
+    "flow": ("flow_kind", "flow_preset", "flow_iters", "flow_upsample", "flow_mask_dim"),
     "depth": ("depth_kind", "depth_preset", "depth_max_disp", "depth_out_level", "depth_pyramid", "depth_coarse_disp", "depth_update", "depth_corr"),
     "rfm": ("rfm_alpha", "rfm_evidence_tau", "rfm_evidence_delta"),
     "pose": ("pose",),

@@ -52,7 +52,9 @@ class ModelConfig:
 
     ``flow_kind``: ``"raft"`` or ``"pwc"``; ``flow_preset`` / ``depth_preset``:
     ``"small"`` or ``"full"``; ``flow_iters``: RAFT refinements (None = the
-    preset's); ``depth_out_level``: finest pyramid level DepthCNN estimates
+    preset's); ``flow_upsample`` / ``flow_mask_dim``: RAFT's ``"bilinear"`` or
+    ``"convex"`` ×8 upsampling and the convex mask head's width (None = the
+    preset's: small bilinear, full convex with 256); ``depth_out_level``: finest pyramid level DepthCNN estimates
     (None = the preset's 2 = 1/4 resolution; 1 = 1/2); ``depth_pyramid`` /
     ``depth_coarse_disp``: DepthCNN's feature channels per level and the largest
     disparity of its coarsest level, in that level's pixels (None = the preset's
@@ -72,6 +74,8 @@ class ModelConfig:
     flow_kind: str = "raft"
     flow_preset: str = "small"
     flow_iters: int | None = None
+    flow_upsample: str | None = None
+    flow_mask_dim: int | None = None
     depth_kind: str = "pwc"
     depth_preset: str = "small"
     depth_max_disp: int | None = None
@@ -181,7 +185,10 @@ class TrainConfig:
     cadences in steps (0 = never, except the final checkpoint); ``seed``:
     initialisation, data order and augmentation; ``device``: ``"auto"``
     (cuda if available), ``"cpu"`` or ``"cuda"``; ``init``: checkpoint of the
-    previous stage to start the networks from; ``threads``: torch CPU
+    previous stage to start the networks from; ``train_only``: parameter-name
+    prefixes (e.g. ``["flow.update.mask_head"]``) that restrict the stage's
+    trainable set to them — everything else is frozen and kept in eval mode
+    (None = the stage's whole set); ``threads``: torch CPU
     threads (0 = leave torch's default).
     """
 
@@ -194,6 +201,7 @@ class TrainConfig:
     device: str = "auto"
     init: str | None = None
     init_partial: bool = False
+    train_only: list[str] | None = None
     threads: int = 0
     model: ModelConfig = field(default_factory=ModelConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -216,6 +224,14 @@ class TrainConfig:
         for key in ("flow_preset", "depth_preset"):
             if getattr(self.model, key) not in ("small", "full"):
                 bad(f"model.{key}", f"must be small or full, got {getattr(self.model, key)!r}")
+        if self.model.flow_upsample not in (None, "bilinear", "convex"):
+            bad("model.flow_upsample", f"must be bilinear or convex, got {self.model.flow_upsample!r}")
+        if (self.model.flow_upsample is not None or self.model.flow_mask_dim is not None) and self.model.flow_kind != "raft":
+            bad("model.flow_upsample", "configures the RAFT FlowCNN; it has no meaning with flow_kind = 'pwc'")
+        if self.model.flow_mask_dim is not None and self.model.flow_mask_dim <= 0:
+            bad("model.flow_mask_dim", f"must be positive, got {self.model.flow_mask_dim}")
+        if self.train_only is not None and (not self.train_only or not all(isinstance(p, str) and p for p in self.train_only)):
+            bad("train_only", f"must be a non-empty list of parameter-name prefixes, got {self.train_only!r}")
         if self.model.depth_kind not in ("pwc", "volume"):
             bad("model.depth_kind", f"must be pwc or volume, got {self.model.depth_kind!r}")
         if self.model.pose not in ("pnp", "posenet"):

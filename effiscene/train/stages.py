@@ -114,7 +114,14 @@ def build_nets(model_cfg: Any) -> dict[str, nn.Module]:
     """The networks of a :class:`~effiscene.train.config.ModelConfig` (fresh weights)."""
     from effiscene.nn.factory import build_depth_net, build_flow_net, build_pose_net, build_rfm
 
-    kw = {} if model_cfg.flow_iters is None or model_cfg.flow_kind != "raft" else {"iters": int(model_cfg.flow_iters)}
+    kw: dict[str, Any] = {}
+    if model_cfg.flow_kind == "raft":
+        if model_cfg.flow_iters is not None:
+            kw["iters"] = int(model_cfg.flow_iters)
+        if getattr(model_cfg, "flow_upsample", None) is not None:
+            kw["upsample"] = str(model_cfg.flow_upsample)
+        if getattr(model_cfg, "flow_mask_dim", None) is not None:
+            kw["mask_dim"] = int(model_cfg.flow_mask_dim)
     nets: dict[str, nn.Module] = {
         "flow": build_flow_net(model_cfg.flow_kind, model_cfg.flow_preset, **kw),
         "depth": build_depth_net(
@@ -199,6 +206,20 @@ class StageModel(nn.Module):
             net = getattr(self, name)
             if net is not None:
                 net.requires_grad_(name in self.trainable)
+        #: parameter-name prefixes the trainable set is restricted to (config ``train_only``)
+        self.train_only = tuple(getattr(config, "train_only", None) or ())
+        if self.train_only:
+            inside = lambda n: any(n == p or n.startswith(p + ".") for p in self.train_only)  # noqa: E731
+            kept = 0
+            for pname, p in self.named_parameters():
+                if p.requires_grad and not inside(pname):
+                    p.requires_grad_(False)
+                kept += int(p.requires_grad)
+            if not kept:
+                raise ValueError(
+                    f"train_only {list(self.train_only)} names no parameter of stage {self.stage}'s "
+                    f"networks {list(self.trainable)}"
+                )
         self.train()
 
     def nets(self) -> dict[str, nn.Module]:
@@ -208,7 +229,11 @@ class StageModel(nn.Module):
     def train(self, mode: bool = True) -> "StageModel":
         super().train(mode)
         for name, net in self.nets().items():
-            net.train(mode and name in self.trainable)
+            net.train(mode and name in self.trainable and not self.train_only)
+        if mode and self.train_only:  # only the named subtrees train (frozen BatchNorms keep their statistics)
+            for mname, module in self.named_modules():
+                if any(mname == p or mname.startswith(p + ".") for p in self.train_only):
+                    module.train(True)
         return self
 
     # ------------------------------------------------------------ pieces
