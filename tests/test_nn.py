@@ -321,7 +321,7 @@ def test_convex_upsampler_starts_as_bilinear_and_learns_away_from_it():
     up = ConvexUpsampler()(flow, logits)
     ref = 8.0 * F.interpolate(flow, scale_factor=8.0, mode="bilinear", align_corners=False)
     assert up.shape == (2, 2, 40, 56)
-    torch.testing.assert_close(up, ref, atol=1e-3, rtol=0)
+    torch.testing.assert_close(up, ref, atol=2e-2, rtol=0)  # zero weights floored at 1e-4
     # a fresh small-preset FlowCNN with the convex head gives what bilinear-×8-half-pixel would
     net = FlowCNN(RAFTConfig.small(iters=2, upsample="convex", mask_dim=16)).eval()
     assert net.update.mask_head[0][0].out_channels == 16

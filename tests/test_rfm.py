@@ -568,3 +568,40 @@ def test_quantile_exact_with_a_block_of_invalid_zeros():
     vals = np.sort(r[n_inv:]).astype(np.float64)
     for q in (0.0, 0.001, 0.5, 0.99, 1.0):
         assert _linear_quantile(r, n_inv, N - n_inv, q, RfmWorkspace()) == float(np.quantile(vals, q)), q
+
+
+@pytest.mark.parametrize("shape", [(48, 72), (300, 360)])  # 300·360 > 3 blocks of CHUNK pixels
+def test_rfm_fuse_sparse_evidence_scatter_path_equals_the_blocked_passes(shape, monkeypatch):
+    """With ~8 % evidence (the shipped pipeline's share) rfm_fuse gathers the statistics pixels:
+    C, hist, g and M_R bit for bit those of the blocked passes and of the reference sequence."""
+    from effiscene.rfm import numpy_ops as R
+
+    rng = np.random.default_rng(5)
+    mlp = BoundaryMLP(rng.normal(0, 0.1, (32, 100)), np.zeros(32), rng.normal(0, 0.1, (1, 32)), np.zeros(1))
+    fo, fr, valid = _random_flows(rng, shape, np.float32)
+    ev = rng.random(shape) > 0.92
+    ev[: shape[0] // 4, : shape[1] // 3] = True  # a moving block: evidence clustered, as in practice
+    stats = valid & ev
+    assert 0 < stats.sum() <= R.SCATTER_MAX * stats.size
+    fast = R.rfm_fuse(fo, fr, valid, mlp, evidence=ev)
+    monkeypatch.setattr(R, "SCATTER_MAX", 0.0)  # the blocked passes
+    slow = R.rfm_fuse(fo, fr, valid, mlp, evidence=ev)
+    for key in ("C", "hist", "M_R"):
+        assert np.array_equal(getattr(fast, key), getattr(slow, key)), key
+    assert fast.g == slow.g
+    C = residual_map(fo, fr, stats)
+    assert np.array_equal(fast.C, C) and np.array_equal(fast.hist, soft_histogram(C, stats))
+    ro = valid & ~ev
+    assert np.array_equal(fast.fused[ro], fr[ro])  # exactly the rigid flow
+    assert np.array_equal(fast.fused[~valid], fo[~valid])
+    np.testing.assert_allclose(fast.fused, slow.fused, rtol=0, atol=4e-6)
+    np.testing.assert_allclose(fast.fused[stats], _ref_fuse(fast.M_R, fr, fo)[stats], rtol=0, atol=4e-6)
+    # a non-finite residual at a statistics pixel takes the blocked (masked) path
+    monkeypatch.setattr(R, "SCATTER_MAX", 0.25)
+    fr2 = fr.copy()
+    fr2[np.argwhere(stats)[0][0], np.argwhere(stats)[0][1]] = np.inf
+    with np.errstate(invalid="ignore"):  # inf·0 in the masked path
+        res = R.rfm_fuse(fo, fr2, valid, mlp, evidence=ev)
+        monkeypatch.setattr(R, "SCATTER_MAX", 0.0)
+        ref = R.rfm_fuse(fo, fr2, valid, mlp, evidence=ev)
+    assert np.array_equal(res.C, ref.C) and np.array_equal(res.M_R, ref.M_R)

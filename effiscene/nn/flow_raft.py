@@ -394,13 +394,13 @@ def bilinear_mask_logits(factor: int = 8) -> Tensor:
     3×3 coarse window, then the fine row / column ``(i, j)`` inside the cell. Fine
     pixel ``i`` sits at coarse offset ``(i + 0.5) / factor − 0.5`` (half-pixel
     centres); its tent weights over the neighbours at −1, 0, +1 are the bilinear
-    ones, and ``log`` of them (zero weights at ``log 1e-6``) through the softmax gives
-    them back to 1e-5.
+    ones, and ``log`` of them (zero weights at ``log 1e-4``, so that every neighbour
+    still gets a gradient) through the softmax gives them back to 1e-3.
     """
     pos = (torch.arange(factor, dtype=torch.float64) + 0.5) / factor - 0.5
     tent = (1.0 - (pos[None, :] - torch.tensor([-1.0, 0.0, 1.0], dtype=torch.float64)[:, None]).abs()).clamp(min=0.0)
     w = tent[:, None, :, None] * tent[None, :, None, :]  # (dy, dx, i, j)
-    return w.clamp(min=1e-6).log().reshape(-1).float()
+    return w.clamp(min=1e-4).log().reshape(-1).float()
 
 
 class BilinearUpsampler(nn.Module):

@@ -661,6 +661,11 @@ def rfm_fuse(
             if not (isinstance(a, np.ndarray) and a.shape == shp and a.dtype == np.float32 and a.flags.c_contiguous):
                 raise ValueError(f"out {name} must be a C-contiguous float32 array of shape {shp}")
 
+    if rigid_only is not None and valid is not None:
+        res = _rfm_fuse_scatter(flow_o, flow_r, valid, rigid_only, boundary, g, alpha, q, floor_px, bins, ws, C, M, fused)
+        if res is not None:
+            return res
+
     # Three blocked passes (_Blocks): (1) r = ‖F^o − F^r‖ (0 where invalid) and the exact
     # quantile; (2) C = r / (r + s) and its histogram; g; (3) M_R and
     # F = F^o − M·(F^o − F^r), the difference recomputed per block.
@@ -712,6 +717,70 @@ def rfm_fuse(
         np.subtract(fo1[a:b], blk.dbuf[: b - a], out=F1[a:b], dtype=dt, casting="same_kind")
         if v1 is not None:
             np.maximum(mb, ~v1[a:b], out=mb)  # M where valid, exactly 1 elsewhere (M <= 1)
+    return RfmResult(C, hist, g, M, fused)
+
+
+#: :func:`rfm_fuse` with the evidence rule works on the statistics pixels alone (gathered,
+#: then scattered back) where they are at most this share of the image; above it the
+#: blocked passes over every pixel are faster.
+SCATTER_MAX = 0.25
+
+
+def _rfm_fuse_scatter(flow_o, flow_r, valid, rigid_only, boundary, g, alpha, q, floor_px, bins, ws, C, M, fused):
+    """:func:`rfm_fuse` with the evidence rule, on the statistics pixels only; None when
+    it does not apply (float64 or non-contiguous flows, too many statistics pixels, or a
+    residual there that is not finite: the blocked passes handle those).
+
+    With ~10 % of the pixels carrying evidence (the shipped pipeline) most of the image is
+    either static (M_R = 1, F = F^r where F^r is defined) or outside (C = 0, M_R = 1,
+    F = F^o): three fills and one masked copy there, and the residual, quantile, C,
+    histogram, M_R and the blended F only at the gathered statistics pixels. ``C``,
+    ``hist``, ``g`` and ``M_R`` are bit for bit those of the blocked passes (the same
+    elementwise float32 operations; the histogram accumulated in the same
+    :data:`CHUNK` blocks of the raster order); F is F^r exactly where only the rigid
+    flow counts (the blocked passes give F^o − (F^o − F^r), a few ulp away).
+    """
+    if flow_o.dtype != np.float32 or flow_r.dtype != np.float32:
+        return None
+    if not (flow_o.flags.c_contiguous and flow_r.flags.c_contiguous):
+        return None
+    H, W = valid.shape
+    N = H * W
+    v1 = valid.reshape(N)
+    idx = np.flatnonzero(v1)
+    n = idx.size
+    if n == 0 or n > SCATTER_MAX * N:
+        return None
+    foc = flow_o.reshape(N, 2).view(np.complex64)[:, 0]
+    frc = flow_r.reshape(N, 2).view(np.complex64)[:, 0]
+    fo_v = foc[idx]
+    d = np.subtract(fo_v, frc[idx])  # complex u + iv: the same float32 subtractions
+    r = np.abs(d)
+    if not np.isfinite(np.add.reduce(r)):
+        return None
+    part = ws.get("scatter_part", (n,), np.float32)
+    np.copyto(part, r)
+    scale = max(_linear_quantile(part, 0, n, q, ws, inplace=True), float(floor_px))
+    C_v = np.divide(r, np.add(r, scale, dtype=np.float32), dtype=np.float32)
+    cnt, fsum = np.zeros(bins, np.float64), np.zeros(bins, np.float64)
+    x = np.multiply(C_v, bins - 1, dtype=np.float64)
+    cuts = np.searchsorted(idx, np.arange(CHUNK, N, CHUNK))  # the blocked passes' block bounds
+    for a, b in zip(np.concatenate(([0], cuts)), np.concatenate((cuts, [n]))):
+        if b > a:
+            _hist_accumulate(x[a:b], cnt, fsum, ws)
+    hist = _hist_finish(cnt, fsum, n, n)
+    g = float(boundary(hist)) if g is None else float(g)
+    M_v = _rigid_block(C_v, np.empty(n, np.float32), g, alpha)
+    C1, M1 = C.reshape(N), M.reshape(N)
+    Fc = fused.reshape(N, 2).view(np.complex64)[:, 0]
+    C1.fill(0.0)
+    M1.fill(1.0)
+    np.copyto(Fc, foc)
+    np.copyto(Fc, frc, where=rigid_only.reshape(N))
+    C1[idx] = C_v
+    M1[idx] = M_v
+    np.multiply(d, M_v, out=d)
+    Fc[idx] = np.subtract(fo_v, d, out=d)
     return RfmResult(C, hist, g, M, fused)
 
 
