@@ -605,3 +605,32 @@ def test_rfm_fuse_sparse_evidence_scatter_path_equals_the_blocked_passes(shape, 
         monkeypatch.setattr(R, "SCATTER_MAX", 0.0)
         ref = R.rfm_fuse(fo, fr2, valid, mlp, evidence=ev)
     assert np.array_equal(res.C, ref.C) and np.array_equal(res.M_R, ref.M_R)
+
+
+def test_motion_evidence_equals_the_exact_inside_test_off_the_border():
+    """The fast evidence (outside sampled as a huge luma) equals inside_o & e_o < tau & (e_r > e_o + δ
+    or outside_r) from photometric_error, except for targets within 1/64 px outside the image."""
+    from effiscene.rfm.evidence import motion_evidence, photometric_error
+
+    rng = np.random.default_rng(12)
+    H, W = 40, 64
+    base = rng.random((H, W, 3)).astype(np.float32)
+    img_t, img_t1 = base, np.clip(base + rng.normal(0, 0.01, base.shape), 0, 1).astype(np.float32)
+    fo = rng.normal(0, 0.3, (H, W, 2)).astype(np.float32)
+    fo[:, :8, 0] -= rng.uniform(0, 12, (H, 8)).astype(np.float32)  # many targets leave on the left
+    fr = fo + rng.normal(0, 1.0, (H, W, 2)).astype(np.float32)
+    fr[5:9] = np.nan  # undefined rigid flow: outside
+    for tau, delta in ((0.03, 0.01), (0.2, 0.0)):
+        fast = motion_evidence(img_t, img_t1, fo, fr, tau, delta)
+        e_o, in_o = photometric_error(img_t, img_t1, fo)
+        e_r, in_r = photometric_error(img_t, img_t1, np.nan_to_num(fr, nan=-1e6))
+        ref = in_o & (e_o < tau) & ((e_r > e_o + delta) | ~in_r)
+        assert ref.any() and (~ref).any()
+        x = np.arange(W)[None, :]
+        y = np.arange(H)[:, None]
+        near = np.zeros((H, W), bool)
+        for f in (fo, np.nan_to_num(fr, nan=-1e6)):
+            gx, gy = x + f[..., 0], y + f[..., 1]
+            near |= ((gx < 0) & (gx > -1 / 64)) | ((gx > W - 1) & (gx < W - 1 + 1 / 64))
+            near |= ((gy < 0) & (gy > -1 / 64)) | ((gy > H - 1) & (gy < H - 1 + 1 / 64))
+        assert not (fast != ref)[~near].any()
