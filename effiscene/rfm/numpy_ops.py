@@ -21,9 +21,11 @@ about 2.5–2.9 ms with warm caches; inside the pipeline, where FlowCNN and
 DepthCNN have just evicted the flows from the caches, the ``rfm`` lap of
 ``effiscene bench --size 256x832`` measured 3.7 ms (4.6 ms before the blocked
 passes below; 11 ms for the first version's five calls). With the evidence rule
-(~10 % of the pixels in the statistics) the histogram and the quantile work on
-the valid pixels only and the fusion pass reuses the output map: 2.1 ms warm on
-a pipeline's own flows, 2.9–3.2 ms in-pipeline (three 20-run benches). How: float32 work
+(~4–13 % of the pixels in the statistics in the shipped pipeline) the statistics
+pixels are gathered and worked alone, the rest of the image filled (M_R = 1, F = F^r
+or F^o): 1.1 ms against 2.2 ms for the blocked passes below, on a pipeline's own
+256×832 flows (medians of 50 runs, warm or with the caches evicted between runs
+alike; the blocked passes had measured 2.9–3.2 ms as the in-pipeline lap). How: float32 work
 for float32 inputs (float64 inputs are worked in float64); each (u, v) pair
 viewed as one complex number, so the norm is ``abs`` and an (H, W) map scales
 both components without numpy's slow length-2 broadcast loop; the exact
