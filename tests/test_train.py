@@ -519,3 +519,31 @@ def test_train_only_grows_a_convex_head_on_a_bilinear_flowcnn_and_trains_it_alon
             tiny_config(1, scenes, **{key: value})
     with pytest.raises(InputError, match="flow_upsample"):
         tiny_config(1, scenes, model__flow_kind="pwc", model__flow_upsample="convex")
+
+
+def test_fork_run_changes_saved_keys_and_resumes_with_the_optimizer_state(scenes, tmp_path):
+    """configs/ship/fork_run.py: a copy of a run with loss.lambda_d = 0 resumes from its step,
+    keeps the Adam state and trains FlowCNN alone; bad keys and an existing target are refused."""
+    import subprocess
+    import sys
+
+    train(tiny_config(1, scenes, steps=2), tmp_path / "src")
+    script = REPO / "configs" / "ship" / "fork_run.py"
+    run = lambda *a: subprocess.run([sys.executable, str(script), *a], capture_output=True, text=True)  # noqa: E731
+    res = run(str(tmp_path / "src"), str(tmp_path / "dst"), "loss.lambda_d=0", "val_every=0")
+    assert res.returncode == 0, res.stderr
+    ck = load_checkpoint(tmp_path / "dst" / "last.ckpt")
+    src = load_checkpoint(tmp_path / "src" / "last.ckpt")
+    assert ck["config"]["loss"]["lambda_d"] == 0 and ck["step"] == 2 and ck["forked_from"]["step"] == 2
+    assert ck["optimizer"]["state"] and len(ck["optimizer"]["state"]) == len(src["optimizer"]["state"])
+    assert "lambda_d = 0" in (tmp_path / "dst" / "config.toml").read_text()
+    cfg = config_from_dict(ck["config"])
+    cfg.steps = 3
+    train(cfg, tmp_path / "dst", resume=True)
+    log = read_log(tmp_path / "dst" / "log.jsonl")
+    assert [r["step"] for r in log] == [1, 2, 3] and "L_d" in log[1] and "L_d" not in log[2]
+    for bad in (["loss.no_such=1"], ["stage=7"]):
+        r = run(str(tmp_path / "src"), str(tmp_path / "bad"), *bad)
+        assert r.returncode != 0 and not (tmp_path / "bad").exists()
+    r = run(str(tmp_path / "src"), str(tmp_path / "dst"), "loss.lambda_d=0")
+    assert r.returncode != 0 and "exists" in r.stderr

@@ -4,7 +4,7 @@
 # after an interruption and it continues. STEPS* set each run's total steps.
 #   Round 1: stage 1 at 64x224 (1a), then 128x416; round 2: stage 1 continued, stage 2
 #   and 3 with the RfM motion-evidence rule; round 3: the cost-volume DepthCNN; export
-#   with the int8 twins. (The
+#   round 4: FlowCNN continued alone; export with the int8 twins. (The
 #   depth-only runs of configs/ship/stage1_depth*.toml were tried beside it and not kept:
 #   models/README.md.)
 set -euo pipefail
@@ -12,7 +12,8 @@ cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
 STEPS1A=${STEPS1A:-850}; STEPS1=${STEPS1:-300}; STEPS1L=${STEPS1L:-1000}
 STEPS2=${STEPS2:-150}; STEPS3=${STEPS3:-150}; STEPSV=${STEPSV:-4000}; STEPS1C=${STEPS1C:-2000}
-SHIP=${SHIP:-runs/r3_s2b/last.ckpt}  # exported to models/: stage 3 (runs/r3_s3) was measured and not shipped (models/README.md)
+STEPS4=${STEPS4:-4000}
+SHIP=${SHIP:-runs/r4_s2/last.ckpt}  # exported to models/: stage 3 (runs/r3_s3) was measured and not shipped (models/README.md)
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 [ -d data/synth_val ]   || effiscene synth data/synth_val -n 40 --seed 9001 --size 256x832
 
@@ -43,4 +44,12 @@ run 3 configs/ship/stage3_vol.toml   runs/r3_s3     "$STEPS3"  --init runs/r3_s2
 effiscene train --stage 1 --data data/synth_train --out runs/r3_s1c --steps "$STEPS1C" --resume
 [ -f runs/r3_merged2.ckpt ] || python configs/ship/merge_nets.py runs/r3_merged2.ckpt runs/r3_merged.ckpt flow=runs/r3_s1c/last.ckpt
 run 2 configs/ship/stage2_vol.toml   runs/r3_s2b    "$STEPS2"  --init runs/r3_merged2.ckpt
+# round 4: the same stage-1 run continued as FlowCNN alone (its saved config forked to
+# loss.lambda_d = 0, so the old PWC DepthCNN no longer trains; optimizer state kept), then
+# RfM again on the new F^o. (The convex-upsampling head of configs/ship/stage1_convex.toml
+# was tried and not kept.)
+[ -d runs/r4_s1 ] || python configs/ship/fork_run.py runs/r3_s1c runs/r4_s1 loss.lambda_d=0 val_every=0
+effiscene train --stage 1 --data data/synth_train --out runs/r4_s1 --steps "$STEPS4" --resume --ckpt-every 100
+[ -f runs/r4_merged.ckpt ] || python configs/ship/merge_nets.py runs/r4_merged.ckpt runs/r3_s2b/last.ckpt flow=runs/r4_s1/last.ckpt
+run 2 configs/ship/stage2_vol.toml   runs/r4_s2     "$STEPS2"  --init runs/r4_merged.ckpt
 effiscene export --ckpt "$SHIP" -o models/ --size 128x416 --int8 --calib-data data/synth_train  # calibration images from training data, never validation
