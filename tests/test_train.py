@@ -547,3 +547,33 @@ def test_fork_run_changes_saved_keys_and_resumes_with_the_optimizer_state(scenes
         assert r.returncode != 0 and not (tmp_path / "bad").exists()
     r = run(str(tmp_path / "src"), str(tmp_path / "dst"), "loss.lambda_d=0")
     assert r.returncode != 0 and "exists" in r.stderr
+
+
+def test_average_nets_is_the_mean_of_one_network(scenes, tmp_path):
+    """configs/ship/average_nets.py: NET's float tensors are the mean over the checkpoints, the
+    other networks and integer tensors the last checkpoint's; optimizer state dropped."""
+    import subprocess
+    import sys
+
+    cfg = tiny_config(1, scenes, steps=3, ckpt_every=1)  # step files below the last step
+    train(cfg, tmp_path / "run")
+    paths = [tmp_path / "run" / f"step_{s:07d}.ckpt" for s in (1, 2)]
+    assert all(p.is_file() for p in paths)
+    script = REPO / "configs" / "ship" / "average_nets.py"
+    res = subprocess.run([sys.executable, str(script), str(tmp_path / "avg.ckpt"), "flow", *map(str, paths)],
+                         capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr
+    avg, a, b = (load_checkpoint(p) for p in (tmp_path / "avg.ckpt", *paths))
+    assert "optimizer" not in avg and "rng" not in avg
+    moved = 0
+    for k, v in avg["nets"]["flow"]["state_dict"].items():
+        va, vb = a["nets"]["flow"]["state_dict"][k], b["nets"]["flow"]["state_dict"][k]
+        if v.is_floating_point():
+            torch.testing.assert_close(v, (va + vb) / 2, rtol=0, atol=1e-6)
+            moved += int(not torch.equal(va, vb))
+        else:
+            assert torch.equal(v, vb)
+    assert moved > 0  # the two checkpoints differ: the mean is not a copy
+    for k, v in avg["nets"]["depth"]["state_dict"].items():
+        assert torch.equal(v, b["nets"]["depth"]["state_dict"][k])
+    assert avg["averaged_from"]["steps"] == [1, 2] and load_nets(avg)["flow"] is not None
