@@ -577,3 +577,31 @@ def test_average_nets_is_the_mean_of_one_network(scenes, tmp_path):
     for k, v in avg["nets"]["depth"]["state_dict"].items():
         assert torch.equal(v, b["nets"]["depth"]["state_dict"][k])
     assert avg["averaged_from"]["steps"] == [1, 2] and load_nets(avg)["flow"] is not None
+
+
+def test_lr_warmup_ramps_then_steps_and_resumes():
+    from effiscene.train.trainer import make_scheduler
+
+    cfg = default_config(1)
+    cfg.optim.lr, cfg.optim.warmup, cfg.optim.lr_step, cfg.optim.lr_decay = 1e-3, 4, 6, 0.5
+    p = torch.nn.Parameter(torch.zeros(2))
+    opt = torch.optim.AdamW([p], lr=cfg.optim.lr)
+    sched = make_scheduler(opt, cfg)
+    lrs = []
+    for _ in range(8):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    np.testing.assert_allclose(lrs, [2.5e-4, 5e-4, 7.5e-4, 1e-3, 1e-3, 1e-3, 5e-4, 5e-4], rtol=1e-9)
+    # a resumed scheduler continues where the saved one was
+    opt2 = torch.optim.AdamW([p], lr=cfg.optim.lr)
+    sched2 = make_scheduler(opt2, cfg)
+    sched2.load_state_dict(sched.state_dict())
+    opt2.param_groups[0]["lr"] = sched2.get_last_lr()[0]
+    assert opt2.param_groups[0]["lr"] == opt.param_groups[0]["lr"] == 5e-4
+    # without warm-up it is the plain StepLR older checkpoints saved
+    cfg.optim.warmup = 0
+    assert isinstance(make_scheduler(opt, cfg), torch.optim.lr_scheduler.StepLR)
+    cfg.optim.warmup = -1
+    with pytest.raises(Exception, match="optim.warmup"):
+        cfg.validate()

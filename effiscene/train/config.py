@@ -137,7 +137,13 @@ class LossConfig:
 
 @dataclass
 class OptimConfig:
-    """AdamW and the step schedule (lr × ``lr_decay`` every ``lr_step`` batches)."""
+    """AdamW and the step schedule (lr × ``lr_decay`` every ``lr_step`` batches).
+
+    ``warmup``: the lr rises linearly from lr/warmup to lr over the first
+    ``warmup`` batches (0 = none). Meant for runs started by ``--init`` from
+    trained weights: a fresh Adam state at full lr takes a first step of about
+    lr in every weight and sets a trained network back.
+    """
 
     lr: float = 1e-4
     beta1: float = 0.9
@@ -146,6 +152,7 @@ class OptimConfig:
     lr_step: int = 50_000
     lr_decay: float = 0.5
     grad_clip: float = 1.0
+    warmup: int = 0
 
 
 @dataclass
@@ -250,6 +257,8 @@ class TrainConfig:
             bad("optim.lr", f"must be positive, got {self.optim.lr}")
         if self.optim.lr_step <= 0:
             bad("optim.lr_step", f"must be positive, got {self.optim.lr_step}")
+        if self.optim.warmup < 0:
+            bad("optim.warmup", f"must be >= 0, got {self.optim.warmup}")
         return self
 
     def to_dict(self) -> dict[str, Any]:

@@ -99,9 +99,18 @@ def make_optimizer(model: StageModel, cfg: TrainConfig) -> torch.optim.AdamW:
     return torch.optim.AdamW(groups, lr=o.lr, betas=(o.beta1, o.beta2), weight_decay=o.weight_decay)
 
 
-def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.StepLR:
-    """lr × ``lr_decay`` every ``lr_step`` batches (paper: halved every 50 k)."""
-    return torch.optim.lr_scheduler.StepLR(opt, step_size=cfg.optim.lr_step, gamma=cfg.optim.lr_decay)
+def make_scheduler(opt: torch.optim.Optimizer, cfg: TrainConfig) -> torch.optim.lr_scheduler.LRScheduler:
+    """lr × ``lr_decay`` every ``lr_step`` batches (paper: halved every 50 k).
+
+    With ``optim.warmup`` = N > 0 the factor is also × (s + 1) / N for the
+    first N batches s (a :class:`~torch.optim.lr_scheduler.LambdaLR`; without
+    it the plain ``StepLR`` that older checkpoints saved).
+    """
+    o = cfg.optim
+    if o.warmup <= 0:
+        return torch.optim.lr_scheduler.StepLR(opt, step_size=o.lr_step, gamma=o.lr_decay)
+    n, step, decay = o.warmup, o.lr_step, o.lr_decay
+    return torch.optim.lr_scheduler.LambdaLR(opt, lambda s: min(1.0, (s + 1) / n) * decay ** (s // step))
 
 
 def read_log(path: str | PathLike[str]) -> list[dict[str, Any]]:

@@ -1,0 +1,85 @@
+"""F^o Fl-all / EPE of training checkpoints at the input resolution, on a range of scenes.
+
+For watching and choosing FlowCNN checkpoints on a tuning split (for example the
+last 40 scenes of the training set, which the trainer also holds aside): each
+CKPT's FlowCNN runs in torch at --size, its flow is resized back to the scene's
+own resolution (``resize_flow``, as the runtime does) and scored with
+``FlowAccumulator`` (KITTI's Fl: EPE > 3 px and > 5 % of |GT|). ``--dis`` adds
+OpenCV DIS (medium) on the full-resolution images. Several CKPTs given with
+``--average`` are scored once more as the mean of their FlowCNN weights.
+Synthetic scenes are not KITTI; report with ``effiscene eval``.
+
+    python benchmarks/probe_flow_fl.py runs/r4_s1/step_003000.ckpt data/synth_train --start 1460 --stop 1500 --dis
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+
+def _score(flows, ds, idx):
+    from effiscene.metrics.flow import FlowAccumulator
+
+    acc = FlowAccumulator()
+    for f, i in zip(flows, idx, strict=True):
+        s = ds[i]
+        acc.add(f, s.flow_occ, s.valid_occ, s.flow_noc, s.valid_noc, s.obj_map)
+    r = acc.result()
+    return r["fl_all"], r["epe_all"]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("ckpts", nargs="+", help="checkpoints, then the dataset folder last")
+    ap.add_argument("--start", type=int, default=0)
+    ap.add_argument("--stop", type=int, default=None)
+    ap.add_argument("--size", default="128x416")
+    ap.add_argument("--dis", action="store_true", help="also score OpenCV DIS (medium)")
+    ap.add_argument("--average", action="store_true", help="also score the mean of the FlowCNN weights")
+    a = ap.parse_args()
+    *ckpts, data = a.ckpts
+    H, W = (int(v) for v in a.size.lower().split("x"))
+    torch.set_num_threads(2)
+    from effiscene.data import Kitti2015, resize_sample
+    from effiscene.runtime.backends import resize_flow
+    from effiscene.train.checkpoint import load_nets
+
+    ds = Kitti2015(data)
+    idx = list(range(a.start, min(a.stop or len(ds), len(ds))))
+    small = [resize_sample(ds[i], (H, W)) for i in idx]
+    full_hw = [ds[i].left_t.shape[:2] for i in idx]
+    t = lambda im: torch.from_numpy(np.ascontiguousarray(im.transpose(2, 0, 1)))[None]
+
+    def run(net):
+        out = []
+        with torch.inference_mode():
+            for s, hw in zip(small, full_hw, strict=True):
+                f = net(t(s.left_t), t(s.left_t1))[0].permute(1, 2, 0).numpy()
+                out.append(resize_flow(f, hw))
+        return out
+
+    nets = []
+    for c in ckpts:
+        net = load_nets(c)["flow"].eval()
+        nets.append(net)
+        fl, epe = _score(run(net), ds, idx)
+        print(f"{c}: Fl-all {fl:.2f} %  EPE {epe:.2f} px  ({len(idx)} scenes {a.start}..{idx[-1]})", flush=True)
+    if a.average and len(nets) > 1:
+        avg = nets[0]
+        sd = {k: torch.stack([n.state_dict()[k].float() for n in nets]).mean(0).to(v.dtype) for k, v in avg.state_dict().items()}
+        avg.load_state_dict(sd)
+        fl, epe = _score(run(avg), ds, idx)
+        print(f"average of {len(nets)}: Fl-all {fl:.2f} %  EPE {epe:.2f} px", flush=True)
+    if a.dis:
+        from effiscene.runtime.classical import ClassicalBackend
+
+        cl = ClassicalBackend("medium", threads=2)
+        fl, epe = _score([cl.flow(ds[i].left_t, ds[i].left_t1) for i in idx], ds, idx)
+        print(f"DIS medium: Fl-all {fl:.2f} %  EPE {epe:.2f} px", flush=True)
+
+
+if __name__ == "__main__":
+    main()
