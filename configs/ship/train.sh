@@ -12,7 +12,7 @@ cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
 STEPS1A=${STEPS1A:-850}; STEPS1=${STEPS1:-300}; STEPS1L=${STEPS1L:-1000}
 STEPS2=${STEPS2:-150}; STEPS3=${STEPS3:-150}; STEPSV=${STEPSV:-4000}; STEPS1C=${STEPS1C:-2000}
-STEPS4=${STEPS4:-4000}
+STEPS4=${STEPS4:-3000}
 SHIP=${SHIP:-runs/r4_s2/last.ckpt}  # exported to models/: stage 3 (runs/r3_s3) was measured and not shipped (models/README.md)
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 [ -d data/synth_val ]   || effiscene synth data/synth_val -n 40 --seed 9001 --size 256x832
@@ -44,12 +44,13 @@ run 3 configs/ship/stage3_vol.toml   runs/r3_s3     "$STEPS3"  --init runs/r3_s2
 effiscene train --stage 1 --data data/synth_train --out runs/r3_s1c --steps "$STEPS1C" --resume
 [ -f runs/r3_merged2.ckpt ] || python configs/ship/merge_nets.py runs/r3_merged2.ckpt runs/r3_merged.ckpt flow=runs/r3_s1c/last.ckpt
 run 2 configs/ship/stage2_vol.toml   runs/r3_s2b    "$STEPS2"  --init runs/r3_merged2.ckpt
-# round 4: the same stage-1 run continued as FlowCNN alone (its saved config forked to
-# loss.lambda_d = 0, so the old PWC DepthCNN no longer trains; optimizer state kept), then
-# RfM again on the new F^o. (The convex-upsampling head of configs/ship/stage1_convex.toml
-# was tried and not kept.)
-[ -d runs/r4_s1 ] || python configs/ship/fork_run.py runs/r3_s1c runs/r4_s1 loss.lambda_d=0 val_every=0
-effiscene train --stage 1 --data data/synth_train --out runs/r4_s1 --steps "$STEPS4" --resume --ckpt-every 100
-[ -f runs/r4_merged.ckpt ] || python configs/ship/merge_nets.py runs/r4_merged.ckpt runs/r3_s2b/last.ckpt flow=runs/r4_s1/last.ckpt
+# round 4: FlowCNN alone, stage 1 continued from round 3's FlowCNN with a fresh Adam state
+# and an lr warm-up (configs/ship/stage1_flow_r4.toml; the shipped run started from
+# models/weights.pt, the export of runs/r3_s2b, whose FlowCNN is the same), then RfM again
+# on the new F^o. (The first round-4 run, resumed from runs/r3_s1c's optimizer state with
+# configs/ship/fork_run.py, was lost with its machine; the convex-upsampling head of
+# configs/ship/stage1_convex.toml was tried and not kept.)
+run 1 configs/ship/stage1_flow_r4.toml runs/r4b_s1  "$STEPS4" --init runs/r3_s2b/last.ckpt
+[ -f runs/r4_merged.ckpt ] || python configs/ship/merge_nets.py runs/r4_merged.ckpt runs/r3_s2b/last.ckpt flow=runs/r4b_s1/last.ckpt
 run 2 configs/ship/stage2_vol.toml   runs/r4_s2     "$STEPS2"  --init runs/r4_merged.ckpt
 effiscene export --ckpt "$SHIP" -o models/ --size 128x416 --int8 --calib-data data/synth_train  # calibration images from training data, never validation
