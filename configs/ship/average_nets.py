@@ -1,14 +1,14 @@
 """Average one network's weights over several checkpoints of a run (Polyak / SWA-style).
 
-    python configs/ship/average_nets.py OUT.ckpt flow runs/r4_s1/step_0003600.ckpt ... runs/r4_s1/step_0004000.ckpt
+    python configs/ship/average_nets.py OUT.ckpt flow runs/r4b_s1/step_0002500.ckpt ... runs/r4b_s1/last.ckpt
 
 Writes OUT: the last checkpoint given, with network NET's floating-point tensors
 (weights, biases, BatchNorm running statistics) replaced by their mean over all the
 checkpoints, and optimizer / scheduler / RNG states dropped (the result is meant for
 ``merge_nets.py`` or ``--init``). Integer tensors (BatchNorm's batch counter) keep the
-last checkpoint's value. The fourth round's FlowCNN is such an average: its per-checkpoint
-F^o Fl-all on the tuning split moved by ±0.6 points from one checkpoint to the next
-(models/README.md). The checkpoints must hold the same architecture.
+last checkpoint's value. The fourth round's FlowCNN is such an average of six checkpoints: its
+per-checkpoint F^o Fl-all on the tuning split moved by ±0.6 points from one checkpoint
+to the next, and the average scored 24.53 % (models/README.md). The checkpoints must hold the same architecture.
 """
 
 from __future__ import annotations

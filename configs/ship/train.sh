@@ -51,6 +51,9 @@ run 2 configs/ship/stage2_vol.toml   runs/r3_s2b    "$STEPS2"  --init runs/r3_me
 # configs/ship/fork_run.py, was lost with its machine; the convex-upsampling head of
 # configs/ship/stage1_convex.toml was tried and not kept.)
 run 1 configs/ship/stage1_flow_r4.toml runs/r4b_s1  "$STEPS4" --init runs/r3_s2b/last.ckpt
-[ -f runs/r4_merged.ckpt ] || python configs/ship/merge_nets.py runs/r4_merged.ckpt runs/r3_s2b/last.ckpt flow=runs/r4b_s1/last.ckpt
+# the shipped FlowCNN is the mean of the last six checkpoints (steps 2,500-3,000)
+[ -f runs/r4_avg.ckpt ] || python configs/ship/average_nets.py runs/r4_avg.ckpt flow \
+  runs/r4b_s1/step_0002{5,6,7,8,9}00.ckpt runs/r4b_s1/last.ckpt
+[ -f runs/r4_merged.ckpt ] || python configs/ship/merge_nets.py runs/r4_merged.ckpt runs/r3_s2b/last.ckpt flow=runs/r4_avg.ckpt
 run 2 configs/ship/stage2_vol.toml   runs/r4_s2     "$STEPS2"  --init runs/r4_merged.ckpt
 effiscene export --ckpt "$SHIP" -o models/ --size 128x416 --int8 --calib-data data/synth_train  # calibration images from training data, never validation
