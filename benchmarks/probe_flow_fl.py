@@ -9,7 +9,7 @@ OpenCV DIS (medium) on the full-resolution images. Several CKPTs given with
 ``--average`` are scored once more as the mean of their FlowCNN weights.
 Synthetic scenes are not KITTI; report with ``effiscene eval``.
 
-    python benchmarks/probe_flow_fl.py runs/r4_s1/step_003000.ckpt data/synth_train --start 1460 --stop 1500 --dis
+    python benchmarks/probe_flow_fl.py runs/r4b_s1/step_0003000.ckpt runs/r4b_s1/last.ckpt data/synth_train --start 1460 --stop 1500 --dis
 """
 
 from __future__ import annotations
@@ -20,12 +20,11 @@ import numpy as np
 import torch
 
 
-def _score(flows, ds, idx):
+def _score(flows, full):
     from effiscene.metrics.flow import FlowAccumulator
 
     acc = FlowAccumulator()
-    for f, i in zip(flows, idx, strict=True):
-        s = ds[i]
+    for f, s in zip(flows, full, strict=True):
         acc.add(f, s.flow_occ, s.valid_occ, s.flow_noc, s.valid_noc, s.obj_map)
     r = acc.result()
     return r["fl_all"], r["epe_all"]
@@ -45,39 +44,38 @@ def main() -> None:
     torch.set_num_threads(2)
     from effiscene.data import Kitti2015, resize_sample
     from effiscene.runtime.backends import resize_flow
-    from effiscene.train.checkpoint import load_nets
+    from effiscene.train.checkpoint import average_state_dicts, load_nets
 
     ds = Kitti2015(data)
     idx = list(range(a.start, min(a.stop or len(ds), len(ds))))
-    small = [resize_sample(ds[i], (H, W)) for i in idx]
-    full_hw = [ds[i].left_t.shape[:2] for i in idx]
+    full = [ds[i] for i in idx]  # read once: every checkpoint is scored on the same samples
+    small = [resize_sample(s, (H, W)) for s in full]
     t = lambda im: torch.from_numpy(np.ascontiguousarray(im.transpose(2, 0, 1)))[None]
 
     def run(net):
         out = []
         with torch.inference_mode():
-            for s, hw in zip(small, full_hw, strict=True):
+            for s, f_s in zip(small, full, strict=True):
                 f = net(t(s.left_t), t(s.left_t1))[0].permute(1, 2, 0).numpy()
-                out.append(resize_flow(f, hw))
+                out.append(resize_flow(f, f_s.left_t.shape[:2]))
         return out
 
     nets = []
     for c in ckpts:
         net = load_nets(c)["flow"].eval()
         nets.append(net)
-        fl, epe = _score(run(net), ds, idx)
+        fl, epe = _score(run(net), full)
         print(f"{c}: Fl-all {fl:.2f} %  EPE {epe:.2f} px  ({len(idx)} scenes {a.start}..{idx[-1]})", flush=True)
     if a.average and len(nets) > 1:
-        avg = nets[0]
-        sd = {k: torch.stack([n.state_dict()[k].float() for n in nets]).mean(0).to(v.dtype) for k, v in avg.state_dict().items()}
-        avg.load_state_dict(sd)
-        fl, epe = _score(run(avg), ds, idx)
+        avg = nets[0]  # already scored; reused as the container of the mean
+        avg.load_state_dict(average_state_dicts([n.state_dict() for n in nets], name="flow"))
+        fl, epe = _score(run(avg), full)
         print(f"average of {len(nets)}: Fl-all {fl:.2f} %  EPE {epe:.2f} px", flush=True)
     if a.dis:
         from effiscene.runtime.classical import ClassicalBackend
 
         cl = ClassicalBackend("medium", threads=2)
-        fl, epe = _score([cl.flow(ds[i].left_t, ds[i].left_t1) for i in idx], ds, idx)
+        fl, epe = _score([cl.flow(s.left_t, s.left_t1) for s in full], full)
         print(f"DIS medium: Fl-all {fl:.2f} %  EPE {epe:.2f} px", flush=True)
 
 

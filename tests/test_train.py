@@ -593,15 +593,35 @@ def test_lr_warmup_ramps_then_steps_and_resumes():
         opt.step()
         sched.step()
     np.testing.assert_allclose(lrs, [2.5e-4, 5e-4, 7.5e-4, 1e-3, 1e-3, 1e-3, 5e-4, 5e-4], rtol=1e-9)
-    # a resumed scheduler continues where the saved one was
+    # resumed as the trainer does (optimizer state, then scheduler state), the schedule
+    # goes on where the saved one was, not from the start of the warm-up
     opt2 = torch.optim.AdamW([p], lr=cfg.optim.lr)
     sched2 = make_scheduler(opt2, cfg)
+    opt2.load_state_dict(opt.state_dict())
     sched2.load_state_dict(sched.state_dict())
-    opt2.param_groups[0]["lr"] = sched2.get_last_lr()[0]
-    assert opt2.param_groups[0]["lr"] == opt.param_groups[0]["lr"] == 5e-4
+    more = []
+    for _ in range(6):
+        more.append(opt2.param_groups[0]["lr"])
+        opt2.step()
+        sched2.step()
+    np.testing.assert_allclose(more, [5e-4, 5e-4, 5e-4, 5e-4, 2.5e-4, 2.5e-4], rtol=1e-9)
     # without warm-up it is the plain StepLR older checkpoints saved
     cfg.optim.warmup = 0
     assert isinstance(make_scheduler(opt, cfg), torch.optim.lr_scheduler.StepLR)
     cfg.optim.warmup = -1
     with pytest.raises(Exception, match="optim.warmup"):
         cfg.validate()
+
+
+def test_average_state_dicts_means_floats_keeps_ints_and_refuses_other_shapes():
+    from effiscene.train.checkpoint import average_state_dicts
+
+    a = {"w": torch.tensor([1.0, 2.0]), "n": torch.tensor(3)}
+    b = {"w": torch.tensor([2.0, 6.0]), "n": torch.tensor(7)}
+    avg = average_state_dicts([a, b])
+    assert torch.equal(avg["w"], torch.tensor([1.5, 4.0])) and avg["w"].dtype == torch.float32
+    assert int(avg["n"]) == 7
+    with pytest.raises(ModelError, match="different architectures"):
+        average_state_dicts([a, {"w": torch.zeros(3), "n": torch.tensor(1)}], name="flow")
+    with pytest.raises(ModelError, match="flow: the checkpoints"):
+        average_state_dicts([a, {"w2": torch.zeros(2), "n": torch.tensor(1)}], name="flow")

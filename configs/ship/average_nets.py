@@ -23,16 +23,15 @@ def main(argv: list[str]) -> None:
     import torch
 
     from effiscene.io.atomic import atomic_write_bytes
-    from effiscene.train.checkpoint import load_checkpoint, load_nets
+    from effiscene.errors import ModelError
+    from effiscene.train.checkpoint import average_state_dicts, load_checkpoint, load_nets
 
     out, net, *paths = argv
     cks = [load_checkpoint(p) for p in paths]
-    sds = [c["nets"][net]["state_dict"] for c in cks]
-    if any(sd.keys() != sds[-1].keys() or any(sd[k].shape != sds[-1][k].shape for k in sd) for sd in sds):
-        sys.exit(f"{net}: the checkpoints hold different architectures")
-    avg = {}
-    for k, last in sds[-1].items():
-        avg[k] = (sum(sd[k].double() for sd in sds) / len(sds)).to(last.dtype) if last.is_floating_point() else last
+    try:
+        avg = average_state_dicts([c["nets"][net]["state_dict"] for c in cks], name=net)
+    except ModelError as exc:
+        sys.exit(str(exc))
     res = {k: v for k, v in cks[-1].items() if k not in ("optimizer", "scheduler", "rng")}
     res["nets"] = dict(cks[-1]["nets"])
     res["nets"][net] = dict(cks[-1]["nets"][net], state_dict=avg)

@@ -42,6 +42,7 @@ __all__ = [
     "load_checkpoint",
     "load_nets",
     "init_from_checkpoint",
+    "average_state_dicts",
 ]
 
 CKPT_FORMAT = "effiscene-train"
@@ -201,6 +202,25 @@ NET_CONFIG_KEYS = {
     "rfm": ("rfm_alpha", "rfm_evidence_tau", "rfm_evidence_delta"),
     "pose": ("pose",),
 }
+
+
+def average_state_dicts(sds: list[dict[str, torch.Tensor]], *, name: str = "network") -> dict[str, torch.Tensor]:
+    """Mean of one network's state dicts (weight averaging over checkpoints).
+
+    Floating-point tensors (weights, biases, BatchNorm running statistics) are
+    averaged in float64 and cast back; integer tensors (BatchNorm's batch counter)
+    keep the last dict's value. Raises :class:`ModelError` if the dicts hold
+    different architectures (keys or shapes).
+    """
+    if not sds:
+        raise ModelError(None, f"{name}: no state dicts to average")
+    last = sds[-1]
+    if any(sd.keys() != last.keys() or any(sd[k].shape != last[k].shape for k in sd) for sd in sds):
+        raise ModelError(None, f"{name}: the checkpoints hold different architectures")
+    return {
+        k: (sum(sd[k].double() for sd in sds) / len(sds)).to(v.dtype) if v.is_floating_point() else v
+        for k, v in last.items()
+    }
 
 
 def merge_checkpoints(
