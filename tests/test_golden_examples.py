@@ -1,0 +1,49 @@
+"""The runtime reproduces its recorded outputs on the bundled example frames.
+
+``tests/data/golden_examples.npz`` was written by ``tests/data/record_golden.py``
+before the issue-11 refactor (one home per formula). Any change to the runtime's
+numbers shows here: flows and disparities must stay within 1e-4 px, the motion
+masks must be identical, and the pose within 1e-6.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+DATA = Path(__file__).resolve().parent / "data"
+
+
+def _recorder():
+    spec = importlib.util.spec_from_file_location("record_golden", DATA / "record_golden.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+REC = _recorder()
+GOLDEN = np.load(DATA / "golden_examples.npz")
+
+
+@pytest.fixture(scope="module")
+def inputs():
+    return REC.example_inputs()
+
+
+@pytest.mark.parametrize("tag", sorted(REC.CASES))
+def test_outputs_match_recording(tag, inputs):
+    imgs, K, baseline = inputs
+    r = REC.build(tag)(*imgs, K, baseline)
+    st = int(GOLDEN[f"{tag}_stride"])
+    for key in ("flow", "flow_optical", "disp"):
+        got = getattr(r, key)[::st, ::st]
+        want = GOLDEN[f"{tag}_{key}"]
+        assert got.shape == want.shape, key
+        err = float(np.abs(got - want).max())
+        assert err <= 1e-4, f"{tag} {key}: max |diff| {err:.3g} px"
+    motion = np.unpackbits(GOLDEN[f"{tag}_motion"])[: r.moving.size].reshape(r.moving.shape).astype(bool)
+    assert np.array_equal(r.moving, motion), f"{tag}: {int((r.moving != motion).sum())} mask pixels differ"
+    np.testing.assert_allclose(r.T_t1_t, GOLDEN[f"{tag}_T"], atol=1e-6)
