@@ -267,10 +267,12 @@ class StageModel(nn.Module):
     def _disp_both(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
         return self.depth.forward_both(left, right)
 
-    def _depth(self, disp: Tensor, batch: dict[str, Tensor]) -> Tensor:
+    def depth_from_disp(self, disp: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        """Metric depth ``fx·B / max(disp, MIN_DISP_PX)`` ``(B, 1, H, W)`` for the batch's cameras."""
         return disp_to_depth(disp.clamp(min=MIN_DISP_PX), batch["K"][:, 0, 0], batch["baseline"])
 
-    def _pose(self, batch: dict[str, Tensor], flow_o: Tensor, depth: Tensor, noc: Tensor) -> tuple[Tensor, Tensor]:
+    def camera_pose(self, batch: dict[str, Tensor], flow_o: Tensor, depth: Tensor, noc: Tensor) -> tuple[Tensor, Tensor]:
+        """``(T_t1_t (B, 4, 4), valid (B,))``: PoseNet in the −dnn variant, else PnP on (F^o, D) over ``noc``."""
         if self.pose is not None:
             T = self.pose.forward_matrix(batch["img1"], batch["img2"])
             return T, torch.ones(T.shape[0], dtype=torch.bool, device=T.device)
@@ -317,18 +319,56 @@ class StageModel(nn.Module):
             )
         )
         if self.pose is not None:  # −dnn: PoseNet + depth by the rigid photometric term, M_R ≡ 1
-            depth = self._depth(disp_l, b)
-            T, _ = self._pose(b, fw[-1], depth, noc)
+            depth = self.depth_from_disp(disp_l, b)
+            T, _ = self.camera_pose(b, fw[-1], depth, noc)
             flow_r, valid_r = rigid_flow(depth, T, b["K"])
             out["L_r"] = rigid_photometric_loss(b["img1"], b["img2"], flow_r, None, valid_r, lambda_rho=lc.lambda_rho)
         return out
 
-    def _rigid_inputs(self, b: dict[str, Tensor], flow_o: Tensor, flow_bw: Tensor, disp_l: Tensor):
-        noc = noc_mask(flow_o, flow_bw, **self._occ_kw())
-        depth = self._depth(disp_l, b)
-        T, ok = self._pose(b, flow_o, depth, noc)
+    def _rigid_inputs(self, b: dict[str, Tensor], flow_o: Tensor, flow_bw: Tensor, disp_l: Tensor, occlusion: bool | None = None):
+        kw = self._occ_kw()
+        if occlusion is not None:
+            kw["occlusion"] = occlusion
+        noc = noc_mask(flow_o, flow_bw, **kw)
+        depth = self.depth_from_disp(disp_l, b)
+        T, ok = self.camera_pose(b, flow_o, depth, noc)
         flow_r, valid_r = rigid_flow(depth, T, b["K"])
-        return noc, flow_r, valid_r, ok
+        return noc, depth, T, flow_r, valid_r, ok
+
+    def rigidity(self, b: dict[str, Tensor], flow_o: Tensor, flow_r: Tensor, valid_r: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(M_R, g, C_F)`` of the RfM layer, with the motion-evidence rule when the model config sets one.
+
+        The one call of the RfM layer that training, validation and (through the
+        exported boundary and its recorded rule) the runtime share.
+        """
+        return self.rfm(flow_o, flow_r, valid_r, self._evidence(b, flow_o, flow_r))
+
+    @torch.no_grad()
+    def infer(self, b: dict[str, Tensor]) -> dict[str, Tensor]:
+        """The inference chain on a batch at the working size, as the runtime runs it.
+
+        F^o and F^b (final iteration), the left disparity, D, the pose (PnP on F^o
+        and D over the forward-backward consistent pixels, or PoseNet), F^r, the RfM
+        layer (:meth:`rigidity`) and the fused flow. Returns ``flow, flow_optical,
+        flow_rigid (B, 2, H, W)``, ``disp, depth, rigidity (B, 1, H, W)``,
+        ``T (B, 4, 4)``, ``pose_valid (B,)``.
+        """
+        B = b["img1"].shape[0]
+        flows = self.flow(torch.cat([b["img1"], b["img2"]]), torch.cat([b["img2"], b["img1"]]))
+        flow_o, flow_bw = flows[:B], flows[B:]
+        disp = self.depth(b["img1"], b["right"])
+        _noc, depth, T, flow_r, valid_r, ok = self._rigid_inputs(b, flow_o, flow_bw, disp, occlusion=True)
+        m_r, _g, _c = self.rigidity(b, flow_o, flow_r, valid_r)
+        return {
+            "flow": fuse(m_r, flow_r, flow_o),
+            "flow_optical": flow_o,
+            "flow_rigid": flow_r,
+            "disp": disp,
+            "depth": depth,
+            "rigidity": m_r,
+            "T": T,
+            "pose_valid": ok,
+        }
 
     def _stage2(self, b: dict[str, Tensor]) -> dict[str, Tensor]:
         lc = self.loss_cfg
@@ -337,8 +377,8 @@ class StageModel(nn.Module):
             flows = self.flow(torch.cat([b["img1"], b["img2"]]), torch.cat([b["img2"], b["img1"]]))
             flow_o, flow_bw = flows[:B], flows[B:]
             disp_l = self.depth(b["img1"], b["right"])
-            noc, flow_r, valid_r, ok = self._rigid_inputs(b, flow_o, flow_bw, disp_l)
-        m_r, _g, _c = self.rfm(flow_o, flow_r, valid_r, self._evidence(b, flow_o, flow_r))
+            _noc, _depth, _T, flow_r, valid_r, ok = self._rigid_inputs(b, flow_o, flow_bw, disp_l)
+        m_r, _g, _c = self.rigidity(b, flow_o, flow_r, valid_r)
         return {
             "L_r": rigid_photometric_loss(b["img1"], b["img2"], flow_r, m_r, valid_r, lambda_rho=lc.lambda_rho),
             "L_bnd": boundary_loss(m_r, valid_r),
@@ -351,8 +391,8 @@ class StageModel(nn.Module):
         fw, bw = self._flows_train(b["img1"], b["img2"])
         flow_o, flow_bw = fw[-1], bw[-1]
         disp_l, disp_r = self._disp_both(b["img1"], b["right"])
-        noc, flow_r, valid_r, ok = self._rigid_inputs(b, flow_o, flow_bw, disp_l)
-        m_r, _g, _c = self.rfm(flow_o, flow_r, valid_r, self._evidence(b, flow_o, flow_r))
+        noc, _depth, _T, flow_r, valid_r, ok = self._rigid_inputs(b, flow_o, flow_bw, disp_l)
+        m_r, _g, _c = self.rigidity(b, flow_o, flow_r, valid_r)
         fused = fuse(m_r, flow_r, flow_o)
         out: dict[str, Tensor] = {
             "L_r": rigid_photometric_loss(b["img1"], b["img2"], fused, None, noc, lambda_rho=lc.lambda_rho),

@@ -31,10 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from effiscene.geometry.torch_ops import rigid_flow
-from effiscene.losses import noc_mask
 from effiscene.metrics import DepthAccumulator, FlowAccumulator, PoseAccumulator, SegAccumulator
-from effiscene.rfm.torch_ops import fuse
 from effiscene.train.dataset import prepare_sample, sample_tensors
 
 __all__ = ["predict_pair", "validate"]
@@ -46,33 +43,14 @@ def _up(t: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(t, size=hw, mode="bilinear", align_corners=False)
 
 
-@torch.no_grad()
 def predict_pair(model: Any, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The inference chain on a batch at the working size (see the module docstring).
+    """The inference chain on a batch at the working size: ``model.infer(batch)``.
 
-    Returns ``flow, flow_optical, flow_rigid (B, 2, H, W)``, ``disp, depth,
-    rigidity (B, 1, H, W)``, ``T (B, 4, 4)``, ``pose_valid (B,)``.
+    Validation scores exactly what :meth:`~effiscene.train.stages.StageModel.infer`
+    computes (the RfM layer with the model's motion-evidence rule, as in training
+    and in the runtime).
     """
-    img1, img2, right = batch["img1"], batch["img2"], batch["right"]
-    B = img1.shape[0]
-    flows = model.flow(torch.cat([img1, img2]), torch.cat([img2, img1]))
-    flow_o, flow_bw = flows[:B], flows[B:]
-    disp = model.depth(img1, right)
-    depth = model._depth(disp, batch)
-    noc = noc_mask(flow_o, flow_bw, min_fraction=float(model.loss_cfg.min_noc))
-    T, ok = model._pose(batch, flow_o, depth, noc)
-    flow_r, valid_r = rigid_flow(depth, T, batch["K"])
-    m_r, _g, _c = model.rfm(flow_o, flow_r, valid_r)
-    return {
-        "flow": fuse(m_r, flow_r, flow_o),
-        "flow_optical": flow_o,
-        "flow_rigid": flow_r,
-        "disp": disp,
-        "depth": depth,
-        "rigidity": m_r,
-        "T": T,
-        "pose_valid": ok,
-    }
+    return model.infer(batch)
 
 
 @torch.no_grad()
