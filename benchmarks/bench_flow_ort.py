@@ -29,6 +29,8 @@ import tempfile
 import time
 from pathlib import Path
 
+from effiscene.sizes import parse_hw
+
 
 def _build(model: str, preset: str, iters: int | None):
     from effiscene.nn.factory import build_depth_net, build_flow_net
@@ -44,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", choices=["raft", "pwc", "depth"], default="raft")
     ap.add_argument("--preset", default="small")
     ap.add_argument("--iters", type=int, default=None, help="override the preset's iteration count")
-    ap.add_argument("--size", default="256x832", help="HxW")
+    ap.add_argument("--size", type=parse_hw, default=(256, 832), help="HxW")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--runs", type=int, default=10)
     ap.add_argument("--warmup", type=int, default=2)
@@ -58,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     args = ap.parse_args(argv)
 
-    h, w = (int(v) for v in args.size.lower().split("x"))
+    h, w = args.size
     load_before = os.getloadavg()
     if args.omp_passive:
         os.environ["OMP_WAIT_POLICY"] = "PASSIVE"  # must precede the torch import

@@ -16,11 +16,13 @@ What it does:
 2. times FlowCNN alone, round-robin: torch eager (``torch.inference_mode``,
    ``torch.set_num_threads(threads)``, ``OMP_WAIT_POLICY=PASSIVE``) vs the
    onnxruntime fp32 and int8 sessions of the runtime's session factory, and
-   reports the onnxruntime / torch speedup (the issue's bar: ≥ 1.5×);
-3. times the whole pipeline with ``effiscene bench``'s ``run_bench`` (all rows).
+   reports the onnxruntime / torch speed-up;
+3. times the whole pipeline with :func:`effiscene.runtime.bench.run_bench`
+   (all the rows of ``effiscene bench``).
 
-The load average is printed before and after: on a shared 2-core machine,
-another busy process makes every figure slower and noisier (CPU_NOTES.md).
+The load average is printed before and after: another busy process makes
+every figure slower and noisier, and on a machine with few cores it takes a
+large share of the time.
 """
 
 from __future__ import annotations
@@ -37,11 +39,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts its t
 
 import numpy as np  # noqa: E402
 
-
-def _hw(text: str) -> tuple[int, int]:
-    from effiscene.export.metadata import parse_hw
-
-    return parse_hw(text)
+from effiscene.runtime.bench import load_avg, machine_busy, print_bench, run_bench  # noqa: E402
+from effiscene.sizes import parse_hw  # noqa: E402
 
 
 def _random_checkpoint(path: Path, iters: int | None) -> Path:
@@ -65,12 +64,13 @@ def time_flow(models: Path, ckpt: Path, size: tuple[int, int], runs: int, warmup
     """FlowCNN alone: torch eager vs onnxruntime fp32 / int8, round-robin, medians in ms."""
     import torch
 
-    from effiscene.export.onnx_export import load_networks_from_checkpoint, wrap_network
+    from effiscene.export.onnx_export import wrap_network
     from effiscene.export.quantize import calibration_frames, feeds_from_frames
     from effiscene.runtime.models import load_model, model_path
+    from effiscene.train.checkpoint import load_nets
 
     torch.set_num_threads(threads)
-    nets = load_networks_from_checkpoint(ckpt)
+    nets = load_nets(ckpt)
     flow = wrap_network("flow", nets["flow"]).eval()
     feeds = feeds_from_frames("flow", calibration_frames(None, size, n=1, seed=99))[0]
     ta, tb = torch.from_numpy(feeds["image1"]), torch.from_numpy(feeds["image2"])
@@ -130,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--ckpt", type=Path, help="trainer checkpoint (default: random weights)")
     ap.add_argument("--models", type=Path, help="models folder to export into (default: a temp folder)")
-    ap.add_argument("--size", default="256x832")
+    ap.add_argument("--size", type=parse_hw, default=(256, 832), help="HxW")
     ap.add_argument("--runs", type=int, default=7)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
@@ -140,21 +140,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--profile", type=Path, help="write onnxruntime profiles of flow.onnx here")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
-    size = _hw(args.size)
-    load0 = [round(v, 2) for v in os.getloadavg()]
+    size = args.size
+    load0 = load_avg()
     print(f"load average before: {load0} on {os.cpu_count()} CPUs", flush=True)
-    if load0[0] > 0.5:
+    if machine_busy(load0):
         print("warning: the machine is busy; timings will be pessimistic and noisy", file=sys.stderr)
     tmp = tempfile.TemporaryDirectory(prefix="effiscene-bench-")
     models = args.models or Path(tmp.name) / "models"
     ckpt = args.ckpt or _random_checkpoint(Path(tmp.name) / "random.pt", args.iters)
 
-    from effiscene.export.onnx_export import export_all, load_networks_from_checkpoint
+    from effiscene.export.onnx_export import export_all
     from effiscene.export.quantize import calibration_frames
+    from effiscene.train.checkpoint import load_nets_and_config
 
     t0 = time.perf_counter()
-    nets = load_networks_from_checkpoint(ckpt)
-    cfg = nets.pop("_config")
+    run_cfg, nets = load_nets_and_config(ckpt)
+    cfg = run_cfg.to_dict()
     frames = None if args.no_int8 else calibration_frames(None, size, n=8)
     report = export_all(nets, models, size=size, config=cfg, int8=not args.no_int8, calib_frames=frames,
                         weights_from=ckpt)
@@ -177,14 +178,11 @@ def main(argv: list[str] | None = None) -> int:
             result["profile_int8"] = profile_flow(models, size, args.threads, args.profile, int8=True)
             print("  onnxruntime int8 top ops (ms/run):", result["profile_int8"])
     if not args.no_pipeline:
-        sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-        from effiscene.cli.bench import _print_table, run_bench
-
         bench = run_bench(size=size, runs=args.runs, warmup=args.warmup, threads=args.threads,
                           models_dir=models, ckpt=ckpt)
         result["pipeline"] = bench
-        _print_table(bench)
-    result["load_avg_after"] = [round(v, 2) for v in os.getloadavg()]
+        print_bench(bench)
+    result["load_avg_after"] = load_avg()
     print(f"load average after: {result['load_avg_after']}")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")

@@ -20,6 +20,7 @@ import numpy as np
 
 from effiscene.geometry import exp_so3, from_rt, pose_error, rigid_flow
 from effiscene.geometry.pnp import pnp_from_flow
+from effiscene.sizes import parse_hw
 
 
 def street(H: int, W: int, K: np.ndarray) -> np.ndarray:
@@ -39,10 +40,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=30)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--size", default="256x832")
+    ap.add_argument("--size", type=parse_hw, default=(256, 832), help="HxW")
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
-    H, W = (int(v) for v in args.size.split("x"))
+    H, W = args.size
     K = np.array([[721.5 * W / 1242, 0, 609.6 * W / 1242], [0, 721.5 * H / 375, 172.9 * H / 375], [0, 0, 1]])
     T = from_rt(exp_so3(np.deg2rad([0.2, 0.8, -0.1])), [0.05, -0.01, 1.0])
     depth = street(H, W, K)

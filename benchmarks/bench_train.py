@@ -9,6 +9,7 @@ over the timed steps, with threads, device and the load average at start.
 
     python benchmarks/bench_train.py                        # 128x416 b4 and 256x832 b2, stages 1-3
     python benchmarks/bench_train.py --sizes 128x416 --batch 4 --steps 5 --json bench_train.json
+    python benchmarks/bench_train.py --sizes 128x416 --batch 4 --stages 1 --flow-kind fast   # issue 13
     python benchmarks/bench_train.py --device cuda
 
 On a shared CPU machine set OMP_WAIT_POLICY=PASSIVE and run it alone.
@@ -27,8 +28,9 @@ from pathlib import Path
 import torch
 from torch.utils.data import default_collate
 
+from effiscene.sizes import parse_hw
 from effiscene.synth import write_kitti2015
-from effiscene.train.config import default_config
+from effiscene.train.config import default_config, model_choices
 from effiscene.train.dataset import PairDataset, open_dataset
 from effiscene.train.distributed import resolve_device
 from effiscene.train.stages import StageModel
@@ -90,15 +92,15 @@ def main() -> None:
     ap.add_argument("--warmup", type=int, default=1)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu", choices=("auto", "cpu", "cuda"))
-    ap.add_argument("--flow-kind", default="raft", choices=("raft", "pwc"))
+    ap.add_argument("--flow-kind", default="raft", choices=model_choices("flow_kind"))
     ap.add_argument("--preset", default="small", choices=("small", "full"))
-    ap.add_argument("--flow-iters", type=int, default=0, help="RAFT iterations (0 = preset's)")
+    ap.add_argument("--flow-iters", type=int, default=0, help="raft / fast refinements (0 = preset's)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
 
     torch.set_num_threads(args.threads)
     device = resolve_device(args.device)
-    sizes = [tuple(int(x) for x in s.lower().split("x")) for s in args.sizes.split(",")]
+    sizes = [parse_hw(s, "--sizes") for s in args.sizes.split(",")]
     batches = [int(x) for x in args.batch.split(",")]
     if len(batches) == 1:
         batches = batches * len(sizes)

@@ -24,16 +24,15 @@ def main() -> None:
     ap.add_argument("--size", default="128x416")
     ap.add_argument("--iters", type=int, default=None, help="RAFT iterations (default: the checkpoint's)")
     a = ap.parse_args()
-    H, W = (int(v) for v in a.size.lower().split("x"))
     torch.set_num_threads(2)
     from effiscene.data import Kitti2015, resize_sample
     from effiscene.runtime.classical import ClassicalBackend
+    from effiscene.sizes import parse_hw
     from effiscene.train.checkpoint import load_nets
 
-    nets = load_nets(a.ckpt)
-    flow_net, depth_net = nets["flow"].eval(), nets["depth"].eval()
-    if a.iters is not None:
-        flow_net.iters = a.iters
+    nets = load_nets(a.ckpt, flow_iters=a.iters)
+    flow_net, depth_net = nets["flow"], nets["depth"]
+    H, W = parse_hw(a.size, "--size")
     ds = Kitti2015(a.data)
     cl = ClassicalBackend("medium", threads=2)
     rows = []

@@ -40,11 +40,14 @@ def main() -> None:
     ap.add_argument("--average", action="store_true", help="also score the mean of the FlowCNN weights")
     a = ap.parse_args()
     *ckpts, data = a.ckpts
-    H, W = (int(v) for v in a.size.lower().split("x"))
     torch.set_num_threads(2)
     from effiscene.data import Kitti2015, resize_sample
     from effiscene.runtime.backends import resize_flow
-    from effiscene.train.checkpoint import average_state_dicts, load_nets
+    from effiscene.sizes import parse_hw
+    from effiscene.train.checkpoint import load_nets
+    from effiscene.train.ckpt_tools import average_state_dicts
+
+    H, W = parse_hw(a.size, "--size")
 
     ds = Kitti2015(data)
     idx = list(range(a.start, min(a.stop or len(ds), len(ds))))
@@ -62,7 +65,7 @@ def main() -> None:
 
     nets = []
     for c in ckpts:
-        net = load_nets(c)["flow"].eval()
+        net = load_nets(c, require=("flow",))["flow"]
         nets.append(net)
         fl, epe = _score(run(net), full)
         print(f"{c}: Fl-all {fl:.2f} %  EPE {epe:.2f} px  ({len(idx)} scenes {a.start}..{idx[-1]})", flush=True)

@@ -11,17 +11,16 @@ cd "$(dirname "$0")/.."
 OUT=runs/validate; mkdir -p "$OUT"
 VAL=${VAL:-data/synth_val}
 [ -d "$VAL" ] || effiscene synth "$VAL" -n 40 --seed 9001 --size 256x832
-pred_eval() {  # pred_eval NAME INFER_ARGS...: infer into OUT/pred_NAME, score into OUT/eval_NAME.json
+score() {  # score NAME PIPELINE_OPTIONS...: eval predicts with infer's options, scores into OUT/eval_NAME.json
   local name=$1; shift
-  rm -rf "$OUT/pred_$name" && effiscene infer --kitti "$VAL" -o "$OUT/pred_$name" "$@" >/dev/null
-  effiscene eval kitti2015 "$VAL" --pred "$OUT/pred_$name" --json "$OUT/eval_$name.json"
+  effiscene eval kitti2015 "$VAL" --json "$OUT/eval_$name.json" "$@"
 }
-effiscene eval kitti2015 "$VAL" --json "$OUT/eval_effiscene.json"
-pred_eval effiscene_paper_rfm --no-rfm-evidence
-pred_eval effiscene_256x832 --size 256x832
-if ls models/*.int8.onnx >/dev/null 2>&1; then pred_eval effiscene_int8 --int8; fi
-pred_eval classical --classical
-pred_eval classical_paper_rfm --classical --no-rfm-evidence
+score effiscene
+score effiscene_paper_rfm --no-rfm-evidence
+score effiscene_256x832 --size 256x832
+if ls models/*.int8.onnx >/dev/null 2>&1; then score effiscene_int8 --int8; fi
+score classical --classical
+score classical_paper_rfm --classical --no-rfm-evidence
 python benchmarks/real_motorcycle.py --json "$OUT/motorcycle.json"
 effiscene bench --fps --runs "${RUNS:-10}" --json "$OUT/bench.json"
 effiscene bench --fps --runs "${RUNS:-10}" --working-size model --no-torch --json "$OUT/bench_model.json"

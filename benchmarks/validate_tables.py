@@ -69,15 +69,15 @@ def main() -> None:
         print(f"{bname}: input {b['size'][0]}x{b['size'][1]}, {b['threads']} threads, {b['runs']} runs, "
               f"load average {b.get('load_avg')}")
         print()
-        print("| method | backend | networks at | ms (min–max) | FPS | flow | depth | pose | rigid | evidence | rfm | fusion |")
-        print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+        print("| method | backend | networks at | ms (min–max) | FPS | flow | depth | pose | rigid | evidence | rfm |")
+        print("|---|---|---|---|---|---|---|---|---|---|---|")
         for r in b["rows"]:
             s = r["stages_ms"]
             ws = r.get("working_size", b["size"])
             print(f"| {r['method']} | {r['backend']} | {ws[0]}×{ws[1]} | {r['runtime_ms']:.1f} "
                   f"({r['runtime_ms_min']:.0f}–{r['runtime_ms_max']:.0f}) | {r['fps']:.2f} | {s['flow']:.1f} | "
                   f"{s['depth']:.1f} | {s['pose']:.1f} | {s['rigid']:.1f} | {s.get('evidence', 0):.1f} | "
-                  f"{s['rfm']:.1f} | {s['fusion']:.1f} |")
+                  f"{s['rfm']:.1f} |")
     m = _load(Path(a.folder), "motorcycle.json")
     if m is not None:
         print()

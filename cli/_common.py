@@ -1,4 +1,12 @@
-"""Pieces shared by every command: option aliases, error mapping, staged output.
+"""Pieces shared by every command: option declarations, the pipeline builder, error mapping, staged output.
+
+Options: the options every command that runs the pipeline takes (``--models``,
+``--threads``, ``--variant``, ``--classical``, ``--int8``, ``--size``,
+``--pnp-mask``, ``--rfm-evidence``) are declared once here. A command gets all
+of them by decorating itself with :func:`pipeline_options` and taking one
+``pipe: PipelineOptions`` argument; :meth:`PipelineOptions.build` is the one
+place a command turns them into a pipeline, so ``infer``, ``eval`` and
+``odometry`` accept the same options and build the same pipeline from them.
 
 Errors: ``guarded`` turns any exception into one line on stderr and a
 non-zero exit (2 for bad input, 1 for anything else). Set
@@ -12,12 +20,14 @@ succeeds, so a failed run leaves nothing half-written behind.
 from __future__ import annotations
 
 import functools
+import inspect
 import json
 import os
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Optional, TypeVar
 
@@ -33,7 +43,8 @@ from rich.progress import (
     TimeRemainingColumn,
 )
 
-from effiscene.errors import InputError
+from effiscene.errors import InputError, ModelError
+from effiscene.sizes import parse_hw
 
 __all__ = [
     "console",
@@ -43,9 +54,24 @@ __all__ = [
     "make_progress",
     "write_json",
     "default_models_dir",
+    "parse_size_option",
+    "hw_param",
+    "PipelineOptions",
+    "pipeline_options",
     "JsonOpt",
     "ModelsOpt",
     "ThreadsOpt",
+    "VariantOpt",
+    "ClassicalOpt",
+    "Int8Opt",
+    "SizeOpt",
+    "PnpMaskOpt",
+    "RfmEvidenceOpt",
+    "WorkersOpt",
+    "OverwriteOpt",
+    "run_resumable",
+    "finish_run",
+    "run_line",
 ]
 
 console = Console()
@@ -64,16 +90,176 @@ ModelsOpt = Annotated[
     ),
 ]
 ThreadsOpt = Annotated[int, typer.Option("--threads", min=1, help="CPU threads for inference.")]
+VariantOpt = Annotated[
+    str, typer.Option("--variant", help="Pose by 'pnp' (PnP from flow+depth) or 'dnn' (PoseNet).")
+]
+ClassicalOpt = Annotated[
+    bool, typer.Option("--classical", help="OpenCV DIS flow + SGBM stereo instead of the networks (no models needed).")
+]
+Int8Opt = Annotated[bool, typer.Option("--int8", help="Use the *.int8.onnx models where they exist.")]
+SizeOpt = Annotated[
+    Optional[str],
+    typer.Option("--size", help="Working size the networks run at, HxW (aspect ratio of the input kept, sides "
+                 "rounded to the models' multiple; at least 32x32). Default: the train_size the flow model "
+                 "declares (128x416 for the bundled models), else 256x832; 256x832 with --classical."),
+]
+PnpMaskOpt = Annotated[
+    str, typer.Option("--pnp-mask", help="PnP point filter: photometric, fb (2nd flow pass) or none.")
+]
+RfmEvidenceOpt = Annotated[
+    Optional[bool],
+    typer.Option("--rfm-evidence/--no-rfm-evidence", help="RfM motion-evidence rule on / off (paper's layer); "
+                 "default: as the rfm_boundary model declares (always on for --classical)."),
+]
+WorkersOpt = Annotated[
+    int,
+    typer.Option("--workers", min=1, help="Run frames in N processes; --threads is split between them "
+                 "(threads // N each, at least 1). Outputs do not depend on N."),
+]
+OverwriteOpt = Annotated[
+    bool,
+    typer.Option("--overwrite", help="Start afresh: remove what an earlier run wrote into OUT. Default: "
+                 "resume it (frames whose outputs are complete and valid are skipped)."),
+]
 
 
 def default_models_dir() -> Path:
-    """The models folder used when ``--models`` is not given."""
-    env = os.environ.get("EFFISCENE_MODELS")
-    if env:
-        return Path(env)
-    import effiscene
+    """The models folder used when ``--models`` is not given (:func:`effiscene.runtime.models.default_models_dir`)."""
+    from effiscene.runtime.models import default_models_dir as models_dir  # not at import: --help stays fast
 
-    return Path(effiscene.__file__).resolve().parent.parent / "models"
+    return models_dir()
+
+
+def parse_size_option(text: str | None, option: str = "--size") -> tuple[int, int] | None:
+    """An ``HxW`` option value → ``(H, W)``; ``None`` stays ``None``.
+
+    Raises:
+        InputError: not ``HxW`` with positive sides (one line naming ``option``; exit 2).
+    """
+    if text is None:
+        return None
+    try:
+        return parse_hw(text, option)
+    except ValueError as exc:
+        raise InputError(None, str(exc)) from None
+
+
+def hw_param(text: str, option: str) -> tuple[int, int]:
+    """Like :func:`parse_size_option` for a required value, as a ``typer.BadParameter`` (usage error)."""
+    try:
+        return parse_hw(text, option)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint=option) from None
+
+
+@dataclass(frozen=True)
+class PipelineOptions:
+    """The pipeline options of a command (see :func:`pipeline_options`), checked."""
+
+    models: Optional[Path] = None
+    threads: Optional[int] = None
+    variant: str = "pnp"
+    classical: bool = False
+    int8: bool = False
+    size: Optional[tuple[int, int]] = None
+    pnp_mask: str = "photometric"
+    evidence: Optional[bool] = None
+
+    @classmethod
+    def from_cli(cls, models: Optional[Path] = None, threads: Optional[int] = None, variant: str = "pnp",
+                 classical: bool = False, int8: bool = False, size: Optional[str] = None,
+                 pnp_mask: str = "photometric", rfm_evidence: Optional[bool] = None) -> "PipelineOptions":
+        """Check the raw option values.
+
+        Raises:
+            InputError: a bad ``--variant``, ``--pnp-mask`` or ``--size``, or ``--classical --variant dnn``.
+        """
+        from effiscene.runtime.checks import MIN_SIDE
+        from effiscene.runtime.pipeline import PNP_MASKS, VARIANTS
+
+        if variant not in VARIANTS:
+            raise InputError(None, f"--variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+        if classical and variant == "dnn":
+            raise InputError(None, "--classical has no pose network: use --variant pnp")
+        if pnp_mask not in PNP_MASKS:
+            raise InputError(None, f"--pnp-mask must be one of {', '.join(PNP_MASKS)}, got {pnp_mask!r}")
+        hw = parse_size_option(size)
+        if hw is not None and min(hw) < MIN_SIDE:
+            raise InputError(None, f"--size sides must be at least {MIN_SIDE} px (the networks downsample by "
+                             f"{MIN_SIDE}), got {size!r}")
+        return cls(models, threads, variant, classical, int8, hw, pnp_mask, rfm_evidence)
+
+    def build(self, hint: str = "") -> Any:
+        """The ONNX pipeline from the models folder, or the OpenCV classical one with ``--classical``.
+
+        ``hint`` is added to the error for a missing models folder (e.g. another way out
+        that only this command offers).
+
+        Raises:
+            ModelError: no models folder, or a model in it is missing or invalid.
+        """
+        if self.classical:
+            from effiscene.runtime import ClassicalPipeline
+
+            return ClassicalPipeline(threads=self.threads, models_dir=self.models, working_size=self.size,
+                                     pnp_mask=self.pnp_mask, evidence=self.evidence)
+        models = Path(self.models) if self.models is not None else default_models_dir()
+        if not models.is_dir():
+            raise ModelError(models, "no such models folder (export models with `effiscene export --ckpt CKPT "
+                             f"-o DIR`, pass --models DIR, set EFFISCENE_MODELS, or use --classical{hint})")
+        from effiscene.runtime import Pipeline
+
+        return Pipeline.from_dir(models, threads=self.threads, variant=self.variant, working_size=self.size,
+                                 int8=self.int8, pnp_mask=self.pnp_mask, evidence=self.evidence)
+
+
+#: The parameters :func:`pipeline_options` adds: (name, annotation, default), in --help order.
+_PIPELINE_PARAMS = (
+    ("models", ModelsOpt, None),
+    ("threads", ThreadsOpt, None),  # None: $EFFISCENE_THREADS or 2
+    ("variant", VariantOpt, "pnp"),
+    ("classical", ClassicalOpt, False),
+    ("int8", Int8Opt, False),
+    ("size", SizeOpt, None),
+    ("pnp_mask", PnpMaskOpt, "photometric"),
+    ("rfm_evidence", RfmEvidenceOpt, None),
+)
+
+
+def pipeline_options(fn: F) -> F:
+    """Give a command the pipeline options in place of its ``pipe`` parameter.
+
+    The decorated command declares ``pipe: PipelineOptions``; its command line
+    shows ``--models --threads --variant --classical --int8 --size --pnp-mask
+    --rfm-evidence`` there instead, and the command receives them checked
+    (:meth:`PipelineOptions.from_cli`) as ``pipe``. Put :func:`guarded` above it
+    so that a bad value is a one-line error.
+    """
+    sig = inspect.signature(fn, eval_str=True)
+    if "pipe" not in sig.parameters:
+        raise TypeError(f"{fn.__name__} must take a 'pipe: PipelineOptions' parameter")
+    names = [n for n, _, _ in _PIPELINE_PARAMS]
+    extra = [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=d, annotation=a)
+             for n, a, d in _PIPELINE_PARAMS]
+    params: list[inspect.Parameter] = []
+    after = False  # parameters after the inserted ones must be keyword-only too
+    for p in sig.parameters.values():
+        if p.name == "pipe":
+            params += extra
+            after = True
+        elif after and p.kind is p.POSITIONAL_OR_KEYWORD:
+            params.append(p.replace(kind=p.KEYWORD_ONLY))
+        else:
+            params.append(p)
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        raw = {n: kwargs.pop(n) for n in names if n in kwargs}
+        return fn(*args, pipe=PipelineOptions.from_cli(**raw), **kwargs)
+
+    wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+    wrapper.__annotations__ = {**{p.name: p.annotation for p in params}, "return": sig.return_annotation}
+    return wrapper  # type: ignore[return-value]
 
 
 def guarded(fn: F) -> F:
@@ -157,3 +343,70 @@ def write_json(path: Path, obj: Any) -> None:
     tmp = path.with_name(f".{path.name}.partial")
     tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
     os.replace(tmp, path)
+
+
+def run_resumable(task: Any, pipe: PipelineOptions, pipeline: Any, workers: int = 1, overwrite: bool = False,
+                  description: str = "frames") -> tuple[Any, str]:
+    """Run a dataset task resumably into ``task.out`` (:mod:`effiscene.runtime.runner`).
+
+    Records (or checks) ``OUT/run.json``, runs the frames not yet done in
+    ``workers`` processes under one progress bar, printing each failed frame as
+    one line. Returns ``(RunSummary, state)``, state ``"new"``, ``"resume"`` or
+    ``"overwrite"``; :func:`finish_run` turns the summary into the exit code.
+
+    Raises:
+        InputError: OUT records another run (exit 2, nothing written).
+    """
+    import dataclasses
+
+    from effiscene.runtime.runner import prepare_out, run_dataset, run_record, split_threads
+    from effiscene.runtime.session import resolve_threads
+
+    state = prepare_out(task.out, run_record(task.layout, task.dataset, pipeline), task.owned, overwrite)
+    per = split_threads(resolve_threads(pipe.threads), workers)
+    factory = dataclasses.replace(pipe, threads=per).build
+
+    def on_failure(name: str, error: str) -> None:
+        err_console.print(f"[bold red]failed:[/] frame {name}: {error}", highlight=False, soft_wrap=True)
+
+    def on_stop() -> None:
+        err_console.print("[yellow]interrupted:[/] finishing the frame(s) in flight (Ctrl-C again to abort)",
+                          highlight=False)
+
+    try:
+        with make_progress() as progress:
+            summary = run_dataset(task, pipeline if workers == 1 else None, factory=factory, workers=workers,
+                                  progress=progress, description=description, on_failure=on_failure,
+                                  on_stop=on_stop)
+    except KeyboardInterrupt:  # the second Ctrl-C: aborted mid-frame, still consistent (no record, redone)
+        err_console.print("[yellow]aborted:[/] the frame in flight will be redone; rerun the same command to resume",
+                          highlight=False)
+        raise typer.Exit(130) from None
+    return summary, state
+
+
+def run_line(summary: Any, out: Path, what: str = "frames") -> str:
+    """One line: ``"12 frames → OUT: 8 computed, 4 already done, 1 failed (3.1 frames/s)"``."""
+    parts = [f"{len(summary.computed)} computed"]
+    if summary.resumed:
+        parts.append(f"{len(summary.resumed)} already done")
+    if summary.failed:
+        parts.append(f"{len(summary.failed)} failed")
+    msg = f"{len(summary.names)} {what} → {out}: {', '.join(parts)}"
+    if summary.frames_per_s is not None:
+        msg += f" ({summary.frames_per_s:.2f} {what}/s, {summary.workers} worker{'s' * (summary.workers > 1)})"
+    return msg
+
+
+def finish_run(summary: Any, what: str = "frames") -> None:
+    """Exit 130 if the run was interrupted, 1 if a frame failed (naming them), else return."""
+    if summary.interrupted:
+        left = len(summary.names) - len(summary.computed) - len(summary.resumed) - len(summary.failed)
+        err_console.print(f"[yellow]interrupted:[/] {left} {what} not started; rerun the same command to resume",
+                          highlight=False)
+        raise typer.Exit(130)
+    if summary.failed:
+        names = ", ".join(n for n, _ in summary.failed)
+        err_console.print(f"[bold red]error:[/] {len(summary.failed)} of {len(summary.names)} {what} failed: {names}",
+                          highlight=False, soft_wrap=True)
+        raise typer.Exit(1)

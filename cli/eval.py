@@ -4,9 +4,16 @@ Two commands, registered as the ``eval`` group:
 
 - ``eval kitti2015 ROOT [--pred DIR]``: flow (F^o, F^r, fused F side by
   side), depth, motion segmentation and pose, from a folder in the KITTI
-  submission layout; without ``--pred`` the ONNX runtime predicts into a
-  temporary folder first.
-- ``eval odometry ROOT --seq SS [--pred FILE]``: ATE on 5-frame snippets.
+  submission layout; without ``--pred`` the runtime predicts into a
+  temporary folder first, or, with ``--out DIR``, into DIR, resumably (what
+  ``infer --kitti -o DIR`` writes; a rerun skips the frames already there).
+- ``eval odometry ROOT --seq SS [--pred FILE]``: ATE on 5-frame snippets
+  (``--out DIR``: predict resumably into DIR, as ``effiscene odometry -o DIR``).
+
+Without ``--pred`` the pipeline is built from the same options, by the same
+builder, as ``effiscene infer`` (``--models``, ``--variant``, ``--int8``,
+``--classical``, ``--size``, ... of ``effiscene.cli._common``), so a score is
+the score of what ``infer`` with those options writes.
 
 The scoring itself is ``effiscene.metrics.scoring``; this module only parses,
 prints and writes JSON.
@@ -23,15 +30,19 @@ from rich.table import Table
 
 from effiscene.cli._common import (
     JsonOpt,
-    ModelsOpt,
-    ThreadsOpt,
+    OverwriteOpt,
+    PipelineOptions,
+    WorkersOpt,
     console,
-    default_models_dir,
+    finish_run,
     guarded,
     make_progress,
+    pipeline_options,
+    run_line,
+    run_resumable,
     write_json,
 )
-from effiscene.errors import InputError, ModelError
+from effiscene.errors import InputError
 
 __all__ = ["eval_app", "register", "flow_table", "depth_table", "seg_table", "pose_table"]
 
@@ -111,24 +122,20 @@ def pose_table(result: dict[str, Any]) -> Table | None:
     return t
 
 
-def _pipeline(models: Optional[Path], threads: int) -> Any:
-    """The runtime pipeline, or a one-line ModelError when it cannot be built."""
-    models_dir = Path(models) if models is not None else default_models_dir()
-    if not models_dir.is_dir():
-        raise ModelError(
-            models_dir,
-            "no such models folder (export models with `effiscene export --ckpt CKPT -o models/`, "
-            "pass --models, or score existing predictions with --pred)",
-        )
-    try:
-        from effiscene.runtime import Pipeline
-    except ImportError as exc:
-        raise ModelError(None, f"the ONNX runtime is not available ({exc}); use --pred") from None
-    return Pipeline.from_dir(models_dir, threads=threads)
+#: Added to the missing-models error: eval can also score existing predictions.
+_NO_MODELS_HINT = ", or score existing predictions with --pred"
+
+OutOpt = Annotated[
+    Optional[Path],
+    typer.Option("-o", "--out", help="Without --pred: keep the predictions in this folder, resumably (a rerun "
+                 "skips the frames already done; the same layout as `effiscene infer --kitti` / `effiscene "
+                 "odometry` write). Default: a temporary folder."),
+]
 
 
 @eval_app.command("kitti2015")
 @guarded
+@pipeline_options
 def kitti2015(
     root: Annotated[Path, typer.Argument(help="KITTI 2015 (or 2012 / synthetic) root holding training/.")],
     pred: Annotated[
@@ -137,8 +144,10 @@ def kitti2015(
                      "Without it the runtime predicts first."),
     ] = None,
     json_path: JsonOpt = None,
-    models: ModelsOpt = None,
-    threads: ThreadsOpt = 2,
+    out: OutOpt = None,
+    pipe: PipelineOptions = PipelineOptions(),
+    workers: WorkersOpt = 1,
+    overwrite: OverwriteOpt = False,
 ) -> None:
     """Score flow (F^o, F^r, F), depth, motion segmentation and pose on KITTI 2015.
 
@@ -146,17 +155,40 @@ def kitti2015(
     prediction file is an error naming it.
 
     Example: effiscene eval kitti2015 data/kitti2015 --pred out/ --json scores.json
+
+    Example: effiscene eval kitti2015 data/kitti2015 --classical --size 256x832
+
+    Example: effiscene eval kitti2015 data/kitti2015 -o pred/ --workers 2   (resumable predictions)
     """
     from effiscene.metrics.scoring import score_kitti2015
 
     root = Path(root)
     if not root.is_dir():
         raise InputError(root, "no such dataset folder")
+    if pred is not None and out is not None:
+        raise InputError(None, "give either --pred (score existing predictions) or --out (predict into it), not both")
     if pred is not None:
         with make_progress(transient=True) as progress:
             result = score_kitti2015(root, pred, progress=progress)
+    elif out is not None or workers != 1:
+        from effiscene.runtime.runner import KittiTask
+
+        task = KittiTask(root, out if out is not None else Path(tempfile.mkdtemp(prefix="effiscene-eval-")))
+        try:
+            task.names()
+            pipeline = pipe.build(hint=_NO_MODELS_HINT)
+            summary, _ = run_resumable(task, pipe, pipeline, workers=workers, overwrite=overwrite)
+            console.print(run_line(summary, task.out), highlight=False)
+            finish_run(summary)  # scores need every frame
+            with make_progress(transient=True) as progress:
+                result = score_kitti2015(root, task.out, progress=progress)
+        finally:
+            if out is None:
+                import shutil
+
+                shutil.rmtree(task.out, ignore_errors=True)
     else:
-        pipeline = _pipeline(models, threads)
+        pipeline = pipe.build(hint=_NO_MODELS_HINT)
         from effiscene.runtime import predict_kitti
 
         with tempfile.TemporaryDirectory(prefix="effiscene-eval-") as tmp:
@@ -172,6 +204,7 @@ def kitti2015(
 
 @eval_app.command("odometry")
 @guarded
+@pipeline_options
 def odometry(
     root: Annotated[Path, typer.Argument(help="KITTI odometry root (sequences/SS/, poses/SS.txt).")],
     seq: Annotated[str, typer.Option("--seq", help="Sequence, e.g. 09.")] = "09",
@@ -181,8 +214,10 @@ def odometry(
                      "writes). Without it the runtime predicts first."),
     ] = None,
     json_path: JsonOpt = None,
-    models: ModelsOpt = None,
-    threads: ThreadsOpt = 2,
+    out: OutOpt = None,
+    pipe: PipelineOptions = PipelineOptions(),
+    workers: WorkersOpt = 1,
+    overwrite: OverwriteOpt = False,
 ) -> None:
     """ATE on 5-frame snippets (SfMLearner protocol, least-squares scale), mean ± std.
 
@@ -194,17 +229,34 @@ def odometry(
     if not root.is_dir():
         raise InputError(root, "no such dataset folder")
     seq = normalise_seq(seq)
+    if pred is not None and out is not None:
+        raise InputError(None, "give either --pred (score existing poses) or --out (predict into it), not both")
     if pred is not None:
         result = score_odometry(root, seq, pred)
+    elif out is not None:
+        from effiscene.runtime.runner import OdometryTask
+
+        seq_dir = root / "sequences" / seq
+        if not seq_dir.is_dir():
+            raise InputError(seq_dir, "no such sequence folder")
+        task = OdometryTask(seq_dir, out)
+        task.check()
+        pipeline = pipe.build(hint=_NO_MODELS_HINT)
+        summary, _ = run_resumable(task, pipe, pipeline, workers=workers, overwrite=overwrite, description="odometry")
+        console.print(run_line(summary, out, "pairs"), highlight=False)
+        finish_run(summary, "pairs")
+        from effiscene.io import write_poses
+
+        poses = task.chain()
+        write_poses(Path(out) / "poses.txt", poses)
+        result = score_odometry(root, seq, pred_poses=poses)
     else:
         seq_dir = root / "sequences" / seq
         if not seq_dir.is_dir():
             raise InputError(seq_dir, "no such sequence folder")
-        pipeline = _pipeline(models, threads)
-        try:
-            from effiscene.runtime import predict_odometry
-        except ImportError as exc:
-            raise ModelError(None, f"the runtime has no odometry ({exc}); use --pred") from None
+        pipeline = pipe.build(hint=_NO_MODELS_HINT)
+        from effiscene.runtime import predict_odometry
+
         with make_progress(transient=True) as progress:
             poses = predict_odometry(seq_dir, pipeline, progress=progress)
         result = score_odometry(root, seq, pred_poses=poses)

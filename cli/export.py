@@ -7,20 +7,9 @@ from typing import Annotated, Optional
 
 import typer
 
-from ._common import JsonOpt, console, err_console, guarded, make_progress, staged_output, write_json
+from ._common import JsonOpt, console, err_console, guarded, hw_param, make_progress, staged_output, write_json
 
 __all__ = ["register", "export_cmd"]
-
-
-def _hw(text: str | None, option: str) -> tuple[int, int] | None:
-    if text is None:
-        return None
-    from effiscene.export.metadata import parse_hw
-
-    try:
-        return parse_hw(text)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint=option) from None
 
 
 @guarded
@@ -42,7 +31,7 @@ def export_cmd(
     calib_frames: Annotated[int, typer.Option("--calib-frames", min=2, help="Frames for int8 calibration + check.")] = 8,
     flow_iters: Annotated[
         Optional[int],
-        typer.Option("--flow-iters", min=1, help="RAFT refinement iterations to export (default: the checkpoint's)."),
+        typer.Option("--flow-iters", min=1, help="Refinement iterations to export, raft or fast FlowCNN (default: the checkpoint's)."),
     ] = None,
     json_out: JsonOpt = None,
 ) -> None:
@@ -54,13 +43,13 @@ def export_cmd(
 
     Example: effiscene export --ckpt runs/stage3/last.pt -o models/ --int8 --calib-data data/synth
     """
-    hw = _hw(size, "--size")
-    vhw = _hw(verify_size, "--verify-size")
-    assert hw is not None
-    from effiscene.export.onnx_export import export_all, load_networks_from_checkpoint
+    hw = hw_param(size, "--size")
+    vhw = None if verify_size is None else hw_param(verify_size, "--verify-size")
+    from effiscene.export.onnx_export import export_all
+    from effiscene.train.checkpoint import load_nets_and_config
 
-    nets = load_networks_from_checkpoint(ckpt, flow_iters=flow_iters)
-    cfg = nets.pop("_config", {})
+    train_cfg, nets = load_nets_and_config(ckpt, flow_iters=flow_iters)
+    cfg = train_cfg.to_dict()
     frames = None
     if int8 and calib_data is not None:
         from effiscene.export.quantize import calibration_frames

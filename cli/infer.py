@@ -4,13 +4,19 @@ One pair::
 
     effiscene infer LEFT_T LEFT_T1 RIGHT_T -o OUT [--calib FILE | --fx --fy --cx --cy --baseline]
 
-writes the files of DESIGN §6 into OUT (``effiscene.runtime.writer``). A dataset::
+writes the files of docs/DESIGN.md §6 into OUT (``effiscene.runtime.writer``). A dataset::
 
     effiscene infer --kitti ROOT -o OUT
 
-writes the KITTI submission layout (``effiscene.runtime.batch.predict_kitti``).
-``--classical`` runs the OpenCV DIS + SGBM peer, which needs no models. All
-output goes through ``staged_output``: a failed run leaves no OUT behind.
+writes the KITTI submission layout frame by frame, resumably
+(``effiscene.runtime.runner``; ``--workers N`` processes, ``--overwrite``).
+The pipeline options (``--models``, ``--variant``, ``--classical``, ``--size``,
+...) are the ones every pipeline command shares (``effiscene.cli._common``);
+``--classical`` runs the OpenCV DIS + SGBM peer, which needs no models. One
+pair's output goes through ``staged_output``: a failed run leaves no OUT
+behind. Inputs are checked before they are trusted
+(``effiscene.runtime.checks``: images under 32 px a side, a calibration that
+cannot belong to the images, NaN / inf flags).
 """
 
 from __future__ import annotations
@@ -22,33 +28,23 @@ import typer
 
 from effiscene.cli._common import (
     JsonOpt,
-    ModelsOpt,
-    ThreadsOpt,
+    OverwriteOpt,
+    PipelineOptions,
+    WorkersOpt,
     console,
-    default_models_dir,
+    finish_run,
     guarded,
-    make_progress,
+    pipeline_options,
+    run_line,
+    run_resumable,
     staged_output,
     write_json,
 )
 from effiscene.errors import InputError
 
-__all__ = ["register", "infer", "resolve_calibration", "build_pipeline", "parse_size"]
+__all__ = ["register", "infer", "resolve_calibration"]
 
 _CALIB_FLAGS = ("fx", "fy", "cx", "cy", "baseline")
-
-
-def parse_size(text: str | None) -> tuple[int, int] | None:
-    """``"256x832"`` → ``(256, 832)`` (H×W); ``None`` stays ``None``."""
-    if text is None:
-        return None
-    try:
-        h, w = (int(v) for v in text.lower().replace("×", "x").split("x"))
-    except ValueError:
-        raise InputError(None, f"--size must be HxW (e.g. 256x832), got {text!r}") from None
-    if h < 1 or w < 1:
-        raise InputError(None, f"--size must have positive sides, got {text!r}")
-    return h, w
 
 
 def resolve_calibration(
@@ -62,11 +58,14 @@ def resolve_calibration(
     """K ``(3, 3)`` and the baseline (metres) from ``--calib FILE`` or the five flags.
 
     Raises:
-        InputError: neither given, both given, some flags missing, or a non-positive value.
+        InputError: neither given, both given, some flags missing, a NaN / inf, or a non-positive value.
     """
     import numpy as np
 
+    from effiscene.runtime.checks import check_finite_flags
+
     flags = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "baseline": baseline}
+    check_finite_flags(**flags)
     given = [k for k, v in flags.items() if v is not None]
     if calib is not None:
         if given:
@@ -93,45 +92,13 @@ def resolve_calibration(
     return K, float(baseline)  # type: ignore[arg-type]
 
 
-def build_pipeline(
-    models: Path | None,
-    threads: int | None,
-    variant: str,
-    classical: bool,
-    int8: bool = False,
-    size: tuple[int, int] | None = None,
-    pnp_mask: str = "photometric",
-    evidence: bool | None = None,
-):
-    """The ONNX pipeline from ``models`` (default models folder), or the OpenCV classical one."""
-    if variant not in ("pnp", "dnn"):
-        raise InputError(None, f"--variant must be pnp or dnn, got {variant!r}")
-    if classical:
-        if variant == "dnn":
-            raise InputError(None, "--classical has no pose network: use --variant pnp")
-        from effiscene.runtime import ClassicalPipeline
-
-        return ClassicalPipeline(
-            threads=threads, models_dir=models, working_size=size, pnp_mask=pnp_mask, evidence=evidence
-        )
-    from effiscene.runtime import Pipeline
-
-    return Pipeline.from_dir(
-        models if models is not None else default_models_dir(),
-        threads=threads,
-        variant=variant,
-        working_size=size,
-        int8=int8,
-        pnp_mask=pnp_mask,
-        evidence=evidence,
-    )
-
-
 def _read_pair(left_t: Path, left_t1: Path, right_t: Path):
     from effiscene.io import read_image
+    from effiscene.runtime.checks import check_image_size
 
     imgs = [read_image(p) for p in (left_t, left_t1, right_t)]
     H, W = imgs[0].shape[:2]
+    check_image_size((H, W), left_t)
     for p, a in zip((left_t1, right_t), imgs[1:]):
         h, w = a.shape[:2]
         if (h, w) != (H, W):
@@ -159,6 +126,7 @@ def _summary(report: dict[str, Any]) -> None:
 
 
 @guarded
+@pipeline_options
 def infer(
     left_t: Annotated[Optional[Path], typer.Argument(help="Left image at time t.", show_default=False)] = None,
     left_t1: Annotated[Optional[Path], typer.Argument(help="Left image at time t+1.", show_default=False)] = None,
@@ -176,24 +144,9 @@ def infer(
     cx: Annotated[Optional[float], typer.Option("--cx", help="Principal point x (px).")] = None,
     cy: Annotated[Optional[float], typer.Option("--cy", help="Principal point y (px).")] = None,
     baseline: Annotated[Optional[float], typer.Option("--baseline", help="Stereo baseline (m).")] = None,
-    models: ModelsOpt = None,
-    threads: ThreadsOpt = None,  # type: ignore[assignment]  # None: $EFFISCENE_THREADS or 2
-    variant: Annotated[str, typer.Option("--variant", help="Pose by 'pnp' (PnP from flow+depth) or 'dnn' (PoseNet).")] = "pnp",
-    classical: Annotated[
-        bool, typer.Option("--classical", help="OpenCV DIS flow + SGBM stereo instead of the networks (no models needed).")
-    ] = False,
-    int8: Annotated[bool, typer.Option("--int8", help="Use the *.int8.onnx models where they exist.")] = False,
-    size: Annotated[
-        Optional[str], typer.Option("--size", help="Working size to aim at, HxW (aspect ratio kept). Default 256x832.")
-    ] = None,
-    pnp_mask: Annotated[
-        str, typer.Option("--pnp-mask", help="PnP point filter: photometric, fb (2nd flow pass) or none.")
-    ] = "photometric",
-    rfm_evidence: Annotated[
-        Optional[bool],
-        typer.Option("--rfm-evidence/--no-rfm-evidence", help="RfM motion-evidence rule on / off (paper's layer); "
-                     "default: as the rfm_boundary model declares (always on for --classical)."),
-    ] = None,
+    pipe: PipelineOptions = PipelineOptions(),
+    workers: WorkersOpt = 1,
+    overwrite: OverwriteOpt = False,
     json_path: JsonOpt = None,
 ) -> None:
     """Flow, depth, camera pose and motion segmentation of a stereo frame pair.
@@ -201,17 +154,16 @@ def infer(
     Writes flow.png, flow_optical.png, flow_rigid.png (KITTI flow PNGs), disp.png,
     depth.npy, pose.txt, motion.png, rigidity.png, *_vis.png pictures and
     report.json into OUT. With --kitti, writes the KITTI submission layout
-    (flow/, disp_0/, flow_optical/, flow_rigid/, motion/, pose/).
+    (flow/, disp_0/, flow_optical/, flow_rigid/, motion/, pose/) frame by frame:
+    a rerun on the same OUT resumes (frames whose outputs are complete and valid
+    are skipped; OUT/run.json records the models and options, and another set is
+    refused), --overwrite starts afresh, Ctrl-C stops after the current frame
+    (exit 130), and a frame that fails is reported and skipped (exit 1).
 
     Example: effiscene infer examples/left_t.png examples/left_t1.png examples/right_t.png --calib examples/calib.txt -o out/
 
-    Example: effiscene infer --kitti data/kitti2015 -o submission/ --threads 2
+    Example: effiscene infer --kitti data/kitti2015 -o submission/ --threads 2 --workers 2
     """
-    from effiscene.runtime.pipeline import PNP_MASKS
-
-    if pnp_mask not in PNP_MASKS:
-        raise InputError(None, f"--pnp-mask must be one of {', '.join(PNP_MASKS)}, got {pnp_mask!r}")
-    work = parse_size(size)
     if kitti is not None:
         if any(p is not None for p in (left_t, left_t1, right_t)):
             raise InputError(None, "give either LEFT_T LEFT_T1 RIGHT_T or --kitti ROOT, not both")
@@ -220,39 +172,33 @@ def infer(
         kitti = Path(kitti)
         if not kitti.is_dir():
             raise InputError(kitti, "no such dataset folder")
-        pipeline = build_pipeline(models, threads, variant, classical, int8, work, pnp_mask, rfm_evidence)
-        from effiscene.runtime import predict_kitti
+        from effiscene.runtime.runner import KittiTask
 
-        with staged_output(out) as tmp:
-            with make_progress() as progress:
-                records = predict_kitti(kitti, tmp, pipeline, progress=progress)
-        import numpy as np
-
-        ms = [r["timings_ms"]["total"] for r in records]
-        summary = {
-            "n": len(records),
-            "out": str(out),
-            "pose_valid": int(sum(r["pose_valid"] for r in records)),
-            "total_ms_median": float(np.median(ms)),
-            "providers": pipeline.providers,
-            "frames": records,
-        }
-        console.print(
-            f"{len(records)} frames → {out} (median {summary['total_ms_median']:.0f} ms a pair, "
-            f"{summary['pose_valid']} valid poses)",
-            highlight=False,
-        )
+        task = KittiTask(kitti, out)
+        task.names()  # a bad layout fails here, before the models load
+        pipeline = pipe.build()
+        summary, state = run_resumable(task, pipe, pipeline, workers=workers, overwrite=overwrite)
+        rep = summary.as_dict()
+        rep.update(out=str(out), state=state, providers=pipeline.providers,
+                   pose_valid=int(sum(bool(r.get("pose_valid")) for r in rep["frames"])))
+        console.print(run_line(summary, out), highlight=False)
         if json_path is not None:
-            write_json(json_path, summary)
+            write_json(json_path, rep)
+        finish_run(summary)
         return
 
     names = {"LEFT_T": left_t, "LEFT_T1": left_t1, "RIGHT_T": right_t}
     missing = [k for k, v in names.items() if v is None]
     if missing:
         raise InputError(None, f"missing {' '.join(missing)}: give LEFT_T LEFT_T1 RIGHT_T, or --kitti ROOT")
+    if workers != 1 or overwrite:
+        raise InputError(None, "--workers and --overwrite are for --kitti (one pair always replaces OUT)")
     K, B = resolve_calibration(calib, fx, fy, cx, cy, baseline)
     imgs = _read_pair(left_t, left_t1, right_t)  # type: ignore[arg-type]
-    pipeline = build_pipeline(models, threads, variant, classical, int8, work, pnp_mask, rfm_evidence)
+    from effiscene.runtime.checks import check_calibration
+
+    check_calibration(K, B, imgs[0].shape[:2], calib if calib is not None else "--fx/--fy/--cx/--cy/--baseline")
+    pipeline = pipe.build()
     result = pipeline(imgs[0], imgs[1], imgs[2], K, B)
     from effiscene.runtime.writer import build_report, write_result
 

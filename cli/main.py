@@ -24,7 +24,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-COMMAND_MODULES = ("synth", "eval", "infer", "odometry", "export", "bench", "train")
+COMMAND_MODULES = ("synth", "eval", "infer", "odometry", "export", "bench", "train", "ckpt")
 
 
 def _version(value: bool) -> None:
@@ -42,14 +42,8 @@ def _root(
     """EffiScene command line."""
 
 
-for _name in COMMAND_MODULES:
-    try:
-        _mod = importlib.import_module(f"effiscene.cli.{_name}")
-    except ModuleNotFoundError as _exc:  # a command module not written yet
-        if _exc.name != f"effiscene.cli.{_name}":
-            raise
-        continue
-    _mod.register(app)
+for _name in COMMAND_MODULES:  # a module that fails to import is an error, never a missing command
+    importlib.import_module(f"effiscene.cli.{_name}").register(app)
 
 
 def main() -> None:  # pragma: no cover - console entry

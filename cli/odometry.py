@@ -1,9 +1,12 @@
 """``effiscene odometry SEQ_DIR -o OUT``: visual odometry over a KITTI odometry sequence.
 
-Chains the pipeline's pairwise ``T_t1_t`` into camera-to-world poses of the
-left camera (``effiscene.runtime.batch.predict_odometry``; first pose = identity)
-and writes ``OUT/poses.txt`` (KITTI format, 12 numbers a line) and
-``OUT/trajectory.png`` (top-down x–z plot; the ground truth
+Runs the pipeline pair by pair, resumably (``effiscene.runtime.runner``):
+each pair's ``T_t1_t`` lands in ``OUT/pairs/NNNNNN.txt`` as soon as it is
+done; a rerun skips the pairs already there, ``--overwrite`` starts afresh,
+Ctrl-C stops after the current pair (exit 130). When every pair is done the
+poses are chained from those files into camera-to-world poses of the left
+camera (first pose = identity) and written as ``OUT/poses.txt`` (KITTI
+format, 12 numbers a line) and ``OUT/trajectory.png`` (top-down x–z plot; the ground truth
 ``SEQ_DIR/../../poses/SS.txt`` is drawn too when it exists, and its 5-frame
 ATE is printed).
 """
@@ -11,19 +14,22 @@ ATE is printed).
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, Optional
+from typing import Annotated, Any
 
 import numpy as np
 import typer
 
 from effiscene.cli._common import (
     JsonOpt,
-    ModelsOpt,
-    ThreadsOpt,
+    OverwriteOpt,
+    PipelineOptions,
+    WorkersOpt,
     console,
+    finish_run,
     guarded,
-    make_progress,
-    staged_output,
+    pipeline_options,
+    run_line,
+    run_resumable,
     write_json,
 )
 from effiscene.errors import InputError
@@ -90,55 +96,65 @@ def draw_trajectory(
 
 
 @guarded
+@pipeline_options
 def odometry(
     seq_dir: Annotated[Path, typer.Argument(help="KITTI odometry sequence folder (image_2/, image_3/, calib.txt).")],
     out: Annotated[Path, typer.Option("-o", "--out", help="Output folder (poses.txt, trajectory.png).")],
-    models: ModelsOpt = None,
-    threads: ThreadsOpt = None,  # type: ignore[assignment]  # None: $EFFISCENE_THREADS or 2
-    variant: Annotated[str, typer.Option("--variant", help="Pose by 'pnp' or 'dnn' (PoseNet).")] = "pnp",
-    classical: Annotated[
-        bool, typer.Option("--classical", help="OpenCV DIS flow + SGBM stereo instead of the networks (no models).")
-    ] = False,
-    int8: Annotated[bool, typer.Option("--int8", help="Use the *.int8.onnx models where they exist.")] = False,
-    size: Annotated[Optional[str], typer.Option("--size", help="Working size to aim at, HxW.")] = None,
+    pipe: PipelineOptions = PipelineOptions(),
+    workers: WorkersOpt = 1,
+    overwrite: OverwriteOpt = False,
     json_path: JsonOpt = None,
 ) -> None:
     """Chain pairwise poses over a KITTI odometry sequence into OUT/poses.txt and draw OUT/trajectory.png.
 
-    The ground truth ROOT/poses/SS.txt, when it exists, is drawn beside the
-    prediction and scored (5-frame ATE).
+    Each pair's pose is written to OUT/pairs/ as soon as it is done: a rerun on
+    the same OUT resumes (OUT/run.json records the models and options; another
+    set is refused), --overwrite starts afresh, Ctrl-C stops after the current
+    pair (exit 130), a pair that fails is reported and skipped (exit 1, no
+    poses.txt). The ground truth ROOT/poses/SS.txt, when it exists, is drawn
+    beside the prediction and scored (5-frame ATE).
 
     Example: effiscene odometry data/odometry/sequences/09 -o out/09 --threads 2
     """
-    from effiscene.cli.infer import build_pipeline, parse_size
     from effiscene.io import read_poses, write_image, write_poses
-    from effiscene.runtime.batch import odometry_frames, predict_odometry
+    from effiscene.runtime.runner import OdometryTask
 
     seq_dir = Path(seq_dir)
-    lefts, _, _ = odometry_frames(seq_dir)  # fail early, before loading models
+    out = Path(out)
+    task = OdometryTask(seq_dir, out)  # fail early, before loading models
+    task.check()  # one calibration for the whole sequence: checked against the images once
+    lefts = task.lefts
     gt_path = gt_poses_path(seq_dir)
     gt = read_poses(gt_path) if gt_path.is_file() else None
     if gt is not None and len(gt) < len(lefts):
         raise InputError(gt_path, f"has {len(gt)} poses but the sequence has {len(lefts)} frames")
-    pipeline = build_pipeline(models, threads, variant, classical, int8, parse_size(size))
-    with staged_output(out) as tmp:
-        with make_progress() as progress:
-            poses = predict_odometry(seq_dir, pipeline, progress=progress)
-        write_poses(tmp / "poses.txt", poses)
-        title = f"sequence {seq_dir.resolve().name}: {len(poses)} frames"
-        write_image(tmp / "trajectory.png", draw_trajectory(poses, None if gt is None else gt[: len(poses)], title=title))
-    summary: dict[str, Any] = {"frames": int(len(poses)), "poses": str(Path(out) / "poses.txt")}
+    pipeline = pipe.build()
+    summary, state = run_resumable(task, pipe, pipeline, workers=workers, overwrite=overwrite,
+                                   description="odometry")
+    console.print(run_line(summary, out, "pairs"), highlight=False)
+    result: dict[str, Any] = {"frames": len(lefts), "run": {**summary.as_dict(), "state": state}}
+    if not summary.complete:
+        for name in ("poses.txt", "trajectory.png"):  # a trajectory older than the pairs would mislead
+            (out / name).unlink(missing_ok=True)
+        if json_path is not None:
+            write_json(json_path, result)
+        finish_run(summary, "pairs")
+    poses = task.chain()
+    write_poses(out / "poses.txt", poses)
+    title = f"sequence {seq_dir.resolve().name}: {len(poses)} frames"
+    write_image(out / "trajectory.png", draw_trajectory(poses, None if gt is None else gt[: len(poses)], title=title))
+    result.update(frames=int(len(poses)), poses=str(out / "poses.txt"))
     if gt is not None and len(poses) >= 5:
         from effiscene.metrics import ate_5frame
 
         mean, std = ate_5frame(poses, gt[: len(poses)])
-        summary.update({"ate_mean": mean, "ate_std": std})
-    msg = f"{len(poses)} poses → {Path(out) / 'poses.txt'}"
-    if "ate_mean" in summary:
-        msg += f"  (5-frame ATE {summary['ate_mean']:.4f} ± {summary['ate_std']:.4f} m)"
+        result.update({"ate_mean": mean, "ate_std": std})
+    msg = f"{len(poses)} poses → {out / 'poses.txt'}"
+    if "ate_mean" in result:
+        msg += f"  (5-frame ATE {result['ate_mean']:.4f} ± {result['ate_std']:.4f} m)"
     console.print(msg, highlight=False)
     if json_path is not None:
-        write_json(json_path, summary)
+        write_json(json_path, result)
 
 
 def register(app: typer.Typer) -> None:

@@ -8,7 +8,7 @@ from typing import Annotated, Any, Optional
 
 import typer
 
-from effiscene.cli._common import JsonOpt, console, err_console, guarded, make_progress, write_json
+from effiscene.cli._common import JsonOpt, console, err_console, guarded, make_progress, parse_size_option, write_json
 
 __all__ = ["register", "train_command", "build_config"]
 
@@ -104,9 +104,9 @@ def train_command(
     resume: Annotated[bool, typer.Option("--resume", help="Continue from OUT/last.ckpt.")] = False,
     config: Annotated[Optional[Path], typer.Option("--config", help="TOML config (see configs/stage1.toml).")] = None,
     init: Annotated[Optional[Path], typer.Option("--init", help="Start the networks from this checkpoint (previous stage).")] = None,
-    flow_kind: Annotated[Optional[str], typer.Option("--flow-kind", help="FlowCNN kind: raft or pwc.")] = None,
+    flow_kind: Annotated[Optional[str], typer.Option("--flow-kind", help="FlowCNN kind: raft, pwc or fast (CPU-shaped).")] = None,
     preset: Annotated[Optional[str], typer.Option("--preset", help="Network size for FlowCNN and DepthCNN: small or full.")] = None,
-    flow_iters: Annotated[Optional[int], typer.Option("--flow-iters", min=1, help="RAFT refinement iterations.")] = None,
+    flow_iters: Annotated[Optional[int], typer.Option("--flow-iters", min=1, help="Refinement iterations (raft, fast).")] = None,
     pose: Annotated[Optional[str], typer.Option("--pose", help="Pose source: pnp (paper) or posenet (-dnn variant).")] = None,
     workers: Annotated[Optional[int], typer.Option("--workers", min=0, help="DataLoader worker processes.")] = None,
     val_every: Annotated[Optional[int], typer.Option("--val-every", min=0, help="Validate every N steps (0 = never).")] = None,
@@ -122,11 +122,15 @@ def train_command(
     """Train one stage (see the command help for the full description)."""
     from effiscene.errors import InputError
     from effiscene.train.checkpoint import load_checkpoint
-    from effiscene.train.config import parse_size
+    from effiscene.train.config import model_choices
     from effiscene.train.trainer import train
 
-    for name, value, allowed in (("--flow-kind", flow_kind, ("raft", "pwc")), ("--preset", preset, ("small", "full")),
-                                 ("--pose", pose, ("pnp", "posenet")), ("--device", device, ("auto", "cpu", "cuda"))):
+    for name, value, allowed in (
+        ("--flow-kind", flow_kind, model_choices("flow_kind")),
+        ("--preset", preset, model_choices("flow_preset")),
+        ("--pose", pose, model_choices("pose")),
+        ("--device", device, ("auto", "cpu", "cuda")),
+    ):
         if value is not None and value not in allowed:
             raise typer.BadParameter(f"{value!r} is not one of {', '.join(allowed)}", param_hint=name)
     if resume and out is None:
@@ -138,7 +142,7 @@ def train_command(
     options: dict[str, Any] = {
         "data.root": None if data is None else str(data),
         "steps": steps,
-        "data.size": None if size is None else parse_size(size),
+        "data.size": None if size is None else list(parse_size_option(size)),
         "data.batch": batch,
         "init": None if init is None else str(init),
         "model.flow_kind": flow_kind,

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from effiscene.sizes import parse_hw
+
 
 def make(out: Path, size: tuple[int, int] = (256, 832), index: int = 0, seed: int = 0) -> None:
     """Render scene ``index`` of ``seed`` at ``size`` (H, W) and write the example files into ``out``."""
@@ -40,13 +42,12 @@ def make(out: Path, size: tuple[int, int] = (256, 832), index: int = 0, seed: in
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--size", default="256x832", help="HxW of the frames")
+    ap.add_argument("--size", type=parse_hw, default=(256, 832), help="HxW of the frames")
     ap.add_argument("--index", type=int, default=0, help="scene index")
     ap.add_argument("--seed", type=int, default=0, help="data-set seed")
     ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent)
     a = ap.parse_args()
-    h, w = (int(v) for v in a.size.lower().split("x"))
-    make(a.out, (h, w), a.index, a.seed)
+    make(a.out, a.size, a.index, a.seed)
     print(f"wrote {a.out}")
 
 

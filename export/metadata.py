@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from effiscene.errors import FormatError, ModelError
+from effiscene.sizes import format_hw, parse_hw  # re-exported: the one HxW parser
 
 __all__ = [
     "FORMAT_VERSION",
@@ -66,22 +67,6 @@ def int8_file(kind: str) -> str:
     return INT8_FILES[kind]
 
 
-def format_hw(hw: tuple[int, int]) -> str:
-    """``(256, 832)`` -> ``"256x832"``."""
-    return f"{int(hw[0])}x{int(hw[1])}"
-
-
-def parse_hw(text: str) -> tuple[int, int]:
-    """``"256x832"`` -> ``(256, 832)``; ValueError on anything else."""
-    parts = str(text).lower().replace("×", "x").split("x")
-    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
-        raise ValueError(f"size must be HxW (e.g. 256x832), got {text!r}")
-    h, w = (int(p) for p in parts)
-    if h <= 0 or w <= 0:
-        raise ValueError(f"size must be positive, got {text!r}")
-    return h, w
-
-
 def build_metadata(
     kind: str,
     *,
@@ -97,7 +82,7 @@ def build_metadata(
     """The ``metadata_props`` of one exported model, as ``{key: str}``.
 
     ``extra`` keys may be given with or without the ``effiscene.`` prefix
-    (e.g. ``{"alpha": 20.0}`` for rfm_boundary).
+    (e.g. ``{"alpha": α}`` for rfm_boundary).
     """
     if kind not in KINDS:
         raise ValueError(f"unknown model kind {kind!r}; expected one of {KINDS}")

@@ -8,13 +8,13 @@ file           inputs                                      output
 =============  ==========================================  ===================
 flow.onnx      image1, image2 (B, 3, H, W) RGB [0, 1]      flow (B, 2, H, W) px
 depth.onnx     left, right (B, 3, H, W) RGB [0, 1]         disp (B, 1, H, W) px
-rfm_boundary   hist (B, 100), sums to 1                    g (B, 1) in [0, 1]
+rfm_boundary   hist (B, N_BINS), sums to 1                 g (B, 1) in [0, 1]
 pose.onnx      image_t, image_t1 (B, 3, H, W) RGB [0, 1]   T_t1_t (B, 4, 4)
 =============  ==========================================  ===================
 
 Batch, height and width are dynamic axes (H, W must stay multiples of the
 file's ``effiscene.size_divisor``). The legacy TorchScript exporter is used
-(``dynamo=False``: seconds instead of minutes, CPU_NOTES.md) with constant
+(``dynamo=False``: seconds instead of the dynamo exporter's minutes) with constant
 folding. Every file is verified with onnxruntime against torch on a second
 input size before it is written (``export.verify``), and written through a
 temporary file renamed into place, so a refused or interrupted export leaves
@@ -22,7 +22,8 @@ no file behind.
 
 Torch weights for the benchmark's torch-eager rows are written beside the
 ONNX files as ``weights.pt`` (the checkpoint's network state dicts and
-config, no optimiser), readable by :func:`load_networks_from_checkpoint`.
+config, no optimiser), readable by
+:func:`effiscene.train.checkpoint.load_nets_and_config` like any checkpoint.
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ from torch import nn
 
 from effiscene.errors import InputError, ModelError
 from effiscene.io import atomic_write_bytes
-from effiscene.runtime.backends import DEFAULT_FLOOR_PX, DEFAULT_RESIDUAL_Q
+from effiscene.rfm.constants import ALPHA, BOUNDARY_HIDDEN, EVIDENCE_DELTA, FLOOR_PX, N_BINS, RESIDUAL_Q
+from effiscene.sizes import format_hw, parse_hw
 
 from .metadata import (
     INPUT_NAMES,
@@ -48,7 +50,6 @@ from .metadata import (
     MODEL_FILES,
     OUTPUT_NAMES,
     build_metadata,
-    format_hw,
     set_metadata,
 )
 from .verify import VerifyResult, make_inputs, verify_export, verify_size_for
@@ -66,8 +67,6 @@ __all__ = [
     "export_to_model",
     "save_model_atomic",
     "export_network",
-    "load_checkpoint",
-    "load_networks_from_checkpoint",
     "save_weights",
     "ExportReport",
     "export_all",
@@ -110,7 +109,7 @@ class DepthExport(nn.Module):
 
 
 class BoundaryExport(nn.Module):
-    """``hist (B,100) -> g (B,1)``: the RfM boundary MLP."""
+    """``hist (B, N_BINS) -> g (B, 1)``: the RfM boundary MLP."""
 
     def __init__(self, net: nn.Module) -> None:
         super().__init__()
@@ -291,84 +290,23 @@ def export_network(
 # --------------------------------------------------------------------------- checkpoints
 
 
-def load_checkpoint(path: str | PathLike[str]) -> dict[str, Any]:
-    """Read a trainer checkpoint (``effiscene.train.checkpoint`` format) on CPU.
-
-    Raises ``InputError``/``ModelError`` (one line, naming the file) when it is
-    missing, unreadable or not an effiscene training checkpoint.
-    """
-    from effiscene.train.checkpoint import load_checkpoint as _load
-
-    path = Path(path)
-    if not path.is_file():
-        raise InputError(path, "no such checkpoint file")
-    return _load(path)
-
-
-def load_networks_from_checkpoint(path: str | PathLike[str], flow_iters: int | None = None) -> dict[str, Any]:
-    """Build the networks stored in a trainer checkpoint (or an exported ``weights.pt``).
-
-    The format is the trainer's (``effiscene.train.checkpoint``): ``ckpt["nets"]``
-    holds ``{"flow", "depth", "rfm"[, "pose"]}`` records with ``state_dict``,
-    and ``ckpt["config"]`` the run config from which
-    ``effiscene.train.stages.build_nets`` constructs the networks.
-
-    Returns:
-        ``{"flow": FlowCNN, "depth": DepthCNN, "rfm": RfMLayer[, "pose": PoseNet]}``
-        in eval mode (only the networks whose weights the checkpoint holds),
-        plus ``"_config"``: the config dict. ``flow_iters`` overrides the RAFT
-        FlowCNN's refinement count (the weights are shared by all iterations; the
-        config returned records it).
-
-    Raises:
-        InputError / ModelError: missing or unreadable file, not an effiscene
-            checkpoint, weights missing for flow/depth/rfm, or weights that do
-            not fit the configured networks.
-    """
-    from effiscene.train.checkpoint import init_from_checkpoint
-    from effiscene.train.config import config_from_dict
-    from effiscene.train.stages import build_nets
-
-    ckpt = load_checkpoint(path)
-    recorded = dict(ckpt.get("nets") or {})
-    missing = [n for n in ("flow", "depth", "rfm") if n not in recorded]
-    if missing:
-        raise ModelError(path, f"checkpoint holds no weights for {', '.join(missing)} (has {sorted(recorded)})")
-    cfg = config_from_dict(dict(ckpt.get("config") or {}))
-    if flow_iters is not None:
-        if int(flow_iters) < 1:
-            raise ValueError(f"flow_iters must be >= 1, got {flow_iters}")
-        if cfg.model.flow_kind != "raft":
-            raise ModelError(path, f"--flow-iters applies to the RAFT FlowCNN, this one is {cfg.model.flow_kind!r}")
-        cfg.model.flow_iters = int(flow_iters)
-    if "pose" in recorded and cfg.model.pose != "posenet":
-        cfg.model.pose = "posenet"  # weights present: build the network that takes them
-    nets = build_nets(cfg.model)
-    init_from_checkpoint(nets, ckpt, source=str(path))
-    out: dict[str, Any] = {k: v.eval() for k, v in nets.items() if k in recorded}
-    out["_config"] = cfg.to_dict()
-    return out
-
-
 def save_weights(
     path_in: str | PathLike[str], path_out: str | PathLike[str], config: Mapping[str, Any] | None = None
 ) -> Path:
     """Copy a trainer checkpoint without optimiser, scheduler and RNG states (atomically).
 
     The result (``weights.pt`` beside the ONNX files) is still a valid trainer
-    checkpoint, so :func:`load_networks_from_checkpoint` and the trainer's
+    checkpoint, so :func:`effiscene.train.checkpoint.load_nets` and the trainer's
     ``--init`` read it; the benchmark builds its torch-eager rows from it.
     ``config`` (the exported networks' config, e.g. with ``flow_iters``
     overridden) replaces the recorded one, so the torch rows run what the ONNX runs.
     """
-    path_out = Path(path_out)
-    ckpt = load_checkpoint(path_in)
-    slim = {k: v for k, v in ckpt.items() if k not in ("optimizer", "scheduler", "rng")}
+    from effiscene.train.checkpoint import load_checkpoint, slim_checkpoint, write_checkpoint
+
+    slim = slim_checkpoint(load_checkpoint(path_in))
     if config:
         slim["config"] = dict(config)
-    buf = io.BytesIO()
-    torch.save(slim, buf)
-    return atomic_write_bytes(path_out, buf.getvalue())
+    return write_checkpoint(slim, path_out)
 
 
 def _lookup(cfg: Mapping[str, Any], *paths: str, default: Any = None) -> Any:
@@ -423,7 +361,7 @@ def _metadata_for(kind: str, net: Any, cfg: Mapping[str, Any], train_size: tuple
         dkind = _lookup(cfg, "model.depth_kind", default="pwc")
         name = f"{type(net).__name__} ({dkind}-{_lookup(cfg, 'model.depth_preset', default='small')})"
     elif kind == "rfm_boundary":
-        name = "RfM boundary MLP (Linear(100,32)-ReLU-Linear(32,1)-Sigmoid)"
+        name = f"RfM boundary MLP (Linear({N_BINS},{BOUNDARY_HIDDEN})-ReLU-Linear({BOUNDARY_HIDDEN},1)-Sigmoid)"
     iters = getattr(net, "iters", None) if kind == "flow" else None
     extra: dict[str, Any] = {}
     up = getattr(getattr(net, "config", None), "upsample", None) if kind == "flow" else None
@@ -436,11 +374,11 @@ def _metadata_for(kind: str, net: Any, cfg: Mapping[str, Any], train_size: tuple
     )
     if kind == "rfm_boundary":
         extra = {
-            "alpha": float(getattr(net, "alpha", _lookup(cfg, "model.rfm_alpha", default=20.0))),
-            "residual_q": float(getattr(net, "q", DEFAULT_RESIDUAL_Q)),
-            "floor_px": float(getattr(net, "floor_px", DEFAULT_FLOOR_PX)),
+            "alpha": float(getattr(net, "alpha", _lookup(cfg, "model.rfm_alpha", default=ALPHA))),
+            "residual_q": float(getattr(net, "q", RESIDUAL_Q)),
+            "floor_px": float(getattr(net, "floor_px", FLOOR_PX)),
             "evidence_tau": float(getattr(net, "evidence_tau", 0.0)),
-            "evidence_delta": float(getattr(net, "evidence_delta", 0.01)),
+            "evidence_delta": float(getattr(net, "evidence_delta", EVIDENCE_DELTA)),
         }
     return build_metadata(
         kind,
@@ -461,8 +399,6 @@ def _metadata_for(kind: str, net: Any, cfg: Mapping[str, Any], train_size: tuple
 def _train_size(cfg: Mapping[str, Any]) -> tuple[int, int] | None:
     s = _lookup(cfg, "data.size")
     if isinstance(s, str):
-        from .metadata import parse_hw
-
         try:
             return parse_hw(s)
         except ValueError:

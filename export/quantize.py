@@ -1,10 +1,10 @@
 """Static int8 quantization of the exported networks (onnxruntime QDQ).
 
-Recipe (CPU_NOTES.md): ``quantize_static`` in QDQ format, unsigned 8-bit
+Recipe: ``quantize_static`` in QDQ format, unsigned 8-bit
 activations (asymmetric), signed 8-bit symmetric weights, per output channel,
 MinMax calibration on a handful of real frames. ``quant_pre_process`` is
-optional (off by default: no measured gain here; CPU_NOTES.md reports it
-failing on dynamic shapes); the quantizer itself handles dynamic shapes, and an int8
+optional (off by default: no measured gain here, and it fails on dynamic
+shapes); the quantizer itself handles dynamic shapes, and an int8
 graph quantized from the dynamic export measured as fast as one from a
 static export (RAFT-small, 256x832, 2 threads: 285 vs 281 ms median), so the
 exporter ships dynamic-shape int8 models. Before quantizing,
@@ -38,9 +38,10 @@ from typing import Any
 import numpy as np
 
 from effiscene.errors import InputError
+from effiscene.sizes import format_hw
 
-from .metadata import format_hw, set_metadata
-from .verify import make_inputs, run_onnx, smooth_texture
+from .metadata import set_metadata
+from .verify import make_inputs, run_onnx, shift_image, smooth_texture
 
 __all__ = [
     "INT8_BARS",
@@ -186,11 +187,9 @@ def calibration_frames(
         rng = np.random.default_rng(seed)
         out = []
         for _ in range(n):
-            from .verify import _shift
-
             base = smooth_texture(h, w, rng)
             dx, dy = rng.uniform(-6, 6), rng.uniform(-2, 2)
-            out.append((base, _shift(base, dx, dy), _shift(base, -rng.uniform(2, 12), 0.0)))
+            out.append((base, shift_image(base, dx, dy), shift_image(base, -rng.uniform(2, 12), 0.0)))
         return out
     root = Path(root)
     base = root / "training" if (root / "training").is_dir() else root
@@ -366,7 +365,7 @@ def quantize_model(
 
                     quant_pre_process(str(src), str(pre), skip_symbolic_shape=False)
                     qin, preprocessed = pre, True
-                except Exception:  # noqa: BLE001 - optional; fails on dynamic shapes (CPU_NOTES)
+                except Exception:  # noqa: BLE001 - optional; fails on dynamic shapes
                     pass
             quantize_static(
                 str(qin),

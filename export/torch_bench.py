@@ -8,12 +8,18 @@ onnxruntime rows only in what runs the networks.
 
 The weights come from a checkpoint or from the ``weights.pt`` that
 ``effiscene export`` writes beside the ONNX files
-(:func:`export.onnx_export.load_networks_from_checkpoint`), so both backends
+(:func:`effiscene.train.checkpoint.load_nets_and_config`), so both backends
 run identical parameters.
 
-Torch threads: ``torch.set_num_threads(threads)``; set
-``OMP_WAIT_POLICY=PASSIVE`` before torch starts its thread pool for fair
-timings on a shared machine (CPU_NOTES.md; the bench command does this).
+Padding, layout and the RfM defaults are the runtime's own
+(:func:`~effiscene.runtime.backends.pad_to_multiple`,
+:func:`~effiscene.runtime.backends.to_nchw`, :mod:`effiscene.rfm.constants`),
+so the two backends feed the networks the same tensors.
+
+Torch threads: ``torch.set_num_threads(threads)``. The benchmark sets
+``OMP_WAIT_POLICY=PASSIVE`` before torch is imported (it only takes effect
+then): OpenMP workers that spin while they wait steal time from the other
+rows' onnxruntime and OpenCV threads on a machine with few cores.
 """
 
 from __future__ import annotations
@@ -25,18 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from effiscene.runtime.backends import DEFAULT_ALPHA, DEFAULT_FLOOR_PX, DEFAULT_RESIDUAL_Q, Backend, lcm
+from effiscene.rfm.constants import ALPHA, EVIDENCE_DELTA, FLOOR_PX, RESIDUAL_Q
+from effiscene.runtime.backends import Backend, lcm, pad_to_multiple, to_nchw
 
 __all__ = ["TorchBackend", "torch_backend_from_checkpoint", "count_params_m"]
-
-
-def _pad(img: np.ndarray, divisor: int) -> tuple[np.ndarray, tuple[int, int]]:
-    """Pad ``(H, W, 3)`` bottom/right by edge replication to multiples of ``divisor``."""
-    H, W = img.shape[:2]
-    ph, pw = (-H) % divisor, (-W) % divisor
-    if ph == 0 and pw == 0:
-        return img, (H, W)
-    return np.pad(img, ((0, ph), (0, pw), (0, 0)), mode="edge"), (H, W)
 
 
 class TorchBackend(Backend):
@@ -44,7 +42,7 @@ class TorchBackend(Backend):
 
     Args:
         nets: ``{"flow", "depth", "rfm"[, "pose"]}`` torch modules (see
-            :func:`export.onnx_export.load_networks_from_checkpoint`).
+            :func:`effiscene.train.checkpoint.load_nets_and_config`).
         threads: torch intra-op threads (``None`` leaves torch's setting).
 
     Images in/out follow the runtime: ``(H, W, 3)`` float32 RGB in [0, 1];
@@ -76,11 +74,11 @@ class TorchBackend(Backend):
             self._div["pose"] = size_divisor_of("pose", pose)
         self.size_divisor = lcm(list(self._div.values()))
         rfm = nets["rfm"]
-        self.rfm_alpha = float(getattr(rfm, "alpha", DEFAULT_ALPHA))
-        self.rfm_q = float(getattr(rfm, "q", getattr(rfm, "residual_q", DEFAULT_RESIDUAL_Q)))
-        self.rfm_floor_px = float(getattr(rfm, "floor_px", DEFAULT_FLOOR_PX))
+        self.rfm_alpha = float(getattr(rfm, "alpha", ALPHA))
+        self.rfm_q = float(getattr(rfm, "q", getattr(rfm, "residual_q", RESIDUAL_Q)))
+        self.rfm_floor_px = float(getattr(rfm, "floor_px", FLOOR_PX))
         tau = float(getattr(rfm, "evidence_tau", 0.0))  # the same RfM as the exported model's metadata
-        self.rfm_evidence = (tau, float(getattr(rfm, "evidence_delta", 0.01))) if tau > 0 else None
+        self.rfm_evidence = (tau, float(getattr(rfm, "evidence_delta", EVIDENCE_DELTA))) if tau > 0 else None
         self.providers = [f"torch {torch.__version__} CPU ({torch.get_num_threads()} threads)"]
         self.params = {
             "flow": count_params(nets["flow"]),
@@ -94,10 +92,9 @@ class TorchBackend(Backend):
 
     def _pair(self, net: Any, kind: str, a: np.ndarray, b: np.ndarray) -> tuple[Any, tuple[int, int]]:
         torch = self._torch
-        pa, hw = _pad(np.asarray(a, np.float32), self._div[kind])
-        pb, _ = _pad(np.asarray(b, np.float32), self._div[kind])
-        ta = torch.from_numpy(np.ascontiguousarray(pa.transpose(2, 0, 1)[None]))
-        tb = torch.from_numpy(np.ascontiguousarray(pb.transpose(2, 0, 1)[None]))
+        pa, hw = pad_to_multiple(np.asarray(a, np.float32), self._div[kind])
+        pb, _ = pad_to_multiple(np.asarray(b, np.float32), self._div[kind])
+        ta, tb = torch.from_numpy(to_nchw(pa)), torch.from_numpy(to_nchw(pb))
         with torch.inference_mode():
             out = net(ta, tb)
         return out, hw
@@ -120,7 +117,7 @@ class TorchBackend(Backend):
         return np.asarray(out[0].numpy(), dtype=np.float64)
 
     def boundary(self, hist: np.ndarray) -> float:
-        """The RfM boundary g for a ``(100,)`` histogram."""
+        """The RfM boundary g for a ``(N_BINS,)`` histogram."""
         torch = self._torch
         h = torch.from_numpy(np.asarray(hist, np.float32).reshape(1, -1))
         with torch.inference_mode():
@@ -130,10 +127,9 @@ class TorchBackend(Backend):
 def torch_backend_from_checkpoint(path: str | PathLike[str], threads: int | None = 2) -> TorchBackend:
     """:class:`TorchBackend` from a trainer checkpoint or an exported ``weights.pt``."""
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    from .onnx_export import load_networks_from_checkpoint
+    from effiscene.train.checkpoint import load_nets_and_config
 
-    nets = load_networks_from_checkpoint(path)
-    nets.pop("_config", None)
+    _cfg, nets = load_nets_and_config(path)
     return TorchBackend(nets, threads=threads)
 
 

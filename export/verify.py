@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from effiscene.errors import ModelError
+from effiscene.rfm.constants import N_BINS
 
 from .metadata import INPUT_NAMES
 
@@ -37,6 +38,7 @@ __all__ = [
     "VerifyResult",
     "make_inputs",
     "smooth_texture",
+    "shift_image",
     "verify_size_for",
     "run_onnx",
     "run_torch",
@@ -111,7 +113,8 @@ def smooth_texture(h: int, w: int, rng: np.random.Generator, channels: int = 3) 
     return img.astype(np.float32)
 
 
-def _shift(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
+def shift_image(img: np.ndarray, dx: float, dy: float) -> np.ndarray:
+    """``img`` translated by ``(dx, dy)`` px (bilinear, reflected border): a second view of a texture."""
     import cv2
 
     m = np.array([[1.0, 0.0, dx], [0.0, 1.0, dy]], np.float64)
@@ -132,13 +135,13 @@ def make_inputs(
     same texture shifted by (+3, +1) px (flow, pose: frame t and t+1) or by
     (-4, 0) px (depth: left and right view). ``frames`` may give real
     ``(H, W, 3)`` images instead: ``(left_t, left_t1, right_t)``.
-    rfm_boundary gets 4 soft histograms ``(4, 100)`` that sum to 1.
+    rfm_boundary gets 4 soft histograms ``(4, N_BINS)`` that sum to 1.
     """
     h, w = size
     rng = np.random.default_rng(seed)
     names = INPUT_NAMES[kind]
     if kind == "rfm_boundary":
-        hist = rng.random((4, 100)).astype(np.float32) ** 4
+        hist = rng.random((4, N_BINS)).astype(np.float32) ** 4
         hist /= hist.sum(axis=1, keepdims=True)
         return {names[0]: hist.astype(np.float32)}
     if frames is not None:
@@ -148,8 +151,8 @@ def make_inputs(
                 raise ValueError(f"frames must be ({h}, {w}, 3), got {f.shape}")
     else:
         left_t = smooth_texture(h, w, rng)
-        left_t1 = _shift(left_t, 3.0, 1.0)
-        right_t = _shift(left_t, -4.0, 0.0)
+        left_t1 = shift_image(left_t, 3.0, 1.0)
+        right_t = shift_image(left_t, -4.0, 0.0)
     second = right_t if kind == "depth" else left_t1
     return {names[0]: _to_nchw(left_t), names[1]: _to_nchw(second)}
 

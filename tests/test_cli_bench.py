@@ -1,4 +1,4 @@
-"""``effiscene bench``: JSON contract (DESIGN §6), required rows, errors. No timed assertions."""
+"""``effiscene bench``: JSON contract (docs/DESIGN.md §6), required rows, errors. No timed assertions."""
 
 from __future__ import annotations
 
@@ -10,12 +10,14 @@ pytest.importorskip("torch")
 from typer.testing import CliRunner  # noqa: E402
 
 from effiscene.cli.main import app  # noqa: E402
+from effiscene.runtime.result import TIMING_KEYS  # noqa: E402
 
 from test_export import build_models  # noqa: E402  (same session cache: one export)
 
 ROW_KEYS = {"method", "backend", "runtime_ms", "runtime_ms_min", "runtime_ms_max", "fps", "params_m",
             "seg_params_m", "stages_ms"}
-STAGE_KEYS = {"flow", "depth", "pose", "rigid", "evidence", "rfm", "fusion"}
+#: Every stage the pipeline times itself (resize included, not the total), then io.
+STAGE_KEYS = [k for k in TIMING_KEYS if k != "total"] + ["io"]
 
 
 @pytest.fixture(scope="module")
@@ -38,7 +40,7 @@ def test_bench_json(models, tmp_path):
         assert key in rows, sorted(rows)
     assert not any(b == "onnxruntime-int8" for _, b in rows)  # no *.int8.onnx in this folder
     for r in data["rows"]:
-        assert ROW_KEYS <= set(r) and STAGE_KEYS <= set(r["stages_ms"])
+        assert ROW_KEYS <= set(r) and list(r["stages_ms"]) == STAGE_KEYS
         assert 0 < r["runtime_ms_min"] <= r["runtime_ms"] <= r["runtime_ms_max"]
         assert r["fps"] == pytest.approx(1000.0 / r["runtime_ms"], rel=0.01)
         assert all(v >= 0 for v in r["stages_ms"].values())
@@ -113,3 +115,44 @@ def test_bench_at_the_models_working_size(models, tmp_path):
     assert rows[("EffiScene", "onnxruntime")]["working_size"] == [64, 128]
     assert rows[("OpenCV (DIS + SGBM)", "opencv")]["working_size"] == [128, 256]
     assert "networks at 64x128" in res.output
+
+
+def test_bench_library_without_the_cli(tmp_path, monkeypatch):
+    """run_bench and print_bench are library functions (what benchmarks/ scripts import)."""
+    import io
+
+    from rich.console import Console
+
+    from effiscene.runtime.bench import STAGES, print_bench, run_bench
+
+    assert list(STAGES) == STAGE_KEYS
+    steps = []
+    res = run_bench(size=(48, 96), runs=2, warmup=1, threads=1, models_dir=tmp_path / "none",
+                    classical_only=True, log=steps.append)
+    assert steps == ["warm-up 1/1", "run 1/2", "run 2/2"]
+    (row,) = res["rows"]
+    assert row["method"] == "OpenCV (DIS + SGBM)" and row["working_size"] == [48, 96]
+    assert list(row["stages_ms"]) == STAGE_KEYS and res["runs"] == 2 and res["size"] == [48, 96]
+    res["notes"] = ["machine busy: load average 9.00 on 2 CPUs before the run; ...", "a note"]
+    out, err = io.StringIO(), io.StringIO()
+    print_bench(res, Console(file=out, width=200), Console(file=err, width=200), skip_busy_note=True)
+    text = out.getvalue()
+    assert "OpenCV (DIS + SGBM)" in text and "EffiScene (paper)" in text and "10.74" in text
+    assert all(k in text for k in STAGE_KEYS)
+    assert err.getvalue().strip() == "note: a note"
+
+
+def test_bench_module_needs_no_torch():
+    """effiscene.runtime.bench imports (and runs the OpenCV row) with torch made unimportable."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; sys.modules['torch'] = None\n"
+        "from effiscene.runtime.bench import run_bench\n"
+        "r = run_bench(size=(32, 64), runs=1, warmup=0, threads=1, classical_only=True, models_dir='/nonexistent')\n"
+        "assert [x['backend'] for x in r['rows']] == ['opencv']\n"
+        "assert sys.modules.get('torch') is None\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr

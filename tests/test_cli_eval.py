@@ -303,3 +303,115 @@ def test_eval_odometry_without_pred_runs_the_runtime(tmp_path, monkeypatch):
     assert res.exit_code == 0, res.output
     assert seen["seq_dir"] == root / "sequences" / "09"
     assert json.loads(out.read_text()) == {"frames": 5, "ate_mean": 0.0, "ate_std": 0.0}
+
+
+# ----------------------------------------------------------------------------- pipeline options
+
+
+def _capture_predict_kitti(monkeypatch) -> dict:
+    """Replace the runtime's predict_kitti: remember the pipeline eval built, write fixed predictions."""
+    import effiscene.runtime as rt
+
+    seen: dict = {}
+
+    def predict_kitti(root, out_dir, pipeline, progress=None):
+        seen["pipeline"] = pipeline
+        _write_pred(Path(out_dir), perturbed=True)
+        return []
+
+    monkeypatch.setattr(rt, "predict_kitti", predict_kitti)
+    return seen
+
+
+def test_eval_classical_size_and_rfm_options_reach_the_pipeline(dataset, tmp_path, monkeypatch):
+    """eval takes infer's options: --classical --size --pnp-mask --no-rfm-evidence build that pipeline."""
+    from effiscene.runtime import ClassicalPipeline
+
+    seen = _capture_predict_kitti(monkeypatch)
+    out = tmp_path / "s.json"
+    res = _run("eval", "kitti2015", dataset, "--classical", "--size", "32x64", "--pnp-mask", "none",
+               "--no-rfm-evidence", "--threads", "1", "--models", tmp_path / "nomodels", "--json", out)
+    assert res.exit_code == 0, res.output
+    p = seen["pipeline"]
+    assert isinstance(p, ClassicalPipeline)
+    assert p.working_size == (32, 64) and p.pnp_mask == "none" and p.evidence_rule is None
+    assert p.backend.threads == 1
+    assert json.loads(out.read_text())["flow_rigid"]["fl_all"] == pytest.approx(50.0)
+    # the default: the classical peer applies the motion-evidence rule
+    _run("eval", "kitti2015", dataset, "--classical", "--size", "32x64")
+    assert seen["pipeline"].evidence_rule is not None and seen["pipeline"].pnp_mask == "photometric"
+
+
+def test_eval_odometry_classical(tmp_path, monkeypatch):
+    import effiscene.runtime as rt
+    from effiscene.runtime import ClassicalPipeline
+
+    root = tmp_path / "odo"
+    gt = _odometry_tree(root, n=5)
+    seen = {}
+
+    def predict_odometry(seq_dir, pipeline, progress=None):
+        seen["pipeline"] = pipeline
+        return gt
+
+    monkeypatch.setattr(rt, "predict_odometry", predict_odometry)
+    res = _run("eval", "odometry", root, "--seq", "09", "--classical", "--size", "32x96")
+    assert res.exit_code == 0, res.output
+    assert isinstance(seen["pipeline"], ClassicalPipeline) and seen["pipeline"].working_size == (32, 96)
+
+
+def test_eval_refuses_images_under_32_px(dataset, tmp_path):
+    """The 12x20 hand-made dataset is scored with --pred, but not fed to the networks (not upscaled)."""
+    res = _run("eval", "kitti2015", dataset, "--classical", "--threads", "1")
+    assert res.exit_code == 2 and "32 px" in res.output and "000000_10.png" in res.output, res.output
+    assert len(res.output.strip().splitlines()) == 1, res.output
+
+
+def test_eval_classical_end_to_end(tmp_path):
+    """No stand-ins: the OpenCV pipeline predicts a small synthetic dataset and every kind is scored."""
+    from effiscene.synth.writer import write_kitti2015
+
+    dataset = tmp_path / "synth"
+    write_kitti2015(dataset, 2, size=(48, 160))
+    out = tmp_path / "s.json"
+    res = _run("eval", "kitti2015", dataset, "--classical", "--size", "32x64", "--threads", "1", "--json", out)
+    assert res.exit_code == 0, res.output
+    r = json.loads(out.read_text())
+    assert r["n"] == 2
+    for kind in ("flow", "flow_optical", "flow_rigid"):
+        assert FLOW_KEYS <= set(r[kind]) and r[kind]["epe_all"] >= 0
+    assert SEG_KEYS <= set(r["seg"]) and POSE_KEYS <= set(r["pose"])
+
+
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["--size", "big"], "--size"),
+        (["--size", "0x64"], "--size"),
+        (["--pnp-mask", "bogus"], "--pnp-mask"),
+        (["--variant", "bogus"], "--variant"),
+        (["--classical", "--variant", "dnn"], "--classical"),
+    ],
+)
+def test_eval_bad_pipeline_options(dataset, tmp_path, monkeypatch, args, needle):
+    """A bad pipeline option is one line naming it, exit 2, before any prediction."""
+    seen = _capture_predict_kitti(monkeypatch)
+    res = _run("eval", "kitti2015", dataset, *args)
+    assert res.exit_code == 2, res.output
+    assert needle in res.output and len(res.output.strip().splitlines()) == 1, res.output
+    assert "pipeline" not in seen
+
+
+def test_pipeline_commands_share_the_pipeline_options():
+    """infer, odometry, eval kitti2015 and eval odometry accept the same pipeline options."""
+    import typer
+
+    root = typer.main.get_command(app)
+    wanted = {"--models", "--threads", "--variant", "--classical", "--int8", "--size", "--pnp-mask",
+              "--rfm-evidence", "--no-rfm-evidence"}
+    commands = {"infer": root.commands["infer"], "odometry": root.commands["odometry"],
+                "eval kitti2015": root.commands["eval"].commands["kitti2015"],
+                "eval odometry": root.commands["eval"].commands["odometry"]}
+    for name, cmd in commands.items():
+        opts = {o for p in cmd.params for o in (*p.opts, *p.secondary_opts)}
+        assert wanted <= opts, (name, sorted(wanted - opts))

@@ -123,13 +123,13 @@ def test_dnn_variant(pair, models, tmp_path):
 
 def test_ground_truth_through_the_file_path(pair, scene, tmp_path, monkeypatch):
     """PNG files → pipeline (GT backend, resized to 64×208-ish and back) → KITTI PNGs → readers ≈ GT."""
-    import effiscene.cli.infer as infer_mod
+    from effiscene.cli._common import PipelineOptions
     from effiscene.runtime import GroundTruthBackend, Pipeline
 
-    def gt_pipeline(*args, **kwargs):
+    def gt_pipeline(self, hint=""):
         return Pipeline(GroundTruthBackend(scene.flow, scene.disp), working_size=(64, 208))
 
-    monkeypatch.setattr(infer_mod, "build_pipeline", gt_pipeline)
+    monkeypatch.setattr(PipelineOptions, "build", gt_pipeline)
     out = tmp_path / "out"
     res = runner.invoke(app, _args(pair, out, "--calib", str(pair / "calib.txt")))
     assert res.exit_code == 0, res.output
@@ -196,18 +196,23 @@ def _bad(kind: str, pair: Path, tmp: Path, models: Path) -> tuple[list[str], str
         return _args(pair, out, *calib, "--kitti", str(tmp)), "not both"
     if kind == "dnn_classical":
         return _args(pair, out, *calib, "--classical", "--variant", "dnn"), "--classical"
+    if kind == "bad_size":
+        return _args(pair, out, *calib, "--classical", "--size", "256x"), "--size"
+    if kind == "bad_pnp_mask":
+        return _args(pair, out, *calib, "--classical", "--pnp-mask", "bogus"), "--pnp-mask"
     raise AssertionError(kind)
 
 
 @pytest.mark.parametrize(
     "kind",
     ["missing_file", "unreadable_image", "size_mismatch", "no_calibration", "incomplete_flags", "bad_calib_file",
-     "wrong_kind", "wrong_version", "not_onnx", "no_models", "both_modes", "dnn_classical"],
+     "wrong_kind", "wrong_version", "not_onnx", "no_models", "both_modes", "dnn_classical", "bad_size",
+     "bad_pnp_mask"],
 )
 def test_bad_input_one_line_error_and_no_output(kind, pair, models, tmp_path):
     args, needle = _bad(kind, pair, tmp_path, models)
     res = runner.invoke(app, args)
-    assert res.exit_code != 0
+    assert res.exit_code == 2, res.output  # bad input, bad models included
     assert needle in res.output, res.output
     assert len(res.output.strip().splitlines()) == 1, res.output
     assert _no_output_left(tmp_path / "out")
@@ -245,3 +250,14 @@ def test_rfm_evidence_switch_reaches_the_report(tmp_path):
     assert on["rfm_evidence"]["tau"] == 0.03 and 0.0 < on["rfm_evidence"]["fraction"] < 1.0
     assert off["rfm_evidence"] is None
     assert on["moving_fraction"] < off["moving_fraction"]  # occlusions no longer read as motion
+
+
+def test_a_missing_command_module_fails_loudly():
+    """cli/main.py does not skip a command whose module cannot be imported."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['effiscene.cli.bench'] = None\n"
+            "import effiscene.cli.main\n")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode != 0 and "ModuleNotFoundError" in res.stderr and "effiscene.cli.bench" in res.stderr

@@ -86,7 +86,7 @@ def test_gt_poses_path():
     assert gt_poses_path(Path("/data/odo/sequences/09")) == Path("/data/odo/poses/09.txt")
 
 
-@pytest.mark.parametrize("case", ["missing_dir", "no_calib", "no_right", "one_frame", "no_models"])
+@pytest.mark.parametrize("case", ["missing_dir", "no_calib", "no_right", "one_frame", "no_models", "bad_size"])
 def test_bad_sequences(case, odo_root, tmp_path):
     import shutil
 
@@ -109,9 +109,12 @@ def test_bad_sequences(case, odo_root, tmp_path):
     elif case == "no_models":
         args_extra = ["--models", str(tmp_path / "nomodels")]
         needle = "nomodels"
+    elif case == "bad_size":
+        args_extra = ["--classical", "--size", "64by208"]
+        needle = "--size"
     out = tmp_path / "out"
     res = runner.invoke(app, ["odometry", str(seq), "-o", str(out), *args_extra])
-    assert res.exit_code != 0
+    assert res.exit_code == 2, res.output
     assert needle in res.output and len(res.output.strip().splitlines()) == 1, res.output
     assert not out.exists()
     assert not any(p.name.startswith(".out.partial") for p in tmp_path.iterdir())

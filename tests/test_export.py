@@ -64,11 +64,9 @@ def exported(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def nets(exported):
-    from effiscene.export.onnx_export import load_networks_from_checkpoint
+    from effiscene.train.checkpoint import load_nets
 
-    n = load_networks_from_checkpoint(exported[0])
-    n.pop("_config")
-    return n
+    return load_nets(exported[0])
 
 
 def test_files_and_report(exported):
@@ -112,9 +110,13 @@ def test_metadata_read_back(exported, nets):
     assert flow["effiscene.upsample"] == "bilinear"
     depth = read_metadata(model_path(out, "depth"))
     assert depth["effiscene.size_divisor"] == str(nets["depth"].size_divisor)
+    from effiscene.rfm import constants as C
+
     rfm = read_metadata(model_path(out, "rfm_boundary"))
-    assert float(rfm["effiscene.alpha"]) == 20.0
-    assert float(rfm["effiscene.residual_q"]) == 0.5 and float(rfm["effiscene.floor_px"]) == 0.5
+    assert float(rfm["effiscene.alpha"]) == C.ALPHA == 20.0
+    assert float(rfm["effiscene.residual_q"]) == C.RESIDUAL_Q and float(rfm["effiscene.floor_px"]) == C.FLOOR_PX
+    assert float(rfm["effiscene.evidence_tau"]) == 0.0  # the checkpoint's rule: off
+    assert float(rfm["effiscene.evidence_delta"]) == C.EVIDENCE_DELTA
     # opset and dynamic axes
     m = onnx.load(str(model_path(out, "flow")), load_external_data=False)
     assert max(o.version for o in m.opset_import if o.domain in ("", "ai.onnx")) >= 17
@@ -216,12 +218,16 @@ def test_verify_export_reports_the_difference():
 
 
 def test_sizes_helpers():
-    from effiscene.export.metadata import parse_hw
+    from effiscene.export import metadata
     from effiscene.export.verify import verify_size_for
+    from effiscene.sizes import parse_hw
 
+    assert metadata.parse_hw is parse_hw  # one HxW parser, re-exported
     assert parse_hw("256x832") == (256, 832) and parse_hw("64X128") == (64, 128)
     with pytest.raises(ValueError, match="HxW"):
         parse_hw("256")
+    res = CliRunner().invoke(app, ["export", "--ckpt", "x.ckpt", "-o", "out", "--size", "64x"])
+    assert res.exit_code == 2 and "--size" in res.output
     for size, div in (((64, 128), 8), ((64, 128), 32), ((256, 832), 64), ((96, 96), 32)):
         h, w = verify_size_for(size, div)
         assert h % div == 0 and w % div == 0 and h != w
@@ -447,7 +453,7 @@ def test_float_inputs_for_excluded_consumers():
 def test_flow_iters_override_reaches_onnx_metadata_and_weights(tmp_path, exported):
     """--flow-iters exports a different RAFT iteration count, recorded in flow.onnx and weights.pt."""
     from effiscene.export.metadata import read_metadata
-    from effiscene.export.onnx_export import load_networks_from_checkpoint
+    from effiscene.train.checkpoint import load_nets_and_config
 
     out = tmp_path / "models"
     res = CliRunner().invoke(
@@ -456,8 +462,8 @@ def test_flow_iters_override_reaches_onnx_metadata_and_weights(tmp_path, exporte
     assert res.exit_code == 0, res.output
     assert read_metadata(out / "flow.onnx")["effiscene.iters"] == "3"
     assert read_metadata(exported[1] / "flow.onnx")["effiscene.iters"] == "2"  # the checkpoint's
-    back = load_networks_from_checkpoint(out / "weights.pt")
-    assert back["flow"].iters == 3 and back["_config"]["model"]["flow_iters"] == 3
+    back_cfg, back = load_nets_and_config(out / "weights.pt")
+    assert back["flow"].iters == 3 and back_cfg.model.flow_iters == 3
     res = CliRunner().invoke(
         app, ["export", "--ckpt", str(exported[0]), "-o", str(tmp_path / "m0"), "--flow-iters", "0"]
     )
@@ -467,8 +473,8 @@ def test_flow_iters_override_reaches_onnx_metadata_and_weights(tmp_path, exporte
 def test_convex_upsampling_flow_exports_with_parity(tmp_path):
     """A small-preset FlowCNN with a trained-looking convex mask head exports and matches torch at a 2nd size."""
     from effiscene.export.metadata import read_metadata
-    from effiscene.export.onnx_export import load_networks_from_checkpoint
     from effiscene.runtime.backends import OnnxBackend
+    from effiscene.train.checkpoint import load_nets
     from effiscene.train.checkpoint import save_checkpoint
     from effiscene.train.config import default_config
     from effiscene.train.stages import build_nets
@@ -490,11 +496,64 @@ def test_convex_upsampling_flow_exports_with_parity(tmp_path):
     res = CliRunner().invoke(app, ["export", "--ckpt", str(ckpt), "-o", str(out), "--size", "64x128"])
     assert res.exit_code == 0, res.output
     assert read_metadata(out / "flow.onnx")["effiscene.upsample"] == "convex"
-    back = load_networks_from_checkpoint(out / "weights.pt")["flow"].eval()
+    back = load_nets(out / "weights.pt")["flow"]
     rng = np.random.default_rng(0)
     a, b = (rng.random((72, 104, 3), dtype=np.float32) for _ in range(2))  # neither export size
     with torch.no_grad():
         ref = back(*(torch.from_numpy(x.transpose(2, 0, 1).copy())[None] for x in (a, b)))[0].permute(1, 2, 0).numpy()
     got = OnnxBackend.from_dir(out, threads=1).flow(a, b)
     assert got.shape == (72, 104, 2) and np.abs(ref).max() > 0.05
+    np.testing.assert_allclose(got, ref, atol=1e-3)
+
+
+def test_fast_flow_exports_with_parity_and_int8_covering_its_refinement(tmp_path):
+    """flow_kind = "fast" (issue 13): `effiscene export --int8` writes it with its metadata, the
+    int8 twin quantises the refinement block too and stays close to fp32 on a smooth shift, and the
+    runtime runs it at a size that is no multiple of 16 as torch does."""
+    from effiscene.export.metadata import read_metadata
+    from effiscene.export.torch_bench import TorchBackend
+    from effiscene.export.verify import run_onnx, shift_image, smooth_texture
+    from effiscene.runtime.backends import OnnxBackend
+    from effiscene.train.checkpoint import load_nets, save_checkpoint
+    from effiscene.train.config import default_config
+    from effiscene.train.stages import build_nets
+
+    cfg = default_config(stage=1)
+    cfg.model.flow_kind, cfg.model.flow_iters = "fast", 2
+    cfg.model.depth_pyramid = [8, 8, 8, 8, 8]  # a small DepthCNN: this test is about the flow net
+    cfg.data.size = [64, 128]
+    torch.manual_seed(0)
+    nets = build_nets(cfg.model)
+    with torch.no_grad():  # refinement steps of a few pixels, as a trained net takes
+        nets["flow"].update.flow_head.weight.mul_(10.0)
+    ckpt = save_checkpoint(tmp_path / "ckpt.pt", nets=nets, config=cfg, step=1)
+    out, js = tmp_path / "models", tmp_path / "export.json"
+    res = CliRunner().invoke(app, ["export", "--ckpt", str(ckpt), "-o", str(out), "--size", "64x128", "--int8",
+                                   "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    meta = read_metadata(out / "flow.onnx")
+    assert meta["effiscene.name"] == "FastFlowCNN (fast-small)" and meta["effiscene.iters"] == "2"
+    assert meta["effiscene.size_divisor"] == "16" and meta["effiscene.upsample"] == "bilinear"
+    report = json.loads(js.read_text())
+    assert report["verify"]["flow"]["ok"] and report["verify"]["flow"]["size"] != [64, 128]
+    q = report["int8"]["flow"]
+    assert q["file"] == "flow.int8.onnx" and q["error"] <= q["bar"] and "update block fp32" not in q["strategy"]
+    qm = onnx.load(str(out / "flow.int8.onnx"))
+    producer = {o: n.op_type for n in qm.graph.node for o in n.output}
+    refine = [n for n in qm.graph.node if n.op_type == "Conv" and "/update/" in n.name]
+    assert refine and all(producer.get(n.input[0]) == "DequantizeLinear" for n in refine)  # int8 inputs
+    assert all(producer.get(n.input[1]) == "DequantizeLinear" for n in refine)  # and int8 weights
+    rng = np.random.default_rng(4)
+    a = smooth_texture(64, 128, rng)
+    b = shift_image(a, 3.0, -1.0)
+    feeds = {"image1": a.transpose(2, 0, 1)[None].copy(), "image2": b.transpose(2, 0, 1)[None].copy()}
+    f32, f8 = run_onnx(out / "flow.onnx", feeds), run_onnx(out / "flow.int8.onnx", feeds)
+    assert np.abs(f32).max() > 0.1
+    assert float(np.sqrt(((f8 - f32) ** 2).sum(axis=1)).mean()) < 0.1
+    back = load_nets(out / "weights.pt")
+    assert type(back["flow"]).__name__ == "FastFlowCNN" and back["flow"].iters == 2
+    a2, b2 = (rng.random((72, 104, 3), dtype=np.float32) for _ in range(2))  # padded to 80x112 inside
+    got = OnnxBackend.from_dir(out, threads=1).flow(a2, b2)
+    ref = TorchBackend(back, threads=1).flow(a2, b2)  # the same padding, in torch
+    assert got.shape == (72, 104, 2) and np.abs(ref).max() > 0.1
     np.testing.assert_allclose(got, ref, atol=1e-3)

@@ -28,6 +28,7 @@ from effiscene.geometry import (
     transform_points,
     warp_backward,
 )
+from effiscene.geometry.flow import remap_backward
 
 # Asymmetric on purpose: fx != fy, cx != cy, H != W, so a swapped index fails.
 K = np.array([[720.0, 0.0, 41.3], [0.0, 655.0, 17.8], [0.0, 0.0, 1.0]])
@@ -263,6 +264,30 @@ def test_warp_backward_shape_errors():
         warp_backward(np.zeros((H, W)), np.zeros((H, W, 3)))
     with pytest.raises(ValueError, match=r"\(10, 80, 3\)"):
         warp_backward(np.zeros((10, W, 3)), np.zeros((H, W, 2)))
+
+
+def test_remap_backward_matches_warp_backward_and_its_grid():
+    """cv2.remap's warp: grid_sample's numbers up to its 1/32-px weights, the inside test of
+    the float32 target, a constant border, and on a strided grid the full warp's pixels."""
+    rng = np.random.default_rng(7)
+    img = rng.random((H, W, 3)).astype(np.float32)
+    flow = rng.uniform(-4, 4, (H, W, 2)).astype(np.float32)
+    flow[0, 0] = [-50.0, 0.0]  # far outside
+    warped, inside = remap_backward(img, flow)
+    ref, ref_inside = warp_backward(img, flow)
+    assert warped.shape == img.shape and warped.dtype == np.float32
+    np.testing.assert_array_equal(inside, ref_inside)
+    np.testing.assert_allclose(warped[inside], ref[inside], atol=1 / 32 + 1e-6)
+    assert np.all(warped[0, 0] == 0)
+    w7, none = remap_backward(img[..., 0], flow, border=7.0, with_inside=False)
+    assert none is None and w7[0, 0] == 7.0 and w7.shape == (H, W)
+    for step in (2, 3, 8):
+        o = step // 2
+        ws, ins = remap_backward(img, flow, step=step)
+        np.testing.assert_array_equal(ws, warped[o::step, o::step])
+        np.testing.assert_array_equal(ins, inside[o::step, o::step])
+    with pytest.raises(ValueError, match="img"):
+        remap_backward(img[:-1], flow)
 
 
 def test_fb_consistency():

@@ -7,10 +7,8 @@ differs from KITTI's) from seed 0. Scene indices used:
 - 0–4: the fixed-boundary (g = 0.5) RfM check and the exact check (residual >
   1e-3 px ⇔ obj_map > 0). C_F = r / (r + s) is normalised by the image's
   median residual (at least 0.5 px), so g = 0.5 means "residual above that
-  scale" and works on every scene, slow movers included (IoU 0.97–1.0). The
-  earlier normaliser, the 99th percentile, let one fast mover push slower
-  ones below 0.5 (IoU 0.63–0.84), which is why this check used to run on
-  scenes 1 and 4 only.
+  scale" and must work on every scene, slow movers included
+  (docs/DESIGN.md §3).
 """
 
 from __future__ import annotations

@@ -19,7 +19,7 @@ from effiscene.losses import (
     flow_losses,
     flow_photometric_loss,
     masked_mean,
-    photometric_error,
+    photometric_distance,
     rigid_photometric_loss,
     ssim,
     uncover_loss,
@@ -51,22 +51,22 @@ def test_rho_hand_values():
     a = torch.zeros(1, 3, 5, 6)
     b = torch.full((1, 3, 5, 6), 0.5)
     # pure L1: |0 - 0.5| = 0.5 everywhere
-    assert torch.allclose(photometric_error(a, b, lambda_rho=1.0), torch.full((1, 1, 5, 6), 0.5))
+    assert torch.allclose(photometric_distance(a, b, lambda_rho=1.0), torch.full((1, 1, 5, 6), 0.5))
     # constant images: sigma terms vanish, SSIM = C1 / (0.25 + C1)
     c1 = 0.01**2
     s = c1 / (0.25 + c1)
     assert torch.allclose(ssim(a, b), torch.full_like(a, s), atol=1e-6)
-    rho = photometric_error(a, b, lambda_rho=0.003)
+    rho = photometric_distance(a, b, lambda_rho=0.003)
     assert torch.allclose(rho, torch.full((1, 1, 5, 6), 0.003 * 0.5 + 0.997 * (1 - s) / 2), atol=1e-6)
 
 
 def test_rho_zero_on_equal_and_grows_with_noise():
     img = texture()
-    assert photometric_error(img, img).abs().max() < 1e-6
+    assert photometric_distance(img, img).abs().max() < 1e-6
     assert torch.allclose(ssim(img, img), torch.ones_like(img), atol=1e-5)
     g = torch.Generator().manual_seed(1)
-    e1 = photometric_error(img, (img + 0.02 * torch.randn(img.shape, generator=g)).clamp(0, 1)).mean()
-    e2 = photometric_error(img, (img + 0.10 * torch.randn(img.shape, generator=g)).clamp(0, 1)).mean()
+    e1 = photometric_distance(img, (img + 0.02 * torch.randn(img.shape, generator=g)).clamp(0, 1)).mean()
+    e2 = photometric_distance(img, (img + 0.10 * torch.randn(img.shape, generator=g)).clamp(0, 1)).mean()
     assert 0 < e1 < e2
     assert census_error(img, img).max() < 1e-6
     assert census_error(img, img.roll(2, dims=3)).mean() > 0.01
@@ -74,9 +74,9 @@ def test_rho_zero_on_equal_and_grows_with_noise():
 
 def test_rho_rejects_bad_shapes():
     with pytest.raises(ValueError, match=r"\(1, 3, 4, 5\)"):
-        photometric_error(torch.zeros(1, 3, 4, 5), torch.zeros(1, 3, 5, 4))
+        photometric_distance(torch.zeros(1, 3, 4, 5), torch.zeros(1, 3, 5, 4))
     with pytest.raises(ValueError, match="lambda_rho"):
-        photometric_error(torch.zeros(1, 3, 4, 5), torch.zeros(1, 3, 4, 5), lambda_rho=1.5)
+        photometric_distance(torch.zeros(1, 3, 4, 5), torch.zeros(1, 3, 4, 5), lambda_rho=1.5)
 
 
 def test_masked_mean_hand():

@@ -1,4 +1,4 @@
-"""Metrics against hand-computed values on tiny arrays (DESIGN.md §4)."""
+"""Metrics against hand-computed values on tiny arrays (docs/DESIGN.md §4)."""
 
 from __future__ import annotations
 

@@ -335,3 +335,90 @@ def test_convex_upsampler_starts_as_bilinear_and_learns_away_from_it():
     # another mask gives another upsampling (the weights are the mask's, not fixed)
     other = ConvexUpsampler()(flow, logits + 3.0 * torch.randn(2, 576, 5, 7))
     assert (other - ref).abs().max() > 0.5
+
+
+# ------------------------------------------------------------------ FastFlowCNN (issue 13)
+
+
+def tiny_fast(**kw):
+    from effiscene.nn.flow_fast import FastFlowCNN, FastFlowConfig
+
+    cfg = FastFlowConfig.small(**{
+        "enc_channels": (8, 8, 16, 16), "feat_dim": 8, "match_dim": 16, "hidden_dim": 8, "context_dim": 8,
+        "refine_dim": 16, "mask_dim": 8, "iters": 2, **kw,
+    })
+    return FastFlowCNN(cfg)
+
+
+def test_local_correlation_band_equals_stacked_views():
+    """The MatMul-per-row-offset correlation gives local_correlation's numbers, both layouts."""
+    from effiscene.nn.common import local_correlation_band
+
+    torch.manual_seed(1)
+    for r, (h, w) in ((1, (5, 7)), (2, (6, 9)), (4, (4, 13))):
+        f1, f2 = torch.randn(2, 6, h, w), torch.randn(2, 6, h, w)
+        ref = local_correlation(f1, f2, r)
+        torch.testing.assert_close(local_correlation_band(f1, f2, r), ref, atol=1e-5, rtol=0)
+        torch.testing.assert_close(
+            local_correlation_band(f1, f2, r, channels_last=True), ref.permute(0, 2, 3, 1), atol=1e-5, rtol=0
+        )
+
+
+@pytest.mark.parametrize("mode", ["local", "global"])
+def test_fast_matcher_recovers_an_integer_shift_and_local_starts_at_zero(mode):
+    """Distinctive features shifted by (dx, dy) = (2, -1): the expected displacement is the shift."""
+    from effiscene.nn.flow_fast import Matcher
+
+    torch.manual_seed(2)
+    m = Matcher(mode, radius=3)
+    f2 = torch.randn(1, 32, 12, 20)
+    f2 = 24.0 * f2 / f2.norm(dim=1, keepdim=True)  # equal norms: the true match scores highest
+    f1 = torch.roll(f2, shifts=(1, -2), dims=(2, 3))  # f1(x, y) = f2(x + 2, y - 1)
+    flow = m(f1, f2)
+    assert flow.shape == (1, 2, 12, 20)
+    inner = flow[:, :, 2:-2, 3:-3]  # away from the wrap-around of roll
+    torch.testing.assert_close(inner[:, 0], torch.full_like(inner[:, 0], 2.0), atol=1e-3, rtol=0)
+    torch.testing.assert_close(inner[:, 1], torch.full_like(inner[:, 1], -1.0), atol=1e-3, rtol=0)
+    if mode == "local":  # uniform candidates (an untrained net): zero flow, RAFT's start
+        flat = Matcher("local", radius=3)(torch.zeros(1, 8, 12, 20), torch.zeros(1, 8, 12, 20))
+        assert flat[:, :, 3:-3, 3:-3].abs().max() < 1e-6
+
+
+@pytest.mark.parametrize("kw", [{}, {"match": "global", "upsample": "convex"}], ids=["local_bilinear", "global_convex"])
+def test_fast_flow_shapes_iterations_and_divisor(kw):
+    net = tiny_fast(**kw).eval()
+    assert net.size_divisor == 16 and net.iters == 2
+    for h, w in SIZES:
+        a, b = imgs(2, h, w)
+        with torch.no_grad():
+            preds = net.forward_train(a, b)
+            assert len(preds) == net.iters + 1 and all(p.shape == (2, 2, h, w) for p in preds)
+            torch.testing.assert_close(net(a, b), preds[-1])  # forward = the last train prediction
+            assert len(net.forward_train(a, b, iters=4)) == 5
+    a, b = imgs(1, 32, 40)
+    with pytest.raises(ValueError, match=r"\(1, 3, 32, 40\)"):
+        net(a, b)
+
+
+def test_fast_flow_gradients_reach_every_parameter():
+    for net in (tiny_fast(iters=1), tiny_fast(match="global", upsample="convex", iters=2)):
+        if net.update.mask_head is not None:  # its zero-initialised last layer blocks the gradient at step 0
+            with torch.no_grad():
+                net.update.mask_head[-1].weight.normal_(0.0, 0.01)
+        a, b = imgs(1, 64, 128)
+        loss = sum(((p - 1.0) ** 2).mean() for p in net.forward_train(a, b))
+        loss.backward()
+        _assert_all_grads(net)
+
+
+def test_fast_flow_presets_and_factory():
+    """The small preset is ~5x smaller than RAFT-small; both presets build by name."""
+    from effiscene.nn import FastFlowCNN
+
+    small, full = build_flow_net("fast", "small"), build_flow_net("fast", "full", iters=2)
+    assert isinstance(small, FastFlowCNN) and small.iters == 3 and full.iters == 2
+    assert 8e4 < count_parameters(small) < 2e5 < count_parameters(full) < 1e6
+    assert count_parameters(small) * 4 < count_parameters(build_flow_net("raft", "small"))
+    assert full.config.upsample == "convex" and full.update.mask_head is not None
+    with pytest.raises(ValueError, match="match"):
+        build_flow_net("fast", "small", match="dense")

@@ -16,7 +16,7 @@ import torch
 
 ort = pytest.importorskip("onnxruntime")
 
-from effiscene.nn import BoundaryNet, DepthCNN, FlowCNN, PoseNet, build_flow_net  # noqa: E402
+from effiscene.nn import BoundaryNet, DepthCNN, FastFlowCNN, FlowCNN, PoseNet, build_flow_net  # noqa: E402
 from effiscene.nn.flow_raft import quantization_exclude  # noqa: E402
 
 
@@ -64,6 +64,18 @@ def _check(sess, model, inputs, names):
     return ref
 
 
+def _fast_global_convex():
+    """A narrow FastFlowCNN with global matching and a convex head far from its bilinear start."""
+    net = build_flow_net(
+        "fast", "small", match="global", upsample="convex", mask_dim=8, enc_channels=(8, 8, 16, 16),
+        feat_dim=8, match_dim=16, hidden_dim=8, context_dim=8, refine_dim=16, iters=2,
+    )
+    with torch.no_grad():
+        for p in net.update.mask_head.parameters():
+            p.add_(0.5 * torch.randn_like(p))
+    return net
+
+
 def _pair(b, hw, seed):
     g = torch.Generator().manual_seed(seed)
     return torch.rand(b, 3, *hw, generator=g), torch.rand(b, 3, *hw, generator=g)
@@ -74,8 +86,10 @@ def _pair(b, hw, seed):
     [
         lambda: build_flow_net("raft", "small", iters=12),
         lambda: build_flow_net("pwc", "small", pyramid=(8, 16, 16, 24, 24, 32), estimator=(32, 16), context=(16, 16), context_dilations=(1, 4)),
+        lambda: build_flow_net("fast", "small"),
+        _fast_global_convex,
     ],
-    ids=["raft_small_12iters", "pwc_small"],
+    ids=["raft_small_12iters", "pwc_small", "fast_small", "fast_global_convex"],
 )
 def test_flow_onnx_parity_at_second_size(make, tmp_path):
     torch.manual_seed(0)
@@ -101,6 +115,19 @@ def test_flow_onnx_parity_at_second_size(make, tmp_path):
         assert all(k in keep for k, op in ops.items() if op == "Floor")
         assert not any(ops[k] == "Conv" for k in keep)
         assert sum(op == "MatMul" for op in ops.values()) == net.iters + 1
+    if isinstance(net, FastFlowCNN):
+        import onnx
+
+        model = onnx.load(str(tmp_path / "flow.onnx"))
+        keep = set(quantization_exclude(model))
+        ops = {n.name: n.op_type for n in model.graph.node}
+        # CPU-friendly ops only; the warp's index path (and the matcher feeding it) stays
+        # float, every convolution may be quantised, refinement convolutions included
+        assert not {"GridSample", "GRU", "Sigmoid", "Tanh", "Unfold"} & set(ops.values())
+        assert sum(op == "GatherElements" for op in ops.values()) == net.iters  # one warp per refinement
+        assert all(k in keep for k, op in ops.items() if op == "Floor")
+        convs = [k for k, op in ops.items() if op == "Conv"]
+        assert not any(k in keep for k in convs) and any("/update/" in k for k in convs)
 
 
 def test_depth_onnx_parity_at_second_size(tmp_path):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from effiscene.geometry import exp_so3, from_rt, rigid_flow
-from effiscene.rfm import BoundaryMLP, fuse, otsu_boundary, residual_map, rigid_map, soft_histogram
+from effiscene.rfm import BoundaryMLP, fuse, otsu_boundary, residual_map, rfm_fuse, rigid_map, soft_histogram
 
 torch = pytest.importorskip("torch")
 from effiscene.rfm import torch_ops as RT  # noqa: E402
@@ -266,7 +266,7 @@ def test_rigid_map_on_synthetic_ground_truth_flows():
     assert union > 0 and inter / union > 0.97, inter / union
 
 
-# ---------------------------------------------------------------- fast paths == straightforward reference
+# ---------------------------------------------------------------- the implementation == a straightforward reference
 
 
 def _ref_residual_map(flow_o, flow_r, valid, q=0.5, floor_px=0.5):
@@ -310,9 +310,9 @@ def _random_flows(rng, shape, dtype, p_invalid=0.3):
     return fo.astype(dtype), fr.astype(dtype), valid
 
 
-@pytest.mark.parametrize("dtype", [np.float32, np.float64])
-@pytest.mark.parametrize("shape", [(24, 40), (256, 320)])  # 256×320 takes the sampled-threshold quantile
-def test_fast_ops_equal_reference_with_invalid_pixels(dtype, shape):
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])  # float64 flows are worked in float32
+@pytest.mark.parametrize("shape", [(24, 40), (256, 320)])
+def test_ops_equal_a_float64_reference_with_invalid_pixels(dtype, shape):
     rng = np.random.default_rng(11)
     fo, fr, valid = _random_flows(rng, shape, dtype)
     fo[3, 5] = np.nan  # a non-finite residual at a valid pixel: left out of everything
@@ -321,7 +321,8 @@ def test_fast_ops_equal_reference_with_invalid_pixels(dtype, shape):
     for q in (0.0, 0.37, 0.9, 0.99, 1.0):
         C = residual_map(fo, fr, valid, q=q)
         assert C.dtype == np.float32 and C.shape == shape
-        np.testing.assert_allclose(C, _ref_residual_map(fo, fr, valid, q=q), rtol=0, atol=3e-7)
+        tol = 3e-7 if dtype == np.float32 else 3e-6  # the float32 cast of float64 flows
+        np.testing.assert_allclose(C, _ref_residual_map(fo, fr, valid, q=q), rtol=0, atol=tol)
         assert np.all(C[~valid_eff] == 0)
     C = residual_map(fo, fr, valid)
     for Cin in (C, C.astype(np.float64)):
@@ -335,30 +336,32 @@ def test_fast_ops_equal_reference_with_invalid_pixels(dtype, shape):
     np.testing.assert_allclose(fuse(M, f[1], f[0]), _ref_fuse(M, f[1], f[0]), rtol=0, atol=1e-5)
 
 
-def test_quantile_is_exact_on_ties_and_adversarial_layouts():
-    # The quantile partitions only the top values, with a threshold from a strided
-    # sample; a layout that fools the sample must fall back, still exact.
-    from effiscene.rfm.numpy_ops import RfmWorkspace, _linear_quantile
+def _exact_C(fo, fr, valid, q, floor_px=0.5):
+    """C as residual_map must give it: float32 residuals, np.quantile's float64 'linear' scale."""
+    d = fo.astype(np.float32) - fr.astype(np.float32)
+    r = np.hypot(d[..., 0], d[..., 1])
+    s = max(float(np.quantile(r[valid].astype(np.float64), q)), floor_px)
+    return np.where(valid, r / (r + np.float32(s)), np.float32(0))
 
+
+@pytest.mark.parametrize("layout", ["random", "ties", "all equal", "a block of invalid pixels"])
+def test_residual_map_quantile_is_exact(layout):
+    """The scale is np.quantile's 'linear' quantile of the valid residuals, bit for bit."""
     rng = np.random.default_rng(12)
-    N = 256 * 832
-    cases = {
-        "random": rng.gamma(1.0, 1.0, N).astype(np.float32),
-        "ties": rng.integers(0, 4, N).astype(np.float32),
-        "all equal": np.full(N, 2.5, np.float32),
-    }
-    fool = rng.random(N).astype(np.float32)
-    fool[:: N // 8192] += 5.0  # the sampled values are the largest: the threshold comes out too high
-    cases["fools the sample"] = fool
-    ws = RfmWorkspace()
-    for name, r in cases.items():
-        for n_inv in (0, N // 3):
-            r2 = r.copy()
-            r2[rng.permutation(N)[:n_inv]] = 0.0
-            vals = np.sort(r2)[n_inv:]  # the n valid values (the zeros put in are the smallest)
-            for q in (0.0, 0.5, 0.9, 0.99, 0.999, 1.0):
-                got = _linear_quantile(r2, n_inv, N - n_inv, q, ws)
-                assert got == float(np.quantile(vals.astype(np.float64), q)), (name, n_inv, q)
+    H, W = 128, 160
+    fr = np.zeros((H, W, 2), np.float32)
+    fo = np.zeros_like(fr)
+    fo[..., 0] = {
+        "random": rng.gamma(1.0, 1.0, (H, W)),
+        "ties": rng.integers(0, 4, (H, W)),
+        "all equal": np.full((H, W), 2.5),
+        "a block of invalid pixels": np.abs(rng.normal(0, 2, (H, W))),
+    }[layout]
+    valid = rng.random((H, W)) > 0.3
+    if layout == "a block of invalid pixels":
+        valid[: int(0.69 * H)] = False
+    for q in (0.0, 0.001, 0.37, 0.5, 0.9, 0.99, 1.0):
+        assert np.array_equal(residual_map(fo, fr, valid, q=q, floor_px=0.01), _exact_C(fo, fr, valid, q, 0.01)), q
 
 
 def test_rfm_fuse_equals_the_runtime_sequence():
@@ -394,14 +397,6 @@ def test_rfm_fuse_equals_the_runtime_sequence():
     residual_map(fo * 3, fr, valid)
     for a, b in zip((first.C, first.hist, first.M_R, first.fused), keep):
         assert np.array_equal(a, b)
-    # caller-owned outputs
-    bufs = (np.empty(fo.shape[:2], np.float32), np.empty(fo.shape[:2], np.float32), np.empty(fo.shape, np.float32))
-    res4 = rfm_fuse(fo, fr, valid, mlp, out=bufs)
-    assert all(a is b for a, b in zip((res4.C, res4.M_R, res4.fused), bufs))
-    for a, b in zip((res4.C, res4.hist, res4.M_R, res4.fused), keep):
-        assert np.array_equal(a, b)
-    with pytest.raises(ValueError, match="out fused"):
-        rfm_fuse(fo, fr, valid, mlp, out=(bufs[0], bufs[1], np.empty(fo.shape, np.float64)))
     with pytest.raises(ValueError, match="exactly one"):
         rfm_fuse(fo, fr, valid)
     with pytest.raises(ValueError, match="exactly one"):
@@ -469,6 +464,32 @@ def test_rfm_fuse_with_evidence_equals_the_reference(shape, nonfinite):
         rfm_fuse(fo, fr, valid, mlp, evidence=ev[:-1])
 
 
+def test_rfm_fuse_sparse_evidence_and_a_non_finite_statistics_pixel():
+    """The shipped pipeline's case (~8 % evidence, clustered): the stage equals the public
+    sequence on the statistics pixels; a non-finite residual there gets C = 0 (left out
+    of the quantile, counted in bin 0 of the histogram), as residual_map / soft_histogram say."""
+    rng = np.random.default_rng(5)
+    mlp = BoundaryMLP(rng.normal(0, 0.1, (32, 100)), np.zeros(32), rng.normal(0, 0.1, (1, 32)), np.zeros(1))
+    shape = (300, 360)
+    fo, fr, valid = _random_flows(rng, shape, np.float32)
+    ev = rng.random(shape) > 0.92
+    ev[: shape[0] // 4, : shape[1] // 3] = True  # a moving block
+    stats = valid & ev
+    i, j = np.argwhere(stats)[0]
+    fr[i, j] = np.inf
+    with np.errstate(invalid="ignore"):  # F there is not finite either (inf·0 in the blend)
+        res = rfm_fuse(fo, fr, valid, mlp, evidence=ev)
+    C = residual_map(fo, fr, stats)
+    assert C[i, j] == 0 and np.array_equal(res.C, C)
+    assert np.array_equal(res.hist, soft_histogram(C, stats)) and res.g == float(mlp(res.hist))
+    assert np.array_equal(res.M_R[stats], rigid_map(C, res.g)[stats]) and (res.M_R[~stats] == 1).all()
+    ro = valid & ~ev
+    assert np.array_equal(res.fused[ro], fr[ro]) and np.array_equal(res.fused[~valid], fo[~valid])
+    ok = stats.copy()
+    ok[i, j] = False
+    np.testing.assert_allclose(res.fused[ok], _ref_fuse(res.M_R, fr, fo)[ok], rtol=0, atol=4e-6)
+
+
 def _shifted_pair(rng, H=40, W=64, shift=3):
     """I_t1(x) = I_t(x − shift·e_u): the true flow is (shift, 0) everywhere it stays inside."""
     big = rng.random((H, W + shift, 3)).astype(np.float32)
@@ -477,22 +498,22 @@ def _shifted_pair(rng, H=40, W=64, shift=3):
     return img_t, img_t1
 
 
-def test_photometric_error_zero_for_the_true_flow_and_inside_mask():
-    from effiscene.rfm.evidence import photometric_error
+def test_luma_warp_error_zero_for_the_true_flow_and_inside_mask():
+    from effiscene.rfm.evidence import luma_warp_error
 
     rng = np.random.default_rng(5)
     img_t, img_t1 = _shifted_pair(rng)
     H, W = img_t.shape[:2]
     flow = np.zeros((H, W, 2), np.float32)
     flow[..., 0] = 3.0
-    e, inside = photometric_error(img_t, img_t1, flow)
+    e, inside = luma_warp_error(img_t, img_t1, flow)
     assert e.shape == (H, W) and e.dtype == np.float32
     assert inside[:, : W - 3].all() and not inside[:, W - 3 :].any()
     assert e[inside].max() < 1e-5
-    e0, _ = photometric_error(img_t, img_t1, np.zeros_like(flow))
+    e0, _ = luma_warp_error(img_t, img_t1, np.zeros_like(flow))
     assert e0.mean() > 0.2  # uniform noise: mean |a − b| = 1/3
     with pytest.raises(ValueError, match="flow"):
-        photometric_error(img_t, img_t1, flow[:, :-1])
+        luma_warp_error(img_t, img_t1, flow[:, :-1])
 
 
 def test_motion_evidence_only_where_the_optical_flow_beats_the_rigid_one():
@@ -555,62 +576,10 @@ def test_motion_evidence_torch_twin_and_rfm_layer_match_numpy():
     np.testing.assert_allclose(M[0, 0].numpy()[valid], res.M_R[valid], atol=1e-4)
 
 
-def test_quantile_exact_with_a_block_of_invalid_zeros():
-    """Many invalid pixels in one block (the degenerate introselect case) keep the exact quantile."""
-    from effiscene.rfm.numpy_ops import RfmWorkspace, _linear_quantile
-
-    rng = np.random.default_rng(4)
-    N = 256 * 320
-    r = np.abs(rng.normal(0, 1, N)).astype(np.float32)
-    r[rng.random(N) < 0.01] = 0.0  # a few valid exact zeros too
-    n_inv = int(0.69 * N)
-    r[:n_inv] = 0.0
-    vals = np.sort(r[n_inv:]).astype(np.float64)
-    for q in (0.0, 0.001, 0.5, 0.99, 1.0):
-        assert _linear_quantile(r, n_inv, N - n_inv, q, RfmWorkspace()) == float(np.quantile(vals, q)), q
-
-
-@pytest.mark.parametrize("shape", [(48, 72), (300, 360)])  # 300·360 > 3 blocks of CHUNK pixels
-def test_rfm_fuse_sparse_evidence_scatter_path_equals_the_blocked_passes(shape, monkeypatch):
-    """With ~8 % evidence (the shipped pipeline's share) rfm_fuse gathers the statistics pixels:
-    C, hist, g and M_R bit for bit those of the blocked passes and of the reference sequence."""
-    from effiscene.rfm import numpy_ops as R
-
-    rng = np.random.default_rng(5)
-    mlp = BoundaryMLP(rng.normal(0, 0.1, (32, 100)), np.zeros(32), rng.normal(0, 0.1, (1, 32)), np.zeros(1))
-    fo, fr, valid = _random_flows(rng, shape, np.float32)
-    ev = rng.random(shape) > 0.92
-    ev[: shape[0] // 4, : shape[1] // 3] = True  # a moving block: evidence clustered, as in practice
-    stats = valid & ev
-    assert 0 < stats.sum() <= R.SCATTER_MAX * stats.size
-    fast = R.rfm_fuse(fo, fr, valid, mlp, evidence=ev)
-    monkeypatch.setattr(R, "SCATTER_MAX", 0.0)  # the blocked passes
-    slow = R.rfm_fuse(fo, fr, valid, mlp, evidence=ev)
-    for key in ("C", "hist", "M_R"):
-        assert np.array_equal(getattr(fast, key), getattr(slow, key)), key
-    assert fast.g == slow.g
-    C = residual_map(fo, fr, stats)
-    assert np.array_equal(fast.C, C) and np.array_equal(fast.hist, soft_histogram(C, stats))
-    ro = valid & ~ev
-    assert np.array_equal(fast.fused[ro], fr[ro])  # exactly the rigid flow
-    assert np.array_equal(fast.fused[~valid], fo[~valid])
-    np.testing.assert_allclose(fast.fused, slow.fused, rtol=0, atol=4e-6)
-    np.testing.assert_allclose(fast.fused[stats], _ref_fuse(fast.M_R, fr, fo)[stats], rtol=0, atol=4e-6)
-    # a non-finite residual at a statistics pixel takes the blocked (masked) path
-    monkeypatch.setattr(R, "SCATTER_MAX", 0.25)
-    fr2 = fr.copy()
-    fr2[np.argwhere(stats)[0][0], np.argwhere(stats)[0][1]] = np.inf
-    with np.errstate(invalid="ignore"):  # inf·0 in the masked path
-        res = R.rfm_fuse(fo, fr2, valid, mlp, evidence=ev)
-        monkeypatch.setattr(R, "SCATTER_MAX", 0.0)
-        ref = R.rfm_fuse(fo, fr2, valid, mlp, evidence=ev)
-    assert np.array_equal(res.C, ref.C) and np.array_equal(res.M_R, ref.M_R)
-
-
 def test_motion_evidence_equals_the_exact_inside_test_off_the_border():
     """The fast evidence (outside sampled as a huge luma) equals inside_o & e_o < tau & (e_r > e_o + δ
-    or outside_r) from photometric_error, except for targets within 1/64 px outside the image."""
-    from effiscene.rfm.evidence import motion_evidence, photometric_error
+    or outside_r) from luma_warp_error, except for targets within 1/64 px outside the image."""
+    from effiscene.rfm.evidence import motion_evidence, luma_warp_error
 
     rng = np.random.default_rng(12)
     H, W = 40, 64
@@ -622,8 +591,8 @@ def test_motion_evidence_equals_the_exact_inside_test_off_the_border():
     fr[5:9] = np.nan  # undefined rigid flow: outside
     for tau, delta in ((0.03, 0.01), (0.2, 0.0)):
         fast = motion_evidence(img_t, img_t1, fo, fr, tau, delta)
-        e_o, in_o = photometric_error(img_t, img_t1, fo)
-        e_r, in_r = photometric_error(img_t, img_t1, np.nan_to_num(fr, nan=-1e6))
+        e_o, in_o = luma_warp_error(img_t, img_t1, fo)
+        e_r, in_r = luma_warp_error(img_t, img_t1, np.nan_to_num(fr, nan=-1e6))
         ref = in_o & (e_o < tau) & ((e_r > e_o + delta) | ~in_r)
         assert ref.any() and (~ref).any()
         x = np.arange(W)[None, :]
@@ -634,3 +603,96 @@ def test_motion_evidence_equals_the_exact_inside_test_off_the_border():
             near |= ((gx < 0) & (gx > -1 / 64)) | ((gx > W - 1) & (gx < W - 1 + 1 / 64))
             near |= ((gy < 0) & (gy > -1 / 64)) | ((gy > H - 1) & (gy < H - 1 + 1 / 64))
         assert not (fast != ref)[~near].any()
+
+
+def test_luma_warp_error_twins_agree_and_clean_non_finite_flow():
+    """numpy and torch: the same error and inside mask; a non-finite flow has no target
+    (inside False, e = Y_t: the zero padding), and the other pixels are unaffected."""
+    from effiscene.rfm.evidence import luma_warp_error
+
+    rng = np.random.default_rng(9)
+    img_t, img_t1 = _shifted_pair(rng, H=30, W=44, shift=2)
+    H, W = img_t.shape[:2]
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[..., 0] = 2.0
+    flow += rng.normal(0, 0.3, flow.shape).astype(np.float32)
+    clean_e, clean_in = luma_warp_error(img_t, img_t1, flow)
+    bad = np.zeros((H, W), bool)
+    bad[3, 4] = bad[10, 20] = bad[11, 21] = True
+    flow[3, 4, 0], flow[10, 20, 1], flow[11, 21] = np.nan, np.inf, -np.inf
+    e, inside = luma_warp_error(img_t, img_t1, flow)
+    y_t = img_t @ np.float32([0.299, 0.587, 0.114])
+    assert not inside[bad].any() and np.allclose(e[bad], y_t[bad], atol=1e-6)
+    assert np.array_equal(e[~bad], clean_e[~bad]) and np.array_equal(inside[~bad], clean_in[~bad])
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))[None]
+    et, it = RT.luma_warp_error(t(img_t), t(img_t1), t(flow))
+    assert torch.isfinite(et).all()
+    assert np.array_equal(it[0, 0].numpy() > 0.5, inside)
+    np.testing.assert_allclose(et[0, 0].numpy(), e, atol=0.02)  # cv2's 1/32-px weights vs grid_sample
+    np.testing.assert_allclose(et[0, 0].numpy()[bad], y_t[bad], atol=1e-6)
+
+
+def test_motion_evidence_twins_treat_non_finite_flows_alike():
+    from effiscene.rfm.evidence import motion_evidence
+
+    rng = np.random.default_rng(10)
+    img_t, img_t1 = _shifted_pair(rng, H=30, W=44, shift=2)
+    H, W = img_t.shape[:2]
+    fo = np.zeros((H, W, 2), np.float32)
+    fo[..., 0] = 2.0
+    fr = np.zeros_like(fo)  # wrong: F^o is evidence wherever it stays inside
+    fo[5, :10] = np.nan  # no optical flow: never evidence
+    fr[20, :10] = np.inf  # no rigid flow: outside, so F^o's explanation counts
+    t = lambda a: torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))[None]
+    ev = motion_evidence(img_t, img_t1, fo, fr)
+    ev_t = RT.motion_evidence(t(img_t), t(img_t1), t(fo), t(fr))[0, 0].numpy() > 0.5
+    assert not ev[5, :10].any() and not ev_t[5, :10].any()
+    assert ev[20, :10].all() and ev_t[20, :10].all()
+    assert (ev == ev_t).mean() > 0.99
+
+
+def _t(a):
+    a = np.asarray(a)
+    return torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1) if a.ndim == 3 else a[None]))[None]
+
+
+@pytest.mark.parametrize("with_evidence", [False, True])
+def test_rfm_fuse_twins_agree(with_evidence):
+    """numpy_ops.rfm_fuse (runtime) and torch_ops.rfm_fuse (training) give the same stage,
+    with F^r undefined (NaN) where invalid; RfMLayer gives the same g and M_R on valid pixels."""
+    from effiscene.nn.rfm import RfMLayer
+
+    rng = np.random.default_rng(22)
+    fo, fr, valid = _random_flows(rng, (40, 56), np.float32)
+    fr[~valid] = np.nan
+    ev = (rng.random(valid.shape) > 0.5) if with_evidence else None
+    layer = RfMLayer().double()
+    mlp = BoundaryMLP(layer.boundary.state_dict())
+    res = rfm_fuse(fo, fr, valid, mlp, evidence=ev)
+    ev_t = None if ev is None else _t(ev.astype(np.float64))
+    with torch.no_grad():
+        rt = RT.rfm_fuse(_t(fo).double(), _t(fr).double(), _t(valid.astype(np.float64)), layer.boundary, evidence=ev_t)
+        M, g, C = layer(_t(fo).double(), _t(fr).double(), _t(valid.astype(np.float64)), ev_t)
+    assert abs(float(rt.g) - res.g) < 1e-6 and abs(float(g) - res.g) < 1e-6
+    np.testing.assert_allclose(rt.hist[0].numpy(), res.hist, atol=1e-6)
+    np.testing.assert_allclose(rt.C[0, 0].numpy(), res.C, atol=1e-5)
+    np.testing.assert_allclose(rt.M_R[0, 0].numpy(), res.M_R, atol=1e-4)
+    np.testing.assert_allclose(M[0, 0].numpy()[valid], res.M_R[valid], atol=1e-4)
+    fused_t = rt.fused[0].permute(1, 2, 0).numpy()
+    assert np.isfinite(fused_t).all() and np.isfinite(res.fused).all()
+    np.testing.assert_allclose(fused_t, res.fused, atol=1e-3)
+    assert np.array_equal(res.fused[~valid], fo[~valid]) and (res.M_R[~valid] == 1).all()
+
+
+def test_torch_residual_map_and_histogram_leave_non_finite_values_out_like_numpy():
+    rng = np.random.default_rng(23)
+    fo, fr, valid = _random_flows(rng, (20, 30), np.float64)
+    fo[2, 3] = np.nan
+    fr[4, 5, 1] = np.inf
+    cn = residual_map(fo, fr, valid)
+    ct = RT.residual_map(_t(fo), _t(fr), _t(valid.astype(np.float64)))
+    assert torch.isfinite(ct).all() and ct[0, 0, 2, 3] == 0 and ct[0, 0, 4, 5] == 0
+    np.testing.assert_allclose(ct[0, 0].numpy(), cn, atol=3e-6)
+    C = rng.random((20, 30))
+    C[0, :5] = [np.nan, np.inf, -np.inf, 2.0, -1.0]
+    np.testing.assert_allclose(RT.soft_histogram(_t(C))[0].numpy(), soft_histogram(C), atol=1e-6)

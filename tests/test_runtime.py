@@ -30,7 +30,7 @@ from effiscene.runtime import (
     predict_kitti,
     write_result,
 )
-from effiscene.runtime.backends import lcm, resize_disp, resize_flow
+from effiscene.runtime.backends import lcm, pad_to_multiple, resize_disp, resize_flow, to_nchw
 from effiscene.runtime.models import FORMAT_VERSION, INPUT_NAMES, MODEL_FILES, OUTPUT_NAMES, parse_metadata
 from effiscene.runtime.result import TIMING_KEYS
 from effiscene.runtime.session import resolve_threads
@@ -272,6 +272,24 @@ def test_load_model_errors(tmp_path, case, pattern):
     assert "\n" not in msg and msg.startswith(str(p))
 
 
+def test_metadata_defaults_are_the_rfm_constants(tmp_path):
+    """A boundary model that declares nothing gets the constants of effiscene.rfm.constants."""
+    from effiscene.rfm import constants as C
+
+    base = {"effiscene.kind": "rfm_boundary", "effiscene.format_version": str(FORMAT_VERSION)}
+    info = parse_metadata(tmp_path / "b.onnx", base)
+    assert (info.alpha, info.residual_q, info.floor_px) == (C.ALPHA, C.RESIDUAL_Q, C.FLOOR_PX)
+    on = parse_metadata(tmp_path / "b.onnx", {**base, "effiscene.evidence_tau": "0.05"})
+    assert on.evidence == (0.05, C.EVIDENCE_DELTA)
+
+
+@pytest.mark.parametrize("text, hw", [("64x208", (64, 208)), ("64X208", (64, 208)), ("", None), ("64x", None),
+                                      ("0x208", None), ("a x b", None)])
+def test_train_size_metadata(tmp_path, text, hw):
+    props = {"effiscene.kind": "flow", "effiscene.format_version": str(FORMAT_VERSION), "effiscene.train_size": text}
+    assert parse_metadata(tmp_path / "f.onnx", props).train_size == hw
+
+
 def test_parse_metadata_ignores_foreign_keys(tmp_path):
     info = parse_metadata(tmp_path / "x.onnx", {"effiscene.kind": "pose", "effiscene.format_version": "1", "other": "x"})
     assert info.kind == "pose" and "other" not in info.meta and info.size_divisor == 1
@@ -301,6 +319,24 @@ def test_lcm():
         lcm([0])
 
 
+def test_pad_to_multiple_and_nchw():
+    rng = np.random.default_rng(0)
+    img = rng.random((5, 7, 3)).astype(np.float32)
+    padded, hw = pad_to_multiple(img, 4)
+    assert hw == (5, 7) and padded.shape == (8, 8, 3)
+    np.testing.assert_array_equal(padded[:5, :7], img)
+    np.testing.assert_array_equal(padded[5:, :7], np.repeat(img[4:5], 3, axis=0))  # edge replicated
+    np.testing.assert_array_equal(padded[:5, 7], img[:, 6])
+    same, hw = pad_to_multiple(img, 1)
+    assert same is img and hw == (5, 7)
+    assert pad_to_multiple(img[:4, :4], 4)[0].shape == (4, 4, 3)
+    x = to_nchw(img)
+    assert x.shape == (1, 3, 5, 7) and x.dtype == np.float32 and x.flags.c_contiguous
+    np.testing.assert_array_equal(x[0, 2], img[..., 2])
+    with pytest.raises(ValueError):
+        to_nchw(img[..., :2])
+
+
 def test_resize_flow_scales_values_per_axis():
     f = np.zeros((10, 20, 2), np.float32)
     f[..., 0], f[..., 1] = 2.0, 3.0
@@ -310,6 +346,31 @@ def test_resize_flow_scales_values_per_axis():
     np.testing.assert_allclose(g[..., 1], 6.0, atol=1e-5)
     with pytest.raises(ValueError, match=r"\(10, 20\)"):
         resize_flow(np.zeros((10, 20)), (5, 5))
+
+
+def test_fast_resizing_gives_the_bytes_of_the_plain_numpy_formulas():
+    """resize_flow / resize_disp / zero_invalid_flow are faster forms of numpy expressions: same bits."""
+    from effiscene.runtime.backends import resize_image, zero_invalid_flow
+
+    rng = np.random.default_rng(5)
+    for (h, w), (H, W) in (((128, 416), (375, 1242)), ((64, 208), (120, 400)), ((256, 832), (128, 416))):
+        fl = (rng.normal(size=(h, w, 2)) * 30).astype(np.float32)
+        ref = (resize_image(fl, (H, W)) * np.array([W / w, H / h], dtype=np.float32)).astype(np.float32)
+        assert np.array_equal(resize_flow(fl, (H, W)).view(np.uint32), ref.view(np.uint32))
+        d = (np.abs(rng.normal(size=(h, w))) * 20).astype(np.float32)
+        d[rng.random((h, w)) < 0.2] = 0
+        d[0, 0] = np.nan
+        v = (np.isfinite(d) & (d > 0)).astype(np.float32)
+        num, den = resize_image(np.where(v > 0, d, 0).astype(np.float32), (H, W)), resize_image(v, (H, W))
+        ok = den > 0.5
+        ref = np.zeros((H, W), np.float32)
+        ref[ok] = num[ok] / den[ok] * np.float32(W / w)
+        assert np.array_equal(resize_disp(d, (H, W)).view(np.uint32), ref.view(np.uint32))
+        f = rng.normal(size=(H, W, 2)).astype(np.float32)
+        valid = rng.random((H, W)) > 0.3
+        ref = f.copy()
+        ref[~valid] = 0.0
+        assert np.array_equal(zero_invalid_flow(f.copy(), valid).view(np.uint32), ref.view(np.uint32))
 
 
 def test_resize_disp_keeps_invalid_out_of_valid():

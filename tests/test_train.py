@@ -26,7 +26,6 @@ from effiscene.train.config import (
     config_to_toml,
     default_config,
     load_config,
-    parse_size,
 )
 from effiscene.train.dataset import EpochSampler, PairDataset, augment_params, open_dataset, prepare_sample
 from effiscene.train.stages import StageModel, trainable_names
@@ -37,13 +36,7 @@ SIZE = [64, 128]  # H != W; divisible by RAFT's 8 and the small DepthCNN's 32
 LOG_KEYS = {"step", "loss", "lr", "seconds"}
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: on a shared 2-core machine two spinning threads collapse."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="session")
@@ -117,9 +110,68 @@ def test_config_partial_file_unknown_key_and_stage_mismatch(tmp_path):
     p.write_text("[optim]\nlr = 'fast'\n")
     with pytest.raises(InputError, match="optim.lr"):
         load_config(p)
-    assert parse_size("128x416") == [128, 416]
-    with pytest.raises(InputError):
-        parse_size("128")
+
+
+def test_model_config_declarations_give_build_args_merge_keys_and_checks():
+    """One declaration per model key: the builder arguments, the keys merged with each
+    network and the checks all follow from it; keys stay flat in TOML and checkpoints."""
+    import dataclasses
+
+    from effiscene.rfm.constants import ALPHA, EVIDENCE_DELTA
+    from effiscene.train.config import NET_CONFIG_KEYS, ModelConfig
+
+    m = ModelConfig()
+    assert (m.rfm_alpha, m.rfm_evidence_delta, m.rfm_evidence_tau) == (ALPHA, EVIDENCE_DELTA, 0.0)
+    names = [f.name for f in dataclasses.fields(ModelConfig)]
+    assert sorted(k for keys in NET_CONFIG_KEYS.values() for k in keys) == sorted(names)  # each key in one net
+    assert NET_CONFIG_KEYS["rfm"] == ("rfm_alpha", "rfm_evidence_tau", "rfm_evidence_delta")
+    assert "depth_max_disp" in NET_CONFIG_KEYS["depth"] and "pnp_step" in NET_CONFIG_KEYS["pose"]
+    m = ModelConfig(depth_kind="volume", depth_max_disp=24, flow_iters=3, rfm_evidence_tau=0.03)
+    assert m.builder_args("depth") == ({"kind": "volume", "preset": "small"}, {"max_disp": 24})
+    assert m.builder_args("flow") == ({"kind": "raft", "preset": "small"}, {"iters": 3})
+    assert m.builder_args("rfm")[1] == {"alpha": ALPHA, "evidence_tau": 0.03, "evidence_delta": EVIDENCE_DELTA}
+    # a PWC FlowCNN ignores flow_iters (every preset sets it), but RAFT-only heads are refused
+    assert ModelConfig(flow_kind="pwc", flow_iters=2).builder_args("flow") == ({"kind": "pwc", "preset": "small"}, {})
+    # the fast FlowCNN (issue 13) takes the refinement count and the x8 upsampling keys
+    fast = ModelConfig(flow_kind="fast", flow_iters=2, flow_upsample="convex", flow_mask_dim=16)
+    assert fast.builder_args("flow") == ({"kind": "fast", "preset": "small"}, {"iters": 2, "upsample": "convex", "mask_dim": 16})
+    assert ModelConfig(depth_pyramid=[8, 16]).builder_args("depth")[1] == {"pyramid": (8, 16)}
+    for bad, match in (
+        (dict(depth_max_disp=16), "depth_max_disp.*depth_kind = 'pwc'"),
+        (dict(depth_kind="volume", depth_corr="cosine"), "depth_corr"),
+        (dict(flow_kind="pwc", flow_mask_dim=8), "flow_mask_dim"),
+        (dict(flow_kind="pwc", flow_upsample="convex"), "flow_kind = 'raft' or 'fast'"),
+        (dict(flow_kind="gru"), "flow_kind: must be one of raft, pwc, fast"),
+        (dict(pose="dnn"), "model.pose: must be one of pnp, posenet"),
+        (dict(flow_iters=0), "flow_iters: must be a number >= 1"),
+        (dict(rfm_evidence_tau=-0.1), "rfm_evidence_tau"),
+        (dict(depth_pyramid=[8, 0]), "depth_pyramid"),
+    ):
+        with pytest.raises(InputError, match=match):
+            ModelConfig(**bad).check()
+    cfg = default_config(2)
+    cfg.model.depth_kind, cfg.model.depth_max_disp = "volume", 8
+    flat = tomllib.loads(config_to_toml(cfg))["model"]
+    assert flat["depth_max_disp"] == 8 and "flow_iters" not in flat  # flat keys, None omitted
+    assert config_from_dict({"model": flat}).model == cfg.model
+
+
+def test_every_config_in_configs_loads_and_builds(tmp_path):
+    """configs/ holds the stage defaults and the shipped recipe: each file loads and builds
+    its networks, and configs/ship/train.sh names only files that exist."""
+    from effiscene.train.stages import build_nets
+
+    files = sorted((REPO / "configs").rglob("*.toml"))
+    assert len(files) >= 3
+    for path in files:
+        cfg = load_config(path)
+        nets = build_nets(cfg.model)
+        assert {"flow", "depth", "rfm"} <= set(nets), path
+    recipe = (REPO / "configs" / "ship" / "train.sh").read_text()
+    named = set(__import__("re").findall(r"configs/ship/[\w.]+\.toml", recipe))
+    assert named and all((REPO / n).is_file() for n in named), named
+    assert "python configs/ship" not in recipe  # the checkpoint tools are `effiscene ckpt`
+    assert {p.relative_to(REPO).as_posix() for p in (REPO / "configs" / "ship").glob("*.toml")} == named
 
 
 # ------------------------------------------------------------------ data / aug
@@ -207,7 +259,9 @@ def _batch(root: Path, cfg) -> dict:
 
 
 @pytest.mark.parametrize(
-    "stage,pose,kind", [(1, "pnp", "raft"), (2, "pnp", "raft"), (3, "pnp", "raft"), (1, "posenet", "raft"), (3, "pnp", "pwc")]
+    "stage,pose,kind",
+    [(1, "pnp", "raft"), (2, "pnp", "raft"), (3, "pnp", "raft"), (1, "posenet", "raft"), (3, "pnp", "pwc"),
+     (1, "pnp", "fast"), (3, "pnp", "fast")],
 )
 def test_gradients_reach_exactly_the_trainable_set(scenes, stage, pose, kind):
     torch.manual_seed(0)
@@ -348,6 +402,24 @@ def test_cli_help_and_two_step_run(scenes, tmp_path):
     assert r.exit_code == 2 and "cannot change" in r.output
 
 
+def test_cli_stage1_smoke_run_of_the_fast_flowcnn(scenes, tmp_path):
+    """`effiscene train --flow-kind fast`: a few stage-1 steps, a finite loss, a checkpoint that
+    rebuilds the FastFlowCNN with its refinement count."""
+    from effiscene.cli.main import app
+    from effiscene.nn import FastFlowCNN
+
+    out = tmp_path / "fast"
+    r = CliRunner().invoke(app, ["train", "--stage", "1", "--data", str(scenes), "--steps", "3", "--size", "64x128",
+                                 "--batch", "2", "--out", str(out), "--flow-kind", "fast", "--flow-iters", "2",
+                                 "--workers", "0", "--log-every", "1"])
+    assert r.exit_code == 0, r.output
+    rows = read_log(out / "log.jsonl")
+    assert [row["step"] for row in rows] == [1, 2, 3] and all(np.isfinite(row["L_f"]) for row in rows)
+    assert load_config(out / "config.toml").model.flow_kind == "fast"
+    flow = load_nets(out / "last.ckpt")["flow"]
+    assert isinstance(flow, FastFlowCNN) and flow.iters == 2
+
+
 def test_seq_stride_keeps_the_last_iteration_and_its_weights(scenes):
     """seq_stride=k: iterations n−1, n−1−k, … with the same γ^(n−1−i) weights (renormalised)."""
     from effiscene.losses.flow import sequence_weights
@@ -356,7 +428,7 @@ def test_seq_stride_keeps_the_last_iteration_and_its_weights(scenes):
     model = StageModel(cfg)
     fw = [torch.full((1, 2, 4, 4), float(i)) for i in range(8)]
     bw = [-f for f in fw]
-    sel_fw, sel_bw, gamma = model._seq_loss_inputs(fw, bw)
+    sel_fw, sel_bw, gamma = model.sequence_loss_inputs(fw, bw)
     assert [int(f[0, 0, 0, 0]) for f in sel_fw] == [1, 4, 7]
     assert [int(-f[0, 0, 0, 0]) for f in sel_bw] == [1, 4, 7]
     g = cfg.loss.gamma
@@ -365,7 +437,7 @@ def test_seq_stride_keeps_the_last_iteration_and_its_weights(scenes):
     np.testing.assert_allclose(sequence_weights(3, gamma), np.array(kept) / sum(kept), rtol=1e-12)
     cfg.loss.seq_stride = 0
     with pytest.raises(ValueError, match="seq_stride"):
-        StageModel(cfg)._seq_loss_inputs(fw, bw)
+        StageModel(cfg).sequence_loss_inputs(fw, bw)
 
 
 def test_stage2_with_motion_evidence_trains_the_boundary(scenes):
@@ -380,9 +452,13 @@ def test_stage2_with_motion_evidence_trains_the_boundary(scenes):
     grads = [p.grad for p in model.rfm.parameters()]
     assert all(g is not None and torch.isfinite(g).all() for g in grads)
     assert sum(float(g.abs().sum()) for g in grads) > 0
-    ev = model._evidence(batch, torch.zeros_like(batch["img1"][:, :2]), torch.zeros_like(batch["img1"][:, :2]))
-    assert ev is not None and ev.shape == (batch["img1"].shape[0], 1) + tuple(batch["img1"].shape[2:])
-    assert float(ev.max()) == 0.0  # F^r = F^o: the rigid flow explains as well, never evidence
+    zero = torch.zeros_like(batch["img1"][:, :2])
+    m_r, _g, _c = model.rigidity(batch, zero, zero, torch.ones_like(batch["img1"][:, :1]))
+    assert m_r.shape == batch["img1"][:, :1].shape
+    assert bool((m_r == 1).all())  # F^r = F^o: the rigid flow explains as well, never evidence: static
+    model.rfm.evidence_tau = 0.0  # the paper's layer: the same inputs are not all static
+    m_plain, _g, _c = model.rigidity(batch, zero, zero, torch.ones_like(batch["img1"][:, :1]))
+    assert not bool((m_plain == 1).all())
 
 
 def test_depth_only_stage1_and_partial_init_into_a_finer_depthcnn(scenes, tmp_path):
@@ -421,28 +497,6 @@ def test_flow_only_stage1_skips_the_depth_net(scenes):
     out["loss"].backward()
     assert all(p.grad is None for p in model.depth.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.flow.parameters())
-
-
-def test_merge_checkpoints_takes_a_network_and_its_config(scenes, tmp_path):
-    from effiscene.train.checkpoint import load_checkpoint, load_nets, merge_checkpoints, save_checkpoint
-
-    torch.manual_seed(0)
-    a_cfg = tiny_config(1, scenes)
-    b_cfg = tiny_config(1, scenes, model__depth_out_level=1)
-    a, b = StageModel(a_cfg), StageModel(b_cfg)
-    save_checkpoint(tmp_path / "a.ckpt", nets=a.nets(), config=a_cfg, step=3)
-    save_checkpoint(tmp_path / "b.ckpt", nets=b.nets(), config=b_cfg, step=5)
-    out = merge_checkpoints(tmp_path / "a.ckpt", {"depth": tmp_path / "b.ckpt"}, tmp_path / "m.ckpt")
-    m = load_checkpoint(out)
-    assert m["config"]["model"]["depth_out_level"] == 1 and "optimizer" not in m
-    nets = load_nets(m)
-    for k, v in nets["depth"].state_dict().items():
-        assert torch.equal(v, b.depth.state_dict()[k])
-    for k, v in nets["flow"].state_dict().items():
-        assert torch.equal(v, a.flow.state_dict()[k])
-    with pytest.raises(ValueError, match="unknown network"):
-        merge_checkpoints(tmp_path / "a.ckpt", {"nope": tmp_path / "b.ckpt"}, tmp_path / "x.ckpt")
-    assert not (tmp_path / "x.ckpt").exists()
 
 
 def test_depth_pyramid_override_builds_a_shallower_depthcnn_and_inits_partially(scenes):
@@ -521,64 +575,6 @@ def test_train_only_grows_a_convex_head_on_a_bilinear_flowcnn_and_trains_it_alon
         tiny_config(1, scenes, model__flow_kind="pwc", model__flow_upsample="convex")
 
 
-def test_fork_run_changes_saved_keys_and_resumes_with_the_optimizer_state(scenes, tmp_path):
-    """configs/ship/fork_run.py: a copy of a run with loss.lambda_d = 0 resumes from its step,
-    keeps the Adam state and trains FlowCNN alone; bad keys and an existing target are refused."""
-    import subprocess
-    import sys
-
-    train(tiny_config(1, scenes, steps=2), tmp_path / "src")
-    script = REPO / "configs" / "ship" / "fork_run.py"
-    run = lambda *a: subprocess.run([sys.executable, str(script), *a], capture_output=True, text=True)  # noqa: E731
-    res = run(str(tmp_path / "src"), str(tmp_path / "dst"), "loss.lambda_d=0", "val_every=0")
-    assert res.returncode == 0, res.stderr
-    ck = load_checkpoint(tmp_path / "dst" / "last.ckpt")
-    src = load_checkpoint(tmp_path / "src" / "last.ckpt")
-    assert ck["config"]["loss"]["lambda_d"] == 0 and ck["step"] == 2 and ck["forked_from"]["step"] == 2
-    assert ck["optimizer"]["state"] and len(ck["optimizer"]["state"]) == len(src["optimizer"]["state"])
-    assert "lambda_d = 0" in (tmp_path / "dst" / "config.toml").read_text()
-    cfg = config_from_dict(ck["config"])
-    cfg.steps = 3
-    train(cfg, tmp_path / "dst", resume=True)
-    log = read_log(tmp_path / "dst" / "log.jsonl")
-    assert [r["step"] for r in log] == [1, 2, 3] and "L_d" in log[1] and "L_d" not in log[2]
-    for bad in (["loss.no_such=1"], ["stage=7"]):
-        r = run(str(tmp_path / "src"), str(tmp_path / "bad"), *bad)
-        assert r.returncode != 0 and not (tmp_path / "bad").exists()
-    r = run(str(tmp_path / "src"), str(tmp_path / "dst"), "loss.lambda_d=0")
-    assert r.returncode != 0 and "exists" in r.stderr
-
-
-def test_average_nets_is_the_mean_of_one_network(scenes, tmp_path):
-    """configs/ship/average_nets.py: NET's float tensors are the mean over the checkpoints, the
-    other networks and integer tensors the last checkpoint's; optimizer state dropped."""
-    import subprocess
-    import sys
-
-    cfg = tiny_config(1, scenes, steps=3, ckpt_every=1)  # step files below the last step
-    train(cfg, tmp_path / "run")
-    paths = [tmp_path / "run" / f"step_{s:07d}.ckpt" for s in (1, 2)]
-    assert all(p.is_file() for p in paths)
-    script = REPO / "configs" / "ship" / "average_nets.py"
-    res = subprocess.run([sys.executable, str(script), str(tmp_path / "avg.ckpt"), "flow", *map(str, paths)],
-                         capture_output=True, text=True)
-    assert res.returncode == 0, res.stderr
-    avg, a, b = (load_checkpoint(p) for p in (tmp_path / "avg.ckpt", *paths))
-    assert "optimizer" not in avg and "rng" not in avg
-    moved = 0
-    for k, v in avg["nets"]["flow"]["state_dict"].items():
-        va, vb = a["nets"]["flow"]["state_dict"][k], b["nets"]["flow"]["state_dict"][k]
-        if v.is_floating_point():
-            torch.testing.assert_close(v, (va + vb) / 2, rtol=0, atol=1e-6)
-            moved += int(not torch.equal(va, vb))
-        else:
-            assert torch.equal(v, vb)
-    assert moved > 0  # the two checkpoints differ: the mean is not a copy
-    for k, v in avg["nets"]["depth"]["state_dict"].items():
-        assert torch.equal(v, b["nets"]["depth"]["state_dict"][k])
-    assert avg["averaged_from"]["steps"] == [1, 2] and load_nets(avg)["flow"] is not None
-
-
 def test_lr_warmup_ramps_then_steps_and_resumes():
     from effiscene.train.trainer import make_scheduler
 
@@ -611,17 +607,3 @@ def test_lr_warmup_ramps_then_steps_and_resumes():
     cfg.optim.warmup = -1
     with pytest.raises(Exception, match="optim.warmup"):
         cfg.validate()
-
-
-def test_average_state_dicts_means_floats_keeps_ints_and_refuses_other_shapes():
-    from effiscene.train.checkpoint import average_state_dicts
-
-    a = {"w": torch.tensor([1.0, 2.0]), "n": torch.tensor(3)}
-    b = {"w": torch.tensor([2.0, 6.0]), "n": torch.tensor(7)}
-    avg = average_state_dicts([a, b])
-    assert torch.equal(avg["w"], torch.tensor([1.5, 4.0])) and avg["w"].dtype == torch.float32
-    assert int(avg["n"]) == 7
-    with pytest.raises(ModelError, match="different architectures"):
-        average_state_dicts([a, {"w": torch.zeros(3), "n": torch.tensor(1)}], name="flow")
-    with pytest.raises(ModelError, match="flow: the checkpoints"):
-        average_state_dicts([a, {"w2": torch.zeros(2), "n": torch.tensor(1)}], name="flow")

@@ -72,7 +72,7 @@ def test_validation_rigidity_equals_runtime(shipped_chain):
     assert disagree < 0.002, f"validation and runtime disagree on {disagree:.2%} of the motion mask"
     assert float(np.mean(np.abs(m_val - res.M_R))) < 0.01
     fused = _hwc(pred["flow"])
-    assert float(np.median(np.abs(fused - res.fused))) < 1e-3
+    assert float(np.mean(np.abs(fused - res.fused))) < 0.01
 
 
 def test_validation_without_evidence_would_differ(shipped_chain):
@@ -81,3 +81,37 @@ def test_validation_without_evidence_would_differ(shipped_chain):
     m_plain, _g, _c = model.rfm(pred["flow_optical"], pred["flow_rigid"], valid_r)
     differ = float(torch.mean(((m_plain < 0.5) != (pred["rigidity"] < 0.5)).float()))
     assert differ > 0.05
+
+
+def test_undefined_rigid_flow_keeps_optical_flow(shipped_chain, monkeypatch):
+    """Where F^r is undefined (no depth, or behind camera t+1) validation, like the
+    runtime, keeps F = F^o and reports the pixel static (M_R = 1)."""
+    import effiscene.train.stages as stages
+    from effiscene.rfm import numpy_ops
+    from effiscene.rfm.evidence import motion_evidence
+
+    model, batch, _pred, _valid = shipped_chain
+    real = stages.rigid_flow
+
+    def holed(depth, T, K):
+        flow, valid = real(depth, T, K)
+        valid = valid.clone()
+        valid[..., :, :40] = 0  # a band of undefined rigid flow on the left
+        return flow, valid
+
+    monkeypatch.setattr(stages, "rigid_flow", holed)
+    pred = model.infer(batch)
+    _, valid_t = holed(pred["depth"], pred["T"], batch["K"])
+    valid = valid_t[0, 0].numpy() > 0.5
+    fused, flow_o = _hwc(pred["flow"]), _hwc(pred["flow_optical"])
+    assert np.array_equal(fused[~valid], flow_o[~valid])
+    assert np.all(pred["rigidity"][0, 0].numpy()[~valid] == 1.0)
+    rfm = model.rfm
+    img1, img2, flow_r = _hwc(batch["img1"]), _hwc(batch["img2"]), _hwc(pred["flow_rigid"])
+    evidence = motion_evidence(img1, img2, flow_o, flow_r, rfm.evidence_tau, rfm.evidence_delta)
+    boundary = numpy_ops.BoundaryMLP({k: v.numpy() for k, v in rfm.boundary.state_dict().items()})
+    res = numpy_ops.rfm_fuse(
+        flow_o, flow_r, valid, boundary, alpha=rfm.alpha, q=rfm.q, floor_px=rfm.floor_px, evidence=evidence
+    )
+    assert np.array_equal(res.fused[~valid], fused[~valid])
+    assert float(np.mean(np.abs(fused - res.fused))) < 0.01

@@ -1,4 +1,4 @@
-"""Rigid flow, backward warping and the forward-backward check (numpy, no torch).
+"""Rigid flow, backward warping and the forward-backward check (numpy + OpenCV, no torch).
 
 Convention
 ----------
@@ -7,7 +7,9 @@ in pixels; pixel ``(i, j)`` at ``(x, y) = (j, i)`` moves to ``(j + u, i + v)``.
 Pixel centres at integer coordinates. Bilinear sampling uses zero padding with
 exactly the weights of ``torch.nn.functional.grid_sample(..., mode="bilinear",
 padding_mode="zeros", align_corners=True)``, so the numpy and torch versions
-agree to rounding.
+agree to rounding. :func:`remap_backward` is the runtime's fast warp (cv2.remap,
+whose bilinear weights are rounded to 1/32 px); every photometric check of the
+runtime samples through it.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import numpy as np
 from .camera import Z_EPS, check_K
 from .pose import check_T
 
-__all__ = ["rigid_flow", "warp_backward", "fb_consistency", "inside_image", "bilinear_sample"]
+__all__ = ["rigid_flow", "warp_backward", "remap_backward", "fb_consistency", "inside_image", "bilinear_sample"]
 
 
 def _check_flow(flow: np.ndarray, name: str = "flow") -> np.ndarray:
@@ -162,10 +164,65 @@ def warp_backward(img: np.ndarray, flow: np.ndarray) -> tuple[np.ndarray, np.nda
     return warped, inside_image(flow)
 
 
+_GRIDS: dict[tuple[int, int, int], np.ndarray] = {}
+
+
+def _pixel_grid(H: int, W: int, step: int) -> np.ndarray:
+    """``(h, w, 2)`` float32 (x, y) of the pixels ``[o::step, o::step]`` (o = step // 2) of
+    an ``H × W`` image, cached per size (read-only)."""
+    g = _GRIDS.get((H, W, step))
+    if g is None:
+        if len(_GRIDS) > 8:
+            _GRIDS.clear()
+        o = step // 2
+        xs, ys = np.arange(o, W, step, dtype=np.float32), np.arange(o, H, step, dtype=np.float32)
+        g = np.empty((ys.size, xs.size, 2), np.float32)
+        g[..., 0], g[..., 1] = xs[None, :], ys[:, None]
+        g.setflags(write=False)
+        _GRIDS[(H, W, step)] = g
+    return g
+
+
+def remap_backward(
+    img: np.ndarray, flow: np.ndarray, step: int = 1, border: float = 0.0, with_inside: bool = True
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Backward warp by ``cv2.remap``: ``warped(x) = img(x + flow(x))``, bilinear, constant border.
+
+    The runtime's warp (OpenCV is several times faster than :func:`warp_backward`; its
+    bilinear weights are multiples of 1/32, far below any photometric threshold).
+
+    Args:
+        img: ``(H, W)`` or ``(H, W, C)`` float32 image sampled (frame t+1 for a forward flow).
+        flow: ``(H, W, 2)`` flow on frame t's grid, pixels (finite: clean it first).
+        step: warp only the pixels ``x = [o::step, o::step]`` (o = step // 2) of the grid.
+        border: value sampled outside the image.
+        with_inside: also return the inside test (else None).
+
+    Returns:
+        ``(warped, inside)`` on the ``[o::step, o::step]`` grid: ``warped`` float32 with
+        ``img``'s channels; ``inside`` bool, ``x + flow`` (float32) in ``[0, W−1] × [0, H−1]``.
+    """
+    import cv2
+
+    flow = _check_flow(flow)
+    H, W = flow.shape[:2]
+    if np.shape(img)[:2] != (H, W):
+        raise ValueError(f"img must be (H, W) or (H, W, C) of flow's {(H, W)}, got {np.shape(img)}")
+    o = step // 2
+    f = flow if step == 1 else flow[o::step, o::step]
+    m = np.add(f, _pixel_grid(H, W, step), dtype=np.float32)  # one interleaved (x, y) map
+    warped = cv2.remap(img, m, None, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                       borderValue=border)
+    if not with_inside:
+        return warped, None
+    mx, my = m[..., 0], m[..., 1]
+    return warped, (mx >= 0) & (mx <= W - 1) & (my >= 0) & (my <= H - 1)
+
+
 def fb_consistency(
     flow_fw: np.ndarray, flow_bw: np.ndarray, alpha1: float = 0.01, alpha2: float = 0.5
 ) -> np.ndarray:
-    """Forward-backward occlusion check (DESIGN §3): the non-occluded mask of frame t.
+    """Forward-backward occlusion check (docs/DESIGN.md §3): the non-occluded mask of frame t.
 
     With ``F̂_b = F_b(x + F_f)`` (backward flow sampled bilinearly at the
     forward target)::

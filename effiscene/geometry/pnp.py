@@ -3,7 +3,7 @@
 The 3-D points are frame t's pixels lifted with frame t's depth (camera-t
 frame); their 2-D observations in frame t+1 are ``x + F^o(x)``. The PnP
 solution maps camera-t points into camera t+1, i.e. it is ``T_t1_t``
-directly (DESIGN ``T_(t+1←t)``), metric because the depth is.
+directly (docs/DESIGN.md §2, ``T_(t+1←t)``), metric because the depth is.
 
 Failures (too few points or inliers, a degenerate configuration, any OpenCV
 error) never raise: they return the identity with ``valid=False``.
@@ -95,8 +95,8 @@ def select_points(
     max_points = max(int(max_points), MIN_POINTS)
 
     while True:
-        # Validity is evaluated on the subsampled grid only (a full-image mask
-        # costs ~3 ms at 256x832).
+        # Validity is evaluated on the subsampled grid only: PnP uses nothing
+        # else, and a full-image mask would cost as much as the solve.
         o = step // 2
         d_s = depth[o::step, o::step]
         f_s = flow[o::step, o::step]
@@ -161,7 +161,7 @@ def pnp_from_flow(
         min_inliers: fewer inliers than this → invalid.
         max_depth: farthest depth used, metres.
         seed: seed for OpenCV's RNG (``cv2.setRNGSeed``), so results repeat.
-        max_points: cap on correspondences (speed: ~ms at 4000).
+        max_points: cap on correspondences, which bounds the RANSAC and LM cost.
         flags: minimal solver for RANSAC (``SOLVEPNP_EPNP`` default; ``SOLVEPNP_SQPNP`` works too).
 
     Returns:

@@ -5,7 +5,7 @@ Convention
 ``T_ab`` is a ``(4, 4)`` float64 homogeneous matrix mapping points expressed in
 frame b's camera to frame a's camera: ``P_a = R_ab · P_b + t_ab``. Hence
 ``T_ac = compose(T_ab, T_bc) = T_ab @ T_bc``. The pipeline's pose output is
-``T_t1_t`` (DESIGN ``T_(t+1←t)``), translation in metres.
+``T_t1_t`` (docs/DESIGN.md §2, ``T_(t+1←t)``), translation in metres.
 """
 
 from __future__ import annotations

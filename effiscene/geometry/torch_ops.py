@@ -151,7 +151,7 @@ def warp(img: torch.Tensor, flow: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
         raise ValueError(f"img {tuple(img.shape)} must match flow {tuple(flow.shape)} in B, H, W")
     tgt = pixel_grid(B, H, W, flow.dtype, flow.device) + flow
     # Pixel centres at integers: align_corners=True maps -1/+1 to the centres
-    # of the first/last pixel, so x ↦ 2·x/(W−1) − 1 (DESIGN §2). Scale with a
+    # of the first/last pixel, so x ↦ 2·x/(W−1) − 1 (docs/DESIGN.md §2). Scale with a
     # (1, 1, 1, 2) tensor, never on a last-dim-1 tensor (slow in onnxruntime).
     scale = torch.tensor([2.0 / max(W - 1, 1), 2.0 / max(H - 1, 1)], dtype=flow.dtype, device=flow.device)
     grid = tgt.permute(0, 2, 3, 1) * scale.view(1, 1, 1, 2) - 1.0
@@ -162,7 +162,7 @@ def warp(img: torch.Tensor, flow: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
 def fb_consistency(
     fw: torch.Tensor, bw: torch.Tensor, alpha1: float = 0.01, alpha2: float = 0.5
 ) -> torch.Tensor:
-    """Forward-backward check (DESIGN §3), non-occluded mask of frame t.
+    """Forward-backward check (docs/DESIGN.md §3), non-occluded mask of frame t.
 
     ``|F_f + F̂_b|² < alpha1·(|F_f|² + |F̂_b|²) + alpha2`` and target inside,
     with ``F̂_b = warp(F_b, F_f)``.

@@ -10,7 +10,7 @@ Three layouts are read, detected from their keys:
 
 The left colour camera is 2, the right one 3. ``K = P2[:, :3]`` and, with
 ``P = K [I | t]`` for rectified cameras, ``baseline = P3[0,3]/−fx −
-P2[0,3]/−fx`` (DESIGN §5), in metres.
+P2[0,3]/−fx`` (docs/DESIGN.md §5), in metres.
 """
 
 from __future__ import annotations

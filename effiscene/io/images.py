@@ -1,7 +1,7 @@
 """Reading and writing images (PNG, JPEG, … through OpenCV).
 
 Inside effiscene an image is ``(H, W, 3)`` float32 RGB in [0, 1]; OpenCV's BGR
-order is converted here, once, at the edge (DESIGN §2). Files are decoded from
+order is converted here, once, at the edge (docs/DESIGN.md §2). Files are decoded from
 bytes (``cv2.imdecode``), so paths with any characters work and a corrupt file
 is reported as a ``FormatError`` naming it instead of OpenCV's silent ``None``.
 """

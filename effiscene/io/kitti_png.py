@@ -1,4 +1,4 @@
-"""KITTI flow and disparity PNGs (DESIGN §5).
+"""KITTI flow and disparity PNGs (docs/DESIGN.md §5).
 
 Flow PNG: uint16, 3 channels. In OpenCV's BGR order B = valid (0/1),
 G = v, R = u, with value = flow·64 + 2¹⁵. Representable flow is therefore

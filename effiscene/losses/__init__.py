@@ -13,7 +13,7 @@ from effiscene.losses.photometric import (
     census_error,
     fill_outside,
     masked_mean,
-    photometric_error,
+    photometric_distance,
     ssim,
 )
 from effiscene.losses.rigid import boundary_loss, rigid_photometric_loss, uncover_loss, uncover_region
@@ -23,7 +23,7 @@ __all__ = [
     "LAMBDA_RHO_PAPER",
     "LAMBDA_RHO_PEERS",
     "ssim",
-    "photometric_error",
+    "photometric_distance",
     "census_error",
     "masked_mean",
     "fill_outside",

@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 
 from effiscene.geometry.torch_ops import warp
-from effiscene.losses.photometric import LAMBDA_RHO_PAPER, fill_outside, masked_mean, photometric_error
+from effiscene.losses.photometric import LAMBDA_RHO_PAPER, fill_outside, masked_mean, photometric_distance
 from effiscene.losses.smoothness import edge_aware_smoothness
 
 __all__ = ["disp_flow", "stereo_warp", "depth_losses"]
@@ -79,13 +79,13 @@ def depth_losses(
 
     rec_l, in_l = stereo_warp(right, disp_l, -1.0)
     rec_l = fill_outside(rec_l, left, in_l)
-    photo = masked_mean(photometric_error(left, rec_l, lambda_rho), in_l)
+    photo = masked_mean(photometric_distance(left, rec_l, lambda_rho), in_l)
     smooth = edge_aware_smoothness(disp_l / (disp_l.mean((2, 3), keepdim=True) + 1e-6), left, order=1, beta=smooth_beta)
     lr = left.new_zeros(())
     if disp_r is not None:
         rec_r, in_r = stereo_warp(left, disp_r, 1.0)
         rec_r = fill_outside(rec_r, right, in_r)
-        photo = 0.5 * (photo + masked_mean(photometric_error(right, rec_r, lambda_rho), in_r))
+        photo = 0.5 * (photo + masked_mean(photometric_distance(right, rec_r, lambda_rho), in_r))
         smooth_r = edge_aware_smoothness(disp_r / (disp_r.mean((2, 3), keepdim=True) + 1e-6), right, order=1, beta=smooth_beta)
         smooth = 0.5 * (smooth + smooth_r)
         r_in_l, _ = stereo_warp(disp_r, disp_l, -1.0)  # right disparity seen from the left view

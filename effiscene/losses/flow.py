@@ -1,7 +1,7 @@
 """Optical-flow losses: L_f (photometric on non-occluded pixels) and L_s.
 
 ``L_f = mean_{x ∈ M_noc} ρ(I_t(x), I_t+1(x + F^o(x)))`` where ``M_noc`` is
-the forward-backward check of DESIGN §3 (which also drops targets outside
+the forward-backward check of docs/DESIGN.md §3 (which also drops targets outside
 the image). The trainer runs the flow net both ways (t→t+1 and t+1→t), so
 the loss is evaluated symmetrically: the mean of the forward term (target
 I_t, mask from (F_fw, F_bw)) and the backward term (target I_t+1, mask from
@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 
 from effiscene.geometry.torch_ops import fb_consistency, inside_image, warp
-from effiscene.losses.photometric import LAMBDA_RHO_PAPER, census_error, fill_outside, masked_mean, photometric_error
+from effiscene.losses.photometric import LAMBDA_RHO_PAPER, census_error, fill_outside, masked_mean, photometric_distance
 from effiscene.losses.smoothness import edge_aware_smoothness
 
 __all__ = ["flow_photometric_loss", "sequence_weights", "flow_losses", "occlusion_masks", "noc_mask"]
@@ -99,7 +99,7 @@ def flow_photometric_loss(
         raise ValueError(f"source {tuple(source.shape)} and target {tuple(target.shape)} differ")
     warped, inside = warp(source, flow)
     warped = fill_outside(warped, target, inside)
-    err = census_error(target, warped) if census else photometric_error(target, warped, lambda_rho)
+    err = census_error(target, warped) if census else photometric_distance(target, warped, lambda_rho)
     m = inside if mask is None else inside * mask
     return masked_mean(err, m)
 

@@ -1,4 +1,4 @@
-"""Photometric error ρ: L1 + SSIM (paper §3.3, DESIGN §3), and census.
+"""Photometric distance ρ: L1 + SSIM (paper §3.3, docs/DESIGN.md §3), and census.
 
 ``ρ(a, b) = λρ·|a − b|₁ + (1 − λρ)·(1 − SSIM(a, b))/2``, averaged over the
 colour channels, per pixel. The paper's default is λρ = 0.003 (almost pure
@@ -22,7 +22,7 @@ __all__ = [
     "LAMBDA_RHO_PAPER",
     "LAMBDA_RHO_PEERS",
     "ssim",
-    "photometric_error",
+    "photometric_distance",
     "census_error",
     "masked_mean",
     "fill_outside",
@@ -68,8 +68,9 @@ def ssim(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return num / den
 
 
-def photometric_error(a: torch.Tensor, b: torch.Tensor, lambda_rho: float = LAMBDA_RHO_PAPER) -> torch.Tensor:
-    """ρ(a, b) = λρ·L1 + (1 − λρ)·(1 − SSIM)/2, mean over channels.
+def photometric_distance(a: torch.Tensor, b: torch.Tensor, lambda_rho: float = LAMBDA_RHO_PAPER) -> torch.Tensor:
+    """ρ(a, b) = λρ·L1 + (1 − λρ)·(1 − SSIM)/2, mean over channels: the loss term of
+    the paper (not the luma check of :mod:`effiscene.rfm.evidence`).
 
     Args:
         a, b: ``(B, C, H, W)`` images in [0, 1] (target and warped source).

@@ -27,7 +27,7 @@ from __future__ import annotations
 import torch
 
 from effiscene.geometry.torch_ops import inside_image, warp
-from effiscene.losses.photometric import LAMBDA_RHO_PAPER, fill_outside, photometric_error
+from effiscene.losses.photometric import LAMBDA_RHO_PAPER, fill_outside, photometric_distance
 
 __all__ = ["rigid_photometric_loss", "boundary_loss", "uncover_region", "uncover_loss"]
 
@@ -70,7 +70,7 @@ def rigid_photometric_loss(
     if valid is not None:
         _check_map(valid, "valid", B, H, W)
         v = v * valid
-    err = photometric_error(img1, warped, lambda_rho)
+    err = photometric_distance(img1, warped, lambda_rho)
     if weight is not None:
         _check_map(weight, "weight", B, H, W)
         err = err * weight

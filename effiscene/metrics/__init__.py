@@ -1,7 +1,7 @@
 """Evaluation metrics (numpy only): flow, depth, segmentation, pose, odometry.
 
 Each accumulator has ``.add(...)`` per image and ``.result() -> dict`` with
-exactly the keys of DESIGN.md §6; see each module for its protocol.
+exactly the keys of docs/DESIGN.md §6; see each module for its protocol.
 ``effiscene.metrics.scoring`` scores a prediction folder against a dataset.
 """
 

@@ -1,6 +1,6 @@
 """Depth metrics (Eigen et al.) and KITTI's disparity outlier rate D1-all.
 
-Protocol (DESIGN.md §4): stereo is metric, so there is **no median
+Protocol (docs/DESIGN.md §4): stereo is metric, so there is **no median
 scaling**. On the GT-valid pixels (``valid & gt_depth > 0`` and finite), both
 the prediction and the GT are clamped to ``[1e-3, 80]`` m (a non-finite
 prediction counts as 80 m when +∞, else 1e-3 m), then, per image:

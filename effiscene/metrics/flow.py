@@ -1,6 +1,6 @@
 """Optical-flow metrics: end-point error on KITTI's pixel sets and Fl-all.
 
-Protocol (DESIGN.md §4, KITTI 2015 devkit):
+Protocol (docs/DESIGN.md §4, KITTI 2015 devkit):
 
 - **EPE** ``‖pred − gt‖₂`` in pixels. For each pixel set the EPE is the mean
   over that set's valid pixels *of one image*, and these per-image means are
@@ -218,7 +218,7 @@ class FlowAccumulator:
         self.n += 1
 
     def result(self) -> dict[str, Any]:
-        """The metrics so far: keys of DESIGN.md §6 (``None`` for empty sets).
+        """The metrics so far: keys of docs/DESIGN.md §6 (``None`` for empty sets).
 
         ``epe_*`` in pixels (mean of per-image means), ``fl_all`` pooled
         percent, ``fl_all_per_image`` mean of per-image percents.

@@ -1,6 +1,6 @@
 """Odometry: absolute trajectory error on 5-frame snippets (SfMLearner).
 
-Protocol (DESIGN.md §4; Zhou et al. 2017, ``compute_ate``): the trajectories
+Protocol (docs/DESIGN.md §4; Zhou et al. 2017, ``compute_ate``): the trajectories
 are camera-to-world poses ``T_w_k`` of the left camera for frames
 ``0 … N−1`` (KITTI ``poses/SS.txt`` convention). For every window of 5
 consecutive frames ``i … i+4`` (``N − 4`` snippets, stride 1):

@@ -25,7 +25,7 @@ scored on every pixel (``obj_map`` is dense: 0 = static). Pose is scored
 when the dataset carries ``pose/`` (synthetic scenes) and the prediction
 does. The protocols are in the ``effiscene.metrics`` modules.
 
-The result has exactly DESIGN.md §6's keys: ``n`` and the sections
+The result has exactly docs/DESIGN.md §6's keys: ``n`` and the sections
 ``flow``, ``flow_optical``, ``flow_rigid``, ``depth``, ``seg``, ``pose``
 (absent when not computed).
 """
@@ -128,7 +128,7 @@ def score_kitti2015(
     Returns:
         ``{"n": N, "flow": {...}, "flow_optical": {...}, "flow_rigid": {...},
         "depth": {...}, "seg": {...}, "pose": {...}}`` with the sections whose
-        predictions exist (DESIGN.md §6 keys; ``None`` for an empty pixel set).
+        predictions exist (docs/DESIGN.md §6 keys; ``None`` for an empty pixel set).
 
     Raises:
         InputError: no prediction folder, a missing prediction file or no

@@ -1,6 +1,6 @@
 """Motion-segmentation metrics (two classes: static = 0, moving = 1).
 
-Protocol (DESIGN.md §4): GT moving = ``obj_map > 0``; prediction moving =
+Protocol (docs/DESIGN.md §4): GT moving = ``obj_map > 0``; prediction moving =
 ``S > 0.5`` at full resolution. Per image, on the ``valid`` pixels (all pixels
 when ``valid`` is None), with ``n_ij`` = pixels of GT class i predicted as j,
 ``t_i = Σ_j n_ij`` and C = the classes present in the GT (``t_i > 0``):

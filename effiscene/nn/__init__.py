@@ -1,7 +1,8 @@
 """effiscene.nn — the torch networks.
 
 - :class:`FlowCNN` (RAFT-style, :mod:`.flow_raft`, :class:`RAFTConfig` presets
-  ``small`` / ``full``) and :class:`PWCFlowCNN` (:mod:`.flow_pwc`), both with
+  ``small`` / ``full``), :class:`PWCFlowCNN` (:mod:`.flow_pwc`) and
+  :class:`FastFlowCNN` (CPU-shaped, :mod:`.flow_fast`), all with
   ``size_divisor``, ``forward(image1, image2) -> (B, 2, H, W)`` and
   ``forward_train(image1, image2, iters=None) -> list[Tensor]``;
 - :class:`DepthCNN` (:mod:`.depth_pwc`) and :class:`VolumeDepthCNN`
@@ -20,6 +21,7 @@ from .common import count_parameters, pad_to, unpad
 from .depth_pwc import DepthCNN, DepthConfig
 from .depth_volume import VolumeDepthCNN, VolumeDepthConfig
 from .factory import build_depth_net, build_flow_net, build_pose_net, build_rfm, flow_config
+from .flow_fast import FastFlowCNN, FastFlowConfig
 from .flow_pwc import PWCConfig, PWCFlowCNN
 from .flow_raft import FlowCNN, RAFTConfig
 from .posenet import PoseNet, pose_vec_to_mat
@@ -30,6 +32,8 @@ __all__ = [
     "RAFTConfig",
     "PWCFlowCNN",
     "PWCConfig",
+    "FastFlowCNN",
+    "FastFlowConfig",
     "DepthCNN",
     "DepthConfig",
     "VolumeDepthCNN",

@@ -1,7 +1,7 @@
 """Building blocks shared by effiscene's networks.
 
-Everything here is written for a fast onnxruntime export as well as for
-training (see ``../shared/CPU_NOTES.md``):
+Everything here is written for a fast onnxruntime export on a CPU as well as
+for training:
 
 - convolutions are plain ``Conv2d`` + ``ReLU``/``LeakyReLU`` (fused by
   onnxruntime, friendly to static int8 quantisation);
@@ -20,7 +20,7 @@ Public names: :func:`conv`, :class:`ResidualBlock`, :func:`make_norm`,
 :func:`pad_to`, :func:`unpad`, :func:`check_divisible`, :func:`check_pair`,
 :func:`coords_x`, :func:`coords_y`, :func:`coords_grid`,
 :func:`bilinear_sample`, :func:`linear_sample_x`, :func:`shift_stack`,
-:func:`local_correlation`, :func:`correlation_1d`,
+:func:`local_correlation`, :func:`local_correlation_band`, :func:`correlation_1d`,
 :func:`upsample_bilinear`, :func:`count_parameters`.
 """
 
@@ -51,6 +51,7 @@ __all__ = [
     "FlowNetBase",
     "quantization_exclude",
     "correlation_1d_band",
+    "local_correlation_band",
     "stereo_both",
 ]
 
@@ -319,6 +320,41 @@ def local_correlation(f1: Tensor, f2: Tensor, radius: int) -> Tensor:
             views.append(rows[..., dx : (xe if xe != 0 else None)])
         out.append((a * torch.stack(views, dim=2)).sum(dim=1))  # (B, 2r+1, H, W)
     return torch.cat(out, dim=1)
+
+
+def local_correlation_band(f1: Tensor, f2: Tensor, radius: int, channels_last: bool = False) -> Tensor:
+    """:func:`local_correlation` (same numbers up to float rounding) by one MatMul per row offset.
+
+    ``f1, f2 (B, C, H, W)`` → ``(B, (2r+1)², H, W)`` (``channels_last``:
+    ``(B, H, W, (2r+1)²)``, the layout it is computed in), channel order (dy, dx),
+    ``mean_c f1[c, y, x] · f2[c, y + dy, x + dx]``, zeros outside. For each dy
+    the all-pairs products of image rows, ``A[x, x'] = f1(y, x)·f2(y + dy, x')``
+    ``(B, H, W, W)``, then the band ``x' = x + dx`` is cut out by the skew trick
+    of :func:`correlation_1d_band` (pad each row of A by r on both sides, the
+    flat rows by W at the end, view as ``(W, W + 2r + 1)``: columns ``0..2r``
+    hold ``dx = −r..r``) — pads, reshapes and slices, no gather. The
+    stacked-views version spends its time in broadcast Mul and ReduceSum over
+    a non-innermost axis: in onnxruntime (2 threads, loaded machine) 17 vs
+    6.7 ms for r = 2, C = 64 at 32×104, and 29 vs 3 ms for r = 4, C = 96 at
+    16×52, though it multiplies W/(2r+1) times more pairs.
+    """
+    if f1.dim() != 4 or f1.shape != f2.shape:
+        raise ValueError(f"local_correlation_band: expected two equal (B, C, H, W), got {tuple(f1.shape)}, {tuple(f2.shape)}")
+    B, C, H, W = f1.shape
+    r = int(radius)
+    k = 2 * r + 1
+    L = W + 2 * r
+    a = f1.permute(0, 2, 3, 1) * (1.0 / C)  # (B, H, W, C)
+    fp = F.pad(f2, (0, 0, r, r))  # rows y − r .. y + r exist for every y
+    out = []
+    for dy in range(k):
+        ye = dy - 2 * r
+        rows = fp[:, :, dy : (ye if ye != 0 else None)]  # (B, C, H, W)
+        A = torch.matmul(a, rows.permute(0, 2, 1, 3))  # (B, H, W, W)
+        P = F.pad(F.pad(A, (r, r)).reshape(B, H, W * L), (0, W))
+        out.append(P.reshape(B, H, W, L + 1)[..., :k])  # (B, H, W, 2r+1), dx = −r..r
+    out = torch.cat(out, dim=3)
+    return out if channels_last else out.permute(0, 3, 1, 2)
 
 
 def correlation_1d(fl: Tensor, fr: Tensor, disparities: list[int]) -> Tensor:

@@ -39,15 +39,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .common import (
-    check_divisible,
-    check_pair,
     coords_x,
     correlation_1d,
     linear_sample_x,
     stereo_both,
     upsample_bilinear,
 )
-from .flow_pwc import ContextNetwork, FeaturePyramid, FlowEstimator
+from .flow_pwc import ContextNetwork, FeaturePyramid, FlowEstimator, coarse_to_fine, pyramid_pairs
 
 __all__ = ["DepthConfig", "PRESETS", "DepthCNN"]
 
@@ -60,21 +58,14 @@ class DepthConfig:
     estimated (2 = 1/4); ``coarse_disp``: largest disparity searched at the
     coarsest level, in that level's pixels (8 at 1/32 = 256 input pixels);
     ``search_radius``: ± residual search at finer levels; ``update``: how a level's
-    residual is applied, ``"softplus"`` (``softplus(d + Δ)`` at every level: the first
-    round's networks) or ``"linear"`` (``d + Δ``; only the output goes through the
-    softplus, at 1/4 resolution where the disparities are 0.5–6 level pixels).
-    ``softplus`` is at least 0.69 level pixels (22 input pixels at 1/32) and its
-    gradient vanishes below that, so small (far) disparities could only be reached
-    through saturated units: trained DepthCNNs stalled at a photometric loss 7× the
-    ground truth's; ``linear`` has a unit gradient through the levels. (A sharp
-    softplus(β = 20) on the output too killed a network started from softplus
-    weights: every output went to 0 in 10 steps.) ``corr``: the cost volume,
-    ``"mean"`` (mean over channels of fl·fr: the first round's) or ``"cosine"``
-    (features L2-normalised over channels first, so costs lie in [−1, 1]). With
-    ``"mean"`` the trained first-round net's costs varied across disparities by a
-    standard deviation of only 0.0004–0.014 at 1/4–1/16 against features of
-    0.04–0.16, and it ignored the right image: right = left changed its disparity
-    by 0.01 px on average (``models/README.md``).
+    residual is applied, ``"softplus"`` (``softplus(d + Δ)`` at every level) or
+    ``"linear"`` (``d + Δ``; only the output goes through the softplus). ``softplus``
+    is at least 0.69 level pixels and its gradient vanishes below that, so small (far)
+    disparities are reached only through saturated units; ``linear`` keeps a unit
+    gradient through the levels. ``corr``: the cost volume, ``"mean"`` (mean over
+    channels of fl·fr) or ``"cosine"`` (features L2-normalised first, so costs lie in
+    [−1, 1] whatever the features' scale). The defaults are the PWC DepthCNN of the
+    first shipped models; models/README.md gives what each variant measured.
 
     Channel counts are chosen so every convolution's input is a multiple of 4
     (``coarse_disp + 1 + C + 1`` and ``2·search_radius + 1 + C + 1`` with C a
@@ -124,11 +115,9 @@ class DepthCNN(nn.Module):
         cfg = config or DepthConfig.small()
         self.config = cfg
         n = len(cfg.pyramid)
-        if not 1 <= cfg.out_level <= n:
-            raise ValueError(f"DepthCNN: out_level {cfg.out_level} outside 1..{n}")
+        self.levels = coarse_to_fine("DepthCNN", n, cfg.out_level)
         self.size_divisor = 2**n
         self.pyramid = FeaturePyramid(cfg.pyramid)
-        self.levels = list(range(n, cfg.out_level - 1, -1))
         self.coarse_disps = list(range(0, cfg.coarse_disp + 1))
         self.fine_disps = list(range(-cfg.search_radius, cfg.search_radius + 1))
         ests = []
@@ -141,10 +130,7 @@ class DepthCNN(nn.Module):
         self.context = ContextNetwork(self.estimators[-1].out_channels, cfg.context, cfg.context_dilations, out=1)
 
     def _levels(self, left: Tensor, right: Tensor) -> list[Tensor]:
-        check_pair("DepthCNN", left, right)
-        check_divisible("DepthCNN", left, self.size_divisor)
-        x = torch.cat([left, right], dim=0) * 2.0 - 1.0
-        feats = [torch.chunk(f, 2, dim=0) for f in self.pyramid(x)]
+        feats = pyramid_pairs("DepthCNN", self.pyramid, left, right, self.size_divisor)
         disps: list[Tensor] = []
         disp = None
         feat = None

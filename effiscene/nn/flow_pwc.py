@@ -144,6 +144,25 @@ class ContextNetwork(nn.Module):
         return self.net(x)
 
 
+def coarse_to_fine(name: str, n_levels: int, out_level: int) -> list[int]:
+    """The pyramid levels a PWC-style network estimates, coarsest first: ``n_levels .. out_level``."""
+    if not 1 <= out_level <= n_levels:
+        raise ValueError(f"{name}: out_level {out_level} outside 1..{n_levels}")
+    return list(range(n_levels, out_level - 1, -1))
+
+
+def pyramid_pairs(name: str, pyramid: nn.Module, a: Tensor, b: Tensor, divisor: int) -> list[tuple[Tensor, Tensor]]:
+    """Both images through one shared feature pyramid in one batch: ``(features of a, of b)`` per level.
+
+    Inputs are RGB in [0, 1], checked to be a same-shape pair with sides that are
+    multiples of ``divisor``; the pyramid sees them in [-1, 1].
+    """
+    check_pair(name, a, b)
+    check_divisible(name, a, divisor)
+    x = torch.cat([a, b], dim=0) * 2.0 - 1.0
+    return [torch.chunk(f, 2, dim=0) for f in pyramid(x)]
+
+
 class PWCFlowCNN(FlowNetBase):
     """PWC-Net-style FlowCNN; see the module docstring for the interface."""
 
@@ -152,24 +171,19 @@ class PWCFlowCNN(FlowNetBase):
         cfg = config or PWCConfig.small()
         self.config = cfg
         n_levels = len(cfg.pyramid)
-        if not 1 <= cfg.out_level <= n_levels:
-            raise ValueError(f"PWCFlowCNN: out_level {cfg.out_level} outside 1..{n_levels}")
+        # estimators for levels L..out_level, coarsest first
+        self.levels = coarse_to_fine("PWCFlowCNN", n_levels, cfg.out_level)
         self.size_divisor = 2**n_levels
         self.iters = 1  # no recurrence; kept so every FlowCNN reports an iteration count
         self.pyramid = pyramid or FeaturePyramid(cfg.pyramid)
         nd = (2 * cfg.search_radius + 1) ** 2
-        # estimators for levels L..out_level, coarsest first
-        self.levels = list(range(n_levels, cfg.out_level - 1, -1))
         self.estimators = nn.ModuleList(
             [FlowEstimator(nd + cfg.pyramid[lvl - 1] + 2, cfg.estimator) for lvl in self.levels]
         )
         self.context = ContextNetwork(self.estimators[-1].out_channels + 2, cfg.context, cfg.context_dilations)
 
     def _levels(self, image1: Tensor, image2: Tensor) -> list[Tensor]:
-        check_pair("PWCFlowCNN", image1, image2)
-        check_divisible("PWCFlowCNN", image1, self.size_divisor)
-        x = torch.cat([image1, image2], dim=0) * 2.0 - 1.0
-        feats = [torch.chunk(f, 2, dim=0) for f in self.pyramid(x)]
+        feats = pyramid_pairs("PWCFlowCNN", self.pyramid, image1, image2, self.size_divisor)
         flows: list[Tensor] = []
         flow = None
         feat = None

@@ -1,4 +1,4 @@
-"""RfM layer: Rigidity from Motion as an ``nn.Module`` (paper §3.2, DESIGN §3).
+"""RfM layer: Rigidity from Motion as an ``nn.Module`` (paper §3.2, docs/DESIGN.md §3).
 
 Interface:
 
@@ -7,7 +7,7 @@ Interface:
   is what gets exported to ONNX (input ``hist``, output ``g``); its state-dict
   names (``0.weight`` …) are the ones :class:`effiscene.rfm.numpy_ops.BoundaryMLP`
   reads.
-- ``RfMLayer(alpha=20.0, q=0.5, floor_px=0.5, bins=100)``;
+- ``RfMLayer(alpha, q, floor_px, bins)`` (defaults: :mod:`effiscene.rfm.constants`);
   ``forward(flow_o, flow_r, valid) -> (M_R (B, 1, H, W), g (B, 1), C_F (B, 1, H, W))``
   with ``flow_o, flow_r (B, 2, H, W)`` (pixels) and ``valid (B, 1, H, W)``
   (where the rigid flow is defined; ``None`` = everywhere):
@@ -18,7 +18,8 @@ Interface:
   :mod:`effiscene.rfm.torch_ops`. M_R = 1 means static.
   With ``evidence`` (``torch_ops.motion_evidence``; see :mod:`effiscene.rfm.evidence`)
   only pixels where F^o is evidence of motion enter C_F's statistics; the others
-  are static (M_R = 1) and fuse to F^r.
+  are static (M_R = 1) and fuse to F^r. The runtime's whole stage, with the same
+  masks, is :func:`effiscene.rfm.torch_ops.rfm_fuse` / ``numpy_ops.rfm_fuse``.
 - ``fuse(M_R, flow_r, flow_o)``: the fused flow ``M_R·F^r + (1 − M_R)·F^o``.
 """
 
@@ -27,15 +28,15 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
-__all__ = ["BoundaryNet", "RfMLayer", "N_BINS"]
+from effiscene.rfm.constants import ALPHA, BOUNDARY_HIDDEN, EVIDENCE_DELTA, FLOOR_PX, N_BINS, RESIDUAL_Q
 
-N_BINS = 100
+__all__ = ["BoundaryNet", "RfMLayer", "N_BINS"]
 
 
 class BoundaryNet(nn.Sequential):
     """The learned boundary g: ``hist (B, 100) -> g (B, 1)``; 3,265 parameters."""
 
-    def __init__(self, bins: int = N_BINS, hidden: int = 32) -> None:
+    def __init__(self, bins: int = N_BINS, hidden: int = BOUNDARY_HIDDEN) -> None:
         super().__init__(nn.Linear(bins, hidden), nn.ReLU(), nn.Linear(hidden, 1), nn.Sigmoid())
         self.bins = bins
 
@@ -50,12 +51,12 @@ class RfMLayer(nn.Module):
 
     def __init__(
         self,
-        alpha: float = 20.0,
-        q: float = 0.5,
-        floor_px: float = 0.5,
+        alpha: float = ALPHA,
+        q: float = RESIDUAL_Q,
+        floor_px: float = FLOOR_PX,
         bins: int = N_BINS,
         evidence_tau: float = 0.0,
-        evidence_delta: float = 0.01,
+        evidence_delta: float = EVIDENCE_DELTA,
     ) -> None:
         super().__init__()
         #: the motion-evidence rule the layer is trained with (tau 0 = off); the caller
@@ -78,16 +79,16 @@ class RfMLayer(nn.Module):
         exactly, so the fusion takes F^r there (the runtime's ``rfm_fuse(evidence=)``)."""
         from effiscene.rfm import torch_ops
 
-        stats = valid
-        if evidence is not None:
-            ev = (evidence > 0.5).to(flow_o.dtype)
-            stats = ev if valid is None else (valid > 0.5).to(flow_o.dtype) * ev
+        if evidence is None:  # the paper's layer; a soft valid weights the histogram
+            stats, rigid_only = valid, None
+        else:
+            stats, rigid_only = torch_ops.statistics_masks(valid, evidence, flow_o[:, :1])
+            stats = stats.to(flow_o.dtype)
         C = torch_ops.residual_map(flow_o, flow_r, stats, q=self.q, floor_px=self.floor_px)
         h = torch_ops.soft_histogram(C, stats, bins=self.bins)
         g = self.boundary(h)
         M = torch_ops.rigid_map(C, g, alpha=self.alpha)
-        if evidence is not None:
-            rigid_only = (stats < 0.5) if valid is None else ((valid > 0.5) & (stats < 0.5))
+        if rigid_only is not None:
             M = torch.where(rigid_only, torch.ones_like(M), M)
         return M, g, C
 

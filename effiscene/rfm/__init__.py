@@ -1,14 +1,14 @@
 """Rigidity-from-Motion math (numpy, torch-free).
 
 The torch twins live in :mod:`effiscene.rfm.torch_ops` and must be imported
-explicitly (this package never imports torch).
+explicitly (this package never imports torch); the constants in
+:mod:`effiscene.rfm.constants`.
 """
 
+from .constants import N_BINS
 from .numpy_ops import (
-    N_BINS,
     BoundaryMLP,
     RfmResult,
-    RfmWorkspace,
     fuse,
     otsu_boundary,
     residual_map,
@@ -24,7 +24,6 @@ __all__ = [
     "fuse",
     "rfm_fuse",
     "RfmResult",
-    "RfmWorkspace",
     "otsu_boundary",
     "BoundaryMLP",
     "N_BINS",

@@ -1,17 +1,21 @@
-"""Rigidity-from-Motion math in torch (training; differentiable twins of numpy_ops).
+"""Rigidity-from-Motion math in torch: the differentiable twins of :mod:`effiscene.rfm.numpy_ops`
+and :mod:`effiscene.rfm.evidence`, for training.
 
-Shapes: flows ``(B, 2, H, W)``, maps ``(B, 1, H, W)``, histograms ``(B, bins)``,
-boundary ``g`` a float, a 0-d tensor, ``(B,)`` or ``(B, 1)``. Same formulas as
-:mod:`effiscene.rfm.numpy_ops` (tests check they agree).
+Same names, formulas and defaults (:mod:`effiscene.rfm.constants`) as the numpy
+functions, on tensors: flows ``(B, 2, H, W)``, maps ``(B, 1, H, W)``, histograms
+``(B, bins)``, boundary ``g`` a float, a 0-d tensor, ``(B,)`` or ``(B, 1)``.
+tests/test_rfm.py checks that each pair agrees.
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["residual_map", "soft_histogram", "rigid_map", "fuse", "photometric_error", "motion_evidence", "N_BINS"]
+from .constants import ALPHA, EVIDENCE_DELTA, EVIDENCE_TAU, FLOOR_PX, N_BINS, RESIDUAL_Q
+from .numpy_ops import RfmResult
 
-N_BINS = 100
+__all__ = ["residual_map", "soft_histogram", "rigid_map", "fuse", "rfm_fuse", "statistics_masks",
+           "luma_warp_error", "motion_evidence", "N_BINS"]
 
 
 def _check(t, name: str, channels: int) -> None:
@@ -31,79 +35,52 @@ def _valid(valid, like: torch.Tensor) -> torch.Tensor:
     return valid.to(like.dtype)
 
 
-def residual_map(
-    flow_o: torch.Tensor,
-    flow_r: torch.Tensor,
-    valid: torch.Tensor | None = None,
-    q: float = 0.5,
-    floor_px: float = 0.5,
-) -> torch.Tensor:
-    """``C_F = r / (r + s)``, ``r = ‖F^o − F^r‖₂``, ``s = max(quantile_q(r over valid), floor_px)``; 0 where invalid.
+def residual_map(flow_o, flow_r, valid=None, q: float = RESIDUAL_Q, floor_px: float = FLOOR_PX) -> torch.Tensor:
+    """``C_F = r / (r + s)``, ``r = ‖F^o − F^r‖₂``, ``s = max(quantile_q(r over valid), floor_px)``,
+    ``(B, 1, H, W)``; 0 where invalid (``valid`` > 0.5 counts) or the residual is not finite.
 
-    The residual in units of the image's typical residual (q = 0.5: the
-    median), saturating into [0, 1) and differentiable everywhere; C_F = 0.5
-    where r = s. See :func:`effiscene.rfm.numpy_ops.residual_map` for why
-    (a 99th-percentile normaliser lets one fast mover push the slower ones
-    below a fixed boundary).
-
-    Args:
-        flow_o, flow_r: ``(B, 2, H, W)`` optical and rigid flow.
-        valid: optional ``(B, 1, H, W)`` mask (bool or 0/1 float; > 0.5 counts
-            as valid for the quantile).
-        q, floor_px: scale quantile and floor (pixels), as in numpy.
-
-    Returns:
-        ``(B, 1, H, W)`` C_F in [0, 1); differentiable w.r.t. both flows, also
-        through the per-image quantile s (``torch.quantile`` passes gradients to
-        the one or two order statistics it interpolates; where the floor is
-        active s is a constant).
+    Why this normaliser: :func:`effiscene.rfm.numpy_ops.residual_map`. Differentiable
+    w.r.t. both flows, also through the per-image quantile s (``torch.quantile`` passes
+    gradients to the order statistics it interpolates; where the floor is active s is
+    a constant).
     """
     _check(flow_o, "flow_o", 2)
     _check(flow_r, "flow_r", 2)
     if flow_o.shape != flow_r.shape:
         raise ValueError(f"flow_o {tuple(flow_o.shape)} and flow_r {tuple(flow_r.shape)} must have the same shape")
-    if not 0.0 <= q <= 1.0 or floor_px <= 0:
+    if not 0.0 <= q <= 1.0 or not floor_px > 0:
         raise ValueError(f"need 0 <= q <= 1 and floor_px > 0, got q={q}, floor_px={floor_px}")
     # vector_norm's backward is 0 (not NaN) where the residual is exactly 0.
     r = torch.linalg.vector_norm(flow_o - flow_r, dim=1, keepdim=True)
-    v = _valid(valid, r)
-    vb = v > 0.5
-    B = r.shape[0]
+    fin = torch.isfinite(r)
+    r = torch.where(fin, r, torch.zeros_like(r))
+    vb = (_valid(valid, r) > 0.5) & fin
     scales = []
-    for b in range(B):  # per-image quantile over a varying number of valid pixels
+    for b in range(r.shape[0]):  # per-image quantile over a varying number of valid pixels
         rb = r[b][vb[b]]
         s = torch.quantile(rb, q) if rb.numel() > 0 else r.new_tensor(0.0)
         scales.append(torch.clamp(s, min=floor_px))
-    scale = torch.stack(scales).view(B, 1, 1, 1)
+    scale = torch.stack(scales).view(-1, 1, 1, 1)
     return r / (r + scale) * vb.to(r.dtype)
 
 
-def soft_histogram(C: torch.Tensor, valid: torch.Tensor | None = None, bins: int = N_BINS) -> torch.Tensor:
-    """Differentiable linear-kernel histogram of C over [0, 1], each row summing to 1.
+def soft_histogram(C: torch.Tensor, valid=None, bins: int = N_BINS) -> torch.Tensor:
+    """Linear-kernel histogram of C over [0, 1], ``(B, bins)``, each row summing to 1.
 
-    Bin centres ``k / (bins − 1)``; each value (clipped to [0, 1]) splits its
-    weight linearly between its two neighbouring centres (scatter-add, so
-    memory is O(B·H·W), not O(B·H·W·bins)). A soft ``valid`` weights pixels.
-    Rows with no valid pixel put all mass in bin 0.
-
-    Args:
-        C: ``(B, 1, H, W)``.
-        valid: optional ``(B, 1, H, W)`` mask / weights.
-        bins: number of bins (>= 2).
-
-    Returns:
-        ``(B, bins)`` histogram, differentiable w.r.t. C.
+    As :func:`effiscene.rfm.numpy_ops.soft_histogram` (a soft ``valid`` weights pixels;
+    non-finite values count as invalid; a row without valid pixels is all in bin 0),
+    by scatter-add: memory O(B·H·W), differentiable w.r.t. C.
     """
     _check(C, "C", 1)
     bins = int(bins)
     if bins < 2:
         raise ValueError(f"bins must be >= 2, got {bins}")
-    B = C.shape[0]
-    w = _valid(valid, C).flatten(1)
-    x = torch.clamp(C.flatten(1), 0.0, 1.0) * (bins - 1)
+    fin = torch.isfinite(C).flatten(1)
+    w = _valid(valid, C).flatten(1) * fin.to(C.dtype)
+    x = torch.where(fin, torch.clamp(C.flatten(1), 0.0, 1.0), torch.zeros_like(w)) * (bins - 1)
     i0 = torch.clamp(torch.floor(x.detach()), max=bins - 2).long()
     frac = x - i0.to(x.dtype)
-    h = torch.zeros(B, bins, dtype=C.dtype, device=C.device)
+    h = torch.zeros(C.shape[0], bins, dtype=C.dtype, device=C.device)
     h = h.scatter_add(1, i0, (1.0 - frac) * w).scatter_add(1, i0 + 1, frac * w)
     n = w.sum(1, keepdim=True)
     empty = n <= 0
@@ -123,14 +100,10 @@ def _g_b(g, C: torch.Tensor) -> torch.Tensor:
     raise ValueError(f"g must be a scalar, ({B},) or ({B}, 1), got {tuple(g.shape)}")
 
 
-def rigid_map(C: torch.Tensor, g, alpha: float = 20.0) -> torch.Tensor:
-    """``M_R = 1 − sigmoid(alpha·(C − g))``; C ``(B, 1, H, W)``, g scalar / ``(B,)`` / ``(B, 1)``.
-
-    Returns ``(B, 1, H, W)`` in [0, 1], differentiable w.r.t. C and g.
-    """
+def rigid_map(C: torch.Tensor, g, alpha: float = ALPHA) -> torch.Tensor:
+    """``M_R = 1 − sigmoid(alpha·(C − g))``, ``(B, 1, H, W)`` in [0, 1], differentiable w.r.t. C and g."""
     _check(C, "C", 1)
-    # 1 − sigmoid(z) == sigmoid(−z), without cancellation.
-    return torch.sigmoid(alpha * (_g_b(g, C) - C))
+    return torch.sigmoid(alpha * (_g_b(g, C) - C))  # = 1 − sigmoid(z), without cancellation
 
 
 def fuse(M_R: torch.Tensor, flow_r: torch.Tensor, flow_o: torch.Tensor) -> torch.Tensor:
@@ -145,6 +118,49 @@ def fuse(M_R: torch.Tensor, flow_r: torch.Tensor, flow_o: torch.Tensor) -> torch
     return M_R * flow_r + (1.0 - M_R) * flow_o
 
 
+def statistics_masks(valid, evidence, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """``(stats, rigid_only)`` bool ``(B, 1, H, W)``: the pixels whose residual counts
+    (``valid & evidence``) and the valid ones left static for want of evidence (None
+    without ``evidence``), as in :func:`effiscene.rfm.numpy_ops.rfm_fuse`."""
+    v = _valid(valid, like) > 0.5
+    if evidence is None:
+        return v, None
+    ev = _valid(evidence, like) > 0.5
+    return v & ev, v & ~ev
+
+
+def rfm_fuse(
+    flow_o: torch.Tensor,
+    flow_r: torch.Tensor,
+    valid: torch.Tensor | None = None,
+    boundary=None,
+    *,
+    g=None,
+    alpha: float = ALPHA,
+    q: float = RESIDUAL_Q,
+    floor_px: float = FLOOR_PX,
+    bins: int = N_BINS,
+    evidence: torch.Tensor | None = None,
+) -> RfmResult:
+    """The twin of :func:`effiscene.rfm.numpy_ops.rfm_fuse` (the runtime's RfM + fusion):
+    ``RfmResult(C, hist (B, bins), g, M_R, fused)``; M_R = 1 outside the statistics
+    pixels, F = F^r where only the rigid flow counts and F^o where F^r is undefined.
+    ``boundary``: ``hist → g`` (e.g. ``effiscene.nn.rfm.BoundaryNet``), or pass ``g``."""
+    if (boundary is None) == (g is None):
+        raise ValueError("pass exactly one of boundary (hist -> g) and g")
+    _check(flow_r, "flow_r", 2)
+    stats, rigid_only = statistics_masks(valid, evidence, flow_r[:, :1])
+    s = stats.to(flow_o.dtype)
+    C = residual_map(flow_o, flow_r, s, q=q, floor_px=floor_px)
+    hist = soft_histogram(C, s, bins=bins)
+    g = boundary(hist) if g is None else g
+    M = torch.where(stats, rigid_map(C, g, alpha), torch.ones_like(C))
+    defined = _valid(valid, C) > 0.5
+    w = torch.where(stats, M, defined.to(C.dtype))
+    fused = fuse(w, torch.where(defined, flow_r, flow_o), flow_o)
+    return RfmResult(C, hist, g, M, fused)
+
+
 def _luma(img: torch.Tensor) -> torch.Tensor:
     """``(B, 1, H, W)`` luma 0.299 R + 0.587 G + 0.114 B of ``(B, 3, H, W)`` RGB (OpenCV's weights)."""
     if img.dim() != 4 or img.shape[1] not in (1, 3):
@@ -155,10 +171,11 @@ def _luma(img: torch.Tensor) -> torch.Tensor:
     return (img * w).sum(1, keepdim=True)
 
 
-def photometric_error(img1: torch.Tensor, img2: torch.Tensor, flow: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(e, inside)`` ``(B, 1, H, W)``: ``e = |Y_t − Y_t+1(x + F)|`` (luma, bilinear, zero
-    padding) and the 0/1 inside-the-image mask of the target; the twin of
-    :func:`effiscene.rfm.evidence.photometric_error`. No gradient.
+def luma_warp_error(img1: torch.Tensor, img2: torch.Tensor, flow: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(e, inside)`` ``(B, 1, H, W)``, no gradient: ``e = |Y_t − Y_t+1(x + F)|`` (luma,
+    bilinear, zero padding) and the 0/1 inside-the-image mask of the target; a
+    non-finite F has no target (inside 0, e = Y_t). The twin of
+    :func:`effiscene.rfm.evidence.luma_warp_error`.
 
     Args:
         img1, img2: ``(B, 3, H, W)`` images in [0, 1] (t, t+1), or their luma;
@@ -168,30 +185,22 @@ def photometric_error(img1: torch.Tensor, img2: torch.Tensor, flow: torch.Tensor
 
     _check(flow, "flow", 2)
     with torch.no_grad():
-        y1 = _luma(img1.detach().to(flow.dtype))
-        warped, inside = warp(_luma(img2.detach().to(flow.dtype)), flow.detach())
-        e = (warped - y1).abs()
-    return e, inside
+        f = torch.nan_to_num(flow.detach(), nan=-1e6, posinf=-1e6, neginf=-1e6)
+        y1 = _luma(img1.detach().to(f.dtype))
+        warped, inside = warp(_luma(img2.detach().to(f.dtype)), f)
+        return (warped - y1).abs(), inside
 
 
 def motion_evidence(
-    img1: torch.Tensor,
-    img2: torch.Tensor,
-    flow_o: torch.Tensor,
-    flow_r: torch.Tensor,
-    tau: float = 0.03,
-    delta: float = 0.01,
+    img1, img2, flow_o, flow_r, tau: float = EVIDENCE_TAU, delta: float = EVIDENCE_DELTA
 ) -> torch.Tensor:
-    """``(B, 1, H, W)`` 0/1 float, no gradient: where ‖F^o − F^r‖ is evidence of motion.
-
+    """``(B, 1, H, W)`` 0/1 float, no gradient: where ‖F^o − F^r‖ is evidence of motion,
     ``inside_o & e_o < tau & (e_r > e_o + delta or x + F^r outside)``; the twin of
-    :func:`effiscene.rfm.evidence.motion_evidence` (see its module for why).
-    """
+    :func:`effiscene.rfm.evidence.motion_evidence` (see its module for why)."""
     if not tau > 0 or not delta >= 0:
         raise ValueError(f"need tau > 0 and delta >= 0, got tau={tau}, delta={delta}")
-    fr = torch.nan_to_num(flow_r.detach(), nan=-1e6, posinf=-1e6, neginf=-1e6)
     y1, y2 = _luma(img1.detach().to(flow_o.dtype)), _luma(img2.detach().to(flow_o.dtype))
-    e_o, in_o = photometric_error(y1, y2, flow_o)
-    e_r, in_r = photometric_error(y1, y2, fr)
+    e_o, in_o = luma_warp_error(y1, y2, flow_o)
+    e_r, in_r = luma_warp_error(y1, y2, flow_r)
     ok = (in_o > 0.5) & (e_o < tau) & ((e_r > e_o + delta) | (in_r < 0.5))
     return ok.to(flow_o.dtype)

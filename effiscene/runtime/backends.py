@@ -6,7 +6,7 @@ A backend provides, at the *working* resolution:
 - ``disparity(left, right) -> (H, W)`` float32 disparity of ``left`` (pixels, 0 = invalid);
 - ``pose(img_t, img_t1) -> (4, 4)`` float64 ``T_t1_t`` (only when ``has_pose``; the
   −dnn variant);
-- ``boundary(hist (100,)) -> g`` the RfM boundary value in [0, 1];
+- ``boundary(hist (N_BINS,)) -> g`` the RfM boundary value in [0, 1];
 - ``size_divisor``: the working sides must be multiples of it;
 - ``rfm_alpha``, ``rfm_q``, ``rfm_floor_px``: the RfM constants (from the
   rfm_boundary model's metadata when there is one);
@@ -17,10 +17,13 @@ Images are ``(H, W, 3)`` float32 RGB in [0, 1]. Three backends exist:
 ``ClassicalBackend`` (OpenCV DIS + SGBM, in :mod:`effiscene.runtime.classical`)
 and :class:`GroundTruthBackend` (returns given arrays; for tests).
 
-This module also holds the resizing helpers shared by the pipeline: an
+This module also holds the array helpers every backend shares (the torch
+backend of ``effiscene.export.torch_bench`` included): resizing, where an
 image resized from (H, W) to (H', W') with ``cv2.resize`` has
-``sx = W'/W, sy = H'/H``; flow *values* scale by (sx, sy), disparity by sx
-(ARCHITECTURE.md "Array conventions").
+``sx = W'/W, sy = H'/H`` and flow *values* scale by (sx, sy), disparity by sx
+(docs/DESIGN.md §2); padding to the networks' size divisor
+(:func:`pad_to_multiple`); and the NCHW layout of the network inputs
+(:func:`to_nchw`).
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from effiscene.errors import ModelError
+from effiscene.rfm.constants import ALPHA, FLOOR_PX, RESIDUAL_Q
 from effiscene.runtime.models import (
     HIST_BINS,
     LoadedModel,
@@ -42,9 +46,6 @@ from effiscene.runtime.models import (
 )
 
 __all__ = [
-    "DEFAULT_ALPHA",
-    "DEFAULT_RESIDUAL_Q",
-    "DEFAULT_FLOOR_PX",
     "FIXED_G",
     "Backend",
     "OnnxBackend",
@@ -53,13 +54,12 @@ __all__ = [
     "resize_flow",
     "resize_disp",
     "resize_scalar",
+    "zero_invalid_flow",
+    "pad_to_multiple",
+    "to_nchw",
     "lcm",
 ]
 
-#: RfM constants used when no rfm_boundary model declares its own (DESIGN §3).
-DEFAULT_ALPHA = 20.0
-DEFAULT_RESIDUAL_Q = 0.5
-DEFAULT_FLOOR_PX = 0.5
 #: The boundary g used when a backend has no learned boundary model. C_F is
 #: ``r / (r + s)`` with s the image's median residual (at least 0.5 px), so
 #: g = 0.5 calls a pixel moving when its residual exceeds that scale.
@@ -116,7 +116,13 @@ def resize_flow(flow: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     h, w = int(hw[0]), int(hw[1])
     out = resize_image(flow, (h, w))
     if (h, w) != (H, W):
-        out = out * np.array([w / W, h / H], dtype=np.float32)
+        import cv2
+
+        # out * float32([w/W, h/H]) computed by OpenCV: numpy's broadcast over a last axis of 2
+        # runs a 2-element inner loop (3.4 ms at 375x1242, 0.7 ms here). The scale factors are
+        # rounded to float32 first, so every product is the same float32 as numpy's.
+        sx, sy = float(np.float32(w / W)), float(np.float32(h / H))
+        out = cv2.multiply(out, (sx, sy, 0.0, 0.0)).reshape(h, w, 2)
     return out.astype(np.float32, copy=False)
 
 
@@ -142,7 +148,9 @@ def resize_disp(disp: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     den = resize_image(v, (h, w))
     ok = den > 0.5
     out = np.zeros((h, w), dtype=np.float32)
-    out[ok] = num[ok] / den[ok] * np.float32(w / W)
+    # = out[ok] = num[ok] / den[ok] * float32(w / W), without the gathers and scatters
+    np.divide(num, den, out=out, where=ok)
+    np.multiply(out, np.float32(w / W), out=out, where=ok)
     return out
 
 
@@ -154,8 +162,30 @@ def resize_scalar(x: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return resize_image(x, hw)
 
 
-def _pad_to(img: np.ndarray, divisor: int) -> tuple[np.ndarray, tuple[int, int]]:
-    """Pad ``(H, W, C)`` at the bottom/right (edge replicate) to multiples of ``divisor``."""
+def zero_invalid_flow(flow: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Set ``flow[~valid] = 0`` in place and return ``flow`` (same bytes as that indexing).
+
+    A float32 ``(H, W, 2)`` flow is masked as one 8-byte word a pixel (``np.putmask`` on a
+    uint64 view), 3–4× faster than the boolean row assignment at 375×1242; other
+    layouts fall back to the plain assignment.
+    """
+    valid = np.asarray(valid, dtype=bool)
+    if (flow.dtype == np.float32 and flow.ndim == 3 and flow.shape[2] == 2 and flow.flags.c_contiguous
+            and valid.shape == flow.shape[:2]):
+        np.putmask(flow.view(np.uint64).reshape(valid.shape), ~valid, 0)
+    else:
+        flow[~valid] = 0.0
+    return flow
+
+
+def pad_to_multiple(img: np.ndarray, divisor: int) -> tuple[np.ndarray, tuple[int, int]]:
+    """Pad ``(H, W, C)`` at the bottom/right to sides that are multiples of ``divisor``.
+
+    Edge replication, so the padded border looks like image content to a
+    network; crop its output back with the returned ``(H, W)``, the size before
+    padding. Returns ``img`` itself when no padding is needed.
+    """
+    divisor = max(1, int(divisor))
     H, W = img.shape[:2]
     ph = (-H) % divisor
     pw = (-W) % divisor
@@ -164,7 +194,8 @@ def _pad_to(img: np.ndarray, divisor: int) -> tuple[np.ndarray, tuple[int, int]]
     return np.pad(img, ((0, ph), (0, pw), (0, 0)), mode="edge"), (H, W)
 
 
-def _to_nchw(img: np.ndarray) -> np.ndarray:
+def to_nchw(img: np.ndarray) -> np.ndarray:
+    """``(H, W, 3)`` image → contiguous float32 ``(1, 3, H, W)``, the networks' input layout."""
     img = np.asarray(img, dtype=np.float32)
     if img.ndim != 3 or img.shape[2] != 3:
         raise ValueError(f"image must have shape (H, W, 3), got {img.shape}")
@@ -184,12 +215,13 @@ class Backend:
     def __init__(self) -> None:
         self.providers: list[str] = []
         self.models: dict[str, dict[str, Any]] = {}
-        self.rfm_alpha = DEFAULT_ALPHA
-        self.rfm_q = DEFAULT_RESIDUAL_Q
-        self.rfm_floor_px = DEFAULT_FLOOR_PX
+        self.rfm_alpha = ALPHA
+        self.rfm_q = RESIDUAL_Q
+        self.rfm_floor_px = FLOOR_PX
         #: (tau, delta) of the motion-evidence rule (effiscene.rfm.evidence), None = off
         self.rfm_evidence: tuple[float, float] | None = None
         self.fixed_g = FIXED_G
+        self.rfm_model: LoadedModel | None = None
         self.threads = 0  # CPU threads the backend runs with (0: not applicable)
 
     def flow(self, img1: np.ndarray, img2: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
@@ -205,8 +237,27 @@ class Backend:
     def pose(self, img_t: np.ndarray, img_t1: np.ndarray) -> np.ndarray:
         raise NotImplementedError(f"the {self.name} backend has no pose network (use variant='pnp')")
 
+    def use_rfm_model(self, model: LoadedModel) -> None:
+        """Take g and the RfM constants (α, q, floor, evidence rule) from a loaded ``rfm_boundary`` model."""
+        info = model.info
+        self.rfm_model = model
+        self.rfm_alpha, self.rfm_q, self.rfm_floor_px = info.alpha, info.residual_q, info.floor_px
+        self.rfm_evidence = info.evidence
+        self.models["rfm_boundary"] = info.as_dict()
+
     def boundary(self, hist: np.ndarray) -> float:
-        """The RfM boundary g for a ``(100,)`` histogram: :data:`FIXED_G` unless overridden."""
+        """The RfM boundary g for a ``(N_BINS,)`` histogram: the ``rfm_boundary`` model's output
+        when the backend has one (:meth:`use_rfm_model`), else :meth:`default_boundary`."""
+        if self.rfm_model is None:
+            return self.default_boundary(hist)
+        h = np.asarray(hist, dtype=np.float32).reshape(1, -1)
+        if h.shape[1] != HIST_BINS:
+            raise ValueError(f"hist must have {HIST_BINS} bins, got shape {np.asarray(hist).shape}")
+        (g,) = self.rfm_model.run(h)
+        return float(np.asarray(g).reshape(-1)[0])
+
+    def default_boundary(self, hist: np.ndarray) -> float:
+        """g without a learned boundary model: :data:`FIXED_G` (or the ``g`` a backend was given)."""
         return float(self.fixed_g)
 
 
@@ -234,7 +285,6 @@ class OnnxBackend(Backend):
         super().__init__()
         self.flow_model = flow
         self.depth_model = depth
-        self.rfm_model = rfm_boundary
         self.pose_model = pose
         loaded = [m for m in (flow, depth, rfm_boundary, pose) if m is not None]
         self.size_divisor = lcm([m.info.size_divisor for m in loaded if m.info.kind != "rfm_boundary"])
@@ -247,10 +297,7 @@ class OnnxBackend(Backend):
         self.providers = provs
         self.models = {m.info.kind: m.info.as_dict() for m in loaded}
         if rfm_boundary is not None:
-            self.rfm_alpha = rfm_boundary.info.alpha
-            self.rfm_q = rfm_boundary.info.residual_q
-            self.rfm_floor_px = rfm_boundary.info.floor_px
-            self.rfm_evidence = rfm_boundary.info.evidence
+            self.use_rfm_model(rfm_boundary)
 
     @classmethod
     def from_dir(
@@ -288,10 +335,10 @@ class OnnxBackend(Backend):
         return backend
 
     def _run_pair(self, model: LoadedModel, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, tuple[int, int]]:
-        div = max(1, model.info.size_divisor)
-        pa, hw = _pad_to(np.asarray(a, dtype=np.float32), div)
-        pb, _ = _pad_to(np.asarray(b, dtype=np.float32), div)
-        (out,) = model.run(_to_nchw(pa), _to_nchw(pb))
+        div = model.info.size_divisor
+        pa, hw = pad_to_multiple(np.asarray(a, dtype=np.float32), div)
+        pb, _ = pad_to_multiple(np.asarray(b, dtype=np.float32), div)
+        (out,) = model.run(to_nchw(pa), to_nchw(pb))
         return np.asarray(out), hw
 
     def flow(self, img1: np.ndarray, img2: np.ndarray) -> np.ndarray:
@@ -313,15 +360,6 @@ class OnnxBackend(Backend):
         if out.shape != (1, 4, 4):
             raise ModelError(self.pose_model.info.path, f"T_t1_t output has shape {out.shape}, expected (1, 4, 4)")
         return np.asarray(out[0], dtype=np.float64)
-
-    def boundary(self, hist: np.ndarray) -> float:
-        if self.rfm_model is None:
-            return super().boundary(hist)
-        h = np.asarray(hist, dtype=np.float32).reshape(1, -1)
-        if h.shape[1] != HIST_BINS:
-            raise ValueError(f"hist must have {HIST_BINS} bins, got shape {np.asarray(hist).shape}")
-        (g,) = self.rfm_model.run(h)
-        return float(np.asarray(g).reshape(-1)[0])
 
 
 # ----------------------------------------------------------------------------- ground truth

@@ -1,7 +1,7 @@
 """Running the pipeline over a dataset (no torch).
 
 - :func:`predict_kitti`: a KITTI 2015 / 2012 (or ``effiscene synth``) layout →
-  the submission layout of ARCHITECTURE.md::
+  the submission layout (docs/DESIGN.md §6)::
 
       OUT/flow/NNNNNN_10.png          fused flow, KITTI flow PNG
       OUT/disp_0/NNNNNN_10.png        disparity of left t, KITTI disparity PNG
@@ -31,7 +31,7 @@ import numpy as np
 from effiscene.errors import InputError
 from effiscene.progress import reporter as _reporter
 
-__all__ = ["SUBMISSION_DIRS", "predict_kitti", "predict_odometry", "chain_poses", "odometry_frames"]
+__all__ = ["SUBMISSION_DIRS", "kitti_frame_paths", "write_kitti_frame", "predict_kitti", "predict_odometry", "chain_poses", "odometry_frames"]
 
 #: Folders of the submission layout.
 SUBMISSION_DIRS = ("flow", "disp_0", "flow_optical", "flow_rigid", "motion", "pose")
@@ -43,6 +43,29 @@ def _stem(name: str) -> str:
     """``"000007"`` or ``"000007_10"`` → ``"000007"``."""
     name = Path(str(name)).stem
     return name[:-3] if name.endswith("_10") else name
+
+
+def kitti_frame_paths(out_dir: str | os.PathLike[str], stem: str) -> dict[str, Path]:
+    """The submission-layout files of frame ``stem``, by folder (``"pose"`` is ``pose/STEM.txt``)."""
+    out = Path(out_dir)
+    p = {d: out / d / f"{stem}_10.png" for d in SUBMISSION_DIRS if d != "pose"}
+    p["pose"] = out / "pose" / f"{stem}.txt"
+    return p
+
+
+def write_kitti_frame(out_dir: str | os.PathLike[str], stem: str, r) -> dict[str, Path]:
+    """Write one :class:`~effiscene.runtime.result.SceneResult` into the submission layout
+    (each file atomically; folders created). Returns :func:`kitti_frame_paths`."""
+    from effiscene.io import write_disp_png, write_flow_png, write_image, write_pose_3x4
+
+    p = kitti_frame_paths(out_dir, stem)
+    write_flow_png(p["flow"], r.flow)
+    write_disp_png(p["disp_0"], r.disp)
+    write_flow_png(p["flow_optical"], r.flow_optical)
+    write_flow_png(p["flow_rigid"], r.flow_rigid, valid=r.rigid_valid)
+    write_image(p["motion"], r.moving.astype(np.uint8) * 255)
+    write_pose_3x4(p["pose"], r.T_t1_t)
+    return p
 
 
 def predict_kitti(
@@ -61,7 +84,7 @@ def predict_kitti(
         "pnp_inliers", "timings_ms"}``.
     """
     from effiscene.data import Kitti2015
-    from effiscene.io import write_disp_png, write_flow_png, write_image, write_pose_3x4
+    from effiscene.runtime.checks import check_calibration, check_image_size
 
     ds = Kitti2015(root, load_gt=False)
     n = len(ds)
@@ -76,14 +99,11 @@ def predict_kitti(
     for i in range(n):
         s = ds[i]
         stem = _stem(s.name)
+        hw = s.left_t.shape[:2]
+        check_image_size(hw, ds.left_dir / f"{stem}_10.png")
+        check_calibration(s.K, s.baseline, hw, ds.calib_path(stem))
         r = pipeline(s.left_t, s.left_t1, s.right_t, s.K, s.baseline)
-        f = f"{stem}_10.png"
-        write_flow_png(out / "flow" / f, r.flow)
-        write_disp_png(out / "disp_0" / f, r.disp)
-        write_flow_png(out / "flow_optical" / f, r.flow_optical)
-        write_flow_png(out / "flow_rigid" / f, r.flow_rigid, valid=r.rigid_valid)
-        write_image(out / "motion" / f, r.moving.astype(np.uint8) * 255)
-        write_pose_3x4(out / "pose" / f"{stem}.txt", r.T_t1_t)
+        write_kitti_frame(out, stem, r)
         records.append(
             {"name": stem, "pose_valid": bool(r.pose_valid), "pnp_inliers": int(r.pnp_inliers),
              "timings_ms": dict(r.timings_ms)}
@@ -146,14 +166,18 @@ def predict_odometry(seq_dir: str | os.PathLike[str], pipeline, progress: Progre
     """
     from effiscene.io import read_calib, read_image
 
+    from effiscene.runtime.checks import check_calibration, check_image_size
+
     lefts, rights, calib_path = odometry_frames(seq_dir)
     calib = read_calib(calib_path)
     n = len(lefts) - 1
     rel = []
-    report = _reporter(progress, "odometry", n)
-    report(0, n, "")
     prev = read_image(lefts[0])
     shape = prev.shape
+    check_image_size(shape[:2], lefts[0])
+    check_calibration(calib.K, calib.baseline, shape[:2], calib_path)
+    report = _reporter(progress, "odometry", n)
+    report(0, n, "")
     for i in range(n):
         cur = read_image(lefts[i + 1])
         right = read_image(rights[i])

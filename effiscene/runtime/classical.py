@@ -15,25 +15,11 @@ any model exists, and it is the peer row of ``effiscene bench``.
   containing ``rfm_boundary.onnx``), else Otsu's threshold of the soft
   histogram h_F (:func:`effiscene.rfm.otsu_boundary`), parameter-free.
 
-  Why Otsu and not the fixed g = 0.5 (:data:`~effiscene.runtime.backends.FIXED_G`,
-  which with C_F = r / (r + s), s = max(median residual, 0.5 px), means
-  "residual above the image's median"): measured through this pipeline on
-  ``effiscene.synth.render_pair(i, 0, (256, 832))``, i = 0..5, working size
-  256×832, moving-object IoU of ``motion > 0.5`` with ``obj_map > 0``:
-
-  ========  =====  =====  =====  =====  =====  =====  ======
-  g         0      1      2      3      4      5      pooled
-  ========  =====  =====  =====  =====  =====  =====  ======
-  0.5       0.235  0.047  0.139  0.135  0.052  0.007  0.091
-  Otsu      0.249  0.053  0.140  0.146  0.062  0.008  0.101
-  ========  =====  =====  =====  =====  =====  =====  ======
-
-  Otsu is better on every scene, by little: both are low because DIS + SGBM +
-  PnP leave large residuals on static pixels of these scenes (median 0.2–1.5
-  px, 90th percentile 1.3–46 px), so about 40 % of the valid pixels sit above
-  the median-based scale with either boundary. (The earlier normalisation,
-  ``clip(r / max(q99, 1 px), 0, 1)``, gave pooled 0.091 with g = 0.5 and 0.112
-  with Otsu on the same flows, with IoU 0 on 3–4 of the 6 scenes.)
+  Otsu rather than the fixed g = 0.5 of
+  :data:`~effiscene.runtime.backends.FIXED_G`: DIS + SGBM + PnP leave large
+  residuals on many static pixels, so a boundary fitted to each image's
+  histogram separates moving from static pixels better than a constant one
+  (the measurements are in models/README.md).
 """
 
 from __future__ import annotations
@@ -44,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from effiscene.rfm.evidence import EVIDENCE_DELTA, EVIDENCE_TAU
+from effiscene.rfm.constants import EVIDENCE_DELTA, EVIDENCE_TAU
 from effiscene.runtime.backends import Backend
 from effiscene.runtime.models import LoadedModel, load_model, model_path
 from effiscene.runtime.pipeline import Pipeline
@@ -98,18 +84,13 @@ class ClassicalBackend(Backend):
         self.dis_preset = dis_preset
         self._dis = cv2.DISOpticalFlow_create(preset)
         self._sgbm: dict[int, Any] = {}
-        self.rfm_model = rfm_boundary
         self.models = {
             "flow": {"name": f"OpenCV DIS ({dis_preset})", "version": cv2.__version__},
             "depth": {"name": "OpenCV StereoSGBM (3-way)", "version": cv2.__version__},
         }
         if rfm_boundary is not None:
-            self.models["rfm_boundary"] = rfm_boundary.info.as_dict()
+            self.use_rfm_model(rfm_boundary)
             self.providers = rfm_boundary.providers
-            self.rfm_alpha = rfm_boundary.info.alpha
-            self.rfm_q = rfm_boundary.info.residual_q
-            self.rfm_floor_px = rfm_boundary.info.floor_px
-            self.rfm_evidence = rfm_boundary.info.evidence
         else:
             self.rfm_evidence = (EVIDENCE_TAU, EVIDENCE_DELTA)
             self.models["rfm_boundary"] = {"name": "Otsu threshold of h_F (no learned boundary)"}
@@ -151,14 +132,11 @@ class ClassicalBackend(Backend):
         d[d <= 0] = 0.0
         return d
 
-    def boundary(self, hist: np.ndarray) -> float:
-        """g from the ``rfm_boundary`` model, else :func:`effiscene.rfm.otsu_boundary` of ``hist``."""
-        if self.rfm_model is None:
-            from effiscene.rfm import otsu_boundary
+    def default_boundary(self, hist: np.ndarray) -> float:
+        """Without an ``rfm_boundary`` model: :func:`effiscene.rfm.otsu_boundary` of ``hist``."""
+        from effiscene.rfm import otsu_boundary
 
-            return otsu_boundary(hist)
-        (g,) = self.rfm_model.run(np.asarray(hist, dtype=np.float32).reshape(1, -1))
-        return float(np.asarray(g).reshape(-1)[0])
+        return otsu_boundary(hist)
 
 
 class ClassicalPipeline(Pipeline):

@@ -34,7 +34,9 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from effiscene.errors import ModelError
+from effiscene.rfm.constants import ALPHA, EVIDENCE_DELTA, FLOOR_PX, N_BINS, RESIDUAL_Q
 from effiscene.runtime.session import make_session, session_providers
+from effiscene.sizes import parse_hw
 
 __all__ = [
     "FORMAT_VERSION",
@@ -50,6 +52,7 @@ __all__ = [
     "HIST_BINS",
     "meta_key",
     "model_path",
+    "default_models_dir",
     "ModelInfo",
     "LoadedModel",
     "parse_metadata",
@@ -98,7 +101,7 @@ META_KEYS = (
 #: Extra metadata keys of the ``rfm_boundary`` model.
 RFM_META_KEYS = ("alpha", "residual_q", "floor_px", "evidence_tau", "evidence_delta")
 #: Length of the RfM histogram (``hist`` input).
-HIST_BINS = 100
+HIST_BINS = N_BINS
 
 
 def meta_key(name: str) -> str:
@@ -111,6 +114,14 @@ def model_path(models_dir: str | os.PathLike[str], kind: str, int8: bool = False
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
     return Path(models_dir) / (INT8_FILES if int8 else MODEL_FILES)[kind]
+
+
+def default_models_dir() -> Path:
+    """The models folder used when none is given: ``$EFFISCENE_MODELS``, else the repository's ``models/``."""
+    env = os.environ.get("EFFISCENE_MODELS")
+    if env:
+        return Path(env)
+    return Path(__file__).resolve().parents[2] / "models"
 
 
 def _as_int(v: str | None, default: int) -> int:
@@ -154,27 +165,25 @@ class ModelInfo:
     @property
     def train_size(self) -> tuple[int, int] | None:
         """``(H, W)`` the network was trained at (``None`` if not declared or malformed)."""
-        v = self.meta.get("train_size", "")
         try:
-            h, w = (int(x) for x in v.lower().split("x"))
+            return parse_hw(self.meta.get("train_size", ""), "train_size")
         except ValueError:
             return None
-        return (h, w) if h > 0 and w > 0 else None
 
     @property
     def alpha(self) -> float:
-        """RfM hardness α (``rfm_boundary`` only; 20 if not declared)."""
-        return _as_float(self.meta.get("alpha"), 20.0)
+        """RfM hardness α (``rfm_boundary`` only; :data:`~effiscene.rfm.constants.ALPHA` if not declared)."""
+        return _as_float(self.meta.get("alpha"), ALPHA)
 
     @property
     def residual_q(self) -> float:
-        """Quantile (as a fraction) of the RfM residual used as its scale s (0.5 if not declared)."""
-        return _as_float(self.meta.get("residual_q"), 0.5)
+        """Quantile (as a fraction) of the RfM residual used as its scale s (``RESIDUAL_Q`` if not declared)."""
+        return _as_float(self.meta.get("residual_q"), RESIDUAL_Q)
 
     @property
     def floor_px(self) -> float:
-        """Floor (pixels) of the RfM residual scale s (0.5 if not declared)."""
-        return _as_float(self.meta.get("floor_px"), 0.5)
+        """Floor (pixels) of the RfM residual scale s (``FLOOR_PX`` if not declared)."""
+        return _as_float(self.meta.get("floor_px"), FLOOR_PX)
 
     @property
     def evidence(self) -> tuple[float, float] | None:
@@ -183,7 +192,7 @@ class ModelInfo:
         tau = _as_float(self.meta.get("evidence_tau"), 0.0)
         if not tau > 0:
             return None
-        return tau, max(_as_float(self.meta.get("evidence_delta"), 0.01), 0.0)
+        return tau, max(_as_float(self.meta.get("evidence_delta"), EVIDENCE_DELTA), 0.0)
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready summary (for ``report.json``)."""

@@ -3,11 +3,12 @@
 ``Pipeline.from_dir("models/")(left_t, left_t1, right_t, K, baseline)`` returns a
 :class:`~effiscene.runtime.result.SceneResult` at the input resolution.
 
-Steps (DESIGN §1), with the stage names of ``timings_ms``:
+Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
 
 1. validate (same size for the three images, K ``(3, 3)``, baseline > 0);
 2. ``resize``: choose the working size keeping the aspect ratio
-   (``effiscene.data.transforms.fit_size`` towards 256×832, sides multiples of
+   (``effiscene.data.transforms.fit_size`` towards the working size: by default the
+   flow model's declared ``train_size`` — 128×416 for the bundled models — else 256×832; sides multiples of
    the lcm of the models' ``size_divisor``), resize the images with cv2 and K
    with ``resize_intrinsics`` (cv2's half-pixel alignment);
 3. ``flow``: F^o = FlowCNN(I_t, I_t+1);
@@ -18,26 +19,20 @@ Steps (DESIGN §1), with the stage names of ``timings_ms``:
    - ``"photometric"`` (default): pixels whose flow target in I_t+1 matches
      I_t photometrically (mean |ΔRGB| < ``photo_thresh``), evaluated only on
      the PnP grid (``pnp_grid_step``: step 8 at 256×832, 3,328 points);
-   - ``"fb"``: the forward-backward check of DESIGN §3 — needs a second flow
-     pass (the backward flow), which nearly doubles the flow stage, by far the
-     most costly one (measured with an untrained RAFT-small export at 256×832,
-     2 threads, interleaved runs on a loaded 2-core machine: flow stage median
-     1128 ms with ``"fb"`` against 606 ms with ``"photometric"``), so it is opt-in;
+   - ``"fb"``: the forward-backward check of docs/DESIGN.md §3; it needs the
+     backward flow, a second pass of the most costly stage, so it is opt-in;
    - ``"none"``: every pixel with valid depth (RANSAC alone rejects outliers).
 6. ``rigid``: F^r from depth, pose and K (eq. 2);
-7. ``evidence`` (its own timing key): where the backend declares a motion-evidence
-   rule (the boundary model's ``evidence_tau`` / ``evidence_delta``; always for the
-   OpenCV peer), ``evidence = motion_evidence(I_t, I_t+1, F^o, F^r)``
-   (:mod:`effiscene.rfm.evidence`: F^o explains the pixel photometrically and better
-   than F^r); then ``rfm``:
-   C_F = residual_map(F^o, F^r) = r / (r + s) over the evidence pixels (s = the
-   q-quantile of the residual r, at least floor_px), h = soft_histogram(C_F),
-   g = boundary(h), M_R = rigid_map(C_F, g, α) with the boundary model's α, q and
-   floor; valid pixels without evidence are static (M_R = 1, F = F^r);
-8. ``fusion``: F = M_R·F^r + (1 − M_R)·F^o. Where F^r is undefined (no depth, or
-   the point would be behind camera t+1) F = F^o and M_R is reported as 1
-   (no evidence of motion). Steps 7 and 8 are one ``rfm_fuse`` call, timed as
-   ``rfm`` (``fusion`` ≈ 0 is kept as a key);
+7. ``evidence``: where the backend declares a motion-evidence rule (the boundary
+   model's ``evidence_tau`` / ``evidence_delta``; always for the OpenCV peer),
+   ``motion_evidence(I_t, I_t+1, F^o, F^r)`` (:mod:`effiscene.rfm.evidence`: F^o
+   explains the pixel photometrically and better than F^r);
+8. ``rfm``: RfM and fusion in one ``rfm_fuse`` call (:mod:`effiscene.rfm.numpy_ops`)
+   with the boundary model's α, q and floor: C_F = r / (r + s) over the evidence
+   pixels, h = soft_histogram(C_F), g = boundary(h), M_R = rigid_map(C_F, g, α),
+   F = M_R·F^r + (1 − M_R)·F^o. Valid pixels without evidence are static (M_R = 1,
+   F = F^r); where F^r is undefined (no depth, or the point would be behind camera
+   t+1) F = F^o and M_R is reported as 1 (no evidence of motion);
 9. ``resize`` back to the input size: flow values × (1/sx, 1/sy), disparity × 1/sx,
    depth recomputed as fx_in·B / disp_in (so depth and disparity agree exactly),
    M_R bilinearly; S = 1 − M_R.
@@ -61,12 +56,13 @@ from effiscene.runtime.backends import (
     resize_flow,
     resize_image,
     resize_scalar,
+    zero_invalid_flow,
 )
 from effiscene.runtime.result import TIMING_KEYS, SceneResult
 
 __all__ = ["Pipeline", "DEFAULT_WORKING_SIZE", "VARIANTS", "PNP_MASKS", "as_rgb_float"]
 
-#: The working resolution (H, W) the networks were trained at (DESIGN §2).
+#: The working resolution (H, W) the networks were trained at (docs/DESIGN.md §2).
 DEFAULT_WORKING_SIZE = (256, 832)
 VARIANTS = ("pnp", "dnn")
 PNP_MASKS = ("photometric", "fb", "none")
@@ -91,9 +87,8 @@ def _fit_size(h: int, w: int, target_hw: tuple[int, int], divisor: int) -> tuple
     return int(out[0]), int(out[1])
 
 
-#: PnP correspondences per frame: 2,000 keeps the pose stage under 10 ms with a
-#: network's flow at 256×832 (measured on 6 synthetic frames with the shipped
-#: models: 10.4 ms at 4,000 points, 7.8 ms at 2,000, same pose error), and is
+#: PnP correspondences per frame: enough for the same pose error as twice as many
+#: with a network's flow at 256×832, at a fraction of the pose stage's time, and
 #: still exact on exact flow (tests/test_runtime.py ground-truth path).
 PNP_MAX_POINTS = 2000
 
@@ -110,21 +105,17 @@ def pnp_grid_step(hw: tuple[int, int], step: int = 4, max_points: int = 4000) ->
 def _photometric_mask(
     img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, thresh: float, step: int = 1
 ) -> np.ndarray:
-    """``(H, W)`` bool: I_t+1 sampled at x + F (cv2.remap, bilinear) is within ``thresh`` of I_t.
+    """``(H, W)`` bool: I_t+1 sampled at x + F (``remap_backward``, bilinear) is within
+    ``thresh`` (mean absolute RGB difference) of I_t, and x + F is inside the image.
 
     Evaluated only on the grid ``[step//2::step, step//2::step]`` that
-    ``pnp_from_flow(step=step)`` reads (False elsewhere): at 256×832 and step 8
-    this is 1/64 of the full-image cost.
+    ``pnp_from_flow(step=step)`` reads (False elsewhere), 1/step² of the full cost.
     """
-    import cv2
+    from effiscene.geometry.flow import remap_backward
 
     H, W = flow.shape[:2]
     o = step // 2
-    f = flow[o::step, o::step]
-    gx = (np.arange(o, W, step, dtype=np.float32)[None, :] + f[..., 0]).astype(np.float32)
-    gy = (np.arange(o, H, step, dtype=np.float32)[:, None] + f[..., 1]).astype(np.float32)
-    warped = cv2.remap(img_t1, gx, gy, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
-    inside = (gx >= 0) & (gx <= W - 1) & (gy >= 0) & (gy <= H - 1)
+    warped, inside = remap_backward(img_t1, flow, step=step)
     err = np.mean(np.abs(warped - img_t[o::step, o::step]), axis=2)
     out = np.zeros((H, W), dtype=bool)
     out[o::step, o::step] = inside & (err < thresh)
@@ -184,7 +175,7 @@ class Pipeline:
             return declared
         if not self.evidence:
             return None
-        from effiscene.rfm.evidence import EVIDENCE_DELTA, EVIDENCE_TAU
+        from effiscene.rfm.constants import EVIDENCE_DELTA, EVIDENCE_TAU
 
         return declared or (EVIDENCE_TAU, EVIDENCE_DELTA)
 
@@ -270,8 +261,8 @@ class Pipeline:
         from effiscene.geometry.camera import check_K, disp_to_depth, resize_intrinsics
         from effiscene.geometry.flow import fb_consistency, rigid_flow
         from effiscene.geometry.pnp import pnp_from_flow
-        from effiscene.rfm import numpy_ops as rfm
         from effiscene.rfm.evidence import motion_evidence
+        from effiscene.rfm.numpy_ops import rfm_fuse
 
         t_start = time.perf_counter()
         tm = {k: 0.0 for k in TIMING_KEYS}
@@ -352,23 +343,18 @@ class Pipeline:
         valid_r = np.asarray(valid_r, dtype=bool)
         t0 = lap("rigid", t0)
 
-        # 7.–8. RfM and fusion in one pass (numpy_ops.rfm_fuse): F = F^o where F^r is
-        # undefined, M_R reported 1 there. Fresh output arrays: reused out= buffers
-        # were tried and measured no faster here (rfm lap 4.6 ms either way, bench at
-        # 256x832), since the results must be copied before they leave the call.
-        # The "rfm" lap is the whole call; "fusion" (≈ 0) keeps the timing keys.
+        # 7. where F^o is evidence of motion; 8. RfM and fusion in one call
         b = self.backend
         evidence, rule = None, self.evidence_rule
-        if rule is not None:  # where F^o is evidence of motion (effiscene.rfm.evidence)
+        if rule is not None:
             evidence = motion_evidence(I_t, I_t1, flow_o, flow_r, *rule)
         t0 = lap("evidence", t0)
-        res = rfm.rfm_fuse(
+        res = rfm_fuse(
             flow_o, flow_r, valid_r, b.boundary, alpha=b.rfm_alpha, q=b.rfm_q, floor_px=b.rfm_floor_px,
             evidence=evidence,
         )
-        t0 = lap("rfm", t0)
         g, M_R, fused = res.g, res.M_R, res.fused
-        t0 = lap("fusion", t0)
+        t0 = lap("rfm", t0)
 
         # 9. back to the input size
         hw = (H, W)
@@ -379,7 +365,7 @@ class Pipeline:
             valid_r_in = valid_r.copy()
         else:
             valid_r_in = resize_scalar(valid_r.astype(np.float32), hw) > 0.5
-        flow_r_in[~valid_r_in] = 0.0
+        zero_invalid_flow(flow_r_in, valid_r_in)
         disp_in = resize_disp(disp_w, hw)
         depth_in = disp_to_depth(disp_in, K[0, 0], baseline).astype(np.float32)
         rig_in = np.clip(resize_scalar(M_R, hw), 0.0, 1.0).astype(np.float32)

@@ -9,8 +9,9 @@ import numpy as np
 
 __all__ = ["SceneResult", "TIMING_KEYS"]
 
-#: Keys of :attr:`SceneResult.timings_ms`, in pipeline order ("total" is the wall time of the call).
-TIMING_KEYS = ("flow", "depth", "pose", "rigid", "evidence", "rfm", "fusion", "resize", "total")
+#: Keys of :attr:`SceneResult.timings_ms`, in pipeline order ("rfm" is RfM and fusion, one
+#: call; "total" is the wall time of the call).
+TIMING_KEYS = ("flow", "depth", "pose", "rigid", "evidence", "rfm", "resize", "total")
 
 
 @dataclass
@@ -73,7 +74,7 @@ class SceneResult:
 
     @property
     def moving(self) -> np.ndarray:
-        """``(H, W)`` bool: pixels segmented as moving (``S > 0.5``, DESIGN §4)."""
+        """``(H, W)`` bool: pixels segmented as moving (``S > 0.5``, docs/DESIGN.md §4)."""
         return self.motion > 0.5
 
     def report(self) -> dict[str, Any]:

@@ -7,8 +7,10 @@ execution providers, thread count and spinning policy are set in one place:
   providers the session actually obtained are checked afterwards;
 - ``intra_op_num_threads`` comes from the argument, else ``$EFFISCENE_THREADS``,
   else 2; ``inter_op_num_threads`` is 1 (the graphs run sequentially);
-- ``session.intra_op.allow_spinning = 0``: on a shared machine busy-waiting
-  worker threads steal time from every other process (see CPU_NOTES.md);
+- ``session.intra_op.allow_spinning = 0``: worker threads that busy-wait
+  between kernels steal CPU time from every other thread and process (OpenCV's,
+  a second session's), which costs more than the wake-up latency they save on
+  a machine with few cores;
 - graph optimisation level ALL.
 """
 

@@ -1,4 +1,4 @@
-"""Writing one :class:`SceneResult` as the files of DESIGN §6 (no torch).
+"""Writing one :class:`SceneResult` as the files of docs/DESIGN.md §6 (no torch).
 
 ``write_result(out_dir, result, inputs)`` writes into ``out_dir``:
 

@@ -4,7 +4,7 @@ Frames (all right-handed, metres):
 
 - **world**: x right, y *down* (gravity), z forward along the street; the
   ground is the plane y = 0, so points above it have y < 0.
-- **camera**: x right, y down, z forward (DESIGN §2). A camera is stored as
+- **camera**: x right, y down, z forward (docs/DESIGN.md §2). A camera is stored as
   ``T_wc`` (camera-to-world 4×4); the right camera of the rig is the left one
   shifted by +baseline along its own x axis.
 - **object**: every box belongs to an object; object 0 is the static world

@@ -12,8 +12,12 @@ colours stay; a per-face tint is applied when rendering),
 resized to power-of-two sides (128–512) and mip-mapped by exact 2×2 box
 halving, so a texel of level L covers 2**L texels of level 0 with centres
 aligned (``s_L = (s_0 + 0.5) / 2**L - 0.5``). All levels of all textures are
-packed into one flat ``(N, 3)`` float32 array; sampling gathers from it with
-mirrored repetition (period 2·w), so textures tile without seams.
+packed into one flat ``(N, 3)`` float32 array. Two samplers read it, both
+trilinear (bilinear in the two mip levels around ``log2(footprint)``, then
+blended) with mirrored repetition (period 2·w), so textures tile without
+seams: :meth:`TextureBank.sample`, which the renderer uses, taps a uint8
+atlas of every level with ``cv2.remap``; :meth:`TextureBank.sample_reference`
+gathers the same 8-bit texels in numpy and is the tests' reference.
 
 Texture coordinates (s, t) are in level-0 texels: s along the texture's
 columns, t along its rows.
@@ -162,14 +166,24 @@ class TextureBank:
             ``(n, 3)`` float32 RGB in [0, 1]. Same as :meth:`sample_reference` up to
             OpenCV's 1/32-texel weight quantisation and 8-bit rounding per level.
         """
+        a = self._mip_blend(self._remap, tex, s, t, footprint)
+        a *= np.float32(1.0 / 255.0)
+        return a
+
+    def _mip_blend(self, lookup, tex, s, t, footprint) -> np.ndarray:
+        """Check shapes, then blend ``lookup`` at the two mip levels around ``log2(footprint)``.
+
+        ``lookup(tex, level, s, t) -> (n, C)`` float32 in [0, 255] is the bilinear
+        tap of one level (:meth:`_remap` or :meth:`_bilinear`); the result is
+        ``(n, C)`` float32 in [0, 255], ``(0, 3)`` for no samples.
+        """
         tex = np.asarray(tex)
         if not (tex.shape == s.shape == t.shape == footprint.shape) or tex.ndim != 1:
             raise ValueError(
                 f"tex, s, t, footprint must be 1-D of one length, got {tex.shape}, "
                 f"{s.shape}, {t.shape}, {footprint.shape}"
             )
-        n = tex.shape[0]
-        if n == 0:
+        if tex.shape[0] == 0:
             return np.zeros((0, 3), np.float32)
         tex = tex.astype(np.int32, copy=False)
         lev = np.log2(np.maximum(footprint, np.float32(1e-6)).astype(np.float32))
@@ -178,12 +192,11 @@ class TextureBank:
         frac = (lev - l0)[:, None]
         s = s.astype(np.float32, copy=False)
         t = t.astype(np.float32, copy=False)
-        a = self._remap(tex, l0, s, t)
-        b = self._remap(tex, l0 + np.int32(1), s, t)
+        a = lookup(tex, l0, s, t)
+        b = lookup(tex, l0 + np.int32(1), s, t)
         b -= a
         b *= frac
         a += b
-        a *= np.float32(1.0 / 255.0)
         return a
 
     def _remap(self, tex: np.ndarray, lev: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -221,24 +234,7 @@ class TextureBank:
         Returns:
             ``(n, 3)`` float32 RGB in [0, 1].
         """
-        tex = np.asarray(tex)
-        if not (tex.shape == s.shape == t.shape == footprint.shape) or tex.ndim != 1:
-            raise ValueError(
-                f"tex, s, t, footprint must be 1-D of one length, got {tex.shape}, "
-                f"{s.shape}, {t.shape}, {footprint.shape}"
-            )
-        tex = tex.astype(np.int32, copy=False)
-        lev = np.log2(np.maximum(footprint, np.float32(1e-6)).astype(np.float32))
-        np.clip(lev, 0.0, self.levels - 1.0, out=lev)
-        l0 = np.minimum(lev.astype(np.int32), np.int32(self.levels - 2))
-        frac = (lev - l0)[:, None]
-        s = s.astype(np.float32, copy=False)
-        t = t.astype(np.float32, copy=False)
-        a = self._bilinear(tex, l0, s, t)
-        b = self._bilinear(tex, l0 + np.int32(1), s, t)
-        b -= a
-        b *= frac
-        a += b
+        a = self._mip_blend(self._bilinear, tex, s, t, footprint)
         return a[:, :3] * np.float32(1.0 / 255.0)
 
     def _bilinear(self, tex: np.ndarray, lev: np.ndarray, s: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -30,6 +30,7 @@ import numpy as np
 
 from effiscene.synth.render import SynthPair, render_pair
 from effiscene.progress import reporter
+from effiscene.sizes import parse_hw
 
 __all__ = ["write_kitti2015", "write_pair", "projection_matrices", "parse_size", "reporter"]
 
@@ -37,16 +38,10 @@ PathArg = str | os.PathLike[str]
 
 
 def parse_size(text: str) -> tuple[int, int]:
-    """Parse ``"HxW"`` (e.g. ``"375x1242"``) into ``(H, W)``; ``ValueError`` otherwise."""
-    parts = str(text).lower().replace("×", "x").split("x")
-    try:
-        if len(parts) != 2:
-            raise ValueError
-        H, W = int(parts[0]), int(parts[1])
-    except ValueError:
-        raise ValueError(f"size must look like HxW, e.g. 375x1242, got {text!r}") from None
-    check_size((H, W))
-    return H, W
+    """``"HxW"`` (e.g. ``"375x1242"``) → ``(H, W)`` of a size the renderer can make; ``ValueError`` otherwise."""
+    size = parse_hw(text, "size")
+    check_size(size)
+    return size
 
 
 def check_size(size: tuple[int, int]) -> None:

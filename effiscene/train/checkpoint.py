@@ -7,14 +7,17 @@ A checkpoint is one ``torch.save`` dict (written atomically: temp + rename)::
      "config": TrainConfig.to_dict(),            # the whole run config
      "nets": {"flow":  {"kind": "raft", "preset": "small", "config": {...}, "state_dict": {...}},
               "depth": {"preset": "small", "config": {...}, "state_dict": {...}},
-              "rfm":   {"alpha": 20.0, "state_dict": {...}},
+              "rfm":   {"alpha": α, "state_dict": {...}},
               "pose":  {"state_dict": {...}}},    # only in the −dnn variant
      "optimizer": ..., "scheduler": ...,
      "rng": {"torch", "cuda", "numpy", "python"}}
 
 ``nets[name]["state_dict"]`` loads into the network built from the same
-``config["model"]`` (:func:`effiscene.train.stages.build_nets`);
-:func:`load_nets` does both, for the exporter and for ``--init``.
+``config["model"]`` (:func:`effiscene.train.stages.build_nets`).
+:func:`load_nets_and_config` does both: it is the one way to build networks from a
+checkpoint (validation, export, the benchmarks, the checkpoint tools of
+:mod:`effiscene.train.ckpt_tools`). An exported ``weights.pt`` is such a
+checkpoint without optimiser, scheduler and RNG states (:func:`slim_checkpoint`).
 """
 
 from __future__ import annotations
@@ -39,10 +42,12 @@ __all__ = [
     "restore_rng",
     "net_record",
     "save_checkpoint",
+    "write_checkpoint",
+    "slim_checkpoint",
     "load_checkpoint",
     "load_nets",
+    "load_nets_and_config",
     "init_from_checkpoint",
-    "average_state_dicts",
 ]
 
 CKPT_FORMAT = "effiscene-train"
@@ -123,9 +128,22 @@ def save_checkpoint(
     }
     if extra:
         obj.update(extra)
+    return write_checkpoint(obj, path)
+
+
+def write_checkpoint(obj: dict[str, Any], path: str | PathLike[str]) -> Path:
+    """``torch.save`` a checkpoint dict to ``path`` atomically (temp + rename); returns the path."""
     buf = io.BytesIO()
     torch.save(obj, buf)
     return atomic_write_bytes(Path(path), buf.getvalue())
+
+
+def slim_checkpoint(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """A shallow copy of ``ckpt`` without optimiser, scheduler and RNG states (for ``--init`` and export)."""
+    slim = {k: v for k, v in ckpt.items() if k not in ("optimizer", "scheduler", "rng")}
+    slim["nets"] = dict(ckpt.get("nets") or {})
+    slim["config"] = dict(ckpt.get("config") or {})
+    return slim
 
 
 def load_checkpoint(path: str | PathLike[str], map_location: str | torch.device = "cpu") -> dict[str, Any]:
@@ -142,21 +160,51 @@ def load_checkpoint(path: str | PathLike[str], map_location: str | torch.device 
     return obj
 
 
-def load_nets(ckpt: dict[str, Any] | str | PathLike[str]) -> dict[str, nn.Module]:
-    """Build the networks recorded in a checkpoint and load their weights (eval mode)."""
+def load_nets_and_config(
+    ckpt: dict[str, Any] | str | PathLike[str],
+    *,
+    flow_iters: int | None = None,
+    require: tuple[str, ...] = ("flow", "depth", "rfm"),
+) -> tuple[Any, dict[str, nn.Module]]:
+    """The run config and the networks a checkpoint records, weights loaded (eval mode).
+
+    The networks are built from the saved ``config["model"]`` (flat keys, older
+    checkpoints lacking newer keys get their defaults). ``flow_iters`` overrides
+    the RAFT or fast FlowCNN's refinement count (the weights are shared by all
+    iterations; the returned config records it). PoseNet weights in the
+    checkpoint build the −dnn variant. Only the networks the checkpoint holds
+    are returned; ``ModelError`` names the file when one of ``require`` is
+    missing or the weights do not fit the configured networks.
+    """
     from effiscene.train.config import config_from_dict
     from effiscene.train.stages import build_nets
 
+    source = "checkpoint" if isinstance(ckpt, dict) else str(ckpt)
     if not isinstance(ckpt, dict):
         ckpt = load_checkpoint(ckpt)
-    cfg = config_from_dict(ckpt["config"])
-    nets = build_nets(cfg.model)
-    for name, net in nets.items():
-        rec = ckpt["nets"].get(name)
-        if rec is not None:
-            net.load_state_dict(rec["state_dict"])
-        net.eval()
-    return nets
+    recorded = dict(ckpt.get("nets") or {})
+    missing = [n for n in require if n not in recorded]
+    if missing:
+        raise ModelError(source, f"checkpoint holds no weights for {', '.join(missing)} (has {sorted(recorded)})")
+    cfg = config_from_dict(dict(ckpt.get("config") or {}))
+    if flow_iters is not None:
+        if int(flow_iters) < 1:
+            raise ValueError(f"flow_iters must be >= 1, got {flow_iters}")
+        if cfg.model.flow_kind not in ("raft", "fast"):
+            raise ModelError(
+                source, f"--flow-iters applies to the RAFT and fast FlowCNNs, this one is {cfg.model.flow_kind!r}"
+            )
+        cfg.model.flow_iters = int(flow_iters)
+    if "pose" in recorded:
+        cfg.model.pose = "posenet"  # weights present: build the network that takes them
+    nets = {k: v for k, v in build_nets(cfg.model).items() if k in recorded}
+    init_from_checkpoint(nets, ckpt, source=source)
+    return cfg, {k: v.eval() for k, v in nets.items()}
+
+
+def load_nets(ckpt: dict[str, Any] | str | PathLike[str], **kw: Any) -> dict[str, nn.Module]:
+    """The networks of :func:`load_nets_and_config` alone."""
+    return load_nets_and_config(ckpt, **kw)[1]
 
 
 def init_from_checkpoint(
@@ -193,67 +241,3 @@ def init_from_checkpoint(
             raise ModelError(source, f"the {name} network does not match this config ({first})") from None
         loaded.append(name)
     return loaded
-
-
-#: Model-config keys that belong to each network (copied with it by :func:`merge_checkpoints`).
-NET_CONFIG_KEYS = {
-    "flow": ("flow_kind", "flow_preset", "flow_iters", "flow_upsample", "flow_mask_dim"),
-    "depth": ("depth_kind", "depth_preset", "depth_max_disp", "depth_out_level", "depth_pyramid", "depth_coarse_disp", "depth_update", "depth_corr"),
-    "rfm": ("rfm_alpha", "rfm_evidence_tau", "rfm_evidence_delta"),
-    "pose": ("pose",),
-}
-
-
-def average_state_dicts(sds: list[dict[str, torch.Tensor]], *, name: str = "network") -> dict[str, torch.Tensor]:
-    """Mean of one network's state dicts (weight averaging over checkpoints).
-
-    Floating-point tensors (weights, biases, BatchNorm running statistics) are
-    averaged in float64 and cast back; integer tensors (BatchNorm's batch counter)
-    keep the last dict's value. Raises :class:`ModelError` if the dicts hold
-    different architectures (keys or shapes).
-    """
-    if not sds:
-        raise ModelError(None, f"{name}: no state dicts to average")
-    last = sds[-1]
-    if any(sd.keys() != last.keys() or any(sd[k].shape != last[k].shape for k in sd) for sd in sds):
-        raise ModelError(None, f"{name}: the checkpoints hold different architectures")
-    return {
-        k: (sum(sd[k].double() for sd in sds) / len(sds)).to(v.dtype) if v.is_floating_point() else v
-        for k, v in last.items()
-    }
-
-
-def merge_checkpoints(
-    base: str | PathLike[str], take: dict[str, str | PathLike[str]], out: str | PathLike[str]
-) -> Path:
-    """Write ``out``: checkpoint ``base`` with some networks taken from others (atomically).
-
-    ``take`` maps a network name (``"flow"``, ``"depth"``, ``"rfm"``, ``"pose"``) to the
-    checkpoint it comes from; its weights and its model-config keys
-    (:data:`NET_CONFIG_KEYS`) replace the base's. Optimiser, scheduler and RNG states
-    are dropped (the result is meant for ``--init``). E.g. the second round's flow from
-    one run and its DepthCNN from a depth-only run. The result loads with
-    :func:`load_nets` (checked before writing).
-    """
-    ckpt = load_checkpoint(base)
-    merged = {k: v for k, v in ckpt.items() if k not in ("optimizer", "scheduler", "rng")}
-    merged["nets"] = dict(ckpt["nets"])
-    merged["config"] = dict(ckpt["config"])
-    merged["config"]["model"] = dict(ckpt["config"].get("model", {}))
-    merged["merged_from"] = {"base": str(base), **{k: str(v) for k, v in take.items()}}
-    for name, src in take.items():
-        if name not in NET_CONFIG_KEYS:
-            raise ValueError(f"unknown network {name!r}; expected one of {sorted(NET_CONFIG_KEYS)}")
-        other = load_checkpoint(src)
-        rec = other.get("nets", {}).get(name)
-        if rec is None:
-            raise ModelError(src, f"holds no {name} network")
-        merged["nets"][name] = rec
-        om = other.get("config", {}).get("model", {})
-        for key in NET_CONFIG_KEYS[name]:
-            if key in om:
-                merged["config"]["model"][key] = om[key]
-    load_nets(merged)  # refuse a merge whose networks do not fit the merged config
-    buf = io.BytesIO()
-    torch.save(merged, buf)
-    return atomic_write_bytes(Path(out), buf.getvalue())

@@ -26,6 +26,7 @@ from typing import Any
 from effiscene.errors import FormatError, InputError
 from effiscene.io.atomic import atomic_write_text, read_text
 from effiscene.losses.energy import STAGE_WEIGHTS, LossWeights
+from effiscene.rfm.constants import ALPHA, EVIDENCE_DELTA
 
 __all__ = [
     "ModelConfig",
@@ -38,7 +39,8 @@ __all__ = [
     "dump_config",
     "config_to_toml",
     "config_from_dict",
-    "parse_size",
+    "NET_CONFIG_KEYS",
+    "model_choices",
     "STAGE_LR",
 ]
 
@@ -46,51 +48,163 @@ __all__ = [
 STAGE_LR = {1: 1e-4, 2: 1e-4, 3: 1.25e-5}
 
 
+def _knob(
+    default: Any,
+    net: str,
+    doc: str,
+    *,
+    arg: str | None = None,
+    choices: tuple[Any, ...] | None = None,
+    minimum: float | None = None,
+    only: tuple[str, str | tuple[str, ...]] | None = None,
+    strict: bool = True,
+) -> Any:
+    """One model-config key, declared once (see :class:`ModelConfig`).
+
+    ``net``: the network the key belongs to (merged with it, :data:`NET_CONFIG_KEYS`);
+    ``arg``: the builder keyword it becomes (``"kind"`` / ``"preset"``: the builder's
+    positional choice; None: not a builder argument); ``choices`` / ``minimum``: the
+    allowed values; ``only = (key, value)``: the key configures the network only when
+    ``key`` has ``value`` (or one of a tuple of values) — elsewhere a value other than
+    None is refused (``strict``) or ignored.
+    """
+    if only is not None and isinstance(only[1], str):
+        only = (only[0], (only[1],))
+    meta = {"net": net, "doc": doc, "arg": arg, "choices": choices, "minimum": minimum, "only": only, "strict": strict}
+    if isinstance(default, list):
+        return field(default_factory=lambda: list(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
 @dataclass
 class ModelConfig:
-    """Which networks, and how the pose is obtained.
+    """Which networks, and how the pose is obtained: one flat table of keys.
 
-    ``flow_kind``: ``"raft"`` or ``"pwc"``; ``flow_preset`` / ``depth_preset``:
-    ``"small"`` or ``"full"``; ``flow_iters``: RAFT refinements (None = the
-    preset's); ``flow_upsample`` / ``flow_mask_dim``: RAFT's ``"bilinear"`` or
-    ``"convex"`` ×8 upsampling and the convex mask head's width (None = the
-    preset's: small bilinear, full convex with 256); ``depth_out_level``: finest pyramid level DepthCNN estimates
-    (None = the preset's 2 = 1/4 resolution; 1 = 1/2); ``depth_pyramid`` /
-    ``depth_coarse_disp``: DepthCNN's feature channels per level and the largest
-    disparity of its coarsest level, in that level's pixels (None = the preset's
-    5 levels, 10); ``depth_update``: ``"softplus"`` / ``"linear"`` residual updates
-    (:class:`effiscene.nn.depth_pwc.DepthConfig`; None = softplus); ``depth_corr``:
-    ``"mean"`` / ``"cosine"`` cost volume (None = mean); ``depth_kind``: ``"pwc"``
-    (:class:`~effiscene.nn.depth_pwc.DepthCNN`, which the ``depth_*`` keys above
-    configure) or ``"volume"`` (:class:`~effiscene.nn.depth_volume.VolumeDepthCNN`,
-    configured by ``depth_max_disp``, None = 32); ``rfm_alpha``: hardness α of M_R; ``rfm_evidence_tau`` /
-    ``rfm_evidence_delta``: the motion-evidence rule of :mod:`effiscene.rfm.evidence`
-    (tau 0 = off, the paper's layer; the second-round models use 0.03 / 0.01); ``pose``: ``"pnp"`` (PnP-RANSAC
-    on detached F^o and D, as in the paper) or ``"posenet"`` (the −dnn
-    variant: PoseNet, trained jointly); ``pnp_*``: PnP sampling step,
-    inlier threshold (px) and RANSAC iterations.
+    Each field is declared once, with its network, builder argument and allowed
+    values (:func:`_knob`); building the networks (:meth:`builder_args`), the
+    keys merged with a network (:data:`NET_CONFIG_KEYS`) and validation
+    (:meth:`check`) all follow from these declarations. The keys stay flat
+    (``model.flow_kind``, ``model.rfm_alpha`` …) as in every saved TOML file and
+    checkpoint. ``None`` means the preset's value. RfM defaults come from
+    :mod:`effiscene.rfm.constants`.
     """
 
-    flow_kind: str = "raft"
-    flow_preset: str = "small"
-    flow_iters: int | None = None
-    flow_upsample: str | None = None
-    flow_mask_dim: int | None = None
-    depth_kind: str = "pwc"
-    depth_preset: str = "small"
-    depth_max_disp: int | None = None
-    depth_out_level: int | None = None
-    depth_pyramid: list[int] | None = None
-    depth_coarse_disp: int | None = None
-    depth_update: str | None = None
-    depth_corr: str | None = None
-    rfm_alpha: float = 20.0
-    rfm_evidence_tau: float = 0.0
-    rfm_evidence_delta: float = 0.01
-    pose: str = "pnp"
-    pnp_step: int = 4
-    pnp_reproj_px: float = 1.0
-    pnp_iterations: int = 100
+    flow_kind: str = _knob(
+        "raft", "flow", "FlowCNN: RAFT-style, PWC-style or fast (CPU-shaped, effiscene.nn.flow_fast)", arg="kind",
+        choices=("raft", "pwc", "fast"),
+    )
+    flow_preset: str = _knob("small", "flow", "network size", arg="preset", choices=("small", "full"))
+    flow_iters: int | None = _knob(
+        None, "flow", "refinements (RAFT: GRU steps; fast: 1/8 refinements)", arg="iters", minimum=1,
+        only=("flow_kind", ("raft", "fast")), strict=False,
+    )
+    flow_upsample: str | None = _knob(
+        None, "flow", "x8 upsampling (RAFT small, fast small: bilinear; full presets: convex)", arg="upsample",
+        choices=("bilinear", "convex"), only=("flow_kind", ("raft", "fast")),
+    )
+    flow_mask_dim: int | None = _knob(
+        None, "flow", "width of the convex mask head", arg="mask_dim", minimum=1,
+        only=("flow_kind", ("raft", "fast")),
+    )
+    depth_kind: str = _knob(
+        "pwc", "depth", "DepthCNN: PWC-style (DepthCNN) or cost volume (VolumeDepthCNN)", arg="kind",
+        choices=("pwc", "volume"),
+    )
+    depth_preset: str = _knob("small", "depth", "network size", arg="preset", choices=("small", "full"))
+    depth_max_disp: int | None = _knob(
+        None, "depth", "largest disparity of the volume, 1/4-level px (preset: 32)", arg="max_disp", minimum=1,
+        only=("depth_kind", "volume"),
+    )
+    depth_out_level: int | None = _knob(
+        None, "depth", "finest pyramid level estimated (preset 2 = 1/4; 1 = 1/2)", arg="out_level", minimum=1,
+        only=("depth_kind", "pwc"),
+    )
+    depth_pyramid: list[int] | None = _knob(
+        None, "depth", "feature channels per pyramid level (preset: 5 levels)", arg="pyramid",
+        only=("depth_kind", "pwc"),
+    )
+    depth_coarse_disp: int | None = _knob(
+        None, "depth", "largest disparity of the coarsest level, in its px (preset: 10)", arg="coarse_disp",
+        minimum=1, only=("depth_kind", "pwc"),
+    )
+    depth_update: str | None = _knob(
+        None, "depth", "residual updates (preset: softplus)", arg="update", choices=("softplus", "linear"),
+        only=("depth_kind", "pwc"),
+    )
+    depth_corr: str | None = _knob(
+        None, "depth", "cost volume (preset: mean)", arg="corr", choices=("mean", "cosine"), only=("depth_kind", "pwc")
+    )
+    rfm_alpha: float = _knob(ALPHA, "rfm", "hardness alpha of M_R", arg="alpha", minimum=0.0)
+    rfm_evidence_tau: float = _knob(
+        0.0, "rfm", "motion-evidence tau (0 = off, the paper's layer; effiscene.rfm.evidence)", arg="evidence_tau",
+        minimum=0.0,
+    )
+    rfm_evidence_delta: float = _knob(EVIDENCE_DELTA, "rfm", "motion-evidence delta", arg="evidence_delta", minimum=0.0)
+    pose: str = _knob(
+        "pnp", "pose", "pnp: PnP-RANSAC on detached F^o and D (paper); posenet: the -dnn variant", choices=("pnp", "posenet")
+    )
+    pnp_step: int = _knob(4, "pose", "PnP sampling step (px)", minimum=1)
+    pnp_reproj_px: float = _knob(1.0, "pose", "PnP inlier threshold (px)", minimum=0.0)
+    pnp_iterations: int = _knob(100, "pose", "RANSAC iterations", minimum=1)
+
+    def check(self) -> "ModelConfig":
+        """Every key against its declaration; ``InputError`` naming ``config model.KEY``."""
+        for f in dataclasses.fields(self):
+            m, value = f.metadata, getattr(self, f.name)
+            key = f"config model.{f.name}"
+            only = m["only"]
+            if only is not None and value is not None and getattr(self, only[0]) not in only[1] and m["strict"]:
+                raise InputError(
+                    key, f"configures the {only[0]} = {' or '.join(map(repr, only[1]))} network; it has no "
+                    f"meaning with {only[0]} = {getattr(self, only[0])!r}"
+                )
+            if value is None:
+                continue
+            if m["choices"] is not None and value not in m["choices"]:
+                raise InputError(key, f"must be one of {', '.join(map(str, m['choices']))}, got {value!r}")
+            if m["minimum"] is not None and not (
+                isinstance(value, (int, float)) and not isinstance(value, bool) and value >= m["minimum"]
+            ):
+                raise InputError(key, f"must be a number >= {m['minimum']:g}, got {value!r}")
+        if self.depth_pyramid is not None and (
+            not self.depth_pyramid or not all(isinstance(c, int) and c > 0 for c in self.depth_pyramid)
+        ):
+            raise InputError("config model.depth_pyramid", f"must be a list of positive channel counts, got {self.depth_pyramid!r}")
+        return self
+
+    def builder_args(self, net: str) -> tuple[dict[str, Any], dict[str, Any]]:
+        """``(choice, overrides)`` for building ``net`` after :meth:`check`.
+
+        ``choice``: the ``kind`` / ``preset`` keys; ``overrides``: the builder keywords
+        of the keys that are set (None = the preset's) and apply to the chosen kind.
+        """
+        self.check()
+        choice: dict[str, Any] = {}
+        kw: dict[str, Any] = {}
+        for f in dataclasses.fields(self):
+            m, value = f.metadata, getattr(self, f.name)
+            if m["net"] != net or m["arg"] is None or value is None:
+                continue
+            if m["only"] is not None and getattr(self, m["only"][0]) not in m["only"][1]:
+                continue
+            if m["arg"] in ("kind", "preset"):
+                choice[m["arg"]] = value
+            else:
+                kw[m["arg"]] = tuple(value) if isinstance(value, list) else value
+        return choice, kw
+
+
+def model_choices(key: str) -> tuple[Any, ...]:
+    """The allowed values of model-config ``key`` as declared (e.g. for a CLI option's check)."""
+    f = {f.name: f for f in dataclasses.fields(ModelConfig)}[key]
+    return tuple(f.metadata["choices"] or ())
+
+
+#: Model-config keys that belong to each network (a merge copies them with it).
+NET_CONFIG_KEYS: dict[str, tuple[str, ...]] = {
+    net: tuple(f.name for f in dataclasses.fields(ModelConfig) if f.metadata["net"] == net)
+    for net in ("flow", "depth", "rfm", "pose")
+}
 
 
 @dataclass
@@ -226,23 +340,9 @@ class TrainConfig:
             bad("steps", f"must be >= 0, got {self.steps}")
         if self.device not in ("auto", "cpu", "cuda"):
             bad("device", f"must be auto, cpu or cuda, got {self.device!r}")
-        if self.model.flow_kind not in ("raft", "pwc"):
-            bad("model.flow_kind", f"must be raft or pwc, got {self.model.flow_kind!r}")
-        for key in ("flow_preset", "depth_preset"):
-            if getattr(self.model, key) not in ("small", "full"):
-                bad(f"model.{key}", f"must be small or full, got {getattr(self.model, key)!r}")
-        if self.model.flow_upsample not in (None, "bilinear", "convex"):
-            bad("model.flow_upsample", f"must be bilinear or convex, got {self.model.flow_upsample!r}")
-        if (self.model.flow_upsample is not None or self.model.flow_mask_dim is not None) and self.model.flow_kind != "raft":
-            bad("model.flow_upsample", "configures the RAFT FlowCNN; it has no meaning with flow_kind = 'pwc'")
-        if self.model.flow_mask_dim is not None and self.model.flow_mask_dim <= 0:
-            bad("model.flow_mask_dim", f"must be positive, got {self.model.flow_mask_dim}")
         if self.train_only is not None and (not self.train_only or not all(isinstance(p, str) and p for p in self.train_only)):
             bad("train_only", f"must be a non-empty list of parameter-name prefixes, got {self.train_only!r}")
-        if self.model.depth_kind not in ("pwc", "volume"):
-            bad("model.depth_kind", f"must be pwc or volume, got {self.model.depth_kind!r}")
-        if self.model.pose not in ("pnp", "posenet"):
-            bad("model.pose", f"must be pnp or posenet, got {self.model.pose!r}")
+        self.model.check()
         if self.data.format not in ("auto", "kitti2015", "raw"):
             bad("data.format", f"must be auto, kitti2015 or raw, got {self.data.format!r}")
         if len(self.data.size) != 2 or min(self.data.size) <= 0:
@@ -380,15 +480,3 @@ def config_to_toml(cfg: TrainConfig) -> str:
 def dump_config(cfg: TrainConfig, path: str | PathLike[str]) -> Path:
     """Write ``cfg`` as TOML to ``path`` atomically; returns the path."""
     return atomic_write_text(Path(path), config_to_toml(cfg))
-
-
-def parse_size(text: str) -> list[int]:
-    """``"256x832"`` → ``[256, 832]`` (H×W); ``InputError`` otherwise."""
-    parts = str(text).lower().replace("×", "x").split("x")
-    try:
-        h, w = (int(p) for p in parts)
-    except ValueError:
-        raise InputError(f"size {text!r}", "expected HxW, e.g. 256x832") from None
-    if h <= 0 or w <= 0:
-        raise InputError(f"size {text!r}", "sides must be positive")
-    return [h, w]

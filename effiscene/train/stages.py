@@ -83,55 +83,20 @@ def trainable_names(stage: int, pose: str = "pnp") -> tuple[str, ...]:
     raise ValueError(f"stage must be 1, 2 or 3, got {stage}")
 
 
-def _depth_overrides(model_cfg: Any) -> dict[str, Any]:
-    """DepthConfig overrides from the model config's ``depth_*`` keys (None = the preset's)."""
-    kw: dict[str, Any] = {}
-    if getattr(model_cfg, "depth_kind", "pwc") == "volume":
-        for key in ("depth_out_level", "depth_pyramid", "depth_coarse_disp", "depth_update", "depth_corr"):
-            if getattr(model_cfg, key, None) is not None:
-                raise ValueError(f"model.{key} configures the PWC DepthCNN; it has no meaning with depth_kind = 'volume'")
-        if getattr(model_cfg, "depth_max_disp", None) is not None:
-            kw["max_disp"] = int(model_cfg.depth_max_disp)
-        return kw
-    if getattr(model_cfg, "depth_out_level", None) is not None:
-        kw["out_level"] = int(model_cfg.depth_out_level)
-    if getattr(model_cfg, "depth_pyramid", None) is not None:
-        kw["pyramid"] = tuple(int(c) for c in model_cfg.depth_pyramid)
-    if getattr(model_cfg, "depth_coarse_disp", None) is not None:
-        kw["coarse_disp"] = int(model_cfg.depth_coarse_disp)
-    if getattr(model_cfg, "depth_update", None) is not None:
-        if model_cfg.depth_update not in ("softplus", "linear"):
-            raise ValueError(f"model.depth_update must be 'softplus' or 'linear', got {model_cfg.depth_update!r}")
-        kw["update"] = str(model_cfg.depth_update)
-    if getattr(model_cfg, "depth_corr", None) is not None:
-        if model_cfg.depth_corr not in ("mean", "cosine"):
-            raise ValueError(f"model.depth_corr must be 'mean' or 'cosine', got {model_cfg.depth_corr!r}")
-        kw["corr"] = str(model_cfg.depth_corr)
-    return kw
-
-
 def build_nets(model_cfg: Any) -> dict[str, nn.Module]:
-    """The networks of a :class:`~effiscene.train.config.ModelConfig` (fresh weights)."""
+    """The networks of a :class:`~effiscene.train.config.ModelConfig` (fresh weights).
+
+    The builder arguments follow from the config's declarations
+    (:meth:`~effiscene.train.config.ModelConfig.builder_args`), which also refuse
+    values that do not fit (``InputError``, a ``ValueError``).
+    """
     from effiscene.nn.factory import build_depth_net, build_flow_net, build_pose_net, build_rfm
 
-    kw: dict[str, Any] = {}
-    if model_cfg.flow_kind == "raft":
-        if model_cfg.flow_iters is not None:
-            kw["iters"] = int(model_cfg.flow_iters)
-        if getattr(model_cfg, "flow_upsample", None) is not None:
-            kw["upsample"] = str(model_cfg.flow_upsample)
-        if getattr(model_cfg, "flow_mask_dim", None) is not None:
-            kw["mask_dim"] = int(model_cfg.flow_mask_dim)
+    (fc, fkw), (dc, dkw), (_rc, rkw) = (model_cfg.builder_args(n) for n in ("flow", "depth", "rfm"))
     nets: dict[str, nn.Module] = {
-        "flow": build_flow_net(model_cfg.flow_kind, model_cfg.flow_preset, **kw),
-        "depth": build_depth_net(
-            model_cfg.depth_preset, getattr(model_cfg, "depth_kind", "pwc"), **_depth_overrides(model_cfg)
-        ),
-        "rfm": build_rfm(
-            alpha=float(model_cfg.rfm_alpha),
-            evidence_tau=float(model_cfg.rfm_evidence_tau),
-            evidence_delta=float(model_cfg.rfm_evidence_delta),
-        ),
+        "flow": build_flow_net(fc["kind"], fc["preset"], **fkw),
+        "depth": build_depth_net(dc["preset"], dc["kind"], **dkw),
+        "rfm": build_rfm(**rkw),
     }
     if model_cfg.pose == "posenet":
         nets["pose"] = build_pose_net()
@@ -247,7 +212,7 @@ class StageModel(nn.Module):
         seq = self.flow.forward_train(torch.cat([img1, img2]), torch.cat([img2, img1]))
         return [f[:B] for f in seq], [f[B:] for f in seq]
 
-    def _seq_loss_inputs(self, fw: list[Tensor], bw: list[Tensor]) -> tuple[list[Tensor], list[Tensor], float]:
+    def sequence_loss_inputs(self, fw: list[Tensor], bw: list[Tensor]) -> tuple[list[Tensor], list[Tensor], float]:
         """Every ``loss.seq_stride``-th iteration back from the last, and the γ that keeps γ^(n−1−i)."""
         k = int(self.loss_cfg.seq_stride)
         if k < 1:
@@ -256,13 +221,17 @@ class StageModel(nn.Module):
         return [fw[i] for i in idx], [bw[i] for i in idx], float(self.loss_cfg.gamma) ** k
 
     def _evidence(self, b: dict[str, Tensor], flow_o: Tensor, flow_r: Tensor) -> Tensor | None:
-        """The motion-evidence mask (``model.rfm_evidence_tau`` > 0) or None (the paper's layer)."""
-        tau = float(self.model_cfg.rfm_evidence_tau)
+        """The motion-evidence mask of the RfM layer's rule (τ > 0), or None (τ = 0: the paper's layer).
+
+        The rule is read from the layer (built from ``model.rfm_evidence_*``), the
+        values the export writes into ``rfm_boundary.onnx`` for the runtime.
+        """
+        tau = float(self.rfm.evidence_tau)
         if not tau > 0:
             return None
         from effiscene.rfm.torch_ops import motion_evidence
 
-        return motion_evidence(b["img1"], b["img2"], flow_o, flow_r, tau, float(self.model_cfg.rfm_evidence_delta))
+        return motion_evidence(b["img1"], b["img2"], flow_o, flow_r, tau, float(self.rfm.evidence_delta))
 
     def _disp_both(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
         return self.depth.forward_both(left, right)
@@ -303,7 +272,7 @@ class StageModel(nn.Module):
                 smooth_weight=lc.depth_smooth, lr_weight=lc.depth_lr, smooth_beta=lc.smooth_beta,
             )
         fw, bw = self._flows_train(b["img1"], b["img2"])
-        fw_l, bw_l, gamma = self._seq_loss_inputs(fw, bw)
+        fw_l, bw_l, gamma = self.sequence_loss_inputs(fw, bw)
         out = flow_losses(
             b["img1"], b["img2"], fw_l, bw_l, lambda_rho=lc.lambda_rho, gamma=gamma, smooth_beta=lc.smooth_beta, census=lc.census,
             occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc, scales=lc.photo_scales,
@@ -359,8 +328,11 @@ class StageModel(nn.Module):
         disp = self.depth(b["img1"], b["right"])
         _noc, depth, T, flow_r, valid_r, ok = self._rigid_inputs(b, flow_o, flow_bw, disp, occlusion=True)
         m_r, _g, _c = self.rigidity(b, flow_o, flow_r, valid_r)
+        # where F^r is undefined the runtime keeps F^o and reports the pixel static
+        defined = valid_r > 0.5
+        m_r = torch.where(defined, m_r, torch.ones_like(m_r))
         return {
-            "flow": fuse(m_r, flow_r, flow_o),
+            "flow": torch.where(defined, fuse(m_r, flow_r, flow_o), flow_o),
             "flow_optical": flow_o,
             "flow_rigid": flow_r,
             "disp": disp,
@@ -406,7 +378,7 @@ class StageModel(nn.Module):
             )
         )
         if lc.lambda_f or lc.lambda_s:
-            fw_l, bw_l, gamma = self._seq_loss_inputs(fw, bw)
+            fw_l, bw_l, gamma = self.sequence_loss_inputs(fw, bw)
             fl = flow_losses(
                 b["img1"], b["img2"], fw_l, bw_l, lambda_rho=lc.lambda_rho, gamma=gamma, smooth_beta=lc.smooth_beta,
                 census=lc.census, occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc, scales=lc.photo_scales,

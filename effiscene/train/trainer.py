@@ -33,8 +33,6 @@ callbacks.
 from __future__ import annotations
 
 import json
-import math
-import os
 import random
 import time
 from collections.abc import Callable
@@ -61,7 +59,6 @@ from effiscene.train.distributed import (
     gather_objects,
     init_distributed,
     param_checksum,
-    unwrap,
     wrap_ddp,
 )
 from effiscene.train.stages import StageModel, build_nets

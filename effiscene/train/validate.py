@@ -18,7 +18,7 @@ ground truth the dataset has) :func:`validate`:
    obj_map > 0) and :class:`~effiscene.metrics.PoseAccumulator` (when the
    pair carries ``T_t1_t``).
 
-Returns one JSON-safe dict (keys of DESIGN §6 per task, absent when the
+Returns one JSON-safe dict (keys of docs/DESIGN.md §6 per task, absent when the
 data has no such ground truth, plus ``n`` and ``loss``).
 """
 
