@@ -26,7 +26,9 @@ weights, ``torch.manual_seed(0)``) and each size:
    ``--threads`` intra-op threads, no spinning). Median, min and max in ms.
 
 ``--raft-models DIR`` times ``DIR/flow.onnx`` / ``DIR/flow.int8.onnx`` (the shipped
-RAFT-small) instead of the random-weight export for the RAFT rows. The load
+RAFT-small; its int8 error is the one its metadata records) instead of the
+random-weight export for the RAFT onnxruntime rows (the torch row keeps the
+random weights of the same shape). The load
 average is printed before and after: on a shared machine every figure is
 pessimistic and noisy.
 """
@@ -76,6 +78,17 @@ def export_pair(net, size: tuple[int, int], folder: Path, int8: bool) -> dict:
         res = quantize_model("flow", model, folder / "flow.int8.onnx", feeds_from_frames("flow", frames[:3]),
                              feeds_from_frames("flow", frames[3:]), op_types=ops, exclude=excl, write_if_worse=True)
         out.update(int8=folder / "flow.int8.onnx", int8_error_px=res.error, int8_recipe=label)
+    return out
+
+
+def shipped_pair(folder: Path, int8: bool) -> dict:
+    """The shipped ``flow.onnx`` (+ ``flow.int8.onnx``) of ``folder`` and the int8 error its metadata records."""
+    from effiscene.export.metadata import read_metadata
+
+    out = {"fp32": folder / "flow.onnx"}
+    if int8 and (folder / "flow.int8.onnx").is_file():
+        out["int8"] = folder / "flow.int8.onnx"
+        out["int8_error_px"] = float(read_metadata(out["int8"]).get("effiscene.int8_epe_vs_fp32", "nan"))
     return out
 
 
@@ -139,12 +152,10 @@ def main(argv: list[str] | None = None) -> int:
             runners, info = {}, {}
             for n, net in nets.items():
                 t0 = time.perf_counter()
-                files = export_pair(net, size, Path(tmp) / n / format_hw(size), int8=not args.no_int8)
                 if n == "raft" and args.raft_models is not None:
-                    files["fp32"] = args.raft_models / "flow.onnx"
-                    shipped8 = args.raft_models / "flow.int8.onnx"
-                    if "int8" in files and shipped8.is_file():
-                        files["int8"] = shipped8
+                    files = shipped_pair(args.raft_models, int8=not args.no_int8)
+                else:
+                    files = export_pair(net, size, Path(tmp) / n / format_hw(size), int8=not args.no_int8)
                 info[n] = {"gflops": gflops(net, size), "export_s": time.perf_counter() - t0,
                            "int8_error_px": files.get("int8_error_px"), "onnx": str(files["fp32"])}
                 print(f"{n} at {format_hw(size)}: {info[n]['gflops']:.2f} GFLOPs, export"

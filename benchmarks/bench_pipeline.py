@@ -5,11 +5,13 @@ Usage (from the repository root, venv active)::
     python benchmarks/bench_pipeline.py                     # random weights, 256x832, 2 threads
     python benchmarks/bench_pipeline.py --ckpt runs/s3/last.pt --runs 10 --json bench_pipeline.json
     python benchmarks/bench_pipeline.py --profile prof/     # + onnxruntime profile of flow.onnx
+    python benchmarks/bench_pipeline.py --flow-kind fast    # with issue 13's FastFlowCNN
 
 What it does:
 
 1. builds the networks from ``--ckpt`` (else the default config's small
-   presets with random weights, −dnn variant so PoseNet is included), exports
+   presets with random weights, FlowCNN of ``--flow-kind``, −dnn variant so
+   PoseNet is included), exports
    them with ``effiscene.export.onnx_export.export_all`` into ``--models`` (a
    temporary folder by default) with int8 twins calibrated on generated
    scenes at ``--size``;
@@ -43,7 +45,7 @@ from effiscene.runtime.bench import load_avg, machine_busy, print_bench, run_ben
 from effiscene.sizes import parse_hw  # noqa: E402
 
 
-def _random_checkpoint(path: Path, iters: int | None) -> Path:
+def _random_checkpoint(path: Path, iters: int | None, flow_kind: str = "raft") -> Path:
     import torch
 
     from effiscene.train.checkpoint import save_checkpoint
@@ -51,6 +53,7 @@ def _random_checkpoint(path: Path, iters: int | None) -> Path:
     from effiscene.train.stages import build_nets
 
     cfg = default_config(stage=3, pose="posenet")
+    cfg.model.flow_kind = flow_kind
     if iters is not None:
         cfg.model.flow_iters = iters
     cfg.data.root = "random weights (benchmark)"
@@ -134,7 +137,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--runs", type=int, default=7)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--iters", type=int, default=None, help="RAFT iterations (random weights only)")
+    ap.add_argument("--iters", type=int, default=None, help="flow refinements (random weights only)")
+    ap.add_argument("--flow-kind", default="raft", choices=("raft", "pwc", "fast"),
+                    help="FlowCNN of the random-weight checkpoint (fast: issue 13's CPU-shaped net)")
     ap.add_argument("--no-int8", action="store_true")
     ap.add_argument("--no-pipeline", action="store_true", help="FlowCNN timing only")
     ap.add_argument("--profile", type=Path, help="write onnxruntime profiles of flow.onnx here")
@@ -147,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         print("warning: the machine is busy; timings will be pessimistic and noisy", file=sys.stderr)
     tmp = tempfile.TemporaryDirectory(prefix="effiscene-bench-")
     models = args.models or Path(tmp.name) / "models"
-    ckpt = args.ckpt or _random_checkpoint(Path(tmp.name) / "random.pt", args.iters)
+    ckpt = args.ckpt or _random_checkpoint(Path(tmp.name) / "random.pt", args.iters, args.flow_kind)
 
     from effiscene.export.onnx_export import export_all
     from effiscene.export.quantize import calibration_frames

@@ -132,17 +132,24 @@ OutOpt = Annotated[
                  "odometry` write). Default: a temporary folder."),
 ]
 
+KittiPredOpt = Annotated[
+    Optional[Path],
+    typer.Option("--pred", help="Predictions in KITTI submission layout (flow/, disp_0/, motion/, ...). "
+                 "Without it the runtime predicts first."),
+]
+PosesPredOpt = Annotated[
+    Optional[Path],
+    typer.Option("--pred", help="Predicted camera-to-world poses, KITTI format (what `effiscene odometry` "
+                 "writes). Without it the runtime predicts first."),
+]
+
 
 @eval_app.command("kitti2015")
 @guarded
 @pipeline_options
 def kitti2015(
     root: Annotated[Path, typer.Argument(help="KITTI 2015 (or 2012 / synthetic) root holding training/.")],
-    pred: Annotated[
-        Optional[Path],
-        typer.Option("--pred", help="Predictions in KITTI submission layout (flow/, disp_0/, motion/, ...). "
-                     "Without it the runtime predicts first."),
-    ] = None,
+    pred: KittiPredOpt = None,
     json_path: JsonOpt = None,
     out: OutOpt = None,
     pipe: PipelineOptions = PipelineOptions(),
@@ -208,11 +215,7 @@ def kitti2015(
 def odometry(
     root: Annotated[Path, typer.Argument(help="KITTI odometry root (sequences/SS/, poses/SS.txt).")],
     seq: Annotated[str, typer.Option("--seq", help="Sequence, e.g. 09.")] = "09",
-    pred: Annotated[
-        Optional[Path],
-        typer.Option("--pred", help="Predicted camera-to-world poses, KITTI format (what `effiscene odometry` "
-                     "writes). Without it the runtime predicts first."),
-    ] = None,
+    pred: PosesPredOpt = None,
     json_path: JsonOpt = None,
     out: OutOpt = None,
     pipe: PipelineOptions = PipelineOptions(),

@@ -24,7 +24,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 
-COMMAND_MODULES = ("synth", "eval", "infer", "odometry", "export", "bench", "train", "ckpt")
+COMMAND_MODULES = ("synth", "eval", "infer", "odometry", "export", "bench", "train", "ckpt", "photos")
 
 
 def _version(value: bool) -> None:

@@ -19,19 +19,8 @@ from typing import Annotated, Any
 import numpy as np
 import typer
 
-from effiscene.cli._common import (
-    JsonOpt,
-    OverwriteOpt,
-    PipelineOptions,
-    WorkersOpt,
-    console,
-    finish_run,
-    guarded,
-    pipeline_options,
-    run_line,
-    run_resumable,
-    write_json,
-)
+from effiscene.cli._common import JsonOpt, OverwriteOpt, PipelineOptions, WorkersOpt, console, finish_run, guarded
+from effiscene.cli._common import pipeline_options, run_line, run_resumable, write_json
 from effiscene.errors import InputError
 
 __all__ = ["register", "odometry", "draw_trajectory", "gt_poses_path"]

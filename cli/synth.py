@@ -1,8 +1,10 @@
 """``effiscene synth``: synthetic KITTI-layout scenes with exact ground truth.
 
 Writes ``ROOT/training/`` in the KITTI 2015 layout (images, flow_occ/noc,
-disp_occ_0/noc_0, obj_map, calib_cam_to_cam, pose) and, with ``--odometry``,
-also an odometry sequence ``ROOT/sequences/SS/`` + ``ROOT/poses/SS.txt``.
+disp_occ_0/noc_0, obj_map, calib_cam_to_cam, pose) of one scene family
+(``--family``: the streets, or layers of photographs on planes, boxes and
+curved sheets) and, with ``--odometry``, also an odometry sequence (always a
+street) ``ROOT/sequences/SS/`` + ``ROOT/poses/SS.txt``.
 Everything goes through a staging folder: a failed or interrupted run leaves
 ROOT as it was.
 """
@@ -30,6 +32,14 @@ def _size(text: str) -> tuple[int, int]:
         raise typer.BadParameter(str(exc)) from None
 
 
+def _family(text: str) -> str:
+    from effiscene.synth.writer import FAMILIES
+
+    if text not in FAMILIES:
+        raise typer.BadParameter(f"must be one of {', '.join(FAMILIES)}, got {text!r}")
+    return text
+
+
 @guarded
 def synth(
     root: Annotated[Path, typer.Argument(help="Output root; scenes go to ROOT/training/.")],
@@ -37,18 +47,25 @@ def synth(
     seed: Annotated[int, typer.Option("--seed", min=0, help="Data-set seed; same seed, same bytes.")] = 0,
     size: Annotated[str, typer.Option("--size", help="Image size HxW (K is KITTI's, scaled).")] = "375x1242",
     odometry: Annotated[
-        bool, typer.Option("--odometry", help="Also write an odometry sequence (sequences/SS, poses/SS.txt).")
+        bool, typer.Option("--odometry", help="Also write an odometry sequence (a street: sequences/SS, poses/SS.txt).")
     ] = False,
     frames: Annotated[int, typer.Option("--frames", min=2, help="Frames of the odometry sequence.")] = 100,
     seq: Annotated[int, typer.Option("--seq", min=0, max=99, help="Odometry sequence number.")] = 0,
     workers: Annotated[int, typer.Option("--workers", min=1, help="Rendering processes.")] = 1,
+    family: Annotated[
+        str, typer.Option("--family", help="Scene family: streets, or layers (photographs on "
+                          "planes, boxes and curved sheets, 6-DoF rig, moving layers).")
+    ] = "streets",
     json_path: JsonOpt = None,
 ) -> None:
-    """Render N synthetic street scenes with exact flow, disparity, motion masks and poses.
+    """Render N synthetic scenes with exact flow, disparity, motion masks and poses.
 
     Example: effiscene synth data/synth -n 200 --size 256x832 --workers 2 --odometry --frames 50
+
+    Example: effiscene synth data/layers -n 200 --size 256x832 --family layers
     """
     hw = _size(size)
+    family = _family(family)
     root = Path(root)
     if root.exists() and not root.is_dir():
         raise InputError(root, "exists and is not a directory")
@@ -57,7 +74,8 @@ def synth(
 
     t0 = time.perf_counter()
     with make_progress() as progress, staged_output(root) as tmp:
-        summary = write_kitti2015(tmp, n, seed=seed, size=hw, workers=workers, progress=progress)
+        summary = write_kitti2015(tmp, n, seed=seed, size=hw, workers=workers, progress=progress,
+                                  family=family)
         summary["root"] = str(root)
         if odometry:
             odo = write_odometry(tmp, frames, seed=seed, size=hw, seq=seq, workers=workers,

@@ -164,6 +164,9 @@ def train_command(
     cfg = build_config(stage=stage, config_file=config, resume_ckpt=ckpt, options=options, init_ckpt=init_ckpt)
     if not cfg.data.root:
         raise InputError("--data", "no dataset folder given (use --data ROOT or data.root in --config)")
+    from effiscene.train.trainer import check_train_size
+
+    check_train_size(cfg)  # a --size the networks cannot take fails here, before the data is read
     if cfg.init and not Path(cfg.init).is_file():
         raise InputError(cfg.init, "no such file")
     if cfg.stage > 1 and not cfg.init and not resume:

@@ -12,7 +12,6 @@ from typer.testing import CliRunner  # noqa: E402
 from effiscene.cli.main import app  # noqa: E402
 from effiscene.runtime.result import TIMING_KEYS  # noqa: E402
 
-from test_export import build_models  # noqa: E402  (same session cache: one export)
 
 ROW_KEYS = {"method", "backend", "runtime_ms", "runtime_ms_min", "runtime_ms_max", "fps", "params_m",
             "seg_params_m", "stages_ms"}
@@ -21,8 +20,8 @@ STAGE_KEYS = [k for k in TIMING_KEYS if k != "total"] + ["io"]
 
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory):
-    return build_models(tmp_path_factory.getbasetemp() / "export-shared")
+def models(exported_models):
+    return exported_models
 
 
 def test_bench_json(models, tmp_path):

@@ -22,14 +22,13 @@ from effiscene.io import (
     write_image,
 )
 from effiscene.runtime import RESULT_FILES
-from test_runtime import _write_kitti_layout, make_tiny_models, save_tiny, smooth_mask, synth_scene, _meta
 
 runner = CliRunner()
 
 
 @pytest.fixture(scope="module")
-def scene():
-    return synth_scene(0)
+def scene(tiny):
+    return tiny.synth_scene(0)
 
 
 @pytest.fixture(scope="module")
@@ -47,8 +46,8 @@ def pair(scene, tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory) -> Path:
-    return make_tiny_models(tmp_path_factory.mktemp("models"))
+def models(tiny, tmp_path_factory) -> Path:
+    return tiny.make_tiny_models(tmp_path_factory.mktemp("models"))
 
 
 def _args(pair: Path, out: Path, *extra: str) -> list[str]:
@@ -121,7 +120,7 @@ def test_dnn_variant(pair, models, tmp_path):
     assert json.loads((out / "report.json").read_text())["variant"] == "dnn"
 
 
-def test_ground_truth_through_the_file_path(pair, scene, tmp_path, monkeypatch):
+def test_ground_truth_through_the_file_path(tiny, pair, scene, tmp_path, monkeypatch):
     """PNG files → pipeline (GT backend, resized to 64×208-ish and back) → KITTI PNGs → readers ≈ GT."""
     from effiscene.cli._common import PipelineOptions
     from effiscene.runtime import GroundTruthBackend, Pipeline
@@ -135,7 +134,7 @@ def test_ground_truth_through_the_file_path(pair, scene, tmp_path, monkeypatch):
     assert res.exit_code == 0, res.output
     rot, trans, _ = pose_error(read_pose_3x4(out / "pose.txt"), scene.T_t1_t)
     assert rot < 0.01 and trans < 1e-3
-    sm = smooth_mask(scene)
+    sm = tiny.smooth_mask(scene)
     st = sm & (scene.obj_map == 0) & scene.valid_noc
     flow, valid = read_flow_png(out / "flow.png")
     assert valid.all()
@@ -154,7 +153,7 @@ def test_ground_truth_through_the_file_path(pair, scene, tmp_path, monkeypatch):
     assert motion[moving].mean() > 0.6 and motion[st].mean() < 0.02  # object borders blur at 63×211
 
 
-def _bad(kind: str, pair: Path, tmp: Path, models: Path) -> tuple[list[str], str]:
+def _bad(tiny, kind: str, pair: Path, tmp: Path, models: Path) -> tuple[list[str], str]:
     """CLI args for one bad-input case and the text the error must contain."""
     out = tmp / "out"
     calib = ["--calib", str(pair / "calib.txt")]
@@ -186,7 +185,7 @@ def _bad(kind: str, pair: Path, tmp: Path, models: Path) -> tuple[list[str], str
         if kind == "wrong_kind":
             shutil.copy(models / "depth.onnx", m / "flow.onnx")
         elif kind == "wrong_version":
-            save_tiny(m / "flow.onnx", "flow", _meta("flow", format_version="9"))
+            tiny.save_tiny(m / "flow.onnx", "flow", tiny.tiny_meta("flow", format_version="9"))
         elif kind == "not_onnx":
             (m / "flow.onnx").write_bytes(b"nope")
         else:
@@ -209,8 +208,8 @@ def _bad(kind: str, pair: Path, tmp: Path, models: Path) -> tuple[list[str], str
      "wrong_kind", "wrong_version", "not_onnx", "no_models", "both_modes", "dnn_classical", "bad_size",
      "bad_pnp_mask"],
 )
-def test_bad_input_one_line_error_and_no_output(kind, pair, models, tmp_path):
-    args, needle = _bad(kind, pair, tmp_path, models)
+def test_bad_input_one_line_error_and_no_output(tiny, kind, pair, models, tmp_path):
+    args, needle = _bad(tiny, kind, pair, tmp_path, models)
     res = runner.invoke(app, args)
     assert res.exit_code == 2, res.output  # bad input, bad models included
     assert needle in res.output, res.output
@@ -218,8 +217,8 @@ def test_bad_input_one_line_error_and_no_output(kind, pair, models, tmp_path):
     assert _no_output_left(tmp_path / "out")
 
 
-def test_kitti_layout_with_progress(scene, tmp_path):
-    _write_kitti_layout(tmp_path / "kitti", [scene, scene])
+def test_kitti_layout_with_progress(tiny, scene, tmp_path):
+    tiny.write_kitti_layout(tmp_path / "kitti", [scene, scene])
     out, js = tmp_path / "sub", tmp_path / "s.json"
     res = runner.invoke(app, ["infer", "--kitti", str(tmp_path / "kitti"), "-o", str(out), "--classical",
                               "--threads", "1", "--size", "64x208", "--json", str(js)])

@@ -23,7 +23,6 @@ from typer.testing import CliRunner
 
 from effiscene.cli.main import app
 from effiscene.io import read_poses, write_image
-from test_runtime import _write_kitti_layout, make_tiny_models, synth_scene
 
 runner = CliRunner()
 SIZE = (64, 208)
@@ -46,20 +45,20 @@ app(sys.argv[1:], prog_name="effiscene")
 
 
 @pytest.fixture(scope="module")
-def scenes():
-    return [synth_scene(i, size=SIZE) for i in range(N_FRAMES)]
+def scenes(tiny):
+    return [tiny.synth_scene(i, size=SIZE) for i in range(N_FRAMES)]
 
 
 @pytest.fixture(scope="module")
-def kitti(scenes, tmp_path_factory) -> Path:
+def kitti(tiny, scenes, tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("kitti")
-    _write_kitti_layout(root, scenes)
+    tiny.write_kitti_layout(root, scenes)
     return root
 
 
 @pytest.fixture(scope="module")
-def models(tmp_path_factory) -> Path:
-    return make_tiny_models(tmp_path_factory.mktemp("models"))
+def models(tiny, tmp_path_factory) -> Path:
+    return tiny.make_tiny_models(tmp_path_factory.mktemp("models"))
 
 
 @pytest.fixture(scope="module")
@@ -192,9 +191,9 @@ def test_a_damaged_frame_is_redone_not_trusted(kitti, models, tmp_path):
 
 
 @pytest.mark.parametrize("damage", ["corrupt_image", "missing_calib", "wrong_calib"])
-def test_a_bad_frame_is_reported_and_the_others_are_written(scenes, models, tmp_path, damage):
+def test_a_bad_frame_is_reported_and_the_others_are_written(tiny, scenes, models, tmp_path, damage):
     root = tmp_path / "kitti"
-    _write_kitti_layout(root, scenes)
+    tiny.write_kitti_layout(root, scenes)
     t = root / "training"
     if damage == "corrupt_image":
         (t / "image_2" / "000001_11.png").write_bytes(b"not a png at all")
@@ -258,13 +257,12 @@ def test_another_option_set_is_refused_and_overwrite_starts_afresh(kitti, models
     assert _files(out) != before
 
 
-def test_other_models_are_refused(kitti, models, tmp_path):
-    from test_runtime import _meta, save_tiny
+def test_other_models_are_refused(tiny, kitti, models, tmp_path):
 
     out = tmp_path / "out"
     assert runner.invoke(app, _infer(kitti, out, models)).exit_code == 0
-    other = make_tiny_models(tmp_path / "other")
-    save_tiny(other / "flow.onnx", "flow", _meta("flow", version="0.2.0"))
+    other = tiny.make_tiny_models(tmp_path / "other")
+    tiny.save_tiny(other / "flow.onnx", "flow", tiny.tiny_meta("flow", version="0.2.0"))
     res = runner.invoke(app, _infer(kitti, out, other))
     assert res.exit_code == 2 and "flow" in res.output and "run.json" in res.output, res.output
 

@@ -20,46 +20,11 @@ from typer.testing import CliRunner  # noqa: E402
 from effiscene.cli.main import app  # noqa: E402
 
 EXPORT_SIZE = (64, 128)
-_CACHE: dict[str, Path] = {}
-
-
-def make_checkpoint(path: Path) -> Path:
-    """A stage-3 −dnn checkpoint of tiny random networks, in the trainer's format."""
-    from effiscene.train.checkpoint import save_checkpoint
-    from effiscene.train.config import default_config
-    from effiscene.train.stages import build_nets
-
-    cfg = default_config(stage=3, pose="posenet")
-    cfg.model.flow_iters = 2
-    cfg.data.size = [64, 128]
-    cfg.data.root = "tests-synthetic"
-    torch.manual_seed(0)
-    nets = build_nets(cfg.model)
-    with torch.no_grad():  # non-trivial outputs: a random flow head gives ~0 px otherwise
-        for p in nets["rfm"].parameters():
-            p.add_(0.3 * torch.randn_like(p))
-    save_checkpoint(path, nets=nets, config=cfg, step=1)
-    return path
-
-
-def build_models(root: Path) -> tuple[Path, Path]:
-    """(checkpoint, models folder), built once per test session (shared with test_cli_bench)."""
-    if "models" not in _CACHE:
-        root.mkdir(parents=True, exist_ok=True)
-        ckpt = make_checkpoint(root / "ckpt.pt")
-        out = root / "models"
-        res = CliRunner().invoke(
-            app,
-            ["export", "--ckpt", str(ckpt), "-o", str(out), "--size", "64x128", "--json", str(root / "export.json")],
-        )
-        assert res.exit_code == 0, res.output
-        _CACHE["ckpt"], _CACHE["models"] = ckpt, out
-    return _CACHE["ckpt"], _CACHE["models"]
 
 
 @pytest.fixture(scope="module")
-def exported(tmp_path_factory):
-    return build_models(tmp_path_factory.getbasetemp() / "export-shared")
+def exported(exported_models):
+    return exported_models
 
 
 @pytest.fixture(scope="module")

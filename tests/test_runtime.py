@@ -2,7 +2,7 @@
 
 Tiny ONNX models are built directly with ``onnx.helper`` (no torch), with the
 tensor names and metadata the exporter writes (``effiscene.runtime.models``).
-The helpers ``make_tiny_models`` / ``synth_scene`` are imported by the CLI tests.
+The tiny models and scenes come from ``tests/conftest.py`` (fixtures ``models_dir``, ``scene``, ``tiny``).
 """
 
 from __future__ import annotations
@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -31,153 +30,12 @@ from effiscene.runtime import (
     write_result,
 )
 from effiscene.runtime.backends import lcm, pad_to_multiple, resize_disp, resize_flow, to_nchw
-from effiscene.runtime.models import FORMAT_VERSION, INPUT_NAMES, MODEL_FILES, OUTPUT_NAMES, parse_metadata
+from effiscene.runtime.models import FORMAT_VERSION, parse_metadata
 from effiscene.runtime.result import TIMING_KEYS
 from effiscene.runtime.session import resolve_threads
 
 # ----------------------------------------------------------------------------- tiny models
 
-FLOW_BIAS = (1.5, -0.5)  # the tiny flow net outputs ≈ this constant flow
-RFM_SEED = 3
-
-
-def _meta(kind: str, **extra: str) -> dict[str, str]:
-    m = {
-        "kind": kind,
-        "format_version": FORMAT_VERSION,
-        "version": "0.1.0",
-        "name": f"tiny-{kind}",
-        "train_size": "64x208",
-        "size_divisor": {"flow": "8", "depth": "16", "pose": "8", "rfm_boundary": "1"}[kind],
-        "iters": "1",
-        "params": "0",
-        "normalisation": "none",
-        "train_data": "random",
-    }
-    if kind == "rfm_boundary":
-        m.update(alpha="12.5", residual_q="0.95", floor_px="0.75")
-    m.update(extra)
-    return m
-
-
-def rfm_weights() -> dict[str, np.ndarray]:
-    """The boundary MLP weights of the tiny rfm_boundary model (100-32-1)."""
-    r = np.random.default_rng(RFM_SEED)
-    return {
-        "w1": r.normal(0, 0.3, (32, 100)).astype(np.float32),
-        "b1": r.normal(0, 0.1, (32,)).astype(np.float32),
-        "w2": r.normal(0, 0.3, (1, 32)).astype(np.float32),
-        "b2": np.array([0.2], np.float32),
-    }
-
-
-def build_tiny(kind: str, meta: dict[str, str] | None = None, input_names=None):
-    """A tiny ONNX ModelProto of ``kind`` with the runtime's tensor names and metadata."""
-    import onnx
-    from onnx import TensorProto, helper, numpy_helper
-
-    ins = list(input_names or INPUT_NAMES[kind])
-    (out,) = OUTPUT_NAMES[kind]
-    r = np.random.default_rng(0)
-    nodes, inits = [], []
-    img = lambda n: helper.make_tensor_value_info(n, TensorProto.FLOAT, ["B", 3, "H", "W"])  # noqa: E731
-    if kind in ("flow", "depth"):
-        co = 2 if kind == "flow" else 1
-        w = (r.normal(0, 0.004, (co, 6, 3, 3))).astype(np.float32)
-        b = np.array(FLOW_BIAS if kind == "flow" else [0.5], np.float32)
-        inits += [numpy_helper.from_array(w, "w"), numpy_helper.from_array(b, "b")]
-        nodes.append(helper.make_node("Concat", ins, ["x"], axis=1))
-        if kind == "flow":
-            nodes.append(helper.make_node("Conv", ["x", "w", "b"], [out], pads=[1, 1, 1, 1]))
-        else:
-            nodes.append(helper.make_node("Conv", ["x", "w", "b"], ["c"], pads=[1, 1, 1, 1]))
-            inits.append(numpy_helper.from_array(np.array([2.0], np.float32), "two"))
-            nodes += [helper.make_node("Softplus", ["c"], ["s"]), helper.make_node("Add", ["s", "two"], [out])]
-        inputs = [img(n) for n in ins]
-        outputs = [helper.make_tensor_value_info(out, TensorProto.FLOAT, ["B", co, "H", "W"])]
-    elif kind == "rfm_boundary":
-        wts = rfm_weights()
-        inits += [numpy_helper.from_array(v, k) for k, v in wts.items()]
-        nodes += [
-            helper.make_node("Gemm", [ins[0], "w1", "b1"], ["h1"], transB=1),
-            helper.make_node("Relu", ["h1"], ["a1"]),
-            helper.make_node("Gemm", ["a1", "w2", "b2"], ["z"], transB=1),
-            helper.make_node("Sigmoid", ["z"], [out]),
-        ]
-        inputs = [helper.make_tensor_value_info(ins[0], TensorProto.FLOAT, ["B", 100])]
-        outputs = [helper.make_tensor_value_info(out, TensorProto.FLOAT, ["B", 1])]
-    elif kind == "pose":
-        # T = I + mean(image_t1 - image_t) * E_23 : a translation tz equal to the mean difference.
-        E = np.zeros((1, 4, 4), np.float32)
-        E[0, 2, 3] = 1.0
-        inits += [
-            numpy_helper.from_array(E, "E"),
-            numpy_helper.from_array(np.eye(4, dtype=np.float32)[None], "I"),
-            numpy_helper.from_array(np.array([-1, 1, 1], np.int64), "shape"),
-        ]
-        nodes += [
-            helper.make_node("Sub", [ins[1], ins[0]], ["d"]),
-            helper.make_node("ReduceMean", ["d"], ["m"], axes=[1, 2, 3], keepdims=1),
-            helper.make_node("Reshape", ["m", "shape"], ["m3"]),
-            helper.make_node("Mul", ["m3", "E"], ["mt"]),
-            helper.make_node("Add", ["mt", "I"], [out]),
-        ]
-        inputs = [img(n) for n in ins]
-        outputs = [helper.make_tensor_value_info(out, TensorProto.FLOAT, ["B", 4, 4])]
-    else:  # pragma: no cover
-        raise ValueError(kind)
-    graph = helper.make_graph(nodes, f"tiny_{kind}", inputs, outputs, inits)
-    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
-    model.ir_version = 8
-    for k, v in (meta if meta is not None else _meta(kind)).items():
-        p = model.metadata_props.add()
-        p.key, p.value = (k if k.startswith("effiscene.") else f"effiscene.{k}"), str(v)
-    onnx.checker.check_model(model)
-    return model
-
-
-def save_tiny(path: Path, kind: str, meta: dict[str, str] | None = None, input_names=None) -> Path:
-    import onnx
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    onnx.save(build_tiny(kind, meta, input_names), str(path))
-    return path
-
-
-def make_tiny_models(folder: Path, pose: bool = True) -> Path:
-    """Write flow/depth/rfm_boundary (and pose) tiny models into ``folder``."""
-    for kind in ("flow", "depth", "rfm_boundary") + (("pose",) if pose else ()):
-        save_tiny(folder / MODEL_FILES[kind], kind)
-    return folder
-
-
-# ----------------------------------------------------------------------------- scenes
-
-
-def synth_scene(index: int = 0, size=(120, 400)):
-    """A rendered synthetic pair (effiscene.synth), with ground truth."""
-    from effiscene.synth.render import render_pair
-
-    return render_pair(index, 0, size=size)
-
-
-def smooth_mask(p, win: int = 7) -> np.ndarray:
-    """Pixels away from depth / flow discontinuities (where resampling is exact up to rounding)."""
-    k = np.ones((win, win), np.uint8)
-    fl = np.linalg.norm(p.flow, axis=2).astype(np.float32)
-    m = (cv2.dilate(p.disp, k) - cv2.erode(p.disp, k)) < 0.5
-    m &= (cv2.dilate(fl, k) - cv2.erode(fl, k)) < 1.0
-    return m
-
-
-@pytest.fixture(scope="session")
-def models_dir(tmp_path_factory) -> Path:
-    return make_tiny_models(tmp_path_factory.mktemp("models"))
-
-
-@pytest.fixture(scope="session")
-def scene():
-    return synth_scene(0)
 
 
 # ----------------------------------------------------------------------------- torch-free
@@ -248,24 +106,24 @@ def test_load_model_reads_metadata(models_dir):
         ("wrong_names", "graph lacks flow tensors"),
     ],
 )
-def test_load_model_errors(tmp_path, case, pattern):
+def test_load_model_errors(tiny, tmp_path, case, pattern):
     p = tmp_path / "flow.onnx"
     if case == "garbage":
         p.write_bytes(b"this is not a protobuf\x00\x01")
     elif case == "wrong_kind":
-        save_tiny(p, "depth")
+        tiny.save_tiny(p, "depth")
     elif case == "bad_version":
-        save_tiny(p, "flow", _meta("flow", format_version="2"))
+        tiny.save_tiny(p, "flow", tiny.tiny_meta("flow", format_version="2"))
     elif case == "no_version":
-        m = _meta("flow")
+        m = tiny.tiny_meta("flow")
         del m["format_version"]
-        save_tiny(p, "flow", m)
+        tiny.save_tiny(p, "flow", m)
     elif case == "no_kind":
-        m = _meta("flow")
+        m = tiny.tiny_meta("flow")
         del m["kind"]
-        save_tiny(p, "flow", m)
+        tiny.save_tiny(p, "flow", m)
     elif case == "wrong_names":
-        save_tiny(p, "flow", input_names=("img_a", "img_b"))
+        tiny.save_tiny(p, "flow", input_names=("img_a", "img_b"))
     with pytest.raises(ModelError, match=pattern) as ei:
         load_model(p, "flow", threads=1)
     msg = str(ei.value)
@@ -295,16 +153,16 @@ def test_parse_metadata_ignores_foreign_keys(tmp_path):
     assert info.kind == "pose" and "other" not in info.meta and info.size_divisor == 1
 
 
-def test_from_dir_missing_folder_and_model(tmp_path, models_dir):
+def test_from_dir_missing_folder_and_model(tiny, tmp_path, models_dir):
     with pytest.raises(ModelError, match="no such models folder"):
         Pipeline.from_dir(tmp_path / "nope")
     d = tmp_path / "partial"
-    save_tiny(d / "flow.onnx", "flow")
-    save_tiny(d / "depth.onnx", "depth")
+    tiny.save_tiny(d / "flow.onnx", "flow")
+    tiny.save_tiny(d / "depth.onnx", "depth")
     with pytest.raises(ModelError, match="rfm_boundary"):
         Pipeline.from_dir(d)
     # the pnp variant does not need pose.onnx, the dnn variant does
-    save_tiny(d / "rfm_boundary.onnx", "rfm_boundary")
+    tiny.save_tiny(d / "rfm_boundary.onnx", "rfm_boundary")
     Pipeline.from_dir(d, threads=1)
     with pytest.raises(ModelError, match="pose"):
         Pipeline.from_dir(d, threads=1, variant="dnn")
@@ -399,7 +257,7 @@ def test_chain_poses_hand_computed():
 # ----------------------------------------------------------------------------- pipeline on ONNX
 
 
-def test_pipeline_onnx_end_to_end(models_dir):
+def test_pipeline_onnx_end_to_end(tiny, models_dir):
     pl = Pipeline.from_dir(models_dir, threads=1, working_size=(64, 208))
     rng = np.random.default_rng(1)
     H, W = 90, 250  # H != W, not multiples of the divisor
@@ -419,24 +277,24 @@ def test_pipeline_onnx_end_to_end(models_dir):
     # working size keeps the aspect ratio, sides multiples of lcm(8, 16) = 16
     wh, ww = r.working_size
     assert wh % 16 == 0 and ww % 16 == 0 and abs(ww / wh - W / H) < 0.35
-    # the tiny flow net's bias: flow ≈ FLOW_BIAS at the working size, scaled back per axis
+    # the tiny flow net's bias: flow ≈ tiny.FLOW_BIAS at the working size, scaled back per axis
     sx, sy = ww / W, wh / H
     med = np.median(r.flow_optical.reshape(-1, 2), axis=0)
-    np.testing.assert_allclose(med, [FLOW_BIAS[0] / sx, FLOW_BIAS[1] / sy], atol=0.05)
+    np.testing.assert_allclose(med, [tiny.FLOW_BIAS[0] / sx, tiny.FLOW_BIAS[1] / sy], atol=0.05)
     # depth at input resolution = fx_in * B / disp_in
     ok = r.disp > 0
     np.testing.assert_allclose(r.depth[ok], 200.0 * 0.54 / r.disp[ok], rtol=1e-5)
     np.testing.assert_allclose(r.motion, 1.0 - r.rigidity, atol=1e-6)
 
 
-def test_boundary_model_matches_numpy_mlp(models_dir):
+def test_boundary_model_matches_numpy_mlp(tiny, models_dir):
     from effiscene.rfm.numpy_ops import BoundaryMLP
 
     pl = Pipeline.from_dir(models_dir, threads=1)
     h = np.random.default_rng(2).random(100).astype(np.float32)
     h /= h.sum()
     g_onnx = pl.backend.boundary(h)
-    g_np = BoundaryMLP(rfm_weights())(h)
+    g_np = BoundaryMLP(tiny.rfm_weights())(h)
     assert abs(g_onnx - g_np) < 1e-5
     assert (pl.backend.rfm_alpha, pl.backend.rfm_q, pl.backend.rfm_floor_px) == (12.5, 0.95, 0.75)
 
@@ -503,14 +361,14 @@ def test_ground_truth_backend_exact_without_resizing(scene):
 
 
 @pytest.mark.parametrize("work", [(64, 208), (240, 800)])
-def test_ground_truth_backend_through_resizing(scene, work):
+def test_ground_truth_backend_through_resizing(tiny, scene, work):
     """GT flow/disparity resized to the working size and back: static flow, disparity and pose survive."""
     p = scene
     r = Pipeline(GroundTruthBackend(p.flow, p.disp), working_size=work)(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
     assert r.working_size != p.left_t.shape[:2]
     rot, trans, _ = pose_error(r.T_t1_t, p.T_t1_t)
     assert rot < 0.01 and trans < 1e-3, (rot, trans)
-    sm = smooth_mask(p)
+    sm = tiny.smooth_mask(p)
     st = sm & (p.obj_map == 0) & p.valid_noc
     assert st.sum() > 500
     e = np.linalg.norm(r.flow - p.flow, axis=2)[st]
@@ -576,26 +434,10 @@ def test_write_result_files_readable(scene, tmp_path):
     assert "effiscene_version" in rep and np.allclose(rep["pose"]["T_t1_t"], r.T_t1_t)
 
 
-def _write_kitti_layout(root: Path, scenes) -> None:
-    from effiscene.io import write_calib_cam_to_cam, write_image
-
-    t = root / "training"
-    for i, p in enumerate(scenes):
-        n = f"{i:06d}"
-        write_image(t / "image_2" / f"{n}_10.png", p.left_t)
-        write_image(t / "image_2" / f"{n}_11.png", p.left_t1)
-        write_image(t / "image_3" / f"{n}_10.png", p.right_t)
-        write_image(t / "image_3" / f"{n}_11.png", p.right_t1)
-        K = p.K
-        P2 = np.hstack([K, np.zeros((3, 1))])
-        P3 = np.hstack([K, np.array([[-K[0, 0] * p.baseline], [0], [0]])])
-        write_calib_cam_to_cam(t / "calib_cam_to_cam" / f"{n}.txt", P2, P3, image_hw=p.left_t.shape[:2])
-
-
-def test_predict_kitti_submission_layout(scene, tmp_path):
+def test_predict_kitti_submission_layout(tiny, scene, tmp_path):
     from effiscene.io import read_disp_png, read_flow_png, read_pose_3x4
 
-    _write_kitti_layout(tmp_path / "kitti", [scene, scene])
+    tiny.write_kitti_layout(tmp_path / "kitti", [scene, scene])
     calls = []
     recs = predict_kitti(
         tmp_path / "kitti", tmp_path / "out", ClassicalPipeline(threads=1, working_size=(64, 208)),

@@ -607,3 +607,17 @@ def test_lr_warmup_ramps_then_steps_and_resumes():
     cfg.optim.warmup = -1
     with pytest.raises(Exception, match="optim.warmup"):
         cfg.validate()
+
+
+def test_train_size_not_a_multiple_is_refused_before_any_work(tmp_path):
+    """`effiscene train --size 60x200`: one line naming the multiple, exit 2, no run folder."""
+    from typer.testing import CliRunner
+
+    from effiscene.cli.main import app
+
+    out = tmp_path / "run"
+    res = CliRunner().invoke(app, ["train", "--stage", "1", "--data", str(tmp_path / "nodata"), "--size", "60x200",
+                                   "--steps", "1", "--out", str(out)])
+    assert res.exit_code == 2, res.output
+    assert "multiples of 32" in res.output and "64x224" in res.output, res.output
+    assert not out.exists()

@@ -50,15 +50,19 @@ and static int8):
 Operators of the exported graph: Conv, Relu, Add, Mul, Concat, MatMul,
 Softmax, Resize, Pad / Slice / Reshape / small Transposes (the band
 correlations) and the warp's GatherElements with its Floor / Cast index
-arithmetic. No GridSample, no GRU gates, no elementwise op on a tensor whose
+arithmetic. No GridSample, no GRU gates, no elementwise op on a big tensor whose
 last dimension is 1. Static QDQ int8 covers every convolution (encoder,
 context, refinement, mask head) and the refinement's Add / Concat; the
 gather indices stay float (:func:`effiscene.nn.common.quantization_exclude`),
-and so does the matcher, which feeds them. Sizes, at 256×832 with the small
-preset: 0.12 M parameters, 1.5 GFLOPs (RAFT-small, 8 iterations: 0.59 M,
-24 GFLOPs); 34 ms median in onnxruntime fp32 on 2 threads of a busy
-machine. On a CPU without VNNI (AVX2 only) int8 buys nothing here: the
-u8 convolutions of this size are no faster than MLAS's fp32 NCHWc ones.
+and so does the matcher, which feeds them.
+
+Measured (``benchmarks/bench_flow_nets.py``, 256×832, onnxruntime, 2 threads
+of a shared 2-core AVX2 EPYC, load 1.2–1.5, median of 5): small preset 0.12 M
+parameters, 1.5 GFLOPs, 34.5 ms fp32 (12.5 ms at 128×416), against 330 ms
+for the shipped RAFT-small (0.59 M, 24 GFLOPs, 8 iterations). Without VNNI
+int8 buys nothing here (43 ms, 0.008 px from fp32): MLAS's u8 convolutions
+of this size are no faster than its fp32 NCHWc ones, and the Q/DQ pairs cost
+the rest.
 """
 
 from __future__ import annotations
@@ -184,6 +188,7 @@ class FastEncoder(nn.Module):
         self.to8 = nn.Sequential(
             conv(3, c2, 3, 2, norm=nm),
             # 1/2 -> 1/4 depthwise-separable: a full 3x3 here was the encoder's most expensive conv
+            # (onnxruntime, 256x832: 5 ms of a 60 ms net on a loaded machine)
             nn.Conv2d(c2, c2, 3, 2, padding=1, groups=c2, bias=False),
             conv(c2, c4, 1, norm=nm),
             conv(c4, c8, 3, 2, norm=nm),
@@ -207,8 +212,7 @@ class Matcher(nn.Module):
     the expected displacement. ``"local"``: the ``(2R+1)²`` window around each
     pixel (zeros outside the image), expectation by a MatMul of the
     probabilities with the fixed ``(K², 2)`` offsets — 0 for uniform
-    probabilities.
-    ``"global"``: all pairs by one MatMul (queries as rows), expectation of the
+    probabilities. ``"global"``: all pairs by one MatMul (queries as rows), expectation of the
     target grid by a second MatMul, minus the query's own position.
     """
 
@@ -218,7 +222,6 @@ class Matcher(nn.Module):
             raise ValueError(f"unknown match {mode!r}; expected 'local' or 'global'")
         self.mode = mode
         self.radius = int(radius)
-        k = 2 * self.radius + 1
         d = torch.arange(-self.radius, self.radius + 1, dtype=torch.float32)
         dy, dx = torch.meshgrid(d, d, indexing="ij")  # channel order (dy, dx) of local_correlation
         self.register_buffer("offsets", torch.stack([dx.reshape(-1), dy.reshape(-1)], dim=1), persistent=False)

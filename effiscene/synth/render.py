@@ -34,8 +34,8 @@ from effiscene.synth.scene import (
 )
 from effiscene.synth.textures import TextureBank, load_bank
 
-__all__ = ["SynthPair", "render_pair", "render_view", "cast", "FLOW_LIMIT", "DISP_LIMIT",
-           "NOISE_SIGMA", "scene_rng"]
+__all__ = ["SynthPair", "render_pair", "render_scene", "render_view", "cast", "FLOW_LIMIT",
+           "DISP_LIMIT", "NOISE_SIGMA", "scene_rng"]
 
 #: |u|, |v| must stay below this to fit a KITTI flow PNG (value·64 + 2**15 in uint16).
 FLOW_LIMIT = 511.0
@@ -358,12 +358,32 @@ def render_pair(index: int, seed: int, size: tuple[int, int] = (375, 1242)) -> S
     Returns:
         :class:`SynthPair` (arrays at ``size``).
     """
+    bank = load_bank()
+    scene, T_wc0, T_wc1 = sample_pair_scene(scene_rng(seed, index), bank)
+    noise = [scene_rng(seed, index, 1 + k) for k in range(4)]
+    return render_scene(scene, T_wc0, T_wc1, size, bank, noise)
+
+
+def render_scene(scene: Scene, T_wc0: np.ndarray, T_wc1: np.ndarray, size: tuple[int, int],
+                 bank: TextureBank, noise: list[np.random.Generator]) -> SynthPair:
+    """Render the four views of any sampled scene and its exact ground truth.
+
+    This is the part of :func:`render_pair` shared by every scene family: the
+    street sampler and the layered one (:mod:`effiscene.synth.layers`) only
+    differ in how they make ``scene`` and the camera poses.
+
+    Args:
+        scene: the scene (planes, boxes, objects).
+        T_wc0, T_wc1: ``(4, 4)`` camera-to-world of the left camera at t and t+1.
+        size: ``(H, W)``; K is KITTI's scaled to it.
+        bank: the texture bank the scene's face looks index.
+        noise: four generators, the image noise of left t, right t, left t+1, right t+1.
+
+    Returns:
+        :class:`SynthPair` (arrays at ``size``).
+    """
     H, W = int(size[0]), int(size[1])
     K = kitti_intrinsics((H, W))
-    bank = load_bank()
-    rng = scene_rng(seed, index)
-    scene, T_wc0, T_wc1 = sample_pair_scene(rng, bank)
-    noise = [scene_rng(seed, index, 1 + k) for k in range(4)]
     B = BASELINE
     to_right = make_T(np.eye(3), np.array([B, 0.0, 0.0]))
     tab0, tab1 = scene.face_tables(0), scene.face_tables(1)

@@ -13,8 +13,11 @@ For scene ``i`` (name ``NNNNNN = f"{i:06d}"``) under ``ROOT/training/``:
   ``P_rect_03 = K[I|(−B, 0, 0)]`` (baseline B along +x of the left camera).
 - ``pose/NNNNNN.txt``: ``T_t1_t`` of the left camera (12 numbers, row-major 3×4).
 
-Scene ``i`` depends only on ``(seed, i, size)``: the number of workers and the
-order in which scenes finish never change a byte.
+Scene ``i`` depends only on ``(family, seed, i, size)``: the number of
+workers and the order in which scenes finish never change a byte. The
+family (:data:`FAMILIES`) is the scene generator: ``"streets"``
+(:func:`effiscene.synth.render.render_pair`) or ``"layers"``
+(:func:`effiscene.synth.layers.render_layers`); both write this one layout.
 """
 
 from __future__ import annotations
@@ -28,11 +31,16 @@ from typing import Any
 
 import numpy as np
 
+from effiscene.synth.layers import render_layers
 from effiscene.synth.render import SynthPair, render_pair
 from effiscene.progress import reporter
 from effiscene.sizes import parse_hw
 
-__all__ = ["write_kitti2015", "write_pair", "projection_matrices", "parse_size", "reporter"]
+__all__ = ["write_kitti2015", "write_pair", "projection_matrices", "parse_size", "reporter",
+           "FAMILIES"]
+
+#: Scene families ``write_kitti2015`` can make (the first is the default).
+FAMILIES = ("streets", "layers")
 
 PathArg = str | os.PathLike[str]
 
@@ -79,8 +87,9 @@ def write_pair(base: PathArg, name: str, p: SynthPair) -> None:
     io.write_pose_3x4(b / "pose" / f"{name}.txt", p.T_t1_t)
 
 
-def _job(base: str, index: int, seed: int, size: tuple[int, int]) -> tuple[int, int]:
-    p = render_pair(index, seed, size)
+def _job(base: str, index: int, seed: int, size: tuple[int, int],
+         family: str = "streets") -> tuple[int, int]:
+    p = (render_layers if family == "layers" else render_pair)(index, seed, size)
     write_pair(base, f"{index:06d}", p)
     return index, p.n_moving
 
@@ -93,6 +102,7 @@ def write_kitti2015(
     workers: int = 1,
     progress: Any = None,
     start: int = 0,
+    family: str = "streets",
 ) -> dict:
     """Render and write scenes ``start .. start+n−1`` into ``ROOT/training/``.
 
@@ -104,10 +114,14 @@ def write_kitti2015(
         workers: processes rendering in parallel (1 = in this process).
         progress: None, a rich ``Progress`` (a task is added) or ``f(done, total, name)``.
         start: index of the first scene (to extend a data set).
+        family: scene generator, one of :data:`FAMILIES`.
 
     Returns:
-        ``{"root", "n", "seed", "size", "moving_objects"}`` (moving objects summed over scenes).
+        ``{"root", "n", "seed", "size", "family", "moving_objects"}`` (moving
+        objects summed over scenes).
     """
+    if family not in FAMILIES:
+        raise ValueError(f"family must be one of {', '.join(FAMILIES)}, got {family!r}")
     if int(n) < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     if int(seed) < 0:
@@ -124,14 +138,14 @@ def write_kitti2015(
     done = 0
     if workers == 1 or n == 1:
         for i in indices:
-            _, k = _job(str(base), i, seed, size)
+            _, k = _job(str(base), i, seed, size, family)
             moving += k
             done += 1
             report(done, n, f"{i:06d}")
     else:
         ctx = mp.get_context("spawn")  # never fork a process that runs a progress thread
         with ProcessPoolExecutor(max_workers=int(workers), mp_context=ctx) as pool:
-            futs = [pool.submit(_job, str(base), i, seed, size) for i in indices]
+            futs = [pool.submit(_job, str(base), i, seed, size, family) for i in indices]
             try:
                 for fut in as_completed(futs):
                     i, k = fut.result()
@@ -143,4 +157,4 @@ def write_kitti2015(
                     f.cancel()
                 raise
     return {"root": str(root), "n": int(n), "seed": int(seed), "size": list(size),
-            "moving_objects": int(moving)}
+            "family": family, "moving_objects": int(moving)}

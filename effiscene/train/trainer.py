@@ -64,7 +64,7 @@ from effiscene.train.distributed import (
 from effiscene.train.stages import StageModel, build_nets
 from effiscene.train.validate import validate
 
-__all__ = ["TrainResult", "train", "make_optimizer", "make_scheduler", "read_log"]
+__all__ = ["TrainResult", "train", "check_train_size", "make_optimizer", "make_scheduler", "read_log"]
 
 StepCallback = Callable[[int, int, "dict[str, float] | None"], None]
 
@@ -174,7 +174,29 @@ def train(
             cleanup(info)
 
 
+def check_train_size(config: TrainConfig) -> None:
+    """Refuse a ``data.size`` the configured networks cannot take, before anything is prepared.
+
+    Every network's ``size_divisor`` must divide both sides (the trainer feeds the
+    networks crops of exactly this size, unpadded); the error names the multiple and
+    the nearest larger size that works.
+    """
+    from math import lcm
+
+    nets = build_nets(config.model)
+    divisors = {name: int(getattr(net, "size_divisor", 1)) for name, net in nets.items()}
+    div = lcm(*divisors.values())
+    H, W = (int(v) for v in config.data.size)
+    if H % div or W % div:
+        up = lambda v: -(-v // div) * div  # noqa: E731
+        parts = ", ".join(f"{k} {v}" for k, v in divisors.items() if v > 1)
+        raise InputError(
+            "--size", f"{H}x{W}: both sides must be multiples of {div} ({parts}); try {up(H)}x{up(W)}"
+        )
+
+
 def _train(config, out: Path, resume: bool, on_step, on_val, info: DistInfo) -> TrainResult:
+    check_train_size(config)
     if config.threads > 0:
         torch.set_num_threads(config.threads)
     device = info.device

@@ -1,0 +1,450 @@
+"""Real-photograph checks with exact ground truth: known motions applied to real photographs.
+
+The networks are trained on rendered scenes; these checks score them on real
+image content, where the motion (and so the flow) is known exactly because we
+apply it ourselves. Every pair is a stack of *layers* (:class:`Layer`): a
+photograph (or a patch of one) with an optional shape mask, placed in the frame
+by a homography ``P`` at time t and moved by a homography ``A`` (in frame
+coordinates) to time t+1, so a pixel ``x`` of layer ``j`` at t is at
+``A_j x`` at t+1. Frames are drawn with ``cv2.warpPerspective`` (bilinear);
+masks are hard (the bilinearly warped mask > 0.5), and the same rule gives the
+ground truth, so picture and ground truth agree.
+
+Families (:data:`FAMILIES`):
+
+- ``homography``: one photograph under a seeded plausible homography (rotation
+  ≤ 1.5°, scale ≤ 3 %, corners jittered ≤ 6 px, translation ≤ 45 px at
+  375×1242; corner motions at most :data:`MAX_CORNER_PX`). The photograph is
+  drawn on a canvas larger than the frame, so frame t+1 shows real content
+  where the camera "moved in".
+- ``layered``: a background photograph under one such homography and one or two
+  foreground patches of other photographs (random star-shaped masks) under
+  their own rigid-plus-scale motions, drawn in front of it.
+- ``textureless``: two identical uniform grey frames, and two grey frames with
+  independent faint noise (σ = 1/255 … 2/255). Nothing can be matched: the
+  right answer is zero flow, and ``max_abs_flow`` says how much motion a
+  method invents.
+
+Ground truth of a pair (:class:`FlowPair`), on frame t's pixel grid: ``flow`` is
+the motion of the layer visible at t; ``valid`` (KITTI's ``flow_occ``) is
+where its target ``x + flow`` lies inside frame t+1 (pixels that leave the
+frame are invalid); ``noc`` (``flow_noc``) is ``valid`` minus the pixels
+hidden at t+1 by a layer drawn in front (occluded).
+
+Splits (:func:`make_pairs`): ``"tune"`` pairs are drawn from
+``photos("tune")``, ``"val"`` pairs from the reserved ``photos("eval")`` and
+are for reporting only. Same seed, same pairs.
+
+Scoring (:func:`score_flows`) uses :class:`~effiscene.metrics.flow.FlowAccumulator`
+(EPE per image averaged; Fl-all pooled, KITTI's outlier: > 3 px and > 5 %).
+:func:`runtime_flow` gives a pipeline's F^o exactly as the runtime computes it
+(resize to the working size, the backend's flow, resize back). A layered
+*stereo* pair (:func:`stereo_pair`, layers shifted horizontally by known
+disparities, nearer layers in front) is scored by :func:`score_disparities`.
+
+numpy + OpenCV, no torch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from effiscene.metrics.flow import FlowAccumulator, flow_outliers, interpolate_background
+
+__all__ = [
+    "FAMILIES",
+    "PAIR_SIZE",
+    "MAX_SHIFT_PX",
+    "MAX_CORNER_PX",
+    "Layer",
+    "FlowPair",
+    "render_layers",
+    "random_homography",
+    "homography_pair",
+    "layered_pair",
+    "textureless_pairs",
+    "stereo_pair",
+    "make_pairs",
+    "make_stereo_pairs",
+    "runtime_flow",
+    "runtime_disparity",
+    "score_flows",
+    "score_disparities",
+]
+
+FAMILIES = ("homography", "layered", "textureless")
+#: Frame size (H, W) of the pairs: KITTI's.
+PAIR_SIZE = (375, 1242)
+#: Largest translation of a homography / a foreground patch, in pixels at 375×1242.
+MAX_SHIFT_PX = 45.0
+#: Largest motion of a frame corner under a homography, in pixels at 375×1242.
+MAX_CORNER_PX = 60.0
+
+_SPLIT_PHOTOS = {"tune": "tune", "val": "eval"}
+
+
+@dataclass
+class Layer:
+    """One layer: ``src`` ``(h, w, 3)`` float32 drawn into the frame by ``P`` (src pixel →
+    frame pixel) at t and by ``A @ P`` at t+1. ``mask`` ``(h, w)`` in [0, 1] (None: the
+    layer covers everything; the bottom layer must have none). Later layers are in front."""
+
+    src: np.ndarray
+    P: np.ndarray
+    A: np.ndarray
+    mask: np.ndarray | None = None
+
+
+@dataclass
+class FlowPair:
+    """Two frames with exact ground-truth flow t → t+1 (module docstring for ``valid`` / ``noc``)."""
+
+    name: str
+    family: str
+    img1: np.ndarray
+    img2: np.ndarray
+    flow: np.ndarray
+    valid: np.ndarray
+    noc: np.ndarray
+    layer_ids: np.ndarray | None = None
+    photos: tuple[str, ...] = field(default_factory=tuple)
+
+
+# ----------------------------------------------------------------------------- geometry helpers
+
+
+def _apply(Hm: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d = Hm[2, 0] * x + Hm[2, 1] * y + Hm[2, 2]
+    return (Hm[0, 0] * x + Hm[0, 1] * y + Hm[0, 2]) / d, (Hm[1, 0] * x + Hm[1, 1] * y + Hm[1, 2]) / d
+
+
+def _similarity(cx: float, cy: float, theta: float, s: float, tx: float, ty: float) -> np.ndarray:
+    """Rotation by ``theta`` and scale ``s`` about (cx, cy), then a translation (tx, ty)."""
+    c, si = math.cos(theta) * s, math.sin(theta) * s
+    return np.array([[c, -si, cx - c * cx + si * cy + tx], [si, c, cy - si * cx - c * cy + ty], [0, 0, 1.0]])
+
+
+def _translate(tx: float, ty: float) -> np.ndarray:
+    return np.array([[1.0, 0, tx], [0, 1.0, ty], [0, 0, 1.0]])
+
+
+def random_homography(rng: np.random.Generator, hw: tuple[int, int] = PAIR_SIZE, scale: float = 1.0) -> np.ndarray:
+    """A plausible camera-motion homography for an ``hw`` frame (module docstring), as 3×3.
+
+    ``scale`` multiplies every motion (1: the 375×1242 ranges; pairs of another
+    size scale by their width / 1242 automatically). Redrawn until no corner
+    moves more than :data:`MAX_CORNER_PX` (scaled).
+    """
+    import cv2
+
+    H, W = hw
+    k = scale * W / PAIR_SIZE[1]
+    src = np.array([[0, 0], [W - 1, 0], [W - 1, H - 1], [0, H - 1]], np.float64)
+    for _ in range(100):
+        S = _similarity((W - 1) / 2, (H - 1) / 2, math.radians(rng.uniform(-1.5, 1.5) * scale),
+                        1.0 + rng.uniform(-0.03, 0.03) * scale,
+                        rng.uniform(-MAX_SHIFT_PX, MAX_SHIFT_PX) * k, rng.uniform(-0.4, 0.4) * MAX_SHIFT_PX * k)
+        x, y = _apply(S, src[:, 0], src[:, 1])
+        dst = np.stack([x, y], 1) + rng.uniform(-6, 6, (4, 2)) * k
+        if np.max(np.linalg.norm(dst - src, axis=1)) <= MAX_CORNER_PX * k:
+            break
+    return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32)).astype(np.float64)
+
+
+def _cover(img: np.ndarray, hw: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """Resize ``img`` to cover ``hw`` (aspect kept) and crop ``hw`` at a random offset."""
+    import cv2
+
+    h, w = hw
+    s = max(h / img.shape[0], w / img.shape[1])
+    nh, nw = max(h, int(math.ceil(img.shape[0] * s))), max(w, int(math.ceil(img.shape[1] * s)))
+    interp = cv2.INTER_AREA if s < 1 else cv2.INTER_CUBIC
+    big = np.clip(cv2.resize(img, (nw, nh), interpolation=interp), 0, 1)
+    y0, x0 = int(rng.integers(0, nh - h + 1)), int(rng.integers(0, nw - w + 1))
+    return np.ascontiguousarray(big[y0:y0 + h, x0:x0 + w], dtype=np.float32)
+
+
+def _star_mask(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    """A random star-shaped blob filling most of an ``h × w`` patch, float32 {0, 1}."""
+    import cv2
+
+    n = 14
+    ang = np.sort(rng.uniform(0, 2 * np.pi, n))
+    r = rng.uniform(0.55, 1.0, n)
+    r = 0.5 * (r + np.roll(r, 1)) * 0.48  # smoothed, in units of the patch side
+    pts = np.stack([(0.5 + r * np.cos(ang)) * (w - 1), (0.5 + r * np.sin(ang)) * (h - 1)], 1)
+    m = np.zeros((h, w), np.uint8)
+    cv2.fillPoly(m, [np.round(pts).astype(np.int32)], 1)
+    return m.astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- rendering
+
+
+def _draw(layer: Layer, M: np.ndarray, hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    import cv2
+
+    H, W = hw
+    col = cv2.warpPerspective(layer.src, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    if layer.mask is None:
+        return col, np.ones((H, W), bool)
+    a = cv2.warpPerspective(layer.mask, M, (W, H), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
+                            borderValue=0)
+    return col, a > 0.5
+
+
+def _covers(layer: Layer, M: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Does ``layer`` drawn by ``M`` cover the frame points (x, y)? The drawing's own rule."""
+    import cv2
+
+    if layer.mask is None:
+        return np.ones(x.shape, bool)
+    u, v = _apply(np.linalg.inv(M), x, y)
+    a = cv2.remap(layer.mask, u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return a > 0.5
+
+
+def render_layers(layers: Sequence[Layer], hw: tuple[int, int], name: str = "", family: str = "layered",
+                  photos: tuple[str, ...] = ()) -> FlowPair:
+    """Draw frames t and t+1 of ``layers`` (bottom first) and their exact ground truth."""
+    if not layers or layers[0].mask is not None:
+        raise ValueError("the bottom layer must cover the whole frame (mask=None)")
+    H, W = hw
+    img1 = np.zeros((H, W, 3), np.float32)
+    img2 = np.zeros((H, W, 3), np.float32)
+    ids = np.zeros((H, W), np.int32)
+    for j, L in enumerate(layers):
+        col, a = _draw(L, L.P, hw)
+        img1[a], ids[a] = col[a], j
+        col, a = _draw(L, L.A @ L.P, hw)
+        img2[a] = col[a]
+    y, x = np.mgrid[0:H, 0:W].astype(np.float64)
+    flow = np.zeros((H, W, 2), np.float64)
+    noc = np.zeros((H, W), bool)
+    for j, L in enumerate(layers):
+        sel = ids == j
+        if not sel.any():
+            continue
+        tx, ty = _apply(L.A, x, y)  # on the whole grid: cv2.remap wants 2-D maps
+        flow[sel, 0], flow[sel, 1] = (tx - x)[sel], (ty - y)[sel]
+        hidden = np.zeros((H, W), bool)
+        for K in layers[j + 1:]:
+            hidden |= _covers(K, K.A @ K.P, tx, ty)
+        noc[sel] = ~hidden[sel]
+    tx, ty = x + flow[..., 0], y + flow[..., 1]
+    valid = (tx >= 0) & (tx <= W - 1) & (ty >= 0) & (ty <= H - 1)
+    return FlowPair(name, family, np.clip(img1, 0, 1), np.clip(img2, 0, 1), flow.astype(np.float32),
+                    valid, valid & noc, ids, tuple(photos))
+
+
+def _background(photo: np.ndarray, rng: np.random.Generator, hw: tuple[int, int], A: np.ndarray) -> Layer:
+    """The photograph on a canvas ``margin`` larger than the frame on every side."""
+    m = int(math.ceil(MAX_CORNER_PX * hw[1] / PAIR_SIZE[1])) + 2
+    canvas = _cover(photo, (hw[0] + 2 * m, hw[1] + 2 * m), rng)
+    return Layer(canvas, _translate(-m, -m), A)
+
+
+def homography_pair(photo: np.ndarray, rng: np.random.Generator, hw: tuple[int, int] = PAIR_SIZE,
+                    name: str = "homography", photos: tuple[str, ...] = ()) -> FlowPair:
+    """``photo`` (``(h, w, 3)`` float32 RGB) under a :func:`random_homography`."""
+    bg = _background(photo, rng, hw, random_homography(rng, hw))
+    return render_layers([bg], hw, name, "homography", photos)
+
+
+def _foreground(photo: np.ndarray, rng: np.random.Generator, hw: tuple[int, int]) -> Layer:
+    H, W = hw
+    k = W / PAIR_SIZE[1]
+    ph = int(rng.uniform(0.3, 0.6) * H)
+    pw = int(min(W * 0.4, ph * rng.uniform(0.8, 1.8)))
+    src = _cover(photo, (ph, pw), rng)
+    cx, cy = rng.uniform(0.12, 0.88) * W, rng.uniform(0.2, 0.8) * H
+    P = _similarity(0, 0, rng.uniform(-0.3, 0.3), 1.0, cx - pw / 2, cy - ph / 2)
+    A = _similarity(cx, cy, math.radians(rng.uniform(-4, 4)), 1.0 + rng.uniform(-0.05, 0.05),
+                    rng.uniform(-MAX_SHIFT_PX, MAX_SHIFT_PX) * k, rng.uniform(-0.5, 0.5) * MAX_SHIFT_PX * k)
+    return Layer(src, P, A, _star_mask(rng, ph, pw))
+
+
+def layered_pair(background: np.ndarray, foregrounds: Sequence[np.ndarray], rng: np.random.Generator,
+                 hw: tuple[int, int] = PAIR_SIZE, name: str = "layered", photos: tuple[str, ...] = ()) -> FlowPair:
+    """``background`` under a (milder) homography, each of ``foregrounds`` as a masked patch
+    under its own motion, drawn in front in order."""
+    layers = [_background(background, rng, hw, random_homography(rng, hw, scale=0.6))]
+    layers += [_foreground(f, rng, hw) for f in foregrounds]
+    return render_layers(layers, hw, name, "layered", photos)
+
+
+def textureless_pairs(hw: tuple[int, int] = PAIR_SIZE, seed: int = 0) -> list[FlowPair]:
+    """Identical uniform grey frames, and grey frames with independent faint noise: GT flow 0."""
+    H, W = hw
+    rng = np.random.default_rng([seed, 7])
+    zero, ones = np.zeros((H, W, 2), np.float32), np.ones((H, W), bool)
+    grey = np.full((H, W, 3), 0.5, np.float32)
+    out = [FlowPair("grey", "textureless", grey, grey.copy(), zero, ones, ones.copy())]
+    for sigma in (1.0, 2.0):
+        a, b = (np.clip(grey + rng.normal(0, sigma / 255, grey.shape), 0, 1).astype(np.float32) for _ in "ab")
+        out.append(FlowPair(f"grey_noise{sigma:g}", "textureless", a, b, zero.copy(), ones.copy(), ones.copy()))
+    return out
+
+
+def stereo_pair(background: np.ndarray, foregrounds: Sequence[np.ndarray], rng: np.random.Generator,
+                hw: tuple[int, int] = PAIR_SIZE, name: str = "stereo",
+                photos: tuple[str, ...] = ()) -> tuple[FlowPair, np.ndarray]:
+    """A rectified stereo pair of fronto-parallel layers: left = frame t, right = frame t+1.
+
+    The background has a constant disparity of 2–20 px, each foreground patch
+    5–60 px more (nearer, so in front); a layer is shifted by ``−d`` in the
+    right image. Returns the pair (``flow = (−d, 0)``) and the ``(H, W)`` GT
+    disparity of the left image; score on ``pair.noc`` (visible in both).
+    """
+    k = hw[1] / PAIR_SIZE[1]
+    d0 = rng.uniform(2, 20) * k
+    layers = [_background(background, rng, hw, _translate(-d0, 0))]
+    for f in foregrounds:
+        L = _foreground(f, rng, hw)
+        L.A = _translate(-(d0 + rng.uniform(5, 60) * k), 0)
+        layers.append(L)
+    pair = render_layers(layers, hw, name, "stereo", photos)
+    return pair, (-pair.flow[..., 0]).astype(np.float32)
+
+
+# ----------------------------------------------------------------------------- pair sets
+
+
+def _split_photos(split: str, cache: Path | str | None) -> list[Any]:
+    from effiscene.data.photos import photos
+    from effiscene.errors import InputError
+
+    if split not in _SPLIT_PHOTOS:
+        raise InputError(None, f"split must be 'tune' or 'val', got {split!r}")
+    ph = photos(_SPLIT_PHOTOS[split], cache, strict=True)
+    if len(ph) < 3:
+        raise InputError(None, f"only {len(ph)} photographs in the {_SPLIT_PHOTOS[split]!r} split")
+    return ph
+
+
+def _draws(split: str, n: int, seed: int, cache: Path | str | None, tag: int) -> Any:
+    """Yield ``(i, rng, background Photo, foreground Photos)`` for ``n`` pairs: backgrounds cycle
+    through a seeded permutation of the split's photographs, foregrounds are other ones."""
+    ph = _split_photos(split, cache)
+    rng0 = np.random.default_rng([seed, tag, 0 if split == "tune" else 1])
+    order = rng0.permutation(len(ph))
+    for i in range(n):
+        rng = np.random.default_rng([seed, tag, 0 if split == "tune" else 1, i + 1])
+        bg = ph[order[i % len(ph)]]
+        others = [p for p in ph if p.name != bg.name]
+        fg = [others[j] for j in rng.choice(len(others), size=int(rng.integers(1, 3)), replace=False)]
+        yield i, rng, bg, fg
+
+
+def make_pairs(split: str, n: int = 8, seed: int = 0, hw: tuple[int, int] = PAIR_SIZE,
+               cache: Path | str | None = None, families: Sequence[str] = FAMILIES) -> list[FlowPair]:
+    """``n`` homography and ``n`` layered pairs of a split, plus the textureless pairs.
+
+    Args:
+        split: ``"tune"`` (tuning photographs) or ``"val"`` (reserved photographs: reporting only).
+        n: pairs per photograph family.
+        seed: same seed, same pairs.
+        hw: frame size (H, W).
+        cache: the opencv-doc photo cache (it must be fetched).
+        families: which of :data:`FAMILIES` to draw.
+
+    Raises:
+        InputError: an unknown split or family, or the photographs are not installed.
+    """
+    from effiscene.errors import InputError
+
+    bad = [f for f in families if f not in FAMILIES]
+    if bad:
+        raise InputError(None, f"unknown families {bad}; choose from {', '.join(FAMILIES)}")
+    out: list[FlowPair] = []
+    if "homography" in families:
+        for i, rng, bg, _ in _draws(split, n, seed, cache, 1):
+            out.append(homography_pair(bg.load(), rng, hw, f"{split}/homography/{i:02d}", (bg.name,)))
+    if "layered" in families:
+        for i, rng, bg, fg in _draws(split, n, seed, cache, 2):
+            out.append(layered_pair(bg.load(), [f.load() for f in fg], rng, hw, f"{split}/layered/{i:02d}",
+                                    (bg.name,) + tuple(f.name for f in fg)))
+    if "textureless" in families:
+        for p in textureless_pairs(hw, seed):
+            p.name = f"{split}/textureless/{p.name}"
+            out.append(p)
+    return out
+
+
+def make_stereo_pairs(split: str, n: int = 8, seed: int = 0, hw: tuple[int, int] = PAIR_SIZE,
+                      cache: Path | str | None = None) -> list[tuple[FlowPair, np.ndarray]]:
+    """``n`` layered stereo pairs (:func:`stereo_pair`) of a split, as ``(pair, gt_disparity)``."""
+    return [stereo_pair(bg.load(), [f.load() for f in fg], rng, hw, f"{split}/stereo/{i:02d}",
+                        (bg.name,) + tuple(f.name for f in fg))
+            for i, rng, bg, fg in _draws(split, n, seed, cache, 3)]
+
+
+# ----------------------------------------------------------------------------- running and scoring
+
+
+def _at_working_size(pipe: Any, img1: np.ndarray, img2: np.ndarray,
+                     fn: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> tuple[np.ndarray, tuple[int, int]]:
+    from effiscene.runtime.backends import resize_image
+
+    hw = pipe.working_size_for(*img1.shape[:2])
+    return np.asarray(fn(resize_image(img1, hw), resize_image(img2, hw)), np.float32), img1.shape[:2]
+
+
+def runtime_flow(pipe: Any, img1: np.ndarray, img2: np.ndarray) -> np.ndarray:
+    """F^o of ``pipe`` (a :class:`~effiscene.runtime.pipeline.Pipeline`) at the input size,
+    computed as the pipeline does (equal to ``pipe(...).flow_optical``) without its other stages."""
+    from effiscene.runtime.backends import resize_flow
+
+    f, hw = _at_working_size(pipe, img1, img2, pipe.backend.flow)
+    return resize_flow(f, hw)
+
+
+def runtime_disparity(pipe: Any, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    """The pipeline's disparity of ``left`` at the input size (0 = none), as the pipeline computes it."""
+    from effiscene.runtime.backends import resize_disp
+
+    d, hw = _at_working_size(pipe, left, right, pipe.backend.disparity)
+    return resize_disp(d, hw)
+
+
+def score_flows(pairs: Sequence[FlowPair], flows: Sequence[np.ndarray]) -> dict[str, Any]:
+    """Scores of predicted flows on their pairs: ``epe_all`` / ``epe_noc`` / ``fl_all`` / ``fl_all_per_image``
+    (FlowAccumulator on ``valid`` / ``noc``), ``max_abs_flow`` and ``mean_abs_flow`` (px, over valid
+    pixels; the invented motion on textureless pairs) and ``n`` pairs."""
+    acc = FlowAccumulator()
+    mx, means = 0.0, []
+    for p, f in zip(pairs, flows, strict=True):
+        f = np.asarray(f, np.float32)
+        acc.add(f, p.flow, p.valid, p.flow, p.noc)
+        mag = np.linalg.norm(f, axis=2)[p.valid]
+        if mag.size:
+            mx = max(mx, float(mag.max()))
+            means.append(float(mag.mean()))
+    r = acc.result()
+    return {"n": len(pairs), "epe_all": r["epe_all"], "epe_noc": r["epe_noc"], "fl_all": r["fl_all"],
+            "fl_all_per_image": r["fl_all_per_image"], "max_abs_flow": mx,
+            "mean_abs_flow": float(np.mean(means)) if means else None}
+
+
+def score_disparities(items: Sequence[tuple[FlowPair, np.ndarray]], preds: Sequence[np.ndarray]) -> dict[str, Any]:
+    """EPE (px) and bad-3 (%, KITTI D1: > 3 px and > 5 %) of disparities on each pair's ``noc`` pixels;
+    invalid predictions (≤ 0) are filled as the KITTI devkit does (:func:`interpolate_background`).
+    EPE is the mean of per-pair means, bad-3 pooled; ``invalid_pct`` the predictions' holes."""
+    epes, bad, tot, holes = [], 0, 0, []
+    for (p, gt), d in zip(items, preds, strict=True):
+        d = np.asarray(d, np.float32)
+        ok = np.isfinite(d) & (d > 0)
+        holes.append(100.0 * (1 - ok.mean()))
+        d = interpolate_background(np.where(ok, d, 0), ok)
+        e = np.abs(d - gt)[p.noc]
+        epes.append(float(e.mean()))
+        bad += int(flow_outliers(e, gt[p.noc]).sum())
+        tot += e.size
+    return {"n": len(items), "epe": float(np.mean(epes)), "bad3": 100.0 * bad / max(tot, 1),
+            "invalid_pct": float(np.mean(holes))}
