@@ -19,13 +19,25 @@ __all__ = ["register", "bench_cmd"]
 
 @guarded
 def bench_cmd(
-    fps: Annotated[bool, typer.Option("--fps", help="Measure run time / FPS (Table 5; the default mode).")] = True,
+    fps: Annotated[bool, typer.Option("--fps/--no-fps", help="Measure run time / FPS (Table 5; the default "
+                                      "mode; --no-fps with --memory: only the memory figure).")] = True,
     size: Annotated[str, typer.Option("--size", help="Input (and by default working) size HxW.")] = "256x832",
     working_size: Annotated[
         Optional[str],
         typer.Option("--working-size", help="HxW the EffiScene networks run at, or 'model' (the size the "
-                     "flow model was trained at, as `infer` does); default: --size."),
+                     "flow model was trained at, as `infer` does); comma-separated for one set of rows "
+                     "per size, e.g. model,256x832; default: --size."),
     ] = None,
+    flow_models: Annotated[
+        Optional[list[Path]],
+        typer.Option("--flow-models", help="Another flow model to time beside the --models folder's own "
+                     "(repeatable): a models folder, or a folder of flow*.onnx only, whose other models "
+                     "come from --models. Rows are then labelled by each flow model's name."),
+    ] = None,
+    memory: Annotated[bool, typer.Option("--memory", help="Also report the peak RSS of one `effiscene infer` "
+                                         "per flow model (fp32 and int8) at --memory-size, in a fresh process: at infer's "
+                                         "default working size and at each HxW of --working-size.")] = False,
+    memory_size: Annotated[str, typer.Option("--memory-size", help="Input HxW of the --memory run.")] = "375x1242",
     runs: Annotated[int, typer.Option("--runs", min=1, help="Timed runs per row (median reported).")] = 10,
     warmup: Annotated[int, typer.Option("--warmup", min=0, help="Untimed warm-up runs per row.")] = 2,
     threads: ThreadsOpt = 2,
@@ -41,13 +53,18 @@ def bench_cmd(
     """Time the whole pipeline (paper Table 5): onnxruntime, int8, torch eager and OpenCV rows.
 
     Example: effiscene bench --fps --size 256x832 --runs 10 --threads 2 --json bench.json
+
+    Example (two flow networks at two working sizes, and the memory of infer):
+    effiscene bench --fps --flow-models /tmp/fast_models --working-size model,256x832 --memory
     """
     from effiscene.runtime.bench import load_avg, machine_busy, print_bench, run_bench
 
     hw = hw_param(size, "--size")
-    wsz: tuple[int, int] | str | None = None
+    wsz: list[tuple[int, int] | str | None] | None = None
     if working_size is not None:
-        wsz = "model" if working_size.strip().lower() == "model" else hw_param(working_size, "--working-size")
+        parts = [w.strip() for w in working_size.split(",") if w.strip()] or [working_size]
+        wsz = ["model" if w.lower() == "model" else hw_param(w, "--working-size") for w in parts]
+    mem_hw = hw_param(memory_size, "--memory-size")
     la = load_avg()
     if machine_busy(la):
         err_console.print(f"[yellow]warning:[/] load average {la[0]:.2f}: the machine is busy, "
@@ -55,7 +72,8 @@ def bench_cmd(
     with err_console.status("benchmarking") as status:
         result = run_bench(size=hw, runs=runs, warmup=warmup, threads=threads, models_dir=models, ckpt=ckpt,
                            classical_only=classical_only, torch_rows=not no_torch, int8_rows=not no_int8,
-                           working_size=wsz, log=lambda m: status.update(f"benchmarking: {m}"))
+                           working_size=wsz, flow_models=flow_models, fps=fps, memory=memory,
+                           memory_size=mem_hw, log=lambda m: status.update(f"benchmarking: {m}"))
     print_bench(result, console, err_console, skip_busy_note=True)
     if json_out is not None:
         write_json(json_out, result)

@@ -46,6 +46,8 @@ def test_bench_json(models, tmp_path):
         # stages are parts of the whole call (medians of parts may not add up exactly)
         assert sum(r["stages_ms"].values()) <= 2.0 * r["runtime_ms_max"] + 1.0
         assert r["working_size"] == [64, 192]  # --size is input and working size by default
+        # the flow model of each row: its metadata name (none for the classical row)
+        assert r["flow_model"] == (None if r["backend"] == "opencv" else "FlowCNN (raft-small)")
     # parameters from the model metadata; the torch rows count the same weights
     ort, tch = rows[("EffiScene", "onnxruntime")], rows[("EffiScene", "torch")]
     assert ort["params_m"] == pytest.approx(tch["params_m"]) and ort["params_m"] > 0.5
@@ -155,3 +157,145 @@ def test_bench_module_needs_no_torch():
     )
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode == 0, res.stderr
+
+
+# ----------------------------------------------------------------------------- two flow networks, memory
+
+
+@pytest.fixture(scope="module")
+def fast_models(tmp_path_factory):
+    """A models folder exported (64x128) from a checkpoint whose FlowCNN is the fast one (flow_kind
+    "fast", 2 refinements) beside a small DepthCNN, with its own weights.pt."""
+    import torch
+
+    from effiscene.train.checkpoint import save_checkpoint
+    from effiscene.train.config import default_config
+    from effiscene.train.stages import build_nets
+
+    root = tmp_path_factory.mktemp("fast-export")
+    cfg = default_config(stage=1)
+    cfg.model.flow_kind, cfg.model.flow_iters = "fast", 2
+    cfg.model.depth_pyramid = [8, 8, 8, 8, 8]  # a small DepthCNN: these tests are about the flow nets
+    cfg.data.size = [64, 128]
+    torch.manual_seed(0)
+    ckpt = save_checkpoint(root / "ckpt.pt", nets=build_nets(cfg.model), config=cfg, step=1)
+    out = root / "models"
+    res = CliRunner().invoke(app, ["export", "--ckpt", str(ckpt), "-o", str(out), "--size", "64x128"])
+    assert res.exit_code == 0, res.output
+    return out
+
+
+@pytest.fixture()
+def with_int8(models, tmp_path):
+    """A copy of the shared models folder with a stand-in flow.int8.onnx (int8 rows appear)."""
+    import shutil
+
+    folder = tmp_path / "raft"
+    shutil.copytree(models[1], folder)
+    shutil.copy(folder / "flow.onnx", folder / "flow.int8.onnx")
+    return folder
+
+
+def _flow_only(fast_models, folder):
+    """A folder holding only the fast flow.onnx (and a stand-in int8 twin)."""
+    import shutil
+
+    folder.mkdir()
+    shutil.copy(fast_models / "flow.onnx", folder / "flow.onnx")
+    shutil.copy(fast_models / "flow.onnx", folder / "flow.int8.onnx")
+    return folder
+
+
+def test_bench_two_flow_models_at_two_working_sizes(with_int8, fast_models, tmp_path):
+    """--flow-models with a flow-only folder and --working-size model,HxW: rows for both flow
+    networks, fp32 and int8, at both sizes, labelled by each flow model's name, in one run."""
+    fast = _flow_only(fast_models, tmp_path / "fastflow")
+    js = tmp_path / "b.json"
+    res = CliRunner().invoke(app, ["bench", "--fps", "--runs", "1", "--warmup", "0", "--size", "64x192", "--no-torch",
+                                   "--models", str(with_int8), "--flow-models", str(fast),
+                                   "--working-size", "model,64x192", "--threads", "1", "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    data = json.loads(js.read_text())
+    assert data["flow_models"] == [str(with_int8), str(fast)] and "memory" not in data
+    raft, fastm = "EffiScene [FlowCNN (raft-small)]", "EffiScene [FastFlowCNN (fast-small)]"
+    got: dict = {}
+    for r in data["rows"]:
+        assert ROW_KEYS | {"working_size", "flow_model", "flow_file"} <= set(r) and list(r["stages_ms"]) == STAGE_KEYS
+        assert 0 < r["runtime_ms_min"] <= r["runtime_ms"] <= r["runtime_ms_max"]
+        got.setdefault((r["method"], r["backend"]), []).append(r)
+    for method, name in ((raft, "FlowCNN (raft-small)"), (fastm, "FastFlowCNN (fast-small)")):
+        for backend in ("onnxruntime", "onnxruntime-int8"):
+            rows = got[(method, backend)]
+            assert sorted(tuple(r["working_size"]) for r in rows)[-1] == (64, 192) and len(rows) == 2
+            assert len({tuple(r["working_size"]) for r in rows}) == 2  # the model's size and 64x192
+            assert all(r["flow_model"] == name for r in rows)
+    assert ("EffiScene (-dnn) [FastFlowCNN (fast-small)]", "onnxruntime") in got  # pose from --models
+    assert got[(fastm, "onnxruntime-int8")][0]["flow_file"] == str((fast / "flow.int8.onnx").resolve())
+    assert got[(fastm, "onnxruntime")][0]["flow_file"] == str((fast / "flow.onnx").resolve())
+    assert got[(raft, "onnxruntime")][0]["flow_file"] == str((with_int8 / "flow.onnx").resolve())
+    # the fast net runs with the --models folder's depth: the same depth parameters
+    assert got[(fastm, "onnxruntime")][0]["params_m"] != got[(raft, "onnxruntime")][0]["params_m"]
+    assert got[("OpenCV (DIS + SGBM)", "opencv")][0]["flow_model"] is None
+    assert "FastFlowCNN (fast-small)" in res.output and "Working size" in res.output
+
+
+def test_bench_full_flow_folder_torch_rows_and_memory(models, fast_models, tmp_path):
+    """A complete models folder as --flow-models: its own weights.pt gives its torch rows; --memory
+    reports the peak RSS of `effiscene infer` per flow model, a positive number, in the JSON."""
+    js = tmp_path / "b.json"
+    res = CliRunner().invoke(app, ["bench", "--runs", "1", "--warmup", "0", "--size", "64x128", "--models",
+                                   str(models[1]), "--flow-models", str(fast_models), "--flow-models", str(models[1]),
+                                   "--memory", "--memory-size", "64x192", "--threads", "1", "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    data = json.loads(js.read_text())
+    keys = {(r["method"], r["backend"]) for r in data["rows"]}
+    for name in ("FlowCNN (raft-small)", "FastFlowCNN (fast-small)"):
+        assert (f"EffiScene [{name}]", "onnxruntime") in keys and (f"EffiScene [{name}]", "torch") in keys
+    assert data["flow_models"] == [str(models[1]), str(fast_models)]  # the repeated folder once
+    mem = data["memory"]
+    assert mem["size"] == [64, 192] and mem["limit_mb"] == 1024.0
+    assert [(r["flow_model"], r["backend"]) for r in mem["runs"]] == [
+        ("FlowCNN (raft-small)", "onnxruntime"), ("FastFlowCNN (fast-small)", "onnxruntime")]
+    for r in mem["runs"]:
+        assert r["exit_code"] == 0, r.get("error")
+        assert r["peak_rss_kib"] > 10_000 and r["peak_rss_mb"] == pytest.approx(r["peak_rss_kib"] / 1024, abs=0.1)
+        assert len(r["working_size"]) == 2 and min(r["working_size"]) > 0  # infer's default: as infer reports
+    assert mem["peak_rss_mb"] == max(r["peak_rss_mb"] for r in mem["runs"]) > 0
+    assert "peak memory (RSS)" in res.output
+
+
+def test_bench_memory_only(models, tmp_path):
+    """--no-fps --memory: no timed rows, only the memory figure."""
+    js = tmp_path / "b.json"
+    res = CliRunner().invoke(app, ["bench", "--no-fps", "--memory", "--memory-size", "48x96", "--models",
+                                   str(models[1]), "--threads", "1", "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    data = json.loads(js.read_text())
+    assert data["rows"] == [] and data["memory"]["peak_rss_mb"] > 0
+    (run,) = data["memory"]["runs"]
+    assert run["method"] == "EffiScene" and run["flow_model"] == "FlowCNN (raft-small)"
+
+
+def test_bench_flow_models_errors(models, tmp_path):
+    (tmp_path / "empty").mkdir()
+    res = CliRunner().invoke(app, ["bench", "--runs", "1", "--warmup", "0", "--size", "64x192", "--models",
+                                   str(models[1]), "--flow-models", str(tmp_path / "empty")])
+    assert res.exit_code != 0 and "flow.onnx" in res.output.strip().splitlines()[-1]
+    res = CliRunner().invoke(app, ["bench", "--working-size", "model,big"])
+    assert res.exit_code != 0 and "HxW" in res.output
+
+
+def test_flow_source_never_mixes_twins(with_int8, fast_models, tmp_path):
+    """A flow-only folder takes the other kinds from the models folder, each kind's fp32 file and int8
+    twin from the same folder: the models folder's flow.int8.onnx never stands beside another flow.onnx."""
+    from effiscene.runtime.bench import flow_source
+
+    fast = tmp_path / "fast"
+    fast.mkdir()
+    (fast / "flow.onnx").symlink_to(fast_models / "flow.onnx")
+    got = flow_source(fast, with_int8, tmp_path / "tmp")
+    names = sorted(p.name for p in got.iterdir())
+    assert names == ["depth.onnx", "flow.onnx", "pose.onnx", "rfm_boundary.onnx"]
+    assert (got / "flow.onnx").resolve() == (fast_models / "flow.onnx").resolve()
+    assert (got / "depth.onnx").resolve() == (with_int8 / "depth.onnx").resolve()
+    assert flow_source(fast_models, with_int8, tmp_path / "tmp") == fast_models  # complete: used as it is

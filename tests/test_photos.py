@@ -61,8 +61,7 @@ def test_split_of_is_a_fixed_hash_with_both_splits_used():
     assert splits == {n: P.split_of(n) for n in reversed(ALL_USABLE)}
     # pinned: a change of the hash or salt would silently move photographs between train and tune
     assert [n for n, s in sorted(splits.items()) if s == "tune"] == [
-        "opencv/stuff.jpg", "skimage/astronaut.png", "skimage/camera.png", "skimage/gravel.png",
-        "skimage/retina.jpg"]
+        "opencv/aero1.jpg", "opencv/aero3.jpg", "opencv/board.jpg", "opencv/squirrel_cls.jpg", "opencv/stuff.jpg"]
     assert P.split_of("opencv/left.jpg") == P.split_of("opencv/right.jpg")  # one scene, one split
     for n in P.RESERVED:
         assert P.split_of(n) == "eval"
@@ -227,8 +226,17 @@ def test_cli_fetch_error_is_one_line_exit_2_and_list(tmp_path, monkeypatch):
     cache = P.fetch_opencv_doc(tmp_path / "c", source=_fake_data(tmp_path / "data"))
     res = CliRunner().invoke(app, ["photos", "fetch", "--cache", str(cache)])
     assert res.exit_code == 0 and "already installed" in res.output
-    res = CliRunner().invoke(app, ["photos", "list", "--split", "train", "--cache", str(cache),
+    res = CliRunner().invoke(app, ["photos", "list", "--split", "tune", "--cache", str(cache),
                                    "--json", str(tmp_path / "l.json")])
     assert res.exit_code == 0, res.output
     assert "opencv/aero1.jpg" in res.output and "opencv/baboon.jpg" not in res.output
     assert "tree.avi: train frames 0-7, tune frames 8-9" in res.output
+
+
+def test_street_textures_are_never_tuned_on():
+    """The street family's textures were trained on: none of them may be in the tune split."""
+    from effiscene.synth.textures import TEXTURE_FILES
+
+    used = {f"skimage/{f}" for f in TEXTURE_FILES if f in P.SKIMAGE_PHOTOS}
+    assert used <= P.STREET_TEXTURES
+    assert all(P.split_of(n) == "train" for n in used)

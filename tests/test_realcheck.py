@@ -22,9 +22,10 @@ def _smooth_texture(hw, seed=0):
 
 
 def _photo():
-    ph = P.photos("tune")
-    assert ph, "scikit-image's photographs are needed"
-    return ph[0].load()
+    """A real photograph that is there without the opencv-doc cache (scikit-image's)."""
+    ph = {p.name: p for p in P.photos("train")}
+    assert "skimage/astronaut.png" in ph, "scikit-image's photographs are needed"
+    return ph["skimage/astronaut.png"].load()
 
 
 def _warp_error(pair, flow):

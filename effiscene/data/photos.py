@@ -23,9 +23,11 @@ package runs from (git-ignored), else ``~/.cache/effiscene/photos``.
   (:func:`split_of`), so the split of a photograph never depends on which
   other files exist, on their order or on a random state. Photographs of one
   scene (a stereo pair, two shots of one object) share a group key and so
-  always share a split. A group goes to ``"tune"`` with probability
-  :data:`TUNE_PERCENT` % (today 5 of the 29 photographs: astronaut, camera,
-  gravel, retina and opencv-doc's stuff.jpg); the rest is ``"train"``.
+  always share a split. The scikit-image photographs the street scenes are
+  textured with (:data:`STREET_TEXTURES`) are always ``"train"``: the shipped
+  networks have seen them. Any other group goes to ``"tune"`` with probability
+  :data:`TUNE_PERCENT` % (today 5 of the 29 photographs, all opencv-doc's:
+  aero1/aero3, board, squirrel_cls and stuff); the rest is ``"train"``.
 
 Non-photographs (logos, chessboards and calibration boards, text, digits,
 drawings, renders, gradients, masks) are listed in :data:`EXCLUDED` with the
@@ -70,6 +72,7 @@ __all__ = [
     "VIDEOS",
     "VIDEO_TRAIN_FRACTION",
     "TUNE_PERCENT",
+    "STREET_TEXTURES",
     "default_cache",
     "skimage_dir",
     "is_fetched",
@@ -169,8 +172,18 @@ _GROUPS: dict[str, str] = {
 VIDEOS: tuple[str, ...] = ("vtest.avi", "tree.avi")
 VIDEO_TRAIN_FRACTION = 0.8
 
-#: Percent of the non-reserved photographs' groups that go to "tune" (by hash).
-TUNE_PERCENT = 25
+#: scikit-image photographs the street scene family textures its scenes with
+#: (``effiscene.synth.textures.TEXTURE_FILES``): every shipped network was trained on
+#: them, so they are always "train" — a tuning split holding them would not be held aside.
+STREET_TEXTURES = frozenset({
+    "skimage/astronaut.png", "skimage/brick.png", "skimage/camera.png", "skimage/cell.png",
+    "skimage/chelsea.png", "skimage/coffee.png", "skimage/coins.png", "skimage/grass.png",
+    "skimage/gravel.png", "skimage/hubble_deep_field.jpg", "skimage/ihc.png", "skimage/moon.png",
+    "skimage/retina.jpg", "skimage/rocket.jpg",
+})
+
+#: Percent of the other photographs' groups that go to "tune" (by hash).
+TUNE_PERCENT = 40
 _SALT = "effiscene-photos-v1"
 
 _IMAGE_EXT = (".jpg", ".jpeg", ".png")
@@ -363,6 +376,8 @@ def split_of(name: str) -> str:
     if not known:
         why = EXCLUDED.get(name, "not in the list of photographs")
         raise InputError(name, f"not a usable photograph ({why})")
+    if name in STREET_TEXTURES:
+        return "train"
     h = int(hashlib.sha256(f"{_SALT}:{_group(name)}".encode()).hexdigest()[:8], 16)
     return "tune" if h % 100 < TUNE_PERCENT else "train"
 

@@ -13,7 +13,7 @@ from .camera import (
     resize_intrinsics,
     scale_intrinsics,
 )
-from .flow import bilinear_sample, fb_consistency, inside_image, rigid_flow, warp_backward
+from .flow import bilinear_sample, fb_consistency, inside_image, remap_backward, rigid_flow, warp_backward
 from .pose import (
     compose,
     exp_so3,
@@ -26,6 +26,7 @@ from .pose import (
 )
 
 __all__ = [
+    "remap_backward",
     "scale_intrinsics",
     "resize_intrinsics",
     "pixel_grid",

@@ -177,7 +177,7 @@ def disp_to_depth(disp: np.ndarray, fx: float, baseline: float) -> np.ndarray:
     d = disp.astype(np.float64, copy=False)
     pos = d > 0
     out = np.zeros(d.shape, dtype=np.float64)
-    out[pos] = float(fx) * float(baseline) / d[pos]
+    np.divide(float(fx) * float(baseline), d, out=out, where=pos)
     return out.astype(dtype, copy=False)
 
 

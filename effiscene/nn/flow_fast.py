@@ -1,4 +1,4 @@
-"""FastFlowCNN: a FlowCNN shaped for CPU inference (issue 13), beside the RAFT-small one.
+"""FastFlowCNN: a FlowCNN shaped for CPU inference, beside the RAFT-small one (``model.flow_kind = "fast"``).
 
 Interface (the one :class:`effiscene.nn.flow_raft.FlowCNN` has, so the trainer,
 the exporter and the runtime take either):
@@ -56,13 +56,8 @@ context, refinement, mask head) and the refinement's Add / Concat; the
 gather indices stay float (:func:`effiscene.nn.common.quantization_exclude`),
 and so does the matcher, which feeds them.
 
-Measured (``benchmarks/bench_flow_nets.py``, 256×832, onnxruntime, 2 threads
-of a shared 2-core AVX2 EPYC, load 1.2–1.5, median of 5): small preset 0.12 M
-parameters, 1.5 GFLOPs, 34.5 ms fp32 (12.5 ms at 128×416), against 330 ms
-for the shipped RAFT-small (0.59 M, 24 GFLOPs, 8 iterations). Without VNNI
-int8 buys nothing here (43 ms, 0.008 px from fp32): MLAS's u8 convolutions
-of this size are no faster than its fp32 NCHWc ones, and the Q/DQ pairs cost
-the rest.
+Its size and speed against RAFT-small are measured by ``benchmarks/bench_flow_nets.py``
+(figures in docs/HISTORY.md).
 """
 
 from __future__ import annotations

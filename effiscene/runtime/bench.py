@@ -12,6 +12,27 @@ on one stereo frame pair (:func:`bench_frames`) at the bench size:
 - ``OpenCV (DIS + SGBM)``: the classical peer, same PnP / RfM;
 - the paper's row (:data:`PAPER_ROW`), printed for reference.
 
+Flow networks side by side (``flow_models``): each extra flow model (a models
+folder, or a folder holding only ``flow*.onnx`` whose other models come from
+the models folder, :func:`flow_source`) gets its own EffiScene rows beside the
+models folder's own, labelled by the flow model's metadata name, e.g.
+``EffiScene [FastFlowCNN (fast-small)]`` and ``EffiScene [FlowCNN (raft-small)]``,
+so that both networks are timed in one round-robin run. Several working sizes
+(e.g. the model's own and 256×832) give one set of rows each.
+
+Peak memory (``memory``): one ``effiscene infer`` per flow model (fp32, and
+int8 where twins exist) in a fresh process on a generated pair at
+``memory_size`` (375×1242, KITTI's frame), its peak RSS read from the child's
+resource usage (:func:`infer_peak_rss`): what a user's process needs, imports
+included, not what the parent happens to hold.
+
+Beyond the contract's keys, each row has ``flow_model`` (the flow model's
+metadata name; None for OpenCV) and ``flow_file`` (the flow ONNX file it ran),
+and the result has ``flow_models`` (the folders benched) and, with ``memory``,
+``memory``: ``size``, ``limit_mb``, ``threads``, ``peak_rss_mb`` (the largest)
+and ``runs`` (per flow model, backend and working size: ``peak_rss_kib``,
+``peak_rss_mb``, ``wall_s``, ``exit_code``, ``working_size``).
+
 Method: every pipeline is built, warmed up, then timed in round-robin order
 (run i of every row before run i+1 of any), so that slow periods of a busy
 machine hit every row alike. RunTime is the median wall time of the call,
@@ -25,7 +46,9 @@ The JSON layout is the bench contract of docs/DESIGN.md §6.
 
 from __future__ import annotations
 
+import json
 import os
+import tempfile
 import time
 from pathlib import Path
 from typing import Any, Callable, Optional
@@ -37,7 +60,10 @@ from effiscene.runtime.result import TIMING_KEYS
 __all__ = [
     "PAPER_ROW",
     "STAGES",
+    "MEMORY_LIMIT_MB",
     "bench_frames",
+    "flow_source",
+    "infer_peak_rss",
     "load_avg",
     "machine_busy",
     "run_bench",
@@ -55,7 +81,12 @@ _PIPE_STAGES = tuple(k for k in TIMING_KEYS if k != "total")
 #: input checks, uint8 → float conversion, building the result).
 STAGES = _PIPE_STAGES + ("io",)
 
+#: The bar for the peak RSS of ``effiscene infer`` at 375×1242 (a laptop-class budget).
+MEMORY_LIMIT_MB = 1024.0
+
 Say = Callable[[str], None]
+#: A working size: (H, W), ``"model"`` (the flow model's declared size) or None (the input size).
+WorkingSize = Optional[tuple[int, int] | str]
 
 
 def bench_frames(size: tuple[int, int], seed: int = 7) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
@@ -205,6 +236,210 @@ def _time_rows(pipelines: list[tuple[dict[str, Any], Any]], frames: tuple, runs:
     return walls, stages
 
 
+def flow_source(flow_dir: Path, models: Path, tmp: Path) -> Path:
+    """The models folder that a ``flow_models`` entry stands for.
+
+    ``flow_dir`` itself when it holds every required model; else a folder
+    under ``tmp`` of links: ``flow.onnx`` (and ``flow.int8.onnx``) from
+    ``flow_dir``, every other kind from ``flow_dir`` where it has that kind,
+    else from ``models``. A kind's fp32 file and its int8 twin always come from
+    the same folder, so that one export's twin never stands beside another's
+    network.
+
+    Raises:
+        ModelError: ``flow_dir`` has no ``flow.onnx``, or neither folder has a required model.
+    """
+    from effiscene.errors import ModelError
+    from effiscene.runtime.models import KINDS, REQUIRED_KINDS, model_path
+
+    flow_dir, models = Path(flow_dir), Path(models)
+    if not model_path(flow_dir, "flow").is_file():
+        raise ModelError(flow_dir, "no flow.onnx in this --flow-models folder")
+    if all(model_path(flow_dir, k).is_file() for k in REQUIRED_KINDS):
+        return flow_dir
+    missing = [model_path(models, k).name for k in REQUIRED_KINDS
+               if not model_path(flow_dir, k).is_file() and not model_path(models, k).is_file()]
+    if missing:
+        raise ModelError(flow_dir, f"holds no {', '.join(missing)}, and neither does the models folder {models}")
+    Path(tmp).mkdir(parents=True, exist_ok=True)
+    out = Path(tmp) / f"{sum(1 for _ in Path(tmp).iterdir()):02d}-{flow_dir.name or 'flow'}"
+    out.mkdir()
+    for kind in KINDS:
+        src = flow_dir if kind == "flow" or model_path(flow_dir, kind).is_file() else models
+        for int8 in (False, True):
+            f = model_path(src, kind, int8=int8)
+            if f.is_file():
+                model_path(out, kind, int8=int8).symlink_to(f.resolve())
+    return out
+
+
+def _flow_name(folder: Path) -> Optional[str]:
+    """The metadata name of a folder's flow model (None when it cannot be read)."""
+    from effiscene.runtime.models import load_model, model_path
+
+    try:
+        return load_model(model_path(folder, "flow"), "flow", threads=1).info.name
+    except Exception:  # noqa: BLE001 - reported by the rows' own loading, with its reason
+        return None
+
+
+def _working_sizes(working_size: WorkingSize | list[WorkingSize], size: tuple[int, int]) -> list[Any]:
+    """The distinct working sizes asked for, as ``Pipeline.from_dir`` takes them (None = the model's)."""
+    items = working_size if isinstance(working_size, list) else [working_size]
+    out: list[Any] = []
+    for w in items or [None]:
+        v = None if w == "model" else (tuple(size) if w is None else tuple(int(x) for x in w))
+        if v not in out:
+            out.append(v)
+    return out
+
+
+#: Runs ``argv[2:]`` and writes its peak RSS (``ru_maxrss`` of the waited-for child; KiB on
+#: Linux, bytes on macOS) to ``argv[1]``. A plain interpreter of a few MB: on Linux a child's
+#: ``ru_maxrss`` also counts the memory of the process it was forked from (the parent's copy it
+#: held until ``exec``), so forking ``infer`` straight from a bench that holds every pipeline
+#: would report the bench's size, not ``infer``'s.
+_LAUNCHER = (
+    "import resource, subprocess, sys\n"
+    "rc = subprocess.call(sys.argv[2:])\n"
+    "kib = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss\n"
+    "open(sys.argv[1], 'w').write(str(kib // 1024 if sys.platform == 'darwin' else kib))\n"
+    "sys.exit(rc)\n"
+)
+
+
+def infer_peak_rss(models: Path, size: tuple[int, int], threads: int = 2, int8: bool = False,
+                   working_size: Optional[tuple[int, int]] = None, timeout_s: float = 900.0) -> dict[str, Any]:
+    """Peak RSS of one ``effiscene infer`` on a generated ``size`` pair, run in a fresh process.
+
+    The pair and its calibration are :func:`bench_frames`; the child is the
+    ``effiscene`` entry point of this interpreter with the ``infer`` defaults
+    (working size: the flow model's, unless ``working_size``), writing into a
+    temporary folder. Its peak
+    RSS is read by a small launcher process (:data:`_LAUNCHER`) from its own
+    children's resource usage, so neither this process's size nor its earlier
+    children count. Returns ``peak_rss_kib``, ``peak_rss_mb``, ``wall_s``,
+    ``exit_code``, ``working_size`` (what ``infer`` reports it ran at) and,
+    when it failed, ``error`` (the end of its output).
+    """
+    import subprocess
+    import sys
+
+    from effiscene.io import write_image
+
+    lt, lt1, rt, K, baseline = bench_frames(size)
+    with tempfile.TemporaryDirectory(prefix="effiscene-mem-") as tmp:
+        t = Path(tmp)
+        paths = [write_image(t / f"{n}.png", img) for n, img in (("left_t", lt), ("left_t1", lt1), ("right_t", rt))]
+        cmd = [sys.executable, "-c", "from effiscene.cli.main import main; main()", "infer", *map(str, paths),
+               "-o", str(t / "out"), "--models", str(models), "--threads", str(threads),
+               "--fx", repr(float(K[0, 0])), "--fy", repr(float(K[1, 1])), "--cx", repr(float(K[0, 2])),
+               "--cy", repr(float(K[1, 2])), "--baseline", repr(float(baseline))] + ["--int8"] * int8
+        if working_size is not None:
+            cmd += ["--size", f"{working_size[0]}x{working_size[1]}"]
+        t0 = time.perf_counter()
+        with open(t / "log.txt", "wb") as log:
+            proc = subprocess.Popen([sys.executable, "-c", _LAUNCHER, str(t / "rss.txt"), *cmd], stdout=log,
+                                    stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+            try:
+                code = proc.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:  # the launcher and its infer child: their own session
+                os.killpg(proc.pid, 9)
+                proc.wait()
+                code = 124
+        wall = time.perf_counter() - t0
+        rss = t / "rss.txt"
+        kib = int(rss.read_text()) if rss.is_file() else 0
+        res: dict[str, Any] = {"peak_rss_kib": kib, "peak_rss_mb": round(kib / 1024.0, 1),
+                               "wall_s": round(wall, 2), "exit_code": code, "working_size": None}
+        try:
+            res["working_size"] = json.loads((t / "out" / "report.json").read_text())["working_size"]
+        except (OSError, ValueError, KeyError):
+            pass
+        if code != 0:
+            res["error"] = (t / "log.txt").read_text(errors="replace").strip()[-400:]
+    return res
+
+
+def _memory(sources: list[dict[str, Any]], size: tuple[int, int], wss: list[Any], threads: int, int8_rows: bool,
+            notes: list[str], say: Say) -> dict[str, Any]:
+    """The ``memory`` entry of the result: :func:`infer_peak_rss` per flow model, working size
+    (None: ``infer``'s default) and precision (fp32, and int8 where twins exist)."""
+    from effiscene.runtime.models import model_path
+
+    runs = []
+    for src in sources:
+        has_int8 = any(model_path(src["folder"], k, int8=True).is_file() for k in ("flow", "depth"))
+        for ws in wss:
+            for int8 in (False, True) if int8_rows and has_int8 else (False,):
+                backend = "onnxruntime-int8" if int8 else "onnxruntime"
+                say(f"memory: infer at {size[0]}x{size[1]}, {src['method']}, {backend}")
+                r = infer_peak_rss(src["folder"], size, threads=threads, int8=int8, working_size=ws)
+                runs.append({"method": src["method"], "flow_model": src["name"], "backend": backend,
+                             "models": str(src["shown"]), **r})
+                if r["exit_code"] != 0:
+                    notes.append(f"memory: {src['method']} {backend}: infer failed ({r['exit_code']}): "
+                                 f"{r.get('error', '')}")
+    ok = [r["peak_rss_mb"] for r in runs if r["exit_code"] == 0]
+    return {"size": [int(size[0]), int(size[1])], "limit_mb": MEMORY_LIMIT_MB, "threads": threads,
+            "runs": runs, "peak_rss_mb": max(ok) if ok else None}
+
+
+def _sources(models: Path, flow_models: Optional[list[Path]], tmp: Path) -> list[dict[str, Any]]:
+    """The flow models to bench: the models folder's own, then each ``flow_models`` entry (deduplicated).
+
+    Each: ``folder`` (what the pipeline loads), ``shown`` (what the user named),
+    ``name`` (the flow model's metadata name), ``label`` (the name, made unique
+    with the folder name where two are alike; None without ``flow_models``:
+    the rows keep their plain method names), ``own_weights`` (the folder's
+    ``weights.pt`` matches its flow model: torch rows are possible).
+    """
+    out: list[dict[str, Any]] = [{"folder": models, "shown": models, "own_weights": True, "is_models": True}]
+    seen = {models.resolve()}
+    for d in flow_models or []:
+        d = Path(d)
+        if d.resolve() in seen:
+            continue
+        seen.add(d.resolve())
+        folder = flow_source(d, models, tmp)
+        out.append({"folder": folder, "shown": d, "own_weights": folder == d, "is_models": False})
+    names: list[str] = []
+    for src in out:
+        src["name"] = _flow_name(src["folder"])
+        label = src["name"] or Path(src["shown"]).name
+        if label in names:
+            label = f"{label} ({Path(src['shown']).name})"
+        names.append(label)
+        src["label"] = label if flow_models else None
+        src["method"] = f"EffiScene [{label}]" if flow_models else "EffiScene"
+    return out
+
+
+def _source_rows(src: dict[str, Any], wss: list[Any], threads: int, ckpt: Optional[Path], torch_rows: bool,
+                 int8_rows: bool, notes: list[str], say: Say) -> list[tuple[dict[str, Any], Any]]:
+    """Every row of one flow model: :func:`_learned_rows` at each working size, labelled."""
+    from effiscene.runtime.models import model_path
+
+    use_torch = torch_rows and src["own_weights"]
+    if torch_rows and not use_torch:
+        notes.append(f"{src['shown']}: flow models only, no torch rows for {src['method']}")
+    rows, done = [], []
+    for ws in wss:
+        got, resolved = _learned_rows(src["folder"], threads, ws, ckpt if src["is_models"] else None,
+                                      use_torch, int8_rows, notes, say)
+        if tuple(resolved) in done:  # "model" is the same size as an explicit one
+            continue
+        done.append(tuple(resolved))
+        rows += got
+    for info, _ in rows:
+        int8 = info["backend"] == "onnxruntime-int8" and model_path(src["folder"], "flow", int8=True).is_file()
+        info["flow_model"] = src["name"]
+        info["flow_file"] = str(model_path(src["folder"], "flow", int8=int8).resolve())
+        if src["label"] is not None:
+            info["method"] = f"{info['method']} [{src['label']}]"
+    return rows
+
+
 def run_bench(
     *,
     size: tuple[int, int] = (256, 832),
@@ -216,7 +451,11 @@ def run_bench(
     classical_only: bool = False,
     torch_rows: bool = True,
     int8_rows: bool = True,
-    working_size: tuple[int, int] | str | None = None,
+    working_size: WorkingSize | list[WorkingSize] = None,
+    flow_models: Optional[list[Path]] = None,
+    fps: bool = True,
+    memory: bool = False,
+    memory_size: tuple[int, int] = (375, 1242),
     log: Say | None = None,
 ) -> dict[str, Any]:
     """Build every pipeline, time it, and return the bench JSON (docs/DESIGN.md §6).
@@ -233,7 +472,17 @@ def run_bench(
             (input and working size alike, the paper's setting), ``"model"`` = the
             size the flow model declares it was trained at (what ``effiscene infer``
             does by default), or an ``(H, W)``. The OpenCV row always works at
-            ``size``. Each row reports its ``working_size``.
+            ``size``. Each row reports its ``working_size``. A list of these gives
+            one set of EffiScene rows per distinct size (e.g. ``["model", (256, 832)]``).
+        flow_models: more flow models to time beside the models folder's own
+            (:func:`flow_source`); the EffiScene rows are then labelled by each
+            flow model's metadata name. Torch rows only for folders whose
+            ``weights.pt`` goes with their flow model.
+        fps: time the rows (False: only the memory figure, ``rows`` empty).
+        memory: also measure the peak RSS of ``effiscene infer`` at
+            ``memory_size`` for each flow model (:func:`infer_peak_rss`), as
+            ``memory`` in the result: at ``infer``'s default working size, and
+            at each explicit ``working_size`` given.
         log: called with a short progress message before each phase.
 
     Raises:
@@ -252,17 +501,26 @@ def run_bench(
             f"machine busy: load average {load_before[0]:.2f} on {ncpu} CPUs before the run; "
             "timings are pessimistic and noisy"
         )
-    frames = bench_frames(size)
     models = Path(models_dir) if models_dir is not None else default_models_dir()
-    ws = None if working_size == "model" else (size if working_size is None else tuple(working_size))
-    pipelines: list[tuple[dict[str, Any], Any]] = []
-    if not classical_only:
-        pipelines, ws = _learned_rows(models, threads, ws, ckpt, torch_rows, int8_rows, notes, say)
-    classical = ClassicalPipeline(threads=threads, models_dir=models if models.is_dir() else None, working_size=size)
-    seg = _params_m(classical.models, "pnp")[1]
-    pipelines.append(_row("OpenCV (DIS + SGBM)", "opencv", "fp32", (seg, seg), classical, classical.providers))
-
-    walls, stages = _time_rows(pipelines, frames, runs, warmup, say)
+    wss = _working_sizes(working_size, size)
+    with tempfile.TemporaryDirectory(prefix="effiscene-bench-") as tmp:
+        sources = [] if classical_only else _sources(models, flow_models, Path(tmp))
+        pipelines: list[tuple[dict[str, Any], Any]] = []
+        if fps:
+            for src in sources:
+                pipelines += _source_rows(src, wss, threads, ckpt, torch_rows, int8_rows, notes, say)
+            classical = ClassicalPipeline(threads=threads, models_dir=models if models.is_dir() else None,
+                                          working_size=size)
+            seg = _params_m(classical.models, "pnp")[1]
+            pipelines.append(_row("OpenCV (DIS + SGBM)", "opencv", "fp32", (seg, seg), classical, classical.providers))
+        if memory and sources:  # at infer's own default, and at each working size asked for
+            mem_ws = [None] + [w for w in wss if w is not None] if working_size is not None else [None]
+            mem = _memory(sources, memory_size, mem_ws, threads, int8_rows, notes, say)
+        else:
+            mem = None
+    if memory and not sources:
+        notes.append("no memory figure: it measures the EffiScene models (not with --classical-only)")
+    walls, stages = _time_rows(pipelines, bench_frames(size), runs, warmup, say) if pipelines else ([], [])
     rows = []
     for (info, pipe), wall, st in zip(pipelines, walls, stages):
         med = float(np.median(wall))
@@ -279,6 +537,8 @@ def run_bench(
             "precision": info["precision"],
             "providers": info["providers"],
             "working_size": [int(v) for v in pipe.working_size_for(*size)],
+            "flow_model": info.get("flow_model"),
+            "flow_file": info.get("flow_file"),
         })
     providers: list[str] = []
     for info, _ in pipelines:
@@ -299,43 +559,71 @@ def run_bench(
         "load_avg_after": load_after,
         "cpu_count": ncpu,
         "models": str(models),
-        "notes": notes,
+        "flow_models": [str(src["shown"]) for src in sources],
+        **({"memory": mem} if mem is not None else {}),
+        "notes": list(dict.fromkeys(notes)),
     }
 
 
-def bench_tables(result: dict[str, Any]) -> tuple[Any, Any]:
-    """The two rich tables of a :func:`run_bench` result: Table 5 (with the paper's row) and the stages."""
+def bench_tables(result: dict[str, Any]) -> tuple[Any, ...]:
+    """The rich tables of a :func:`run_bench` result: Table 5 (with the paper's row), the stages,
+    and the peak memory when the result has it.
+
+    With rows at several working sizes, both timing tables get a "Working size" column.
+    """
     from rich.table import Table
 
     h, w = result["size"]
-    wss = sorted({tuple(r.get("working_size", (h, w))) for r in result["rows"]} - {(h, w)})
+    rows = result["rows"]
+    wss = sorted({tuple(r.get("working_size", (h, w))) for r in rows} - {(h, w)})
     at = f"{h}x{w}" + (" input, networks at " + ", ".join(f"{a}x{b}" for a, b in wss) if wss else "")
     title = (f"EffiScene complexity (paper Table 5) at {at}, {result['threads']} threads, "
              f"median of {result['runs']} runs after {result['warmup']} warm-up")
-    stage_keys = list(result["rows"][0]["stages_ms"]) if result["rows"] else list(STAGES)
+    stage_keys = list(rows[0]["stages_ms"]) if rows else list(STAGES)
+    by_size = len({tuple(r.get("working_size", (h, w))) for r in rows}) > 1
+    methods = [r["method"] for r in rows + list((result.get("memory") or {}).get("runs", []))]
+    lead = ("Method", "Backend") + (("Working size",) if by_size else ())
 
     def table(title: str, names: tuple[str, ...]) -> Table:
         t = Table(title=title)
         for col in names:
             if col == "Method":
-                t.add_column(col, min_width=19)
-            elif col == "Backend":
+                t.add_column(col, min_width=min(40, max(19, *(len(m) for m in methods))))
+            elif col in ("Backend", "Working size"):
                 t.add_column(col, no_wrap=True)
             else:  # numbers: never truncated; headers wrap at spaces
                 t.add_column(col, justify="right", min_width=max(len(w) for w in col.split()))
         return t
 
-    main = table(title, ("Method", "Backend", "RunTime (ms)", "min–max", "FPS", "#Params (M)", "#SegParams (M)"))
-    stages = table("per-stage median (ms); resize = to the working size and back; io = checks, conversions", ("Method", "Backend", *stage_keys))
-    for r in result["rows"]:
-        main.add_row(r["method"], r["backend"], f"{r['runtime_ms']:.1f}",
+    def first(r: dict[str, Any]) -> list[str]:
+        ws = r.get("working_size", (h, w))
+        return [r["method"], r["backend"]] + ([f"{ws[0]}x{ws[1]}"] if by_size else [])
+
+    main = table(title, lead + ("RunTime (ms)", "min–max", "FPS", "#Params (M)", "#SegParams (M)"))
+    stages = table("per-stage median (ms); resize = to the working size and back; io = checks, conversions",
+                   lead + tuple(stage_keys))
+    for r in rows:
+        main.add_row(*first(r), f"{r['runtime_ms']:.1f}",
                      f"{r['runtime_ms_min']:.0f}–{r['runtime_ms_max']:.0f}", f"{r['fps']:.2f}",
                      f"{r['params_m']:.3f}", f"{r['seg_params_m']:.4f}")
-        stages.add_row(r["method"], r["backend"], *(f"{r['stages_ms'][k]:.1f}" for k in stage_keys))
+        stages.add_row(*first(r), *(f"{r['stages_ms'][k]:.1f}" for k in stage_keys))
     ref = result["reference"][0]
-    main.add_row(ref["method"], ref["device"], f"{ref['runtime_ms']:.0f}", "", f"{ref['fps']:.2f}", "",
-                 f"{ref['seg_params_m']:.4f}", style="dim")
-    return main, stages
+    main.add_row(ref["method"], ref["device"], *([""] if by_size else []), f"{ref['runtime_ms']:.0f}", "",
+                 f"{ref['fps']:.2f}", "", f"{ref['seg_params_m']:.4f}", style="dim")
+    tables: tuple[Any, ...] = (main, stages) if rows else ()
+    mem = result.get("memory")
+    if mem:
+        mh, mw = mem["size"]
+        mt = table(f"peak memory (RSS) of one `effiscene infer` at {mh}x{mw} in a fresh process, "
+                   f"{mem['threads']} threads (bar: {mem['limit_mb'] / 1024:.0f} GB)",
+                   ("Method", "Backend", "Working size", "Peak RSS (MB)", "Wall (s)", "Under bar"))
+        for r in mem["runs"]:
+            ok, mws = r["exit_code"] == 0, r.get("working_size")
+            mt.add_row(r["method"], r["backend"], f"{mws[0]}x{mws[1]}" if mws else "-",
+                       f"{r['peak_rss_mb']:.0f}" if ok else "failed", f"{r['wall_s']:.1f}",
+                       ("yes" if r["peak_rss_mb"] < mem["limit_mb"] else "NO") if ok else "-")
+        tables += (mt,)
+    return tables
 
 
 def print_bench(result: dict[str, Any], console: Any = None, notes_console: Any = None,
@@ -349,9 +637,16 @@ def print_bench(result: dict[str, Any], console: Any = None, notes_console: Any 
 
     console = console or Console()
     notes_console = notes_console or Console(stderr=True)
-    wide = max(console.width, 112)  # never squeeze the figures into ellipses
-    for t in bench_tables(result):
-        console.print(t, width=wide, crop=False)
+    from rich.measure import Measurement
+
+    saved = console.width
+    for t in bench_tables(result):  # as wide as the table needs: never squeeze the figures into ellipses
+        # (print's own width= is capped at the console's width, hence the console widened for the table)
+        console.width = max(saved, Measurement.get(console, console.options.update(width=1000), t).maximum)
+        try:
+            console.print(t, crop=False)
+        finally:
+            console.width = saved
     console.print(f"onnxruntime providers: {', '.join(result['providers']) or '-'}; "
                   f"load average before/after: {result['load_avg']} / {result['load_avg_after']}",
                   highlight=False)

@@ -18,7 +18,7 @@ Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
 
    - ``"photometric"`` (default): pixels whose flow target in I_t+1 matches
      I_t photometrically (mean |ΔRGB| < ``photo_thresh``), evaluated only on
-     the PnP grid (``pnp_grid_step``: step 8 at 256×832, 3,328 points);
+     the PnP grid (``pnp_grid_step``: step 11 at 256×832, about 1,824 points);
    - ``"fb"``: the forward-backward check of docs/DESIGN.md §3; it needs the
      backward flow, a second pass of the most costly stage, so it is opt-in;
    - ``"none"``: every pixel with valid depth (RANSAC alone rejects outliers).
