@@ -5,7 +5,9 @@ The photographs are the sample images that ship inside the scikit-image wheel
 with OpenCV (scikit-image itself is never imported). The motorcycle stereo pair
 is reserved for evaluation and is never used as a texture. When scikit-image is
 not installed, a deterministic procedural bank (band-limited noise) is used
-instead and :attr:`TextureBank.natural` is ``False``.
+instead and :attr:`TextureBank.natural` is ``False``. Any other list of
+photograph files makes a bank the same way with :func:`load_photo_bank` (the
+layered scene family's training photographs).
 
 Every texture is normalised (mean ~0.5, std ~0.2 over all channels, so its
 colours stay; a per-face tint is applied when rendering),
@@ -35,6 +37,8 @@ import numpy as np
 __all__ = [
     "TextureBank",
     "load_bank",
+    "load_photo_bank",
+    "pack_bank",
     "TEXTURE_FILES",
     "GROUP_ROAD",
     "GROUP_SIDEWALK",
@@ -373,6 +377,19 @@ def load_bank() -> TextureBank:
         for i in range(12):
             imgs.append(_procedural(i))
             names.append(f"procedural_{i}")
+    _BANK = pack_bank(names, imgs, natural)
+    return _BANK
+
+
+def pack_bank(names: list[str], imgs: list[np.ndarray], natural: bool) -> TextureBank:
+    """Pack textures with their mip levels (exact 2×2 box halving) into one bank.
+
+    Args:
+        names: one name per texture (its id is its index).
+        imgs: ``(h, w, 3)`` float32 RGB textures with power-of-two sides of at
+            least ``2**(levels - 1)`` texels, as :func:`_prepare` makes them.
+        natural: whether they are photographs (:attr:`TextureBank.natural`).
+    """
     chunks: list[np.ndarray] = []
     T = len(imgs)
     offset = np.zeros((T, _LEVELS), np.int64)
@@ -390,5 +407,35 @@ def load_bank() -> TextureBank:
             chunks.append(lev.reshape(-1, 3))
             pos += h * w
     flat = np.ascontiguousarray(np.concatenate(chunks, axis=0), dtype=np.float32)
-    _BANK = TextureBank(tuple(names), flat, offset, width, height, _LEVELS, natural)
-    return _BANK
+    return TextureBank(tuple(names), flat, offset, width, height, _LEVELS, natural)
+
+
+_PHOTO_BANKS: dict[tuple[str, ...], TextureBank] = {}
+
+
+def load_photo_bank(paths) -> TextureBank:
+    """The bank of the photograph files ``paths``, in that order (names: the file names).
+
+    Each file is prepared like the scikit-image photographs (normalised,
+    power-of-two sides, mip-mapped); loaded once per process for one list of
+    paths. Used by the layered scene family (:mod:`effiscene.synth.layers`)
+    for its training photographs.
+
+    Raises:
+        FormatError: a file cannot be read as an image.
+        ValueError: ``paths`` is empty.
+    """
+    key = tuple(str(p) for p in paths)
+    if not key:
+        raise ValueError("load_photo_bank needs at least one photograph")
+    if key not in _PHOTO_BANKS:
+        from effiscene.errors import FormatError
+
+        imgs = []
+        for p in key:
+            im = cv2.imread(p, cv2.IMREAD_UNCHANGED)
+            if im is None:
+                raise FormatError(p, "cannot be read as an image")
+            imgs.append(_prepare(im))
+        _PHOTO_BANKS[key] = pack_bank([os.path.basename(p) for p in key], imgs, True)
+    return _PHOTO_BANKS[key]
