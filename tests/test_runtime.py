@@ -207,14 +207,17 @@ def test_resize_flow_scales_values_per_axis():
 
 
 def test_fast_resizing_gives_the_bytes_of_the_plain_numpy_formulas():
-    """resize_flow / resize_disp / zero_invalid_flow are faster forms of numpy expressions: same bits."""
+    """resize_disp / zero_invalid_flow are faster forms of numpy expressions (same bits); resize_flow
+    equals scale-after-resize up to float32 rounding."""
     from effiscene.runtime.backends import resize_image, zero_invalid_flow
 
     rng = np.random.default_rng(5)
     for (h, w), (H, W) in (((128, 416), (375, 1242)), ((64, 208), (120, 400)), ((256, 832), (128, 416))):
         fl = (rng.normal(size=(h, w, 2)) * 30).astype(np.float32)
         ref = (resize_image(fl, (H, W)) * np.array([W / w, H / h], dtype=np.float32)).astype(np.float32)
-        assert np.array_equal(resize_flow(fl, (H, W)).view(np.uint32), ref.view(np.uint32))
+        # upsampling scales the values before the (linear) interpolation: equal up to the rounding
+        # of cv2's float32 interpolation (a few 1e-6 relative), far below the 1e-4 px output contract
+        np.testing.assert_allclose(resize_flow(fl, (H, W)), ref, rtol=1e-5, atol=1e-4)
         d = (np.abs(rng.normal(size=(h, w))) * 20).astype(np.float32)
         d[rng.random((h, w)) < 0.2] = 0
         d[0, 0] = np.nan

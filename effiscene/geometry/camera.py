@@ -173,12 +173,14 @@ def disp_to_depth(disp: np.ndarray, fx: float, baseline: float) -> np.ndarray:
         depth, same shape, float32 (float64 if ``disp`` is float64).
     """
     disp = np.asarray(disp)
-    dtype = np.float64 if disp.dtype == np.float64 else np.float32
-    d = disp.astype(np.float64, copy=False)
+    # float32 disparities (the runtime's full-resolution maps) are divided in float32,
+    # anything else in float64
+    work = np.float32 if disp.dtype == np.float32 else np.float64
+    d = disp.astype(work, copy=False)
     pos = d > 0
-    out = np.zeros(d.shape, dtype=np.float64)
-    np.divide(float(fx) * float(baseline), d, out=out, where=pos)
-    return out.astype(dtype, copy=False)
+    out = np.zeros(d.shape, dtype=work)
+    np.divide(work(float(fx) * float(baseline)), d, out=out, where=pos)
+    return out.astype(np.float64 if disp.dtype == np.float64 else np.float32, copy=False)
 
 
 def depth_to_disp(depth: np.ndarray, fx: float, baseline: float) -> np.ndarray:

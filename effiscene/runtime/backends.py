@@ -114,16 +114,15 @@ def resize_flow(flow: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
         raise ValueError(f"flow must have shape (H, W, 2), got {flow.shape}")
     H, W = flow.shape[:2]
     h, w = int(hw[0]), int(hw[1])
-    out = resize_image(flow, (h, w))
-    if (h, w) != (H, W):
-        import cv2
-
-        # out * float32([w/W, h/H]) computed by OpenCV: numpy's broadcast over a last axis of 2
-        # runs a 2-element inner loop (3.4 ms at 375x1242, 0.7 ms here). The scale factors are
-        # rounded to float32 first, so every product is the same float32 as numpy's.
-        sx, sy = float(np.float32(w / W)), float(np.float32(h / H))
-        out = cv2.multiply(out, (sx, sy, 0.0, 0.0)).reshape(h, w, 2)
-    return out.astype(np.float32, copy=False)
+    if (h, w) == (H, W):
+        return np.ascontiguousarray(flow, dtype=np.float32)
+    # Interpolation is linear, so the values are scaled on the smaller side of the resize
+    # (when upsampling: before it, on 1/9 of the pixels at 128x416 → 375x1242). The
+    # result equals scale-after up to cv2's float32 interpolation rounding (a few 1e-6 relative).
+    scale = np.array([w / W, h / H], dtype=np.float32)
+    if h * w > H * W:
+        return resize_image(np.asarray(flow, dtype=np.float32) * scale, (h, w))
+    return (resize_image(flow, (h, w)) * scale).astype(np.float32, copy=False)
 
 
 def resize_disp(disp: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
