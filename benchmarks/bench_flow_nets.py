@@ -45,8 +45,8 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts its thread pool
 
-import numpy as np  # noqa: E402
 
+from effiscene.runtime.bench import time_rows  # noqa: E402
 from effiscene.sizes import format_hw, parse_hw  # noqa: E402
 
 NETS = {"raft": ("raft", "small"), "fast": ("fast", "small")}
@@ -90,22 +90,6 @@ def shipped_pair(folder: Path, int8: bool) -> dict:
         out["int8"] = folder / "flow.int8.onnx"
         out["int8_error_px"] = float(read_metadata(out["int8"]).get("effiscene.int8_epe_vs_fp32", "nan"))
     return out
-
-
-def time_rows(runners: dict, runs: int, warmup: int) -> dict:
-    """Round-robin timings of ``{label: callable}``: median / min / max ms."""
-    for _ in range(warmup):
-        for f in runners.values():
-            f()
-    times: dict[str, list[float]] = {k: [] for k in runners}
-    for _ in range(runs):
-        for k, f in runners.items():
-            t0 = time.perf_counter()
-            f()
-            times[k].append((time.perf_counter() - t0) * 1000.0)
-    return {k: {"median_ms": float(np.median(v)), "min_ms": float(np.min(v)), "max_ms": float(np.max(v))}
-            for k, v in times.items()}
-
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])

@@ -39,9 +39,8 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch starts its thread pool
 
-import numpy as np  # noqa: E402
 
-from effiscene.runtime.bench import load_avg, machine_busy, print_bench, run_bench  # noqa: E402
+from effiscene.runtime.bench import load_avg, machine_busy, print_bench, run_bench, time_rows  # noqa: E402
 from effiscene.sizes import parse_hw  # noqa: E402
 
 
@@ -85,17 +84,7 @@ def time_flow(models: Path, ckpt: Path, size: tuple[int, int], runs: int, warmup
         if model_path(models, "flow", int8=True).is_file():
             q = load_model(model_path(models, "flow", int8=True), "flow", threads=threads)
             runners["onnxruntime int8"] = lambda: q.run(feeds["image1"], feeds["image2"])
-        for _ in range(warmup):
-            for f in runners.values():
-                f()
-        times: dict[str, list[float]] = {k: [] for k in runners}
-        for _ in range(runs):
-            for k, f in runners.items():
-                t0 = time.perf_counter()
-                f()
-                times[k].append((time.perf_counter() - t0) * 1000.0)
-    out = {k: {"median_ms": float(np.median(v)), "min_ms": float(np.min(v)), "max_ms": float(np.max(v))}
-           for k, v in times.items()}
+        out = time_rows(runners, runs, warmup)
     t = out["torch eager"]["median_ms"]
     for k in out:
         out[k]["speedup_vs_torch"] = t / out[k]["median_ms"]

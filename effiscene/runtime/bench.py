@@ -62,6 +62,7 @@ __all__ = [
     "STAGES",
     "MEMORY_LIMIT_MB",
     "bench_frames",
+    "time_rows",
     "flow_source",
     "infer_peak_rss",
     "load_avg",
@@ -111,6 +112,22 @@ def bench_frames(size: tuple[int, int], seed: int = 7) -> tuple[np.ndarray, np.n
         sx, sy = w / 1242.0, h / 375.0
         K = np.array([[721.5 * sx, 0, 609.6 * sx], [0, 721.5 * sy, 172.9 * sy], [0, 0, 1]], np.float64)
         return img(f["image1"]), img(f["image2"]), img(d["right"]), K, 0.54
+
+
+def time_rows(runners: dict, runs: int, warmup: int) -> dict:
+    """Round-robin timings of ``{label: callable}`` (every callable once a round, so drift in the
+    machine's load hits all alike): ``{label: {median_ms, min_ms, max_ms}}``."""
+    for _ in range(warmup):
+        for f in runners.values():
+            f()
+    times: dict[str, list[float]] = {k: [] for k in runners}
+    for _ in range(runs):
+        for k, f in runners.items():
+            t0 = time.perf_counter()
+            f()
+            times[k].append((time.perf_counter() - t0) * 1000.0)
+    return {k: {"median_ms": float(np.median(v)), "min_ms": float(np.min(v)), "max_ms": float(np.max(v))}
+            for k, v in times.items()}
 
 
 def load_avg() -> list[float]:
