@@ -337,12 +337,10 @@ def make_progress(transient: bool = False) -> Progress:
 
 
 def write_json(path: Path, obj: Any) -> None:
-    """Write ``obj`` as indented JSON atomically (temp file + rename)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.partial")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=False) + "\n")
-    os.replace(tmp, path)
+    """Write ``obj`` as indented JSON atomically (``effiscene.io.atomic_write_text``)."""
+    from effiscene.io import atomic_write_text
+
+    atomic_write_text(Path(path), json.dumps(obj, indent=2, sort_keys=False) + "\n")
 
 
 def run_resumable(task: Any, pipe: PipelineOptions, pipeline: Any, workers: int = 1, overwrite: bool = False,
@@ -375,7 +373,7 @@ def run_resumable(task: Any, pipe: PipelineOptions, pipeline: Any, workers: int 
 
     try:
         with make_progress() as progress:
-            summary = run_dataset(task, pipeline if workers == 1 else None, factory=factory, workers=workers,
+            summary = run_dataset(task, pipeline, factory=factory, workers=workers,
                                   progress=progress, description=description, on_failure=on_failure,
                                   on_stop=on_stop)
     except KeyboardInterrupt:  # the second Ctrl-C: aborted mid-frame, still consistent (no record, redone)
@@ -404,9 +402,9 @@ def finish_run(summary: Any, what: str = "frames") -> None:
         left = len(summary.names) - len(summary.computed) - len(summary.resumed) - len(summary.failed)
         err_console.print(f"[yellow]interrupted:[/] {left} {what} not started; rerun the same command to resume",
                           highlight=False)
-        raise typer.Exit(130)
+        raise typer.Exit(summary.exit_code)
     if summary.failed:
         names = ", ".join(n for n, _ in summary.failed)
         err_console.print(f"[bold red]error:[/] {len(summary.failed)} of {len(summary.names)} {what} failed: {names}",
                           highlight=False, soft_wrap=True)
-        raise typer.Exit(1)
+        raise typer.Exit(summary.exit_code)

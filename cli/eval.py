@@ -177,7 +177,7 @@ def kitti2015(
     if pred is not None:
         with make_progress(transient=True) as progress:
             result = score_kitti2015(root, pred, progress=progress)
-    elif out is not None or workers != 1:
+    else:  # predict with the dataset runner (the code of `infer --kitti`), into --out or a temporary folder
         from effiscene.runtime.runner import KittiTask
 
         task = KittiTask(root, out if out is not None else Path(tempfile.mkdtemp(prefix="effiscene-eval-")))
@@ -194,14 +194,6 @@ def kitti2015(
                 import shutil
 
                 shutil.rmtree(task.out, ignore_errors=True)
-    else:
-        pipeline = pipe.build(hint=_NO_MODELS_HINT)
-        from effiscene.runtime import predict_kitti
-
-        with tempfile.TemporaryDirectory(prefix="effiscene-eval-") as tmp:
-            with make_progress(transient=True) as progress:
-                predict_kitti(root, Path(tmp), pipeline, progress=progress)
-                result = score_kitti2015(root, tmp, progress=progress)
     for table in (flow_table(result), depth_table(result), seg_table(result), pose_table(result)):
         if table is not None:
             console.print(table)
@@ -242,16 +234,14 @@ def odometry(
         seq_dir = root / "sequences" / seq
         if not seq_dir.is_dir():
             raise InputError(seq_dir, "no such sequence folder")
+        from effiscene.cli.odometry import run_sequence
+
         task = OdometryTask(seq_dir, out)
         task.check()
         pipeline = pipe.build(hint=_NO_MODELS_HINT)
-        summary, _ = run_resumable(task, pipe, pipeline, workers=workers, overwrite=overwrite, description="odometry")
-        console.print(run_line(summary, out, "pairs"), highlight=False)
-        finish_run(summary, "pairs")
-        from effiscene.io import write_poses
-
-        poses = task.chain()
-        write_poses(Path(out) / "poses.txt", poses)
+        summary, _, poses = run_sequence(task, pipe, pipeline, workers, overwrite)
+        if poses is None:
+            finish_run(summary, "pairs")
         result = score_odometry(root, seq, pred_poses=poses)
     else:
         seq_dir = root / "sequences" / seq

@@ -23,7 +23,31 @@ from effiscene.cli._common import JsonOpt, OverwriteOpt, PipelineOptions, Worker
 from effiscene.cli._common import pipeline_options, run_line, run_resumable, write_json
 from effiscene.errors import InputError
 
-__all__ = ["register", "odometry", "draw_trajectory", "gt_poses_path"]
+__all__ = ["register", "odometry", "run_sequence", "draw_trajectory", "gt_poses_path"]
+
+
+def run_sequence(task: Any, pipe: PipelineOptions, pipeline: Any, workers: int, overwrite: bool,
+                 gt: np.ndarray | None = None) -> tuple[Any, str, np.ndarray | None]:
+    """Run an odometry sequence resumably into ``task.out`` (``OUT/pairs/``), then, once every
+    pair is done, write ``poses.txt`` and ``trajectory.png`` (``gt`` drawn beside it) and return
+    ``(summary, state, poses)``; with pairs missing, remove those two files (a trajectory older
+    than the pairs would mislead) and return ``poses = None``. Used by ``odometry`` and
+    ``eval odometry --out``."""
+    from effiscene.io import write_image, write_poses
+
+    out = Path(task.out)
+    summary, state = run_resumable(task, pipe, pipeline, workers=workers, overwrite=overwrite,
+                                   description="odometry")
+    console.print(run_line(summary, out, "pairs"), highlight=False)
+    if not summary.complete:
+        for name in ("poses.txt", "trajectory.png"):
+            (out / name).unlink(missing_ok=True)
+        return summary, state, None
+    poses = task.chain()
+    write_poses(out / "poses.txt", poses)
+    title = f"sequence {task.seq_dir.resolve().name}: {len(poses)} frames"
+    write_image(out / "trajectory.png", draw_trajectory(poses, None if gt is None else gt[: len(poses)], title=title))
+    return summary, state, poses
 
 
 def gt_poses_path(seq_dir: Path) -> Path:
@@ -105,7 +129,7 @@ def odometry(
 
     Example: effiscene odometry data/odometry/sequences/09 -o out/09 --threads 2
     """
-    from effiscene.io import read_poses, write_image, write_poses
+    from effiscene.io import read_poses
     from effiscene.runtime.runner import OdometryTask
 
     seq_dir = Path(seq_dir)
@@ -118,20 +142,12 @@ def odometry(
     if gt is not None and len(gt) < len(lefts):
         raise InputError(gt_path, f"has {len(gt)} poses but the sequence has {len(lefts)} frames")
     pipeline = pipe.build()
-    summary, state = run_resumable(task, pipe, pipeline, workers=workers, overwrite=overwrite,
-                                   description="odometry")
-    console.print(run_line(summary, out, "pairs"), highlight=False)
+    summary, state, poses = run_sequence(task, pipe, pipeline, workers, overwrite, gt)
     result: dict[str, Any] = {"frames": len(lefts), "run": {**summary.as_dict(), "state": state}}
-    if not summary.complete:
-        for name in ("poses.txt", "trajectory.png"):  # a trajectory older than the pairs would mislead
-            (out / name).unlink(missing_ok=True)
+    if poses is None:
         if json_path is not None:
             write_json(json_path, result)
         finish_run(summary, "pairs")
-    poses = task.chain()
-    write_poses(out / "poses.txt", poses)
-    title = f"sequence {seq_dir.resolve().name}: {len(poses)} frames"
-    write_image(out / "trajectory.png", draw_trajectory(poses, None if gt is None else gt[: len(poses)], title=title))
     result.update(frames=int(len(poses)), poses=str(out / "poses.txt"))
     if gt is not None and len(poses) >= 5:
         from effiscene.metrics import ate_5frame

@@ -67,7 +67,8 @@ def test_average_is_the_mean_of_one_network(tmp_path):
     assert moved > 0  # the two differ: the mean is not a copy
     for k, v in avg["nets"]["depth"]["state_dict"].items():  # other networks: the last one's
         assert torch.equal(v, cb["nets"]["depth"]["state_dict"][k])
-    assert load_nets(avg)["flow"] is not None
+    loaded = load_nets(avg)["flow"].state_dict()  # the averaged weights are what a loader gets
+    assert all(torch.equal(loaded[k], v) for k, v in avg["nets"]["flow"]["state_dict"].items())
     other = _ckpt(tmp_path / "c.ckpt", 2, 3, flow_preset="full")
     with pytest.raises(ModelError, match="different architectures"):
         average_checkpoints(tmp_path / "x.ckpt", "flow", [a, other])
@@ -183,17 +184,15 @@ def test_cli_average_merge_fork_with_exit_codes(app, run_dir, tmp_path):
 
 
 def test_load_nets_and_config_is_the_one_builder(tmp_path):
-    """load_nets returns the same networks; flow_iters, the pose switch and missing nets."""
+    """The checkpoint's weights reach the networks; flow_iters, the pose switch and missing nets."""
     from effiscene.train.checkpoint import load_nets, load_nets_and_config
 
     path = _ckpt(tmp_path / "a.ckpt", 0, 1)
     cfg, nets = load_nets_and_config(path, flow_iters=3)
     assert cfg.model.flow_iters == 3 and nets["flow"].iters == 3 and not nets["flow"].training
-    via_load = load_nets(path, flow_iters=3)
-    assert via_load["flow"].iters == 3
-    for k, v in nets["depth"].state_dict().items():
-        assert torch.equal(v, via_load["depth"].state_dict()[k])
     ck = load_checkpoint(path)
+    for k, v in nets["depth"].state_dict().items():
+        assert torch.equal(v, ck["nets"]["depth"]["state_dict"][k])
     del ck["nets"]["rfm"]
     with pytest.raises(ModelError, match="no weights for rfm"):
         load_nets_and_config(ck)

@@ -300,13 +300,3 @@ def test_flow_source_never_mixes_twins(with_int8, fast_models, tmp_path):
     assert (got / "depth.onnx").resolve() == (with_int8 / "depth.onnx").resolve()
     assert flow_source(fast_models, with_int8, tmp_path / "tmp") == fast_models  # complete: used as it is
 
-
-def test_time_rows_round_robin_counts_and_order():
-    from effiscene.runtime.bench import time_rows
-
-    calls: list[str] = []
-    out = time_rows({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, runs=3, warmup=1)
-    assert calls == ["a", "b"] * 4  # warm-up round, then three timed rounds, interleaved
-    assert set(out) == {"a", "b"}
-    for v in out.values():
-        assert 0.0 <= v["min_ms"] <= v["median_ms"] <= v["max_ms"]

@@ -255,24 +255,17 @@ def test_eval_help_has_examples():
 
 
 def test_eval_kitti2015_without_pred_runs_the_runtime(dataset, tmp_path, monkeypatch):
-    """Without --pred: Pipeline.from_dir(models, threads) → predict_kitti into a temp folder → score."""
+    """Without --pred: Pipeline.from_dir(models, threads) → the dataset runner into a temp folder → score."""
     import effiscene.runtime as rt
 
-    calls = {}
+    calls = _capture_predict_kitti(monkeypatch)
 
     def from_dir(models_dir, threads=2, **kw):
         calls["models"] = Path(models_dir)
         calls["threads"] = threads
         return "pipeline"
 
-    def predict_kitti(root, out_dir, pipeline, progress=None):
-        calls["pipeline"] = pipeline
-        calls["out"] = Path(out_dir)
-        _write_pred(Path(out_dir), perturbed=True)
-        return []
-
     monkeypatch.setattr(rt.Pipeline, "from_dir", staticmethod(from_dir))
-    monkeypatch.setattr(rt, "predict_kitti", predict_kitti)
     models = tmp_path / "models"
     models.mkdir()
     out = tmp_path / "s.json"
@@ -309,17 +302,20 @@ def test_eval_odometry_without_pred_runs_the_runtime(tmp_path, monkeypatch):
 
 
 def _capture_predict_kitti(monkeypatch) -> dict:
-    """Replace the runtime's predict_kitti: remember the pipeline eval built, write fixed predictions."""
-    import effiscene.runtime as rt
+    """Replace eval's dataset run: remember the pipeline eval built and where it predicts, write
+    fixed predictions there."""
+    import effiscene.cli.eval as eval_mod
+    from effiscene.runtime.runner import RunSummary
 
     seen: dict = {}
 
-    def predict_kitti(root, out_dir, pipeline, progress=None):
-        seen["pipeline"] = pipeline
-        _write_pred(Path(out_dir), perturbed=True)
-        return []
+    def run_resumable(task, pipe, pipeline, workers=1, overwrite=False):
+        seen["pipeline"], seen["out"] = pipeline, Path(task.out)
+        _write_pred(Path(task.out), perturbed=True)
+        names = task.names()
+        return RunSummary(names=names, computed=list(names)), "computed"
 
-    monkeypatch.setattr(rt, "predict_kitti", predict_kitti)
+    monkeypatch.setattr(eval_mod, "run_resumable", run_resumable)
     return seen
 
 
@@ -361,10 +357,11 @@ def test_eval_odometry_classical(tmp_path, monkeypatch):
 
 
 def test_eval_refuses_images_under_32_px(dataset, tmp_path):
-    """The 12x20 hand-made dataset is scored with --pred, but not fed to the networks (not upscaled)."""
+    """The 12x20 hand-made dataset is scored with --pred, but not fed to the networks (not upscaled):
+    as in `infer --kitti`, every frame fails with the file named, nothing is scored, exit 1."""
     res = _run("eval", "kitti2015", dataset, "--classical", "--threads", "1")
-    assert res.exit_code == 2 and "32 px" in res.output and "000000_10.png" in res.output, res.output
-    assert len(res.output.strip().splitlines()) == 1, res.output
+    assert res.exit_code == 1 and "32 px" in res.output and "000000_10.png" in res.output, res.output
+    assert "2 of 2 frames failed" in res.output, res.output
 
 
 def test_eval_classical_end_to_end(tmp_path):

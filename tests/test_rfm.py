@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from effiscene.geometry import exp_so3, from_rt, rigid_flow
+from effiscene.rfm.constants import NOWHERE_PX
 from effiscene.rfm import BoundaryMLP, fuse, otsu_boundary, residual_map, rfm_fuse, rigid_map, soft_histogram
 
 torch = pytest.importorskip("torch")
@@ -592,13 +593,13 @@ def test_motion_evidence_equals_the_exact_inside_test_off_the_border():
     for tau, delta in ((0.03, 0.01), (0.2, 0.0)):
         fast = motion_evidence(img_t, img_t1, fo, fr, tau, delta)
         e_o, in_o = luma_warp_error(img_t, img_t1, fo)
-        e_r, in_r = luma_warp_error(img_t, img_t1, np.nan_to_num(fr, nan=-1e6))
+        e_r, in_r = luma_warp_error(img_t, img_t1, np.nan_to_num(fr, nan=NOWHERE_PX))
         ref = in_o & (e_o < tau) & ((e_r > e_o + delta) | ~in_r)
         assert ref.any() and (~ref).any()
         x = np.arange(W)[None, :]
         y = np.arange(H)[:, None]
         near = np.zeros((H, W), bool)
-        for f in (fo, np.nan_to_num(fr, nan=-1e6)):
+        for f in (fo, np.nan_to_num(fr, nan=NOWHERE_PX)):
             gx, gy = x + f[..., 0], y + f[..., 1]
             near |= ((gx < 0) & (gx > -1 / 64)) | ((gx > W - 1) & (gx < W - 1 + 1 / 64))
             near |= ((gy < 0) & (gy > -1 / 64)) | ((gy > H - 1) & (gy < H - 1 + 1 / 64))

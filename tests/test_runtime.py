@@ -527,3 +527,14 @@ def test_boundary_metadata_declares_the_motion_evidence_rule(tmp_path):
     assert off.evidence is None
     on = parse_metadata(tmp_path / "b.onnx", {**base, "effiscene.evidence_tau": "0.05", "effiscene.evidence_delta": "0.03"})
     assert on.evidence == (0.05, 0.03)
+
+
+def test_time_rows_round_robin_counts_and_order():
+    from effiscene.runtime.bench import time_rows
+
+    calls: list[str] = []
+    out = time_rows({"a": lambda: calls.append("a"), "b": lambda: calls.append("b")}, runs=3, warmup=1)
+    assert calls == ["a", "b"] * 4  # warm-up round, then three timed rounds, interleaved
+    assert set(out) == {"a", "b"}
+    for v in out.values():
+        assert 0.0 <= v["min_ms"] <= v["median_ms"] <= v["max_ms"]

@@ -427,17 +427,10 @@ def photo_paths(split: str, cache: Path | str | None = None, strict: bool = Fals
 
 
 def load_image(path: Path | str) -> np.ndarray:
-    """Read an image file as ``(H, W, 3)`` float32 RGB in [0, 1] (gray repeated, alpha dropped)."""
-    import cv2
+    """Read an image file as ``(H, W, 3)`` float32 RGB in [0, 1]: :func:`effiscene.io.read_image`."""
+    from effiscene.io import read_image
 
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise FormatError(path, "cannot be read as an image")
-    scale = 65535.0 if img.dtype == np.uint16 else 255.0
-    if img.ndim == 2:
-        img = np.repeat(img[:, :, None], 3, axis=2)
-    rgb = np.ascontiguousarray(img[:, :, :3][:, :, ::-1])
-    return (rgb.astype(np.float32) / np.float32(scale)).astype(np.float32)
+    return read_image(path)
 
 
 # ----------------------------------------------------------------------------- videos

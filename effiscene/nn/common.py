@@ -332,11 +332,10 @@ def local_correlation_band(f1: Tensor, f2: Tensor, radius: int, channels_last: b
     ``(B, H, W, W)``, then the band ``x' = x + dx`` is cut out by the skew trick
     of :func:`correlation_1d_band` (pad each row of A by r on both sides, the
     flat rows by W at the end, view as ``(W, W + 2r + 1)``: columns ``0..2r``
-    hold ``dx = −r..r``) — pads, reshapes and slices, no gather. The
-    stacked-views version spends its time in broadcast Mul and ReduceSum over
-    a non-innermost axis: in onnxruntime (2 threads, loaded machine) 17 vs
-    6.7 ms for r = 2, C = 64 at 32×104, and 29 vs 3 ms for r = 4, C = 96 at
-    16×52, though it multiplies W/(2r+1) times more pairs.
+    hold ``dx = −r..r``) — pads, reshapes and slices, no gather. It multiplies
+    W/(2r+1) times more pairs than stacked shifted views, yet runs faster in
+    onnxruntime, where the stacked views' broadcast Mul and ReduceSum over a
+    non-innermost axis are slow (figures in docs/HISTORY.md).
     """
     if f1.dim() != 4 or f1.shape != f2.shape:
         raise ValueError(f"local_correlation_band: expected two equal (B, C, H, W), got {tuple(f1.shape)}, {tuple(f2.shape)}")

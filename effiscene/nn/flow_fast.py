@@ -182,8 +182,7 @@ class FastEncoder(nn.Module):
         k, nm = cfg.block_kernel, cfg.norm
         self.to8 = nn.Sequential(
             conv(3, c2, 3, 2, norm=nm),
-            # 1/2 -> 1/4 depthwise-separable: a full 3x3 here was the encoder's most expensive conv
-            # (onnxruntime, 256x832: 5 ms of a 60 ms net on a loaded machine)
+            # 1/2 -> 1/4 depthwise-separable: a full 3x3 here is the encoder's most expensive conv
             nn.Conv2d(c2, c2, 3, 2, padding=1, groups=c2, bias=False),
             conv(c2, c4, 1, norm=nm),
             conv(c4, c8, 3, 2, norm=nm),
@@ -257,7 +256,7 @@ class Refiner(nn.Module):
         self.act = nn.ReLU(inplace=True)
         self.blocks = nn.Sequential(*(SepBlock(d, cfg.block_kernel) for _ in range(cfg.refine_blocks)))
         self.state_head = conv(d, hd, 1)
-        # 1×1: onnxruntime pads 2 output channels to 8 (NCHWc), a 3×3 head cost 0.9 ms per step
+        # 1×1: onnxruntime pads the 2 output channels to 8 (NCHWc), work a 3×3 kernel would multiply by 9
         self.flow_head = nn.Conv2d(hd, 2, 1)
         with torch.no_grad():  # small first steps: an untrained refiner keeps the matcher's flow
             self.flow_head.weight.mul_(0.1)

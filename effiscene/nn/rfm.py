@@ -18,14 +18,15 @@ Interface:
   :mod:`effiscene.rfm.torch_ops`. M_R = 1 means static.
   With ``evidence`` (``torch_ops.motion_evidence``; see :mod:`effiscene.rfm.evidence`)
   only pixels where F^o is evidence of motion enter C_F's statistics; the others
-  are static (M_R = 1) and fuse to F^r. The runtime's whole stage, with the same
-  masks, is :func:`effiscene.rfm.torch_ops.rfm_fuse` / ``numpy_ops.rfm_fuse``.
+  are static (M_R = 1) and fuse to F^r; where F^r is undefined M_R = 1 too. ``forward``
+  is ``stage`` = :func:`effiscene.rfm.torch_ops.rfm_fuse`, the torch twin of the
+  runtime's ``numpy_ops.rfm_fuse``, with this layer's boundary: one implementation for
+  training, validation and (through the exported boundary) the runtime.
 - ``fuse(M_R, flow_r, flow_o)``: the fused flow ``M_R·F^r + (1 − M_R)·F^o``.
 """
 
 from __future__ import annotations
 
-import torch
 from torch import Tensor, nn
 
 from effiscene.rfm.constants import ALPHA, BOUNDARY_HIDDEN, EVIDENCE_DELTA, FLOOR_PX, N_BINS, RESIDUAL_Q
@@ -71,26 +72,25 @@ class RfMLayer(nn.Module):
         self.bins = int(bins)
         self.boundary = BoundaryNet(self.bins)
 
+    def stage(self, flow_o: Tensor, flow_r: Tensor, valid: Tensor | None = None, evidence: Tensor | None = None):
+        """The whole RfM + fusion stage, as the runtime runs it: ``RfmResult(C, hist, g, M_R, fused)``
+        of :func:`effiscene.rfm.torch_ops.rfm_fuse` with this layer's boundary and constants.
+
+        ``evidence`` ``(B, 1, H, W)`` 0/1 (``torch_ops.motion_evidence``): valid pixels without it
+        are left out of the residual statistics (C_F = 0), get M_R = 1 and fuse to F^r. Where
+        the rigid flow is undefined (``valid`` 0) M_R = 1 and the fused flow is F^o.
+        """
+        from effiscene.rfm import torch_ops
+
+        return torch_ops.rfm_fuse(flow_o, flow_r, valid, self.boundary, alpha=self.alpha, q=self.q,
+                                  floor_px=self.floor_px, bins=self.bins, evidence=evidence)
+
     def forward(
         self, flow_o: Tensor, flow_r: Tensor, valid: Tensor | None = None, evidence: Tensor | None = None
     ) -> tuple[Tensor, Tensor, Tensor]:
-        """``evidence`` ``(B, 1, H, W)`` 0/1 (``torch_ops.motion_evidence``): valid pixels
-        without it are left out of the residual statistics (C_F = 0) and get M_R = 1
-        exactly, so the fusion takes F^r there (the runtime's ``rfm_fuse(evidence=)``)."""
-        from effiscene.rfm import torch_ops
-
-        if evidence is None:  # the paper's layer; a soft valid weights the histogram
-            stats, rigid_only = valid, None
-        else:
-            stats, rigid_only = torch_ops.statistics_masks(valid, evidence, flow_o[:, :1])
-            stats = stats.to(flow_o.dtype)
-        C = torch_ops.residual_map(flow_o, flow_r, stats, q=self.q, floor_px=self.floor_px)
-        h = torch_ops.soft_histogram(C, stats, bins=self.bins)
-        g = self.boundary(h)
-        M = torch_ops.rigid_map(C, g, alpha=self.alpha)
-        if rigid_only is not None:
-            M = torch.where(rigid_only, torch.ones_like(M), M)
-        return M, g, C
+        """``(M_R, g, C_F)`` of :meth:`stage` (what the training losses use)."""
+        res = self.stage(flow_o, flow_r, valid, evidence)
+        return res.M_R, res.g, res.C
 
     @staticmethod
     def fuse(M_R: Tensor, flow_r: Tensor, flow_o: Tensor) -> Tensor:

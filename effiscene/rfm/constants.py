@@ -13,11 +13,13 @@ metadata, and these are the values used when it does not.
 - ``EVIDENCE_TAU`` / ``EVIDENCE_DELTA``: the motion-evidence rule (see
   :mod:`effiscene.rfm.evidence`): F^o explains a pixel when its luma error is
   below τ, and explains it better than F^r by δ.
+- ``NOWHERE_PX``: where the evidence twins send a non-finite flow (far outside every
+  image), so both count such a pixel as leaving the frame.
 """
 
 from __future__ import annotations
 
-__all__ = ["ALPHA", "RESIDUAL_Q", "FLOOR_PX", "N_BINS", "BOUNDARY_HIDDEN", "EVIDENCE_TAU", "EVIDENCE_DELTA"]
+__all__ = ["ALPHA", "RESIDUAL_Q", "FLOOR_PX", "N_BINS", "BOUNDARY_HIDDEN", "EVIDENCE_TAU", "EVIDENCE_DELTA", "NOWHERE_PX"]
 
 ALPHA = 20.0
 RESIDUAL_Q = 0.5
@@ -26,3 +28,4 @@ N_BINS = 100
 BOUNDARY_HIDDEN = 32
 EVIDENCE_TAU = 0.03
 EVIDENCE_DELTA = 0.01
+NOWHERE_PX = -1.0e6

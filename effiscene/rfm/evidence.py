@@ -35,12 +35,9 @@ import numpy as np
 
 from effiscene.geometry.flow import remap_backward
 
-from .constants import EVIDENCE_DELTA, EVIDENCE_TAU
+from .constants import EVIDENCE_DELTA, EVIDENCE_TAU, NOWHERE_PX
 
 __all__ = ["EVIDENCE_TAU", "EVIDENCE_DELTA", "luma_warp_error", "motion_evidence"]
-
-#: Coordinate written for a non-finite flow: far outside the image.
-_NOWHERE = -1e6
 
 
 def _luma(img: np.ndarray, name: str) -> np.ndarray:
@@ -69,7 +66,7 @@ def _finite_flow(flow, hw: tuple[int, int], name: str) -> np.ndarray:
     with np.errstate(invalid="ignore"):  # inf − inf: not finite, as wanted
         finite = np.isfinite(np.add.reduce(f, axis=None))
     if not finite:
-        f = np.nan_to_num(f, nan=_NOWHERE, posinf=_NOWHERE, neginf=_NOWHERE)
+        f = np.nan_to_num(f, nan=NOWHERE_PX, posinf=NOWHERE_PX, neginf=NOWHERE_PX)
     return f
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import torch
 
-from .constants import ALPHA, EVIDENCE_DELTA, EVIDENCE_TAU, FLOOR_PX, N_BINS, RESIDUAL_Q
+from .constants import ALPHA, EVIDENCE_DELTA, EVIDENCE_TAU, FLOOR_PX, N_BINS, NOWHERE_PX, RESIDUAL_Q
 from .numpy_ops import RfmResult
 
 __all__ = ["residual_map", "soft_histogram", "rigid_map", "fuse", "rfm_fuse", "statistics_masks",
@@ -185,7 +185,7 @@ def luma_warp_error(img1: torch.Tensor, img2: torch.Tensor, flow: torch.Tensor) 
 
     _check(flow, "flow", 2)
     with torch.no_grad():
-        f = torch.nan_to_num(flow.detach(), nan=-1e6, posinf=-1e6, neginf=-1e6)
+        f = torch.nan_to_num(flow.detach(), nan=NOWHERE_PX, posinf=NOWHERE_PX, neginf=NOWHERE_PX)
         y1 = _luma(img1.detach().to(f.dtype))
         warped, inside = warp(_luma(img2.detach().to(f.dtype)), f)
         return (warped - y1).abs(), inside

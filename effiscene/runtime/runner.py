@@ -363,6 +363,7 @@ class OdometryTask:
         self.seq_dir = self.dataset = Path(seq_dir)
         self.out = Path(out)
         self.lefts, self.rights, self.calib_path = odometry_frames(self.seq_dir)
+        self._index = {p.stem: i for i, p in enumerate(self.lefts)}
         self.hw = image_hw(self.lefts[0])
         self._calib: Any = None
 
@@ -409,7 +410,7 @@ class OdometryTask:
     def run(self, pipeline: Any, name: str) -> dict[str, Any]:
         from effiscene.io import read_image, write_pose_3x4
 
-        i = [p.stem for p in self.lefts].index(name)
+        i = self._index[name]
         imgs = []
         for p in (self.lefts[i], self.lefts[i + 1], self.rights[i]):
             a = read_image(p)

@@ -51,6 +51,8 @@ disparity (occ / noc), ``obj_map``, ``T_t1_t``.
 
 from __future__ import annotations
 
+import functools
+
 from pathlib import Path
 
 import numpy as np
@@ -118,6 +120,7 @@ def training_photos() -> list[Path]:
     return paths
 
 
+@functools.cache
 def layer_bank() -> TextureBank:
     """The texture bank of the layered family (once per process): training photographs, else
     the street family's scikit-image bank."""

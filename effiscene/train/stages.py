@@ -305,10 +305,10 @@ class StageModel(nn.Module):
         return noc, depth, T, flow_r, valid_r, ok
 
     def rigidity(self, b: dict[str, Tensor], flow_o: Tensor, flow_r: Tensor, valid_r: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``(M_R, g, C_F)`` of the RfM layer, with the motion-evidence rule when the model config sets one.
+        """``(M_R, g, C_F)`` of the RfM layer, with its motion-evidence rule when it has one.
 
-        The one call of the RfM layer that training, validation and (through the
-        exported boundary and its recorded rule) the runtime share.
+        The layer computes them with :meth:`~effiscene.nn.rfm.RfMLayer.stage`, the torch twin
+        of the runtime's ``rfm_fuse``, which :meth:`infer` (validation) calls directly.
         """
         return self.rfm(flow_o, flow_r, valid_r, self._evidence(b, flow_o, flow_r))
 
@@ -327,12 +327,10 @@ class StageModel(nn.Module):
         flow_o, flow_bw = flows[:B], flows[B:]
         disp = self.depth(b["img1"], b["right"])
         _noc, depth, T, flow_r, valid_r, ok = self._rigid_inputs(b, flow_o, flow_bw, disp, occlusion=True)
-        m_r, _g, _c = self.rigidity(b, flow_o, flow_r, valid_r)
-        # where F^r is undefined the runtime keeps F^o and reports the pixel static
-        defined = valid_r > 0.5
-        m_r = torch.where(defined, m_r, torch.ones_like(m_r))
+        res = self.rfm.stage(flow_o, flow_r, valid_r, self._evidence(b, flow_o, flow_r))
+        m_r = res.M_R
         return {
-            "flow": torch.where(defined, fuse(m_r, flow_r, flow_o), flow_o),
+            "flow": res.fused,
             "flow_optical": flow_o,
             "flow_rigid": flow_r,
             "disp": disp,

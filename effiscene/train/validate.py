@@ -34,23 +34,13 @@ import torch.nn.functional as F
 from effiscene.metrics import DepthAccumulator, FlowAccumulator, PoseAccumulator, SegAccumulator
 from effiscene.train.dataset import prepare_sample, sample_tensors
 
-__all__ = ["predict_pair", "validate"]
+__all__ = ["validate"]
 
 
 def _up(t: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
     if tuple(t.shape[-2:]) == tuple(hw):
         return t
     return F.interpolate(t, size=hw, mode="bilinear", align_corners=False)
-
-
-def predict_pair(model: Any, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """The inference chain on a batch at the working size: ``model.infer(batch)``.
-
-    Validation scores exactly what :meth:`~effiscene.train.stages.StageModel.infer`
-    computes (the RfM layer with the model's motion-evidence rule, as in training
-    and in the runtime).
-    """
-    return model.infer(batch)
 
 
 @torch.no_grad()
@@ -89,7 +79,7 @@ def validate(
             for k, v in model(batch).items():
                 if torch.is_tensor(v) and v.dim() == 0:
                     sums[k] = sums.get(k, 0.0) + float(v)
-            pred = predict_pair(model, batch)
+            pred = model.infer(batch)
             H0, W0 = s.hw
             h, w = int(size[0]), int(size[1])
             sx, sy = W0 / w, H0 / h
