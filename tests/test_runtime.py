@@ -234,6 +234,50 @@ def test_fast_resizing_gives_the_bytes_of_the_plain_numpy_formulas():
         assert np.array_equal(zero_invalid_flow(f.copy(), valid).view(np.uint32), ref.view(np.uint32))
 
 
+def test_resize_disp_all_valid_shortcut_equals_the_normalised_convolution():
+    """A disparity valid everywhere skips resize(v): the same map up to resize(v) = 1 ± 1 ulp."""
+    from effiscene.runtime.backends import resize_image
+
+    rng = np.random.default_rng(7)
+    for (h, w), (H, W) in (((128, 416), (375, 1242)), ((256, 832), (128, 416))):
+        d = (np.abs(rng.normal(size=(h, w))) * 20 + 0.5).astype(np.float32)
+        v = np.ones((h, w), np.float32)
+        ref = resize_image(d, (H, W)) / resize_image(v, (H, W)) * np.float32(W / w)
+        out = resize_disp(d, (H, W))
+        assert out.dtype == np.float32 and out.shape == (H, W) and np.all(out > 0)
+        np.testing.assert_allclose(out, ref, rtol=3e-7, atol=0)
+        d[3, 5] = 0.0  # one invalid pixel takes the normalised path again
+        y, x = int(3.5 * H / h), int(5.5 * W / w)  # the output pixel over it
+        out = resize_disp(d, (H, W))
+        if H > h:  # upsampling: it stays invalid
+            assert out[y, x] == 0
+        else:  # 2x area: 1 of 4 invalid, so valid, and its 0 is not averaged in
+            plain = resize_image(d, (H, W)) * np.float32(W / w)
+            assert out[y, x] > plain[y, x] + 1.0
+
+
+def test_resize_runner_returns_results_in_order_on_threads():
+    import threading
+
+    from effiscene.runtime.pipeline import _resize_runner
+
+    names = []
+
+    def job(i):
+        def f():
+            names.append(threading.current_thread().name)
+            return i * i
+        return f
+
+    assert _resize_runner(2)(*(job(i) for i in range(7))) == [i * i for i in range(7)]
+    assert all(n.startswith("effiscene-resize") for n in names)
+    names.clear()
+    assert _resize_runner(1)(*(job(i) for i in range(3))) == [0, 1, 4]
+    assert names == [threading.current_thread().name] * 3  # one thread: in turn, in the caller
+    with pytest.raises(ZeroDivisionError):  # an error in a job reaches the caller
+        _resize_runner(2)(lambda: 1 / 0)
+
+
 def test_resize_disp_keeps_invalid_out_of_valid():
     d = np.full((20, 40), 8.0, np.float32)
     d[:, :10] = 0.0  # invalid band

@@ -141,8 +141,14 @@ def resize_disp(disp: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     if (h, w) == (H, W):
         return np.ascontiguousarray(disp, dtype=np.float32)
     with np.errstate(invalid="ignore"):
-        v = (np.isfinite(disp) & (disp > 0)).astype(np.float32)
-    d = np.where(v > 0, disp, 0).astype(np.float32)
+        valid = np.isfinite(disp) & (disp > 0)
+    if valid.all():
+        # the usual case for a network's disparity: resize(v) is 1 (to a float32 rounding),
+        # so the normalised convolution is the plain resize, at half the cost
+        out = resize_image(disp, (h, w))
+        return np.multiply(out, np.float32(w / W), out=out)
+    v = valid.astype(np.float32)
+    d = np.where(valid, disp, 0).astype(np.float32)
     num = resize_image(d, (h, w))
     den = resize_image(v, (h, w))
     ok = den > 0.5

@@ -35,7 +35,8 @@ Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
    t+1) F = F^o and M_R is reported as 1 (no evidence of motion);
 9. ``resize`` back to the input size: flow values × (1/sx, 1/sy), disparity × 1/sx,
    depth recomputed as fx_in·B / disp_in (so depth and disparity agree exactly),
-   M_R bilinearly; S = 1 − M_R.
+   M_R bilinearly; S = 1 − M_R. The independent resizes of steps 2 and 9 run
+   on the pipeline's threads (``_resize_runner``; the same bytes as in turn).
 """
 
 from __future__ import annotations
@@ -120,6 +121,30 @@ def _photometric_mask(
     out = np.zeros((H, W), dtype=bool)
     out[o::step, o::step] = inside & (err < thresh)
     return out
+
+
+#: Thread pools of the resize stage, by (process, size): cv2.resize releases the GIL and
+#: runs one image on one core at these sizes, so the stage's independent resizes are
+#: spread over the threads the pipeline was given (byte-identical to running them in turn).
+_RESIZE_POOLS: dict[tuple[int, int], Any] = {}
+
+
+def _resize_runner(threads: int):
+    """``run(*fns) -> [fn() for fn in fns]``, the calls spread over ``threads`` threads (in turn for ≤ 1)."""
+    n = max(1, int(threads or 0))
+    if n == 1:
+        return lambda *fns: [fn() for fn in fns]
+    key = (os.getpid(), n)
+    pool = _RESIZE_POOLS.get(key)
+    if pool is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = _RESIZE_POOLS[key] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="effiscene-resize")
+
+    def run(*fns):
+        return [f.result() for f in [pool.submit(fn) for fn in fns]]
+
+    return run
 
 
 class Pipeline:
@@ -297,9 +322,10 @@ class Pipeline:
         t0 = time.perf_counter()
         wh, ww = self.working_size_for(H, W)
         Kw = resize_intrinsics(K, (H, W), (wh, ww))
-        I_t = resize_image(imgs["left_t"], (wh, ww))
-        I_t1 = resize_image(imgs["left_t1"], (wh, ww))
-        I_r = resize_image(imgs["right_t"], (wh, ww))
+        run = _resize_runner(getattr(self.backend, "threads", 0))
+        I_t, I_t1, I_r = run(
+            *(lambda name=name: resize_image(imgs[name], (wh, ww)) for name in ("left_t", "left_t1", "right_t"))
+        )
         t0 = lap("resize", t0)
 
         # 3. flow
@@ -358,17 +384,25 @@ class Pipeline:
 
         # 9. back to the input size
         hw = (H, W)
-        flow_in = resize_flow(fused, hw)
-        flow_o_in = resize_flow(flow_o, hw)
-        flow_r_in = resize_flow(flow_r, hw)
-        if (wh, ww) == (H, W):
-            valid_r_in = valid_r.copy()
-        else:
-            valid_r_in = resize_scalar(valid_r.astype(np.float32), hw) > 0.5
-        zero_invalid_flow(flow_r_in, valid_r_in)
-        disp_in = resize_disp(disp_w, hw)
-        depth_in = disp_to_depth(disp_in, K[0, 0], baseline).astype(np.float32)
-        rig_in = np.clip(resize_scalar(M_R, hw), 0.0, 1.0).astype(np.float32)
+
+        def rigid_in() -> tuple[np.ndarray, np.ndarray]:
+            f = resize_flow(flow_r, hw)
+            if valid_r.all():  # F^r defined everywhere (the usual case): nothing to resize or zero
+                return f, np.ones(hw, dtype=bool)
+            v = valid_r.copy() if (wh, ww) == (H, W) else resize_scalar(valid_r.astype(np.float32), hw) > 0.5
+            return zero_invalid_flow(f, v), v
+
+        def disp_depth_in() -> tuple[np.ndarray, np.ndarray]:
+            d = resize_disp(disp_w, hw)
+            return d, disp_to_depth(d, K[0, 0], baseline).astype(np.float32)
+
+        flow_in, flow_o_in, (flow_r_in, valid_r_in), (disp_in, depth_in), rig_in = run(
+            lambda: resize_flow(fused, hw),
+            lambda: resize_flow(flow_o, hw),
+            rigid_in,
+            disp_depth_in,
+            lambda: np.clip(resize_scalar(M_R, hw), 0.0, 1.0).astype(np.float32),
+        )
         lap("resize", t0)
         tm["total"] = (time.perf_counter() - t_start) * 1000.0
 
