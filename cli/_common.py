@@ -103,6 +103,11 @@ SizeOpt = Annotated[
                  "rounded to the models' multiple; at least 32x32). Default: the train_size the flow model "
                  "declares (128x416 for the bundled models), else 256x832; 256x832 with --classical."),
 ]
+DepthSizeOpt = Annotated[
+    str,
+    typer.Option("--depth-size", help="Working size of DepthCNN: 'model' (the train_size the depth model "
+                 "declares, where it is most accurate), 'same' (the --size of the flow network) or HxW."),
+]
 PnpMaskOpt = Annotated[
     str, typer.Option("--pnp-mask", help="PnP point filter: photometric, fb (2nd flow pass) or none.")
 ]
@@ -164,11 +169,13 @@ class PipelineOptions:
     size: Optional[tuple[int, int]] = None
     pnp_mask: str = "photometric"
     evidence: Optional[bool] = None
+    depth_size: Any = "model"
 
     @classmethod
     def from_cli(cls, models: Optional[Path] = None, threads: Optional[int] = None, variant: str = "pnp",
                  classical: bool = False, int8: bool = False, size: Optional[str] = None,
-                 pnp_mask: str = "photometric", rfm_evidence: Optional[bool] = None) -> "PipelineOptions":
+                 pnp_mask: str = "photometric", rfm_evidence: Optional[bool] = None,
+                 depth_size: str = "model") -> "PipelineOptions":
         """Check the raw option values.
 
         Raises:
@@ -187,7 +194,10 @@ class PipelineOptions:
         if hw is not None and min(hw) < MIN_SIDE:
             raise InputError(None, f"--size sides must be at least {MIN_SIDE} px (the networks downsample by "
                              f"{MIN_SIDE}), got {size!r}")
-        return cls(models, threads, variant, classical, int8, hw, pnp_mask, rfm_evidence)
+        dsize: Any = depth_size if depth_size in ("model", "same") else parse_size_option(depth_size, "--depth-size")
+        if isinstance(dsize, tuple) and min(dsize) < MIN_SIDE:
+            raise InputError(None, f"--depth-size sides must be at least {MIN_SIDE} px, got {depth_size!r}")
+        return cls(models, threads, variant, classical, int8, hw, pnp_mask, rfm_evidence, dsize)
 
     def build(self, hint: str = "") -> Any:
         """The ONNX pipeline from the models folder, or the OpenCV classical one with ``--classical``.
@@ -210,7 +220,8 @@ class PipelineOptions:
         from effiscene.runtime import Pipeline
 
         return Pipeline.from_dir(models, threads=self.threads, variant=self.variant, working_size=self.size,
-                                 int8=self.int8, pnp_mask=self.pnp_mask, evidence=self.evidence)
+                                 int8=self.int8, pnp_mask=self.pnp_mask, evidence=self.evidence,
+                                 depth_working_size=self.depth_size)
 
 
 #: The parameters :func:`pipeline_options` adds: (name, annotation, default), in --help order.
@@ -223,6 +234,7 @@ _PIPELINE_PARAMS = (
     ("size", SizeOpt, None),
     ("pnp_mask", PnpMaskOpt, "photometric"),
     ("rfm_evidence", RfmEvidenceOpt, None),
+    ("depth_size", DepthSizeOpt, "model"),
 )
 
 
@@ -231,7 +243,7 @@ def pipeline_options(fn: F) -> F:
 
     The decorated command declares ``pipe: PipelineOptions``; its command line
     shows ``--models --threads --variant --classical --int8 --size --pnp-mask
-    --rfm-evidence`` there instead, and the command receives them checked
+    --rfm-evidence --depth-size`` there instead, and the command receives them checked
     (:meth:`PipelineOptions.from_cli`) as ``pipe``. Put :func:`guarded` above it
     so that a bad value is a one-line error.
     """

@@ -199,6 +199,8 @@ def _bad(tiny, kind: str, pair: Path, tmp: Path, models: Path) -> tuple[list[str
         return _args(pair, out, *calib, "--classical", "--size", "256x"), "--size"
     if kind == "bad_pnp_mask":
         return _args(pair, out, *calib, "--classical", "--pnp-mask", "bogus"), "--pnp-mask"
+    if kind == "bad_depth_size":
+        return _args(pair, out, *calib, "--models", str(models), "--depth-size", "16x16"), "--depth-size"
     raise AssertionError(kind)
 
 
@@ -206,7 +208,7 @@ def _bad(tiny, kind: str, pair: Path, tmp: Path, models: Path) -> tuple[list[str
     "kind",
     ["missing_file", "unreadable_image", "size_mismatch", "no_calibration", "incomplete_flags", "bad_calib_file",
      "wrong_kind", "wrong_version", "not_onnx", "no_models", "both_modes", "dnn_classical", "bad_size",
-     "bad_pnp_mask"],
+     "bad_pnp_mask", "bad_depth_size"],
 )
 def test_bad_input_one_line_error_and_no_output(tiny, kind, pair, models, tmp_path):
     args, needle = _bad(tiny, kind, pair, tmp_path, models)

@@ -351,3 +351,38 @@ def test_boundary_loss_prevents_all_zero_rigid_map():
     assert static_b > 0.65, static_b
     assert box_b < 0.2 and box_lr < 0.2
     assert static_b > static_lr + 0.4
+
+
+# ----------------------------------------------------------------------------- L_t (distillation)
+
+
+def test_distillation_loss_counts_only_where_the_teacher_is_consistent():
+    from effiscene.losses import distillation_loss, teacher_masks
+    from effiscene.losses.distill import DISTILL_EPS, DISTILL_Q
+
+    torch.manual_seed(0)
+    B, H, W = 2, 24, 40
+    t_fw = torch.zeros(B, 2, H, W)
+    t_fw[:, 0] = 3.0  # a consistent translation by +3 px in x ...
+    t_bw = -t_fw.clone()
+    t_bw[:, :, 10:14, 20:30] = 7.0  # ... except a patch where the backward flow disagrees
+    m_fw, m_bw = teacher_masks(t_fw, t_bw)
+    assert 0 < m_bw.mean() < 1 and 0 < m_fw.mean() < 1
+    floor = DISTILL_EPS**DISTILL_Q
+    # the student equal to the teacher pays the floor (ε^q), whatever the sequence
+    same = distillation_loss([t_fw.clone(), t_fw.clone()], [t_bw.clone(), t_bw.clone()], t_fw, t_bw)
+    assert float(same) == pytest.approx(floor, rel=1e-5)
+    # changing the student where the teacher failed its own check changes nothing
+    s_bw = t_bw.clone()
+    s_bw[m_bw.expand_as(s_bw) < 0.5] += 50.0
+    assert float(distillation_loss([t_fw], [s_bw], t_fw, t_bw)) == pytest.approx(floor, rel=1e-5)
+    # a 1 px error on every consistent pixel: (1 + ε)^q in that direction, averaged with the other
+    off = distillation_loss([t_fw + torch.tensor([1.0, 0.0]).view(1, 2, 1, 1)], [t_bw], t_fw, t_bw)
+    assert float(off) == pytest.approx(0.5 * ((1 + DISTILL_EPS) ** DISTILL_Q + floor), rel=1e-4)
+    # later estimates weigh more (γ^(n−1−i)): an error in the last one costs more than in the first
+    err = t_fw + 2.0
+    first = distillation_loss([err, t_fw], [t_bw, t_bw], t_fw, t_bw)
+    last = distillation_loss([t_fw, err], [t_bw, t_bw], t_fw, t_bw)
+    assert float(last) > float(first) > floor
+    with pytest.raises(ValueError, match="teacher flows"):
+        distillation_loss([t_fw[:, :, :8]], [t_bw[:, :, :8]], t_fw, t_bw)

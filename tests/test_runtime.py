@@ -304,6 +304,30 @@ def test_chain_poses_hand_computed():
 # ----------------------------------------------------------------------------- pipeline on ONNX
 
 
+def test_depthcnn_runs_at_its_own_working_size(models_dir):
+    """depth_working_size="model" (from_dir's default) runs DepthCNN at the size its model declares
+    (tiny models: 64x208) while the flow runs at --size; the disparity is that net's, resized."""
+    from effiscene.runtime.backends import resize_image
+
+    rng = np.random.default_rng(4)
+    H, W = 90, 250
+    a, b, c = (rng.random((H, W, 3)).astype(np.float32) for _ in range(3))
+    K = np.array([[200.0, 0, 120.0], [0, 190.0, 44.0], [0, 0, 1]])
+    own = Pipeline.from_dir(models_dir, threads=1, working_size=(128, 416))
+    same = Pipeline.from_dir(models_dir, threads=1, working_size=(128, 416), depth_working_size="same")
+    r, r_same = own(a, b, c, K, 0.54), same(a, b, c, K, 0.54)
+    ws, ds = r.working_size, r.depth_working_size
+    assert ws == r_same.working_size == r_same.depth_working_size and ds == own.depth_size_for(H, W)
+    assert ds[0] < ws[0] and ds[1] < ws[1] and ds[0] % 16 == 0 and ds[1] % 16 == 0
+    d = own.backend.disparity(resize_image(a, ds), resize_image(c, ds))
+    np.testing.assert_allclose(r.disp, resize_disp(resize_disp(d, ws), (H, W)), rtol=1e-6, atol=1e-6)
+    assert not np.allclose(r.disp, r_same.disp)
+    np.testing.assert_array_equal(r.flow_optical, r_same.flow_optical)  # the flow is untouched
+    assert r.report()["depth_working_size"] == list(ds)
+    with pytest.raises(ValueError, match="depth_working_size"):
+        Pipeline.from_dir(models_dir, threads=1, depth_working_size="largest")
+
+
 def test_pipeline_onnx_end_to_end(tiny, models_dir):
     pl = Pipeline.from_dir(models_dir, threads=1, working_size=(64, 208))
     rng = np.random.default_rng(1)

@@ -621,3 +621,35 @@ def test_train_size_not_a_multiple_is_refused_before_any_work(tmp_path):
     assert res.exit_code == 2, res.output
     assert "multiples of 32" in res.output and "64x224" in res.output, res.output
     assert not out.exists()
+
+
+def test_distillation_needs_a_teacher_and_teaches_the_flow_net_only(scenes, tmp_path):
+    """loss.lambda_t > 0: the teacher's FlowCNN (from a checkpoint) is frozen, outside the
+    checkpointed state, and L_t alone reaches the student."""
+    from effiscene.train.checkpoint import save_checkpoint
+    from effiscene.train.stages import build_nets
+
+    with pytest.raises(InputError, match="loss.teacher"):
+        tiny_config(1, scenes, loss__lambda_t=1.0)
+    with pytest.raises(InputError, match="no such checkpoint"):
+        tiny_config(1, scenes, loss__lambda_t=1.0, loss__teacher=str(tmp_path / "missing.ckpt"))
+    with pytest.raises(InputError, match="stage-1 term"):
+        tiny_config(2, scenes, loss__lambda_t=1.0, loss__teacher=str(REPO / "models" / "weights.pt"))
+    teacher_cfg = tiny_config(1, scenes)
+    torch.manual_seed(1)
+    teacher_nets = build_nets(teacher_cfg.model)
+    ckpt = save_checkpoint(tmp_path / "teacher.ckpt", nets=teacher_nets, config=teacher_cfg, step=1)
+    cfg = tiny_config(1, scenes, model__flow_kind="fast", loss__lambda_d=0.0, loss__lambda_f=0.0, loss__lambda_s=0.0,
+                      loss__lambda_t=1.0, loss__teacher=str(ckpt))
+    model = StageModel(cfg)
+    assert not any(k.startswith("_teacher") for k in model.state_dict())
+    batch = _batch(scenes, cfg)
+    out = model(batch)
+    assert set(out) >= {"L_t", "loss"} and float(out["loss"]) == pytest.approx(float(out["L_t"]))
+    t_fw, _ = model.teacher_flows(batch["img1"], batch["img2"])
+    with torch.no_grad():
+        ref = teacher_nets["flow"].eval()(batch["img1"], batch["img2"])
+    torch.testing.assert_close(t_fw, ref)  # the checkpoint's FlowCNN, in eval mode
+    out["loss"].backward()
+    assert all(p.grad is None for p in model._teacher.parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.flow.parameters())

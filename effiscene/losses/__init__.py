@@ -1,10 +1,11 @@
-"""Unsupervised losses of EffiScene (torch): ρ, L_f, L_s, L_d, L_r, L_bnd, L_unc, E.
+"""Unsupervised losses of EffiScene (torch): ρ, L_f, L_s, L_d, L_r, L_bnd, L_unc, L_t, E.
 
 See each module for the formulas; all take ``B×C×H×W`` tensors, reduce by
 the mean over valid pixels and return scalars (plus masks where useful).
 """
 
 from effiscene.losses.depth import depth_losses, disp_flow, stereo_warp
+from effiscene.losses.distill import distillation_loss, teacher_masks
 from effiscene.losses.energy import STAGE_WEIGHTS, TERMS, Energy, LossWeights
 from effiscene.losses.flow import flow_losses, flow_photometric_loss, noc_mask, occlusion_masks, sequence_weights
 from effiscene.losses.photometric import (
@@ -20,6 +21,8 @@ from effiscene.losses.rigid import boundary_loss, rigid_photometric_loss, uncove
 from effiscene.losses.smoothness import edge_aware_smoothness
 
 __all__ = [
+    "distillation_loss",
+    "teacher_masks",
     "LAMBDA_RHO_PAPER",
     "LAMBDA_RHO_PEERS",
     "ssim",

@@ -2,7 +2,9 @@
 
 Six terms, named as in the logs: ``L_f`` (flow photometric), ``L_s`` (flow
 smoothness), ``L_d`` (stereo depth), ``L_r`` (rigid / fused photometric),
-``L_bnd`` (boundary), ``L_unc`` (uncover). Paper §4.1 defaults:
+``L_bnd`` (boundary), ``L_unc`` (uncover); and one of ours beside the paper's,
+``L_t`` (distillation of a frozen teacher FlowCNN, :mod:`effiscene.losses.distill`;
+0 in every stage by default). Paper §4.1 defaults:
 
 =====  =========================================  ======================
 stage  trains                                     non-zero λ
@@ -22,12 +24,12 @@ import torch
 
 __all__ = ["TERMS", "LossWeights", "STAGE_WEIGHTS", "Energy"]
 
-TERMS = ("L_f", "L_s", "L_d", "L_r", "L_bnd", "L_unc")
+TERMS = ("L_f", "L_s", "L_d", "L_r", "L_bnd", "L_unc", "L_t")
 
 
 @dataclass(frozen=True)
 class LossWeights:
-    """The six λ of the energy (field ``lambda_x`` weights term ``L_x``)."""
+    """The λ of the energy (field ``lambda_x`` weights term ``L_x``)."""
 
     lambda_f: float = 0.0
     lambda_s: float = 0.0
@@ -35,6 +37,7 @@ class LossWeights:
     lambda_r: float = 0.0
     lambda_bnd: float = 0.0
     lambda_unc: float = 0.0
+    lambda_t: float = 0.0
 
     def weight(self, term: str) -> float:
         """λ of term ``"L_x"``."""

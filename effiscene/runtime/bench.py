@@ -554,6 +554,7 @@ def run_bench(
             "precision": info["precision"],
             "providers": info["providers"],
             "working_size": [int(v) for v in pipe.working_size_for(*size)],
+            "depth_working_size": [int(v) for v in getattr(pipe, "depth_size_for", pipe.working_size_for)(*size)],
             "flow_model": info.get("flow_model"),
             "flow_file": info.get("flow_file"),
         })
@@ -597,7 +598,12 @@ def bench_tables(result: dict[str, Any]) -> tuple[Any, ...]:
     title = (f"EffiScene complexity (paper Table 5) at {at}, {result['threads']} threads, "
              f"median of {result['runs']} runs after {result['warmup']} warm-up")
     stage_keys = list(rows[0]["stages_ms"]) if rows else list(STAGES)
-    by_size = len({tuple(r.get("working_size", (h, w))) for r in rows}) > 1
+    def size_label(r: dict[str, Any]) -> str:
+        ws = r.get("working_size", (h, w))
+        ds = r.get("depth_working_size", ws)
+        return f"{ws[0]}x{ws[1]}" + ("" if list(ds) == list(ws) else f" (depth {ds[0]}x{ds[1]})")
+
+    by_size = len({size_label(r) for r in rows}) > 1
     methods = [r["method"] for r in rows + list((result.get("memory") or {}).get("runs", []))]
     lead = ("Method", "Backend") + (("Working size",) if by_size else ())
 
@@ -613,8 +619,7 @@ def bench_tables(result: dict[str, Any]) -> tuple[Any, ...]:
         return t
 
     def first(r: dict[str, Any]) -> list[str]:
-        ws = r.get("working_size", (h, w))
-        return [r["method"], r["backend"]] + ([f"{ws[0]}x{ws[1]}"] if by_size else [])
+        return [r["method"], r["backend"]] + ([size_label(r)] if by_size else [])
 
     main = table(title, lead + ("RunTime (ms)", "min–max", "FPS", "#Params (M)", "#SegParams (M)"))
     stages = table("per-stage median (ms); resize = to the working size and back; io = checks, conversions",

@@ -12,7 +12,12 @@ Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
    the lcm of the models' ``size_divisor``), resize the images with cv2 and K
    with ``resize_intrinsics`` (cv2's half-pixel alignment);
 3. ``flow``: F^o = FlowCNN(I_t, I_t+1);
-4. ``depth``: disparity = DepthCNN(I_t, I^R_t); depth = fx_work·B / disp;
+4. ``depth``: disparity = DepthCNN(I_t, I^R_t); depth = fx_work·B / disp. DepthCNN
+   may run at its own working size (``depth_working_size``; by default, from
+   ``from_dir``, the size it was trained at): the pair is resized to it from the input
+   and the disparity brought to the working size with ``resize_disp`` (the resizes
+   count as ``resize``). On the synthetic validation scenes the shipped DepthCNN
+   (trained at 128×416) scores AbsRel 0.040 there and 0.064 at 256×832 (docs/HISTORY.md);
 5. ``pose``: PnP-RANSAC + LM on (depth, F^o) (``pnp_from_flow``), or PoseNet for
    variant ``"dnn"``. The PnP points are restricted by ``pnp_mask``:
 
@@ -163,6 +168,8 @@ class Pipeline:
             the backend declares (the boundary model's ``evidence_tau``; on for the OpenCV
             peer), False = off (the paper's layer, for ablations), True = on (the
             backend's tau / delta, else the defaults).
+        depth_working_size: ``(H, W)`` DepthCNN's working size aims at (aspect kept, as
+            ``working_size``), or None: the flow's working size.
     """
 
     def __init__(
@@ -174,6 +181,7 @@ class Pipeline:
         photo_thresh: float = 0.1,
         pnp_kwargs: dict[str, Any] | None = None,
         evidence: bool | None = None,
+        depth_working_size: tuple[int, int] | None = None,
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
@@ -191,6 +199,10 @@ class Pipeline:
         self.photo_thresh = float(photo_thresh)
         self.pnp_kwargs = dict(pnp_kwargs or {})
         self.evidence = evidence
+        dws = None if depth_working_size is None else tuple(int(v) for v in depth_working_size)
+        if dws is not None and (len(dws) != 2 or min(dws) < 1):
+            raise ValueError(f"depth_working_size must be (H, W) with positive sides, got {depth_working_size!r}")
+        self.depth_working_size = dws
 
     @property
     def evidence_rule(self) -> tuple[float, float] | None:
@@ -215,6 +227,7 @@ class Pipeline:
         working_size: tuple[int, int] | None = None,
         int8: bool = False,
         providers: list[str] | None = None,
+        depth_working_size: tuple[int, int] | str | None = "model",
         **kwargs: Any,
     ) -> "Pipeline":
         """Load the ONNX models of a folder (see :mod:`effiscene.runtime.models`).
@@ -229,6 +242,9 @@ class Pipeline:
                 a network runs best at the resolution it learned), else 256×832.
             int8: use the ``*.int8.onnx`` twins where they exist.
             providers: onnxruntime providers (default CPU).
+            depth_working_size: ``"model"`` (default): the size the depth model declares
+                it was trained at (none declared: the flow's working size); ``"same"`` or
+                None: the flow's working size; or an ``(H, W)``.
             **kwargs: passed to :class:`Pipeline` (``pnp_mask``, ``pnp_kwargs``, …).
 
         Raises:
@@ -241,7 +257,11 @@ class Pipeline:
         )
         if working_size is None:
             working_size = backend.flow_model.info.train_size
-        return cls(backend, variant=variant, working_size=working_size, **kwargs)
+        if isinstance(depth_working_size, str):
+            if depth_working_size not in ("model", "same"):
+                raise ValueError(f"depth_working_size must be 'model', 'same' or (H, W), got {depth_working_size!r}")
+            depth_working_size = backend.depth_model.info.train_size if depth_working_size == "model" else None
+        return cls(backend, variant=variant, working_size=working_size, depth_working_size=depth_working_size, **kwargs)
 
     # ------------------------------------------------------------------ properties
 
@@ -258,6 +278,12 @@ class Pipeline:
     def working_size_for(self, h: int, w: int) -> tuple[int, int]:
         """Working size for an ``h × w`` input: aspect kept, sides multiples of the backend's divisor."""
         return _fit_size(int(h), int(w), self.working_size, max(1, int(self.backend.size_divisor)))
+
+    def depth_size_for(self, h: int, w: int) -> tuple[int, int]:
+        """DepthCNN's working size for an ``h × w`` input (:meth:`working_size_for` without ``depth_working_size``)."""
+        if self.depth_working_size is None:
+            return self.working_size_for(h, w)
+        return _fit_size(int(h), int(w), self.depth_working_size, max(1, int(self.backend.size_divisor)))
 
     # ------------------------------------------------------------------ the call
 
@@ -337,8 +363,18 @@ class Pipeline:
         flow_o = np.asarray(flow_o, dtype=np.float32)
         t0 = lap("flow", t0)
 
-        # 4. depth
-        disp_w = np.asarray(self.backend.disparity(I_t, I_r), dtype=np.float32)
+        # 4. depth, at DepthCNN's own working size where it has one
+        dh, dw = self.depth_size_for(H, W)
+        if (dh, dw) == (wh, ww):
+            disp_w = np.asarray(self.backend.disparity(I_t, I_r), dtype=np.float32)
+        else:
+            t1 = time.perf_counter()
+            I_td, I_rd = run(*(lambda name=name: resize_image(imgs[name], (dh, dw)) for name in ("left_t", "right_t")))
+            t0 = lap("resize", t1) - (t1 - t0)  # the depth lap goes on without the resizes
+            disp_d = np.asarray(self.backend.disparity(I_td, I_rd), dtype=np.float32)
+            t1 = time.perf_counter()
+            disp_w = resize_disp(disp_d, (wh, ww))
+            t0 = lap("resize", t1) - (t1 - t0)
         depth_w = disp_to_depth(disp_w, Kw[0, 0], baseline).astype(np.float32)
         t0 = lap("depth", t0)
 
@@ -426,6 +462,7 @@ class Pipeline:
             models=self.models,
             input_size=(H, W),
             working_size=(wh, ww),
+            depth_working_size=(dh, dw),
             K=K,
             K_work=Kw,
             baseline=baseline,

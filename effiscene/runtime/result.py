@@ -40,7 +40,8 @@ class SceneResult:
         providers: onnxruntime execution providers actually used (empty for non-ONNX backends).
         models: per model kind, its metadata (name, version, …) for the report.
         input_size: ``(H, W)`` of the input images.
-        working_size: ``(H, W)`` the networks ran at.
+        working_size: ``(H, W)`` the networks ran at; depth_working_size: DepthCNN's, where it differs
+            (``(0, 0)``: not recorded).
         K: ``(3, 3)`` intrinsics at the input resolution; ``K_work`` at the working one.
         baseline: stereo baseline, metres.
         variant: ``"pnp"`` or ``"dnn"``; backend: the backend's name; threads: its CPU threads.
@@ -65,6 +66,7 @@ class SceneResult:
     models: dict[str, dict[str, Any]] = field(default_factory=dict)
     input_size: tuple[int, int] = (0, 0)
     working_size: tuple[int, int] = (0, 0)
+    depth_working_size: tuple[int, int] = (0, 0)
     K: np.ndarray | None = None
     K_work: np.ndarray | None = None
     baseline: float = 0.0
@@ -100,6 +102,7 @@ class SceneResult:
             "threads": int(self.threads),
             "input_size": [int(v) for v in self.input_size],
             "working_size": [int(v) for v in self.working_size],
+            "depth_working_size": [int(v) for v in (self.depth_working_size if any(self.depth_working_size) else self.working_size)],
             "K": None if self.K is None else np.asarray(self.K, dtype=float).tolist(),
             "K_work": None if self.K_work is None else np.asarray(self.K_work, dtype=float).tolist(),
             "baseline": float(self.baseline),

@@ -168,6 +168,8 @@ def pipeline_fingerprint(pipeline: Any) -> dict[str, Any]:
         "backend": b.name,
         "variant": pipeline.variant,
         "working_size": [int(v) for v in pipeline.working_size],
+        "depth_working_size": None if getattr(pipeline, "depth_working_size", None) is None
+        else [int(v) for v in pipeline.depth_working_size],
         "pnp_mask": pipeline.pnp_mask,
         "photo_thresh": float(pipeline.photo_thresh),
         "pnp_kwargs": dict(pipeline.pnp_kwargs),

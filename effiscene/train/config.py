@@ -225,6 +225,8 @@ class LossConfig:
     ``seq_stride``: L_f's sequence loss uses every ``seq_stride``-th RAFT
     iteration counted back from the last (1 = all, as in RAFT/SMURF), each
     still weighted γ^(n−1−i) — the loss is most of a CPU training step.
+    ``lambda_t`` / ``teacher``: weight of L_t (:mod:`effiscene.losses.distill`) and the
+    checkpoint (or ``weights.pt``) whose FlowCNN, frozen, is the teacher; stage 1 only.
     """
 
     lambda_f: float = 0.0
@@ -233,6 +235,8 @@ class LossConfig:
     lambda_r: float = 0.0
     lambda_bnd: float = 0.0
     lambda_unc: float = 0.0
+    lambda_t: float = 0.0
+    teacher: str = ""
     lambda_rho: float = 0.003
     census: bool = False
     gamma: float = 0.8
@@ -245,7 +249,7 @@ class LossConfig:
     seq_stride: int = 1
 
     def weights(self) -> LossWeights:
-        """The six λ as a :class:`~effiscene.losses.LossWeights`."""
+        """The λ as a :class:`~effiscene.losses.LossWeights`."""
         return LossWeights(**{f.name: getattr(self, f.name) for f in dataclasses.fields(LossWeights)})
 
 
@@ -353,6 +357,12 @@ class TrainConfig:
             bad("data.crop_scale", f"must be >= 1, got {self.data.crop_scale}")
         if not 0.0 <= self.loss.lambda_rho <= 1.0:
             bad("loss.lambda_rho", f"must lie in [0, 1], got {self.loss.lambda_rho}")
+        if self.loss.lambda_t < 0 or (self.loss.lambda_t > 0) != bool(self.loss.teacher):
+            bad("loss.teacher", "loss.lambda_t > 0 needs loss.teacher (a checkpoint with a FlowCNN), and a teacher needs lambda_t > 0")
+        if self.loss.lambda_t > 0 and self.stage != 1:
+            bad("loss.lambda_t", f"distillation is a stage-1 term, got stage {self.stage}")
+        if self.loss.teacher and not Path(self.loss.teacher).is_file():
+            bad("loss.teacher", f"{self.loss.teacher}: no such checkpoint")
         if self.optim.lr <= 0 or not math.isfinite(self.optim.lr):
             bad("optim.lr", f"must be positive, got {self.optim.lr}")
         if self.optim.lr_step <= 0:

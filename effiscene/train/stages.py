@@ -14,7 +14,9 @@ Stages (paper §4.1; weights from the config, defaults in
    per-parameter; gradient clipping is applied per network). The flow net
    runs both ways in one batch of 2B (t→t+1 and t+1→t) for the
    forward-backward occlusion check. With ``pose="posenet"`` PoseNet is
-   trained here too with the rigid photometric term (M_R ≡ 1).
+   trained here too with the rigid photometric term (M_R ≡ 1). With
+   ``loss.lambda_t > 0`` the flow net also learns from a frozen teacher
+   FlowCNN's flows on the same batch (``L_t``, :mod:`effiscene.losses.distill`).
 2. **RfM only**: F^o (both ways, final iteration) and the disparity come
    from the frozen networks under ``no_grad``; the pose from PnP-RANSAC on
    the detached F^o and D (:func:`pnp_poses`; not differentiated, as in the
@@ -47,6 +49,7 @@ from effiscene.losses import (
     Energy,
     boundary_loss,
     depth_losses,
+    distillation_loss,
     flow_losses,
     noc_mask,
     rigid_photometric_loss,
@@ -164,6 +167,8 @@ class StageModel(nn.Module):
         self.rfm = nets["rfm"]
         self.pose = nets.get("pose")
         self.energy = Energy(config.loss.weights())
+        # the frozen teacher of L_t, kept out of the module tree: not trained, not checkpointed
+        self.__dict__["_teacher"] = self._load_teacher(config.loss)
         #: optimiser steps done so far (set by the trainer; switches the occlusion mask on)
         self.step = 0
         self.trainable = trainable_names(self.stage, config.model.pose)
@@ -200,6 +205,25 @@ class StageModel(nn.Module):
                 if any(mname == p or mname.startswith(p + ".") for p in self.train_only):
                     module.train(True)
         return self
+
+    @staticmethod
+    def _load_teacher(loss_cfg: Any) -> nn.Module | None:
+        if not float(getattr(loss_cfg, "lambda_t", 0.0)):
+            return None
+        from effiscene.train.checkpoint import load_nets
+
+        teacher = load_nets(loss_cfg.teacher, require=("flow",))["flow"].eval()
+        return teacher.requires_grad_(False)
+
+    def teacher_flows(self, img1: Tensor, img2: Tensor) -> tuple[Tensor, Tensor]:
+        """The teacher's final forward and backward flows ``(B, 2, H, W)`` (no gradient)."""
+        teacher = self._teacher
+        if next(teacher.parameters()).device != img1.device:
+            teacher.to(img1.device)
+        B = img1.shape[0]
+        with torch.no_grad():
+            f = teacher(torch.cat([img1, img2]), torch.cat([img2, img1]))
+        return f[:B], f[B:]
 
     # ------------------------------------------------------------ pieces
 
@@ -265,7 +289,7 @@ class StageModel(nn.Module):
 
     def _stage1(self, b: dict[str, Tensor]) -> dict[str, Tensor]:
         lc = self.loss_cfg
-        if not (lc.lambda_f or lc.lambda_s) and self.pose is None:  # DepthCNN alone: skip the flow net
+        if not (lc.lambda_f or lc.lambda_s or lc.lambda_t) and self.pose is None:  # DepthCNN alone: skip the flow net
             disp_l, disp_r = self._disp_both(b["img1"], b["right"])
             return depth_losses(
                 b["img1"], b["right"], disp_l, disp_r, lambda_rho=lc.lambda_rho,
@@ -278,6 +302,8 @@ class StageModel(nn.Module):
             occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc, scales=lc.photo_scales,
         )
         noc = out.pop("noc")
+        if self._teacher is not None:
+            out["L_t"] = distillation_loss(fw_l, bw_l, *self.teacher_flows(b["img1"], b["img2"]), gamma=gamma)
         if not lc.lambda_d and self.pose is None:  # FlowCNN alone: skip the depth net
             return out
         disp_l, disp_r = self._disp_both(b["img1"], b["right"])

@@ -22,7 +22,7 @@ CASES = {
     "classical": (True, {}, 4),
     "noevidence": (False, {"evidence": False}, 4),
     "int8": (False, {"int8": True}, 4),
-    "full": (False, {"working_size": (256, 832)}, 4),
+    "full": (False, {"working_size": (256, 832), "depth_working_size": "same"}, 4),
 }
 
 

@@ -1,0 +1,63 @@
+"""L_t: distillation of a frozen teacher's flow into FlowCNN (no ground truth involved).
+
+The teacher is another FlowCNN trained without ground truth (for the CPU-shaped
+FastFlowCNN: the shipped RAFT-small FlowCNN). It sees the same augmented batch,
+forward and backward, and its flows are pseudo-labels where they pass its own
+forward-backward check (:func:`effiscene.geometry.torch_ops.fb_consistency`,
+so occluded and inconsistent pixels teach nothing), as in SMURF's
+self-supervision term:
+
+    L_t = Σ_i w_i · mean_{teacher-consistent p} (‖F_i(p) − F_teacher(p)‖₁ + 0.01)^0.4
+
+over the student's sequence of estimates (``w_i = γ^(n−1−i)`` normalised,
+:func:`effiscene.losses.flow.sequence_weights`), averaged over the forward and
+the backward direction. The exponent 0.4 makes large teacher errors cost
+little, so the photometric terms keep the last word where the teacher is wrong.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from effiscene.geometry.torch_ops import fb_consistency
+from effiscene.losses.flow import sequence_weights
+from effiscene.losses.photometric import masked_mean
+
+__all__ = ["DISTILL_EPS", "DISTILL_Q", "teacher_masks", "distillation_loss"]
+
+#: ε and q of the robust distance (‖d‖₁ + ε)^q (SMURF's self-supervision loss).
+DISTILL_EPS = 0.01
+DISTILL_Q = 0.4
+
+
+def teacher_masks(t_fw: torch.Tensor, t_bw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(mask_t, mask_t1)`` ``(B, 1, H, W)`` 0/1: where the teacher's forward / backward flow passes its own check."""
+    return fb_consistency(t_fw, t_bw), fb_consistency(t_bw, t_fw)
+
+
+def distillation_loss(
+    flows_fw: Sequence[torch.Tensor],
+    flows_bw: Sequence[torch.Tensor],
+    t_fw: torch.Tensor,
+    t_bw: torch.Tensor,
+    gamma: float = 0.8,
+) -> torch.Tensor:
+    """L_t of the student's sequences ``flows_fw`` / ``flows_bw`` (each ``(B, 2, H, W)``) against the teacher's flows.
+
+    ``t_fw`` / ``t_bw`` are the teacher's final forward and backward flows on the
+    same images (no gradient is taken through them). Returns a scalar.
+    """
+    if len(flows_fw) != len(flows_bw) or not flows_fw:
+        raise ValueError(f"need equally many forward and backward flows, got {len(flows_fw)} and {len(flows_bw)}")
+    if t_fw.shape != flows_fw[-1].shape or t_bw.shape != t_fw.shape:
+        raise ValueError(f"teacher flows {tuple(t_fw.shape)} / {tuple(t_bw.shape)} do not match the student's {tuple(flows_fw[-1].shape)}")
+    t_fw, t_bw = t_fw.detach(), t_bw.detach()
+    m_fw, m_bw = teacher_masks(t_fw, t_bw)
+    total = t_fw.new_zeros(())
+    for w, fw, bw in zip(sequence_weights(len(flows_fw), gamma), flows_fw, flows_bw):
+        d_fw = ((fw - t_fw).abs().sum(1, keepdim=True) + DISTILL_EPS) ** DISTILL_Q
+        d_bw = ((bw - t_bw).abs().sum(1, keepdim=True) + DISTILL_EPS) ** DISTILL_Q
+        total = total + w * 0.5 * (masked_mean(d_fw, m_fw) + masked_mean(d_bw, m_bw))
+    return total
