@@ -197,7 +197,7 @@ def train_command(
     if progress is not None:
         with progress:
             task = progress.add_task(f"stage {cfg.stage}", total=cfg.steps, completed=0 if ckpt is None else int(ckpt["step"]), status="")
-            result = train(cfg, out, resume=resume, on_step=on_step, on_val=on_val)
+            result = train(cfg, out, resume=resume, on_step=on_step, on_val=on_val, progress=progress)
     else:
         result = train(cfg, out, resume=resume)
     if main:

@@ -645,7 +645,7 @@ def test_distillation_needs_a_teacher_and_teaches_the_flow_net_only(scenes, tmp_
     assert not any(k.startswith("_teacher") for k in model.state_dict())
     batch = _batch(scenes, cfg)
     out = model(batch)
-    assert set(out) >= {"L_t", "loss"} and float(out["loss"]) == pytest.approx(float(out["L_t"]))
+    assert set(out) >= {"L_t", "loss"} and float(out["loss"].detach()) == pytest.approx(float(out["L_t"].detach()))
     t_fw, _ = model.teacher_flows(batch["img1"], batch["img2"])
     with torch.no_grad():
         ref = teacher_nets["flow"].eval()(batch["img1"], batch["img2"])
@@ -653,3 +653,55 @@ def test_distillation_needs_a_teacher_and_teaches_the_flow_net_only(scenes, tmp_
     out["loss"].backward()
     assert all(p.grad is None for p in model._teacher.parameters())
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.flow.parameters())
+
+
+def test_teacher_cache_gives_the_teachers_flows_under_each_crop(scenes, tmp_path):
+    """data.teacher_cache: the teacher runs once per pair on the crop canvas; a training sample's
+    teacher flows are the crop of those, and a stage-1 run trains on them (L_t) with no live teacher."""
+    from effiscene.nn.common import pad_to, unpad
+    from effiscene.train.checkpoint import save_checkpoint
+    from effiscene.train.stages import build_nets
+    from effiscene.train.teacher import TeacherCache, crop_canvas, ensure_teacher_cache
+
+    teacher_cfg = tiny_config(1, scenes)
+    torch.manual_seed(2)
+    tnets = build_nets(teacher_cfg.model)
+    with torch.no_grad():  # a teacher with non-zero, varying flows
+        for p in tnets["flow"].parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    ckpt = save_checkpoint(tmp_path / "teacher.ckpt", nets=tnets, config=teacher_cfg, step=1)
+    cache_dir = tmp_path / "cache"
+    cfg = tiny_config(1, scenes, model__flow_kind="fast", loss__lambda_d=0.0, loss__lambda_f=0.0, loss__lambda_s=0.0,
+                      loss__lambda_t=1.0, loss__teacher=str(ckpt), data__teacher_cache=str(cache_dir), steps=2)
+    base = open_dataset(scenes)
+    canvas = crop_canvas(cfg.data.size, cfg.data.crop_scale)
+    assert canvas == (70, 141)  # 1.1 × 64x128
+    cache = ensure_teacher_cache(cache_dir, ckpt, base, [0, 2, 5], canvas, str(scenes), batch=2)
+    assert cache.flows.shape == (3, 4, *canvas) and not (tmp_path / "cache.partial").exists()
+    ds = PairDataset(base, [0, 2, 5], cfg.data, train=True, seed=0, teacher=cache)
+    item = ds[(1, 3)]  # pair 2 in epoch 3
+    aug = augment_params(np.random.default_rng([0, 3, 1]), cfg.data, base[2].hw, tuple(cfg.data.size))
+    from effiscene.data.transforms import resize_image
+
+    t = lambda im: torch.from_numpy(np.ascontiguousarray(resize_image(im, canvas).transpose(2, 0, 1)))[None]
+    a, b = t(base[2].left_t), t(base[2].left_t1)
+    with torch.no_grad():
+        x, pad = pad_to(torch.cat([a, b]), 8)
+        y, _ = pad_to(torch.cat([b, a]), 8)
+        full = unpad(tnets["flow"].eval()(x, y), pad)
+    (oy, ox), (H, W) = aug["crop"], cfg.data.size
+    want_fw, want_bw = full[0, :, oy : oy + H, ox : ox + W], full[1, :, oy : oy + H, ox : ox + W]
+    assert float(want_fw.abs().mean()) > 0.05
+    torch.testing.assert_close(item["teacher_fw"], want_fw, atol=2e-2, rtol=2e-3)  # stored as float16
+    torch.testing.assert_close(item["teacher_bw"], want_bw, atol=2e-2, rtol=2e-3)
+    # another teacher, or another split, is refused
+    with pytest.raises(InputError, match="indices"):
+        ensure_teacher_cache(cache_dir, ckpt, base, [0, 1], canvas, str(scenes))
+    assert isinstance(TeacherCache(cache_dir), TeacherCache)
+    # a run builds its own cache (the training split), has no live teacher, and learns from L_t
+    cfg.data.teacher_cache = str(tmp_path / "run_cache")
+    res = train(cfg, tmp_path / "run")
+    rows = read_log(tmp_path / "run" / "log.jsonl")
+    assert [r["step"] for r in rows] == [1, 2] and all(np.isfinite(r["L_t"]) and r["loss"] == r["L_t"] for r in rows)
+    assert TeacherCache(tmp_path / "run_cache").meta["indices"] == list(range(len(base)))
+    assert StageModel(cfg)._teacher is None and res is not None

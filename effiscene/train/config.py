@@ -294,6 +294,7 @@ class DataConfig:
     batch: int = 4
     workers: int = 2
     val_count: int = 0
+    teacher_cache: str = ""
     crop_scale: float = 1.1
     photometric: bool = True
     brightness: float = 0.2

@@ -92,9 +92,10 @@ def split_indices(n: int, val_count: int) -> tuple[list[int], list[int]]:
 
 def augment_params(rng: np.random.Generator, cfg_data: Any, src_hw: tuple[int, int], size: tuple[int, int]) -> dict:
     """Draw one sample's augmentation: crop offset and photometric factors."""
+    from effiscene.train.teacher import crop_canvas
+
     H, W = size
-    s = float(cfg_data.crop_scale)
-    big = (max(H, int(round(H * s))), max(W, int(round(W * s))))
+    big = crop_canvas(size, cfg_data.crop_scale)
     oy = int(rng.integers(0, big[0] - H + 1))
     ox = int(rng.integers(0, big[1] - W + 1))
     out = {"resize": big, "crop": (oy, ox), "brightness": 1.0, "contrast": 1.0, "gamma": 1.0}
@@ -161,18 +162,22 @@ class PairDataset(Dataset):
         cfg_data: a :class:`~effiscene.train.config.DataConfig` (size, augmentation).
         train: augment (True) or only resize (False).
         seed: base seed of the augmentation.
+        teacher: a :class:`~effiscene.train.teacher.TeacherCache`: training samples then also
+            hold ``teacher_fw`` / ``teacher_bw`` ``(2, H, W)``, its flows under the same crop.
 
     ``ds[key]`` with ``key`` an int ``i`` or ``(i, epoch)``; the augmentation
     of position ``i`` in ``epoch`` is drawn from ``default_rng([seed, epoch, i])``.
     """
 
-    def __init__(self, base: Any, indices: Sequence[int], cfg_data: Any, train: bool = True, seed: int = 0) -> None:
+    def __init__(self, base: Any, indices: Sequence[int], cfg_data: Any, train: bool = True, seed: int = 0,
+                 teacher: Any = None) -> None:
         self.base = base
         self.indices = list(indices)
         self.cfg = cfg_data
         self.size = (int(cfg_data.size[0]), int(cfg_data.size[1]))
         self.train = train
         self.seed = int(seed)
+        self.teacher = teacher
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -185,7 +190,13 @@ class PairDataset(Dataset):
             rng = np.random.default_rng([self.seed, epoch, i])
             aug = augment_params(rng, self.cfg, sample.hw, self.size)
         imgs, K = prepare_sample(sample, self.size, aug)
-        return sample_tensors(imgs, K, sample.baseline, self.indices[i])
+        out = sample_tensors(imgs, K, sample.baseline, self.indices[i])
+        if self.teacher is not None and aug is not None:
+            if tuple(aug["resize"]) != self.teacher.canvas:
+                raise InputError(self.teacher.path, f"canvas {self.teacher.canvas} is not this run's {tuple(aug['resize'])}")
+            fw, bw = self.teacher.crop(self.indices[i], *aug["crop"], *self.size)
+            out["teacher_fw"], out["teacher_bw"] = torch.from_numpy(fw), torch.from_numpy(bw)
+        return out
 
 
 class EpochSampler(DistributedSampler):

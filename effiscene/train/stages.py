@@ -168,7 +168,7 @@ class StageModel(nn.Module):
         self.pose = nets.get("pose")
         self.energy = Energy(config.loss.weights())
         # the frozen teacher of L_t, kept out of the module tree: not trained, not checkpointed
-        self.__dict__["_teacher"] = self._load_teacher(config.loss)
+        self.__dict__["_teacher"] = self._load_teacher(config)
         #: optimiser steps done so far (set by the trainer; switches the occlusion mask on)
         self.step = 0
         self.trainable = trainable_names(self.stage, config.model.pose)
@@ -207,8 +207,10 @@ class StageModel(nn.Module):
         return self
 
     @staticmethod
-    def _load_teacher(loss_cfg: Any) -> nn.Module | None:
-        if not float(getattr(loss_cfg, "lambda_t", 0.0)):
+    def _load_teacher(config: Any) -> nn.Module | None:
+        """The live teacher FlowCNN, or None: no L_t, or its flows come with the batch (``data.teacher_cache``)."""
+        loss_cfg = config.loss
+        if not float(getattr(loss_cfg, "lambda_t", 0.0)) or getattr(config.data, "teacher_cache", ""):
             return None
         from effiscene.train.checkpoint import load_nets
 
@@ -302,7 +304,9 @@ class StageModel(nn.Module):
             occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc, scales=lc.photo_scales,
         )
         noc = out.pop("noc")
-        if self._teacher is not None:
+        if "teacher_fw" in b:  # cached teacher flows (effiscene.train.teacher)
+            out["L_t"] = distillation_loss(fw_l, bw_l, b["teacher_fw"], b["teacher_bw"], gamma=gamma)
+        elif self._teacher is not None:
             out["L_t"] = distillation_loss(fw_l, bw_l, *self.teacher_flows(b["img1"], b["img2"]), gamma=gamma)
         if not lc.lambda_d and self.pose is None:  # FlowCNN alone: skip the depth net
             return out

@@ -151,6 +151,7 @@ def train(
     on_step: StepCallback | None = None,
     on_val: Callable[[dict[str, Any]], None] | None = None,
     dist_info: DistInfo | None = None,
+    progress: Any = None,
 ) -> TrainResult:
     """Train ``config.stage`` into ``out_dir`` (module docstring); returns a :class:`TrainResult`.
 
@@ -161,6 +162,8 @@ def train(
         on_step: rank-0 callback ``(step, total, logged values or None)`` after every step.
         on_val: rank-0 callback with each validation result.
         dist_info: an already initialised :class:`DistInfo` (default: from the environment).
+        progress: where building a teacher cache (``data.teacher_cache``) reports
+            (:mod:`effiscene.progress`).
     """
     config.validate()
     if not config.data.root:
@@ -168,7 +171,7 @@ def train(
     out = Path(out_dir)
     info = dist_info or init_distributed(config.device)
     try:
-        return _train(config, out, resume, on_step, on_val, info)
+        return _train(config, out, resume, on_step, on_val, info, progress)
     finally:
         if dist_info is None:
             cleanup(info)
@@ -195,7 +198,7 @@ def check_train_size(config: TrainConfig) -> None:
         )
 
 
-def _train(config, out: Path, resume: bool, on_step, on_val, info: DistInfo) -> TrainResult:
+def _train(config, out: Path, resume: bool, on_step, on_val, info: DistInfo, teacher_progress: Any = None) -> TrainResult:
     check_train_size(config)
     if config.threads > 0:
         torch.set_num_threads(config.threads)
@@ -234,7 +237,18 @@ def _train(config, out: Path, resume: bool, on_step, on_val, info: DistInfo) -> 
 
     base = open_dataset(config.data.root, config.data.format, load_gt=False)
     train_idx, val_idx = split_indices(len(base), config.data.val_count)
-    ds = PairDataset(base, train_idx, config.data, train=True, seed=config.seed)
+    teacher = None
+    if config.loss.lambda_t > 0 and config.data.teacher_cache:
+        from effiscene.train.teacher import crop_canvas, ensure_teacher_cache
+
+        canvas = crop_canvas(config.data.size, config.data.crop_scale)
+        if info.is_main:  # built once, by the main process; the others open it after the barrier
+            ensure_teacher_cache(config.data.teacher_cache, config.loss.teacher, base, train_idx, canvas,
+                                 config.data.root, progress=teacher_progress)
+        barrier(info)
+        teacher = ensure_teacher_cache(config.data.teacher_cache, config.loss.teacher, base, train_idx, canvas,
+                                       config.data.root)
+    ds = PairDataset(base, train_idx, config.data, train=True, seed=config.seed, teacher=teacher)
     sampler = EpochSampler(ds, num_replicas=info.world_size, rank=info.rank, seed=config.seed)
     batch = config.data.batch
     per_epoch = sampler.num_samples // batch

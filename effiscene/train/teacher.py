@@ -1,0 +1,143 @@
+"""The teacher's flows of L_t, computed once per training pair instead of at every step.
+
+Running the teacher FlowCNN (RAFT-small, 12 iterations) on every batch cost more than
+the rest of a FastFlowCNN training step (0.33 instead of 0.75 steps/s at 128×416,
+batch 4, 2 threads). Its flows do not depend on the photometric augmentation, and the
+geometric one is a crop of a fixed canvas: every training sample is resized to
+``crop_canvas(size, crop_scale)`` and cropped at a random offset
+(:func:`effiscene.train.dataset.augment_params`). So the teacher runs once per pair on
+the clean frames resized to that canvas, and a sample's teacher flows are the same
+crop of the canvas flows (a crop does not change flow values).
+
+Cache layout (a folder): ``flows.npy`` ``(N, 4, Hc, Wc)`` float16 — forward (t → t+1)
+and backward flow of each training pair, in canvas pixels — and ``meta.json``: the
+format, the teacher file and its sha256, the data root, the canvas and the dataset
+indices of the N rows. A cache whose meta does not match the run is refused
+(delete it to rebuild). :func:`ensure_teacher_cache` builds it atomically (a
+temporary folder renamed at the end).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from effiscene.errors import InputError
+from effiscene.progress import reporter
+
+__all__ = ["CACHE_FORMAT", "crop_canvas", "TeacherCache", "ensure_teacher_cache"]
+
+CACHE_FORMAT = 1
+
+
+def crop_canvas(size: Sequence[int], crop_scale: float) -> tuple[int, int]:
+    """``(Hc, Wc)`` every training sample of ``size = (H, W)`` is resized to before its random crop."""
+    H, W = int(size[0]), int(size[1])
+    s = float(crop_scale)
+    return max(H, int(round(H * s))), max(W, int(round(W * s)))
+
+
+def _sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class TeacherCache:
+    """A built cache (see the module docstring); ``crop(index, oy, ox, H, W) -> (fw, bw)``, each ``(2, H, W)`` float32."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        try:
+            self.meta = json.loads((self.path / "meta.json").read_text())
+            self.flows = np.load(self.path / "flows.npy", mmap_mode="r")
+        except (OSError, ValueError) as exc:
+            raise InputError(self.path, f"not a teacher cache ({exc})") from None
+        self.canvas = tuple(int(v) for v in self.meta["canvas"])
+        self.row = {int(i): r for r, i in enumerate(self.meta["indices"])}
+        if self.flows.shape != (len(self.row), 4, *self.canvas):
+            raise InputError(self.path, f"flows.npy has shape {self.flows.shape}, meta.json says "
+                             f"{(len(self.row), 4, *self.canvas)}")
+
+    def crop(self, index: int, oy: int, ox: int, H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+        if int(index) not in self.row:
+            raise InputError(self.path, f"has no teacher flows for pair {index}")
+        f = np.asarray(self.flows[self.row[int(index)], :, oy : oy + H, ox : ox + W], dtype=np.float32)
+        return f[:2], f[2:]
+
+
+def _expected_meta(teacher: Path, root: str, canvas: tuple[int, int], indices: Sequence[int]) -> dict[str, Any]:
+    return {"format": CACHE_FORMAT, "teacher": str(teacher), "teacher_sha256": _sha256(teacher),
+            "data_root": str(Path(root).resolve()), "canvas": list(canvas), "indices": [int(i) for i in indices]}
+
+
+def ensure_teacher_cache(
+    path: str | os.PathLike[str],
+    teacher: str | os.PathLike[str],
+    base: Any,
+    indices: Sequence[int],
+    canvas: tuple[int, int],
+    data_root: str,
+    *,
+    batch: int = 4,
+    progress: Any = None,
+) -> TeacherCache:
+    """Open the cache at ``path``, building it first when it does not exist.
+
+    Args:
+        path: the cache folder.
+        teacher: checkpoint (or ``weights.pt``) whose FlowCNN is the teacher.
+        base: the dataset reader; indices: its pairs to cache (the training split).
+        canvas: :func:`crop_canvas` of the run; data_root: the dataset folder (recorded).
+        batch: pairs per teacher call; progress: see :mod:`effiscene.progress`.
+
+    Raises:
+        InputError: an existing cache was made for another teacher, data, canvas or split.
+    """
+    from effiscene.data.transforms import resize_image
+    from effiscene.nn.common import pad_to, unpad
+    from effiscene.train.checkpoint import load_nets
+
+    path, teacher = Path(path), Path(teacher)
+    want = _expected_meta(teacher, data_root, canvas, indices)
+    if path.exists():
+        cache = TeacherCache(path)
+        diff = [k for k in want if cache.meta.get(k) != want[k]]
+        if diff:
+            raise InputError(path, f"teacher cache made for another {', '.join(diff)}; delete it to rebuild")
+        return cache
+    net = load_nets(teacher, require=("flow",))["flow"].eval()
+    div = int(getattr(net, "size_divisor", 8))
+    tmp = path.with_name(path.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    flows = np.lib.format.open_memmap(tmp / "flows.npy", mode="w+", dtype=np.float16, shape=(len(indices), 4, *canvas))
+    report = reporter(progress, "teacher flows", len(indices))
+    t = lambda im: torch.from_numpy(np.ascontiguousarray(resize_image(im, canvas).transpose(2, 0, 1), dtype=np.float32))
+    with torch.inference_mode():
+        for start in range(0, len(indices), batch):
+            chunk = [base[int(i)] for i in indices[start : start + batch]]
+            a = torch.stack([t(s.left_t) for s in chunk])
+            b = torch.stack([t(s.left_t1) for s in chunk])
+            x1, pad = pad_to(torch.cat([a, b]), div)
+            x2, _ = pad_to(torch.cat([b, a]), div)
+            f = unpad(net(x1, x2), pad).numpy()
+            n = len(chunk)
+            flows[start : start + n, :2] = f[:n]
+            flows[start : start + n, 2:] = f[n:]
+            report(start + n, len(indices), chunk[-1].name)
+    flows.flush()
+    del flows
+    (tmp / "meta.json").write_text(json.dumps(want, indent=1))
+    os.replace(tmp, path)
+    return TeacherCache(path)
