@@ -299,11 +299,14 @@ class StageModel(nn.Module):
             )
         fw, bw = self._flows_train(b["img1"], b["img2"])
         fw_l, bw_l, gamma = self.sequence_loss_inputs(fw, bw)
-        out = flow_losses(
-            b["img1"], b["img2"], fw_l, bw_l, lambda_rho=lc.lambda_rho, gamma=gamma, smooth_beta=lc.smooth_beta, census=lc.census,
-            occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc, scales=lc.photo_scales,
-        )
-        noc = out.pop("noc")
+        if lc.lambda_f or lc.lambda_s:
+            out = flow_losses(
+                b["img1"], b["img2"], fw_l, bw_l, lambda_rho=lc.lambda_rho, gamma=gamma, smooth_beta=lc.smooth_beta,
+                census=lc.census, occlusion=self._occ_kw()["occlusion"], min_noc=lc.min_noc, scales=lc.photo_scales,
+            )
+            noc = out.pop("noc")
+        else:  # distillation alone: the photometric terms (most of a step's cost) are not computed
+            out, noc = {}, noc_mask(fw[-1], bw[-1], **self._occ_kw())
         if "teacher_fw" in b:  # cached teacher flows (effiscene.train.teacher)
             out["L_t"] = distillation_loss(fw_l, bw_l, b["teacher_fw"], b["teacher_bw"], gamma=gamma)
         elif self._teacher is not None:
