@@ -705,3 +705,52 @@ def test_teacher_cache_gives_the_teachers_flows_under_each_crop(scenes, tmp_path
     assert [r["step"] for r in rows] == [1, 2] and all(np.isfinite(r["L_t"]) and r["loss"] == r["L_t"] for r in rows)
     assert TeacherCache(tmp_path / "run_cache").meta["indices"] == list(range(len(base)))
     assert StageModel(cfg)._teacher is None and res is not None
+
+
+def test_posenet_learns_the_pipelines_pnp_poses(scenes, models_dir, tmp_path):
+    """L_p: pose targets are the runtime's PnP poses of each training pair (computed once);
+    a stage-1 run with λp alone trains PoseNet and nothing else."""
+    from effiscene.geometry.pose import from_rt
+    from effiscene.nn import pose_vec_to_mat
+    from effiscene.runtime.pipeline import Pipeline
+    from effiscene.train.teacher import PoseTargets, ensure_pose_targets, pose6_from_matrix
+
+    rot = np.array([[0.9950042, 0.0, 0.0998334], [0.0, 1.0, 0.0], [-0.0998334, 0.0, 0.9950042]])  # 0.1 rad about y
+    T = from_rt(rot, np.array([0.2, -0.1, 1.5]))
+    p6 = pose6_from_matrix(T)
+    np.testing.assert_allclose(p6, [0.0, 0.1, 0.0, 0.2, -0.1, 1.5], atol=1e-6)
+    np.testing.assert_allclose(pose_vec_to_mat(torch.from_numpy(p6)[None])[0].numpy(), T, atol=1e-6)
+
+    base = open_dataset(scenes)
+    targets = ensure_pose_targets(tmp_path / "poses", models_dir, base, [1, 4], str(scenes), threads=1)
+    want = Pipeline.from_dir(models_dir, threads=1)(base[4].left_t, base[4].left_t1, base[4].right_t, base[4].K,
+                                                     base[4].baseline)
+    got, ok = targets.get(4)
+    np.testing.assert_allclose(got, pose6_from_matrix(want.T_t1_t), atol=1e-6)
+    assert ok == want.pose_valid
+    with pytest.raises(InputError, match="indices"):
+        ensure_pose_targets(tmp_path / "poses", models_dir, base, [1, 2], str(scenes))
+    with pytest.raises(InputError, match="model.pose"):
+        tiny_config(1, scenes, loss__lambda_p=1.0, loss__pose_teacher=str(models_dir),
+                    data__pose_targets=str(tmp_path / "p"))
+
+    cfg = default_config(1, pose="posenet")
+    cfg.data.root, cfg.data.size, cfg.data.batch, cfg.data.workers = str(scenes), list(SIZE), 2, 0
+    cfg.model.flow_iters, cfg.log_every, cfg.val_every, cfg.ckpt_every, cfg.threads, cfg.steps = 1, 1, 0, 0, 1, 2
+    for k in ("lambda_f", "lambda_s", "lambda_d", "lambda_r"):
+        setattr(cfg.loss, k, 0.0)
+    cfg.loss.lambda_p, cfg.loss.pose_teacher, cfg.data.pose_targets = 1.0, str(models_dir), str(tmp_path / "run_poses")
+    cfg.validate()
+    model = StageModel(cfg)
+    ds = PairDataset(base, [1, 4], cfg.data, train=True, seed=0, poses=targets)
+    batch = default_collate([ds[(0, 0)], ds[(1, 0)]])
+    batch.pop("index")
+    out = model(batch)
+    assert set(out) == {"L_p", "loss"} and float(out["L_p"].detach()) > 0
+    out["loss"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.pose.parameters())
+    assert all(p.grad is None for n in ("flow", "depth", "rfm") for p in getattr(model, n).parameters())
+    train(cfg, tmp_path / "run")
+    rows = read_log(tmp_path / "run" / "log.jsonl")
+    assert [r["step"] for r in rows] == [1, 2] and all(np.isfinite(r["L_p"]) for r in rows)
+    assert isinstance(PoseTargets(tmp_path / "run_poses"), PoseTargets)

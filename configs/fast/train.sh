@@ -1,13 +1,28 @@
 #!/usr/bin/env bash
-# The FastFlowCNN training rounds (issue 13). Resumes: rerun after an interruption and it
-# continues from runs/fast_r1/last.ckpt. STEPS sets the run's total steps.
+# The FastFlowCNN training rounds (issue 13; models/README.md has their figures). Each run
+# resumes: rerun after an interruption and it continues from its last.ckpt. STEPS* set the
+# runs' total steps.
+#   Round 1 (runs/fast_r1): photometric losses alone, from scratch (barely learned; kept for the record).
+#   Round 2 (runs/fast_d2): distillation of the shipped RAFT-small FlowCNN alone (L_t), from
+#            scratch; the teacher's flows are computed once into runs/teacher_raft_128x416 on the
+#            first start (about 15 min here). The candidate is the mean of the last five checkpoints.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
-STEPS=${STEPS:-6000}
+STEPS1=${STEPS1:-0}; STEPS2=${STEPS2:-20000}
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
-if [ -f runs/fast_r1/last.ckpt ]; then
-  effiscene train --stage 1 --data data/synth_train --out runs/fast_r1 --steps "$STEPS" --resume
-else
-  effiscene train --stage 1 --data data/synth_train --config configs/fast/stage1_r1.toml --out runs/fast_r1 --steps "$STEPS"
-fi
+
+run() {  # run CONFIG OUT STEPS
+  local cfg=$1 out=$2 steps=$3
+  [ "$steps" -gt 0 ] || return 0
+  if [ -f "$out/last.ckpt" ]; then
+    effiscene train --stage 1 --data data/synth_train --out "$out" --steps "$steps" --resume
+  else
+    effiscene train --stage 1 --data data/synth_train --config "$cfg" --out "$out" --steps "$steps"
+  fi
+}
+run configs/fast/stage1_r1.toml      runs/fast_r1 "$STEPS1"
+run configs/fast/stage1_distill.toml runs/fast_d2 "$STEPS2"
+mapfile -t last5 < <(ls runs/fast_d2/step_*.ckpt | tail -5)
+effiscene ckpt average runs/fast_d2_avg.ckpt flow "${last5[@]}"
+python benchmarks/make_fast_models.py runs/fast_models --ckpt runs/fast_d2_avg.ckpt --int8 --calib-data data/synth_train

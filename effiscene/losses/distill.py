@@ -1,4 +1,6 @@
-"""L_t: distillation of a frozen teacher's flow into FlowCNN (no ground truth involved).
+"""L_t and L_p: distillation of a frozen teacher's flow into FlowCNN, of the PnP pose into PoseNet.
+
+No ground truth is involved in either: the teachers were trained, or computed, without it.
 
 The teacher is another FlowCNN trained without ground truth (for the CPU-shaped
 FastFlowCNN: the shipped RAFT-small FlowCNN). It sees the same augmented batch,
@@ -25,7 +27,7 @@ from effiscene.geometry.torch_ops import fb_consistency
 from effiscene.losses.flow import sequence_weights
 from effiscene.losses.photometric import masked_mean
 
-__all__ = ["DISTILL_EPS", "DISTILL_Q", "teacher_masks", "distillation_loss"]
+__all__ = ["DISTILL_EPS", "DISTILL_Q", "POSE_ROT_WEIGHT", "teacher_masks", "distillation_loss", "pose_distillation_loss"]
 
 #: ε and q of the robust distance (‖d‖₁ + ε)^q (SMURF's self-supervision loss).
 DISTILL_EPS = 0.01
@@ -61,3 +63,24 @@ def distillation_loss(
         d_bw = ((bw - t_bw).abs().sum(1, keepdim=True) + DISTILL_EPS) ** DISTILL_Q
         total = total + w * 0.5 * (masked_mean(d_fw, m_fw) + masked_mean(d_bw, m_bw))
     return total
+
+
+#: Weight of the rotation (radians) against the translation (metres) in L_p: a street
+#: frame turns by about 0.01–0.05 rad while it moves by about 0.5–1.5 m.
+POSE_ROT_WEIGHT = 10.0
+
+
+def pose_distillation_loss(pred6: torch.Tensor, target6: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """L_p: ``mean_valid(w_r·‖r − r*‖₁ + ‖t − t*‖₁)`` of PoseNet's ``(B, 6)`` output against pose targets.
+
+    ``target6`` ``(B, 6)``: ``(rx, ry, rz, tx, ty, tz)`` of the pipeline's PnP pose
+    (:func:`effiscene.train.teacher.ensure_pose_targets`; no ground truth); ``valid``
+    ``(B,)``: which targets exist (PnP can fail); ``w_r`` = :data:`POSE_ROT_WEIGHT`.
+    Returns a scalar (0 when no target is valid).
+    """
+    if pred6.dim() != 2 or pred6.shape[1] != 6 or target6.shape != pred6.shape:
+        raise ValueError(f"pred6 and target6 must be (B, 6) alike, got {tuple(pred6.shape)}, {tuple(target6.shape)}")
+    d = (pred6 - target6.detach()).abs()
+    per = POSE_ROT_WEIGHT * d[:, :3].sum(1) + d[:, 3:].sum(1)
+    w = torch.ones_like(per) if valid is None else valid.to(per.dtype)
+    return (per * w).sum() / w.sum().clamp(min=1.0)

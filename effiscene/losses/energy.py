@@ -3,8 +3,9 @@
 Six terms, named as in the logs: ``L_f`` (flow photometric), ``L_s`` (flow
 smoothness), ``L_d`` (stereo depth), ``L_r`` (rigid / fused photometric),
 ``L_bnd`` (boundary), ``L_unc`` (uncover); and one of ours beside the paper's,
-``L_t`` (distillation of a frozen teacher FlowCNN, :mod:`effiscene.losses.distill`;
-0 in every stage by default). Paper §4.1 defaults:
+``L_t`` (distillation of a frozen teacher FlowCNN) and ``L_p`` (PoseNet regressing
+the pipeline's PnP pose), both :mod:`effiscene.losses.distill` and 0 in every stage
+by default. Paper §4.1 defaults:
 
 =====  =========================================  ======================
 stage  trains                                     non-zero λ
@@ -24,7 +25,7 @@ import torch
 
 __all__ = ["TERMS", "LossWeights", "STAGE_WEIGHTS", "Energy"]
 
-TERMS = ("L_f", "L_s", "L_d", "L_r", "L_bnd", "L_unc", "L_t")
+TERMS = ("L_f", "L_s", "L_d", "L_r", "L_bnd", "L_unc", "L_t", "L_p")
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,7 @@ class LossWeights:
     lambda_bnd: float = 0.0
     lambda_unc: float = 0.0
     lambda_t: float = 0.0
+    lambda_p: float = 0.0
 
     def weight(self, term: str) -> float:
         """λ of term ``"L_x"``."""

@@ -227,6 +227,8 @@ class LossConfig:
     still weighted γ^(n−1−i) — the loss is most of a CPU training step.
     ``lambda_t`` / ``teacher``: weight of L_t (:mod:`effiscene.losses.distill`) and the
     checkpoint (or ``weights.pt``) whose FlowCNN, frozen, is the teacher; stage 1 only.
+    ``lambda_p`` / ``pose_teacher``: weight of L_p (PoseNet against the PnP poses of the
+    models folder ``pose_teacher``, computed once into ``data.pose_targets``).
     """
 
     lambda_f: float = 0.0
@@ -237,6 +239,8 @@ class LossConfig:
     lambda_unc: float = 0.0
     lambda_t: float = 0.0
     teacher: str = ""
+    lambda_p: float = 0.0
+    pose_teacher: str = ""
     lambda_rho: float = 0.003
     census: bool = False
     gamma: float = 0.8
@@ -295,6 +299,7 @@ class DataConfig:
     workers: int = 2
     val_count: int = 0
     teacher_cache: str = ""
+    pose_targets: str = ""
     crop_scale: float = 1.1
     photometric: bool = True
     brightness: float = 0.2
@@ -362,6 +367,10 @@ class TrainConfig:
             bad("loss.teacher", "loss.lambda_t > 0 needs loss.teacher (a checkpoint with a FlowCNN), and a teacher needs lambda_t > 0")
         if self.loss.lambda_t > 0 and self.stage != 1:
             bad("loss.lambda_t", f"distillation is a stage-1 term, got stage {self.stage}")
+        if self.loss.lambda_p > 0 and not (self.loss.pose_teacher and self.data.pose_targets):
+            bad("loss.pose_teacher", "loss.lambda_p > 0 needs loss.pose_teacher (a models folder) and data.pose_targets")
+        if self.loss.lambda_p > 0 and self.model.pose != "posenet":
+            bad("loss.lambda_p", "L_p trains PoseNet: set model.pose = \"posenet\"")
         if self.loss.teacher and not Path(self.loss.teacher).is_file():
             bad("loss.teacher", f"{self.loss.teacher}: no such checkpoint")
         if self.optim.lr <= 0 or not math.isfinite(self.optim.lr):

@@ -164,13 +164,15 @@ class PairDataset(Dataset):
         seed: base seed of the augmentation.
         teacher: a :class:`~effiscene.train.teacher.TeacherCache`: training samples then also
             hold ``teacher_fw`` / ``teacher_bw`` ``(2, H, W)``, its flows under the same crop.
+        poses: :class:`~effiscene.train.teacher.PoseTargets`: samples then also hold
+            ``teacher_pose`` ``(6,)`` and ``teacher_pose_valid`` (bool).
 
     ``ds[key]`` with ``key`` an int ``i`` or ``(i, epoch)``; the augmentation
     of position ``i`` in ``epoch`` is drawn from ``default_rng([seed, epoch, i])``.
     """
 
     def __init__(self, base: Any, indices: Sequence[int], cfg_data: Any, train: bool = True, seed: int = 0,
-                 teacher: Any = None) -> None:
+                 teacher: Any = None, poses: Any = None) -> None:
         self.base = base
         self.indices = list(indices)
         self.cfg = cfg_data
@@ -178,6 +180,7 @@ class PairDataset(Dataset):
         self.train = train
         self.seed = int(seed)
         self.teacher = teacher
+        self.poses = poses
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -196,6 +199,9 @@ class PairDataset(Dataset):
                 raise InputError(self.teacher.path, f"canvas {self.teacher.canvas} is not this run's {tuple(aug['resize'])}")
             fw, bw = self.teacher.crop(self.indices[i], *aug["crop"], *self.size)
             out["teacher_fw"], out["teacher_bw"] = torch.from_numpy(fw), torch.from_numpy(bw)
+        if self.poses is not None:
+            p6, ok = self.poses.get(self.indices[i])
+            out["teacher_pose"], out["teacher_pose_valid"] = torch.from_numpy(p6), torch.tensor(ok)
         return out
 
 

@@ -16,7 +16,9 @@ Stages (paper §4.1; weights from the config, defaults in
    forward-backward occlusion check. With ``pose="posenet"`` PoseNet is
    trained here too with the rigid photometric term (M_R ≡ 1). With
    ``loss.lambda_t > 0`` the flow net also learns from a frozen teacher
-   FlowCNN's flows on the same batch (``L_t``, :mod:`effiscene.losses.distill`).
+   FlowCNN's flows on the same batch (``L_t``, :mod:`effiscene.losses.distill`);
+   with ``loss.lambda_p > 0`` and every other λ 0, PoseNet alone learns the
+   pipeline's PnP poses (``L_p``).
 2. **RfM only**: F^o (both ways, final iteration) and the disparity come
    from the frozen networks under ``no_grad``; the pose from PnP-RANSAC on
    the detached F^o and D (:func:`pnp_poses`; not differentiated, as in the
@@ -51,6 +53,7 @@ from effiscene.losses import (
     depth_losses,
     distillation_loss,
     flow_losses,
+    pose_distillation_loss,
     noc_mask,
     rigid_photometric_loss,
     uncover_loss,
@@ -291,6 +294,9 @@ class StageModel(nn.Module):
 
     def _stage1(self, b: dict[str, Tensor]) -> dict[str, Tensor]:
         lc = self.loss_cfg
+        if self.pose is not None and not (lc.lambda_f or lc.lambda_s or lc.lambda_t or lc.lambda_d or lc.lambda_r):
+            # PoseNet alone, against the pipeline's PnP poses (L_p): no other network runs
+            return {"L_p": pose_distillation_loss(self.pose(b["img1"], b["img2"]), b["teacher_pose"], b["teacher_pose_valid"])}
         if not (lc.lambda_f or lc.lambda_s or lc.lambda_t) and self.pose is None:  # DepthCNN alone: skip the flow net
             disp_l, disp_r = self._disp_both(b["img1"], b["right"])
             return depth_losses(

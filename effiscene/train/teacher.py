@@ -1,5 +1,6 @@
-"""The teacher's flows of L_t, computed once per training pair instead of at every step.
+"""Targets computed once per training pair: the teacher's flows of L_t and PoseNet's poses of L_p.
 
+**Teacher flows.**
 Running the teacher FlowCNN (RAFT-small, 12 iterations) on every batch cost more than
 the rest of a FastFlowCNN training step (0.33 instead of 0.75 steps/s at 128×416,
 batch 4, 2 threads). Its flows do not depend on the photometric augmentation, and the
@@ -15,6 +16,10 @@ format, the teacher file and its sha256, the data root, the canvas and the datas
 indices of the N rows. A cache whose meta does not match the run is refused
 (delete it to rebuild). :func:`ensure_teacher_cache` builds it atomically (a
 temporary folder renamed at the end).
+
+**Pose targets** (:func:`ensure_pose_targets`): the runtime's PnP pose of each training
+pair with the shipped networks, what PoseNet learns to regress (L_p,
+:func:`effiscene.losses.distill.pose_distillation_loss`).
 """
 
 from __future__ import annotations
@@ -33,7 +38,10 @@ import torch
 from effiscene.errors import InputError
 from effiscene.progress import reporter
 
-__all__ = ["CACHE_FORMAT", "crop_canvas", "TeacherCache", "ensure_teacher_cache"]
+__all__ = [
+    "CACHE_FORMAT", "crop_canvas", "TeacherCache", "ensure_teacher_cache",
+    "POSE_FORMAT", "pose6_from_matrix", "PoseTargets", "ensure_pose_targets",
+]
 
 CACHE_FORMAT = 1
 
@@ -141,3 +149,87 @@ def ensure_teacher_cache(
     (tmp / "meta.json").write_text(json.dumps(want, indent=1))
     os.replace(tmp, path)
     return TeacherCache(path)
+
+
+# ----------------------------------------------------------------------------- pose targets
+
+POSE_FORMAT = 1
+
+
+def pose6_from_matrix(T: np.ndarray) -> np.ndarray:
+    """``(4, 4)`` ``T_t1_t`` → ``(6,)`` float32 ``(rx, ry, rz, tx, ty, tz)`` (axis-angle, metres): PoseNet's output form."""
+    import cv2
+
+    rvec, _ = cv2.Rodrigues(np.asarray(T, dtype=np.float64)[:3, :3])
+    return np.concatenate([rvec.reshape(3), np.asarray(T, dtype=np.float64)[:3, 3]]).astype(np.float32)
+
+
+class PoseTargets:
+    """Built pose targets: ``get(index) -> (pose6 (6,) float32, valid bool)``; see :func:`ensure_pose_targets`."""
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self.path = Path(path)
+        try:
+            self.meta = json.loads((self.path / "meta.json").read_text())
+            data = np.load(self.path / "poses.npz")
+            self.pose6, self.valid = data["pose6"], data["valid"]
+        except (OSError, ValueError, KeyError) as exc:
+            raise InputError(self.path, f"not a pose-target folder ({exc})") from None
+        self.row = {int(i): r for r, i in enumerate(self.meta["indices"])}
+        if self.pose6.shape != (len(self.row), 6) or self.valid.shape != (len(self.row),):
+            raise InputError(self.path, f"poses.npz holds {self.pose6.shape} / {self.valid.shape}, meta.json {len(self.row)} pairs")
+
+    def get(self, index: int) -> tuple[np.ndarray, bool]:
+        if int(index) not in self.row:
+            raise InputError(self.path, f"has no pose target for pair {index}")
+        r = self.row[int(index)]
+        return self.pose6[r].astype(np.float32), bool(self.valid[r])
+
+
+def ensure_pose_targets(
+    path: str | os.PathLike[str],
+    models_dir: str | os.PathLike[str],
+    base: Any,
+    indices: Sequence[int],
+    data_root: str,
+    *,
+    threads: int | None = None,
+    progress: Any = None,
+) -> PoseTargets:
+    """Open the pose targets at ``path``, computing them first when the folder does not exist.
+
+    The targets of PoseNet's L_p: the runtime pipeline of ``models_dir`` (its networks
+    at their default working size, PnP-RANSAC + LM on F^o and the depth; no ground
+    truth) run on every training pair's clean frames; ``valid`` is the pipeline's
+    ``pose_valid``. A crop or resize does not change the camera motion, so every
+    augmented sample of a pair shares its target. ``meta.json`` records the models'
+    sha256, the data root and the indices; a folder made for others is refused.
+    """
+    from effiscene.runtime.pipeline import Pipeline
+
+    path, models_dir = Path(path), Path(models_dir)
+    files = sorted(p for p in models_dir.glob("*.onnx") if ".int8." not in p.name and p.stem != "pose")
+    want = {"format": POSE_FORMAT, "models": {p.name: _sha256(p) for p in files},
+            "data_root": str(Path(data_root).resolve()), "indices": [int(i) for i in indices]}
+    if path.exists():
+        targets = PoseTargets(path)
+        diff = [k for k in want if targets.meta.get(k) != want[k]]
+        if diff:
+            raise InputError(path, f"pose targets made for another {', '.join(diff)}; delete the folder to rebuild")
+        return targets
+    pipe = Pipeline.from_dir(models_dir, threads=threads)
+    pose6 = np.zeros((len(indices), 6), np.float32)
+    valid = np.zeros(len(indices), bool)
+    report = reporter(progress, "pose targets", len(indices))
+    for r, i in enumerate(indices):
+        s = base[int(i)]
+        res = pipe(s.left_t, s.left_t1, s.right_t, s.K, s.baseline)
+        pose6[r], valid[r] = pose6_from_matrix(res.T_t1_t), bool(res.pose_valid) and np.all(np.isfinite(res.T_t1_t))
+        report(r + 1, len(indices), s.name)
+    tmp = path.with_name(path.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    np.savez(tmp / "poses.npz", pose6=pose6, valid=valid)
+    (tmp / "meta.json").write_text(json.dumps(want, indent=1))
+    os.replace(tmp, path)
+    return PoseTargets(path)

@@ -248,7 +248,16 @@ def _train(config, out: Path, resume: bool, on_step, on_val, info: DistInfo, tea
         barrier(info)
         teacher = ensure_teacher_cache(config.data.teacher_cache, config.loss.teacher, base, train_idx, canvas,
                                        config.data.root)
-    ds = PairDataset(base, train_idx, config.data, train=True, seed=config.seed, teacher=teacher)
+    poses = None
+    if config.loss.lambda_p > 0:
+        from effiscene.train.teacher import ensure_pose_targets
+
+        args = (config.data.pose_targets, config.loss.pose_teacher, base, train_idx, config.data.root)
+        if info.is_main:
+            ensure_pose_targets(*args, threads=config.threads or None, progress=teacher_progress)
+        barrier(info)
+        poses = ensure_pose_targets(*args)
+    ds = PairDataset(base, train_idx, config.data, train=True, seed=config.seed, teacher=teacher, poses=poses)
     sampler = EpochSampler(ds, num_replicas=info.world_size, rank=info.rank, seed=config.seed)
     batch = config.data.batch
     per_epoch = sampler.num_samples // batch
