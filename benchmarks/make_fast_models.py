@@ -6,7 +6,8 @@ against the shipped RAFT-small one in the same run:
     python benchmarks/make_fast_models.py /tmp/fast_models --int8
     effiscene bench --fps --flow-models /tmp/fast_models --working-size model,256x832
 
-``--ckpt`` exports a trained checkpoint whose ``model.flow_kind`` is ``"fast"``.
+``--ckpt`` exports a trained checkpoint whose ``model.flow_kind`` is ``"fast"`` (its DepthCNN
+and RfM, untrained in a flow-only run, are replaced by the shipped files as below).
 Without it, a freshly initialised fast FlowCNN (fixed seed) is merged
 (``effiscene ckpt merge``) into the shipped checkpoint (``models/weights.pt``),
 so the folder holds an untrained flow net with the shipped depth and RfM
@@ -82,7 +83,9 @@ def main(argv: list[str] | None = None) -> int:
         rc = subprocess.call(cmd)
         if rc:
             return rc
-    if args.ckpt is None and not args.keep_exported_depth:
+    # a flow-only run (the FastFlowCNN rounds) leaves its DepthCNN and RfM untrained: the shipped
+    # ones go in, so the folder differs from models/ in its flow network alone
+    if not args.keep_exported_depth:
         for name in SHIPPED_COPIES:
             src, dst = SHIPPED / name, out / name
             if src.is_file() and (dst.is_file() or not name.endswith(".int8.onnx") or args.int8):

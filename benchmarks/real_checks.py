@@ -48,7 +48,8 @@ def _pipelines(models: Path, threads: int, size: str) -> dict:
     ws = None if size == "default" else parse_hw(size)
     out: dict = {}
     try:
-        out["learned"] = Pipeline.from_dir(models, threads=threads, working_size=ws)
+        # both networks at --size (DepthCNN too, not at its training size): the columns are per size
+        out["learned"] = Pipeline.from_dir(models, threads=threads, working_size=ws, depth_working_size="same")
     except Exception as exc:  # noqa: BLE001 - report and go on with the peers
         print(f"note: no learned models ({exc}); only the OpenCV and zero rows", file=sys.stderr)
     out["dis"] = ClassicalPipeline(threads=threads, working_size=ws)

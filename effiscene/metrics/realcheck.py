@@ -389,10 +389,11 @@ def make_stereo_pairs(split: str, n: int = 8, seed: int = 0, hw: tuple[int, int]
 
 
 def _at_working_size(pipe: Any, img1: np.ndarray, img2: np.ndarray,
-                     fn: Callable[[np.ndarray, np.ndarray], np.ndarray]) -> tuple[np.ndarray, tuple[int, int]]:
+                     fn: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                     size_for: Callable[[int, int], tuple[int, int]] | None = None) -> tuple[np.ndarray, tuple[int, int]]:
     from effiscene.runtime.backends import resize_image
 
-    hw = pipe.working_size_for(*img1.shape[:2])
+    hw = (size_for or pipe.working_size_for)(*img1.shape[:2])
     return np.asarray(fn(resize_image(img1, hw), resize_image(img2, hw)), np.float32), img1.shape[:2]
 
 
@@ -409,7 +410,7 @@ def runtime_disparity(pipe: Any, left: np.ndarray, right: np.ndarray) -> np.ndar
     """The pipeline's disparity of ``left`` at the input size (0 = none), as the pipeline computes it."""
     from effiscene.runtime.backends import resize_disp
 
-    d, hw = _at_working_size(pipe, left, right, pipe.backend.disparity)
+    d, hw = _at_working_size(pipe, left, right, pipe.backend.disparity, getattr(pipe, "depth_size_for", None))
     return resize_disp(d, hw)
 
 

@@ -2,15 +2,19 @@
 
 Interface:
 
-- ``PoseNet(channels=(16, 32, 64, 128, 256, 256, 256, 256, 6), scale=0.01)``:
+- ``PoseNet(channels=(16, 32, 64, 128, 256, 256, 256, 256, 6), scale=0.01, trans_scale=1.0)``:
   9 convolutional layers — 8 stride-2 convs with ReLU (kernels 7, 5, 3, …)
   and a final 1×1 conv to 6 channels — then a global average.
 - ``size_divisor = 1``: any H, W (strided convs with 'same' padding).
 - ``forward(img_t, img_t1) -> pose6 (B, 6)``: RGB float32 in [0, 1]
   ``(B, 3, H, W)`` each (concatenated inside, normalised inside);
   ``pose6 = (rx, ry, rz, tx, ty, tz)``: axis-angle rotation (radians) and
-  translation (metres, once trained with metric stereo depth), scaled by
-  ``scale`` as in SfMLearner, describing ``T_t1_t`` (points of camera t → camera t+1).
+  translation (metres, once trained with metric stereo depth), describing ``T_t1_t``
+  (points of camera t → camera t+1). The rotation is the network's output × ``scale``
+  (0.01, as in SfMLearner); the translation × ``trans_scale`` (1.0): a street camera moves
+  about 1 m a frame, which an output scaled by 0.01 would need outputs near 100 to reach
+  (an lr-5e-4 Adam moves the last bias by about 5e-4 a step: a PoseNet with 0.01 on all six
+  did no better than the median pose after 900 steps of L_p).
 - ``forward_matrix(img_t, img_t1) -> T_t1_t (B, 4, 4)``: the exportable
   network + :func:`pose_vec_to_mat`.
 - :func:`pose_vec_to_mat` ``(B, 6) -> (B, 4, 4)``: Rodrigues, differentiable,
@@ -61,7 +65,8 @@ class PoseNet(nn.Module):
     size_divisor = 1
 
     def __init__(
-        self, channels: tuple[int, ...] = (16, 32, 64, 128, 256, 256, 256, 256, 6), scale: float = 0.01
+        self, channels: tuple[int, ...] = (16, 32, 64, 128, 256, 256, 256, 256, 6), scale: float = 0.01,
+        trans_scale: float = 1.0,
     ) -> None:
         super().__init__()
         if len(channels) != 9 or channels[-1] != 6:
@@ -77,6 +82,10 @@ class PoseNet(nn.Module):
         nn.init.normal_(self.pred.weight, std=1e-3)
         nn.init.zeros_(self.pred.bias)
         self.scale = float(scale)
+        self.trans_scale = float(trans_scale)
+        self.register_buffer(
+            "out_scale", torch.tensor([self.scale] * 3 + [self.trans_scale] * 3).reshape(1, 6), persistent=False
+        )
         self.channels = tuple(channels)
 
     def forward(self, img_t: Tensor, img_t1: Tensor) -> Tensor:
@@ -84,7 +93,7 @@ class PoseNet(nn.Module):
         check_pair("PoseNet", img_t, img_t1)
         x = (torch.cat([img_t, img_t1], dim=1) - 0.45) * (1.0 / 0.225)
         p = self.pred(self.features(x))  # (B, 6, h, w)
-        return p.mean(dim=(2, 3)) * self.scale
+        return p.mean(dim=(2, 3)) * self.out_scale
 
     def forward_matrix(self, img_t: Tensor, img_t1: Tensor) -> Tensor:
         """``T_t1_t (B, 4, 4)``: the network and :func:`pose_vec_to_mat` in one graph."""

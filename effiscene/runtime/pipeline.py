@@ -17,7 +17,8 @@ Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
    ``from_dir``, the size it was trained at): the pair is resized to it from the input
    and the disparity brought to the working size with ``resize_disp`` (the resizes
    count as ``resize``). On the synthetic validation scenes the shipped DepthCNN
-   (trained at 128×416) scores AbsRel 0.040 there and 0.064 at 256×832 (docs/HISTORY.md);
+   (trained at 128×416) scores AbsRel 0.040 there and 0.064 at 256×832 (on real layered
+   stereo pairs the larger size did better; docs/HISTORY.md);
 5. ``pose``: PnP-RANSAC + LM on (depth, F^o) (``pnp_from_flow``), or PoseNet for
    variant ``"dnn"``. The PnP points are restricted by ``pnp_mask``:
 
