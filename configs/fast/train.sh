@@ -5,11 +5,12 @@
 #   Round 1 (runs/fast_r1): photometric losses alone, from scratch (barely learned; kept for the record).
 #   Round 2 (runs/fast_d2): distillation of the shipped RAFT-small FlowCNN alone (L_t), from
 #            scratch; the teacher's flows are computed once into runs/teacher_raft_128x416 on the
-#            first start (about 15 min here). The candidate is the mean of the last five checkpoints.
+#            first start (about 15 min here), then 4,000 steps (76 min here). The mean of the last five
+#            checkpoints was the named candidate; the tuning split picked the last one, which is exported.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
-STEPS1=${STEPS1:-0}; STEPS2=${STEPS2:-20000}
+STEPS1=${STEPS1:-0}; STEPS2=${STEPS2:-4000}
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 
 run() {  # run CONFIG OUT STEPS
@@ -25,4 +26,4 @@ run configs/fast/stage1_r1.toml      runs/fast_r1 "$STEPS1"
 run configs/fast/stage1_distill.toml runs/fast_d2 "$STEPS2"
 mapfile -t last5 < <(ls runs/fast_d2/step_*.ckpt | tail -5)
 effiscene ckpt average runs/fast_d2_avg.ckpt flow "${last5[@]}"
-python benchmarks/make_fast_models.py runs/fast_models --ckpt runs/fast_d2_avg.ckpt --int8 --calib-data data/synth_train
+python benchmarks/make_fast_models.py runs/fast_models --ckpt runs/fast_d2/last.ckpt --int8 --calib-data data/synth_train
