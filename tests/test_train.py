@@ -700,11 +700,11 @@ def test_teacher_cache_gives_the_teachers_flows_under_each_crop(scenes, tmp_path
     assert isinstance(TeacherCache(cache_dir), TeacherCache)
     # a run builds its own cache (the training split), has no live teacher, and learns from L_t
     cfg.data.teacher_cache = str(tmp_path / "run_cache")
-    res = train(cfg, tmp_path / "run")
+    train(cfg, tmp_path / "run")
     rows = read_log(tmp_path / "run" / "log.jsonl")
     assert [r["step"] for r in rows] == [1, 2] and all(np.isfinite(r["L_t"]) and r["loss"] == r["L_t"] for r in rows)
     assert TeacherCache(tmp_path / "run_cache").meta["indices"] == list(range(len(base)))
-    assert StageModel(cfg)._teacher is None and res is not None
+    assert StageModel(cfg)._teacher is None
 
 
 def test_posenet_learns_the_pipelines_pnp_poses(scenes, models_dir, tmp_path):

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from effiscene.errors import FormatError, InputError
 
-__all__ = ["atomic_write_bytes", "atomic_write_text", "check_file", "read_bytes", "read_text"]
+__all__ = ["atomic_write_bytes", "atomic_write_text", "check_file", "read_bytes", "read_text", "file_sha256"]
 
 PathArg = str | PathLike[str]
 
@@ -83,3 +83,14 @@ def atomic_write_bytes(path: PathArg, data: bytes) -> Path:
 def atomic_write_text(path: PathArg, text: str) -> Path:
     """Write ``text`` (UTF-8, ``\\n`` line ends) to ``path`` atomically."""
     return atomic_write_bytes(path, text.encode("utf-8"))
+
+
+def file_sha256(path: PathArg) -> str:
+    """Hex SHA-256 of a file's bytes, read in 1 MiB chunks (what records of a run's inputs hold)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()

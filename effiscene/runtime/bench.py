@@ -554,7 +554,7 @@ def run_bench(
             "precision": info["precision"],
             "providers": info["providers"],
             "working_size": [int(v) for v in pipe.working_size_for(*size)],
-            "depth_working_size": [int(v) for v in getattr(pipe, "depth_size_for", pipe.working_size_for)(*size)],
+            "depth_working_size": [int(v) for v in pipe.depth_size_for(*size)],
             "flow_model": info.get("flow_model"),
             "flow_file": info.get("flow_file"),
         })

@@ -368,14 +368,13 @@ class Pipeline:
         dh, dw = self.depth_size_for(H, W)
         if (dh, dw) == (wh, ww):
             disp_w = np.asarray(self.backend.disparity(I_t, I_r), dtype=np.float32)
-        else:
-            t1 = time.perf_counter()
+        else:  # the resizes around DepthCNN count as resize, the network as depth
             I_td, I_rd = run(*(lambda name=name: resize_image(imgs[name], (dh, dw)) for name in ("left_t", "right_t")))
-            t0 = lap("resize", t1) - (t1 - t0)  # the depth lap goes on without the resizes
+            t0 = lap("resize", t0)
             disp_d = np.asarray(self.backend.disparity(I_td, I_rd), dtype=np.float32)
-            t1 = time.perf_counter()
+            t0 = lap("depth", t0)
             disp_w = resize_disp(disp_d, (wh, ww))
-            t0 = lap("resize", t1) - (t1 - t0)
+            t0 = lap("resize", t0)
         depth_w = disp_to_depth(disp_w, Kw[0, 0], baseline).astype(np.float32)
         t0 = lap("depth", t0)
 

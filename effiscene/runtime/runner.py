@@ -39,7 +39,6 @@ bytes); the per-frame timings are in the returned summary (``--json``).
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -55,6 +54,7 @@ from typing import Any, Callable, Optional, Sequence
 import numpy as np
 
 from effiscene.errors import InputError
+from effiscene.io.atomic import file_sha256
 from effiscene.progress import reporter as _reporter
 
 __all__ = [
@@ -117,14 +117,6 @@ def split_threads(threads: int, workers: int) -> int:
     return max(1, int(threads) // max(1, int(workers)))
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def _jsonable(x: Any) -> Any:
     if isinstance(x, dict):
         return {str(k): _jsonable(v) for k, v in x.items()}
@@ -160,7 +152,7 @@ def pipeline_fingerprint(pipeline: Any) -> dict[str, Any]:
             continue
         files = True
         path = Path(info.path)
-        models[info.kind] = {"file": path.name, "sha256": _sha256(path), "meta": dict(info.meta)}
+        models[info.kind] = {"file": path.name, "sha256": file_sha256(path), "meta": dict(info.meta)}
     for kind, meta in dict(getattr(b, "models", {}) or {}).items():
         models.setdefault(kind, dict(meta))  # non-ONNX stages (OpenCV): their names and versions
     rule = pipeline.evidence_rule
@@ -168,7 +160,7 @@ def pipeline_fingerprint(pipeline: Any) -> dict[str, Any]:
         "backend": b.name,
         "variant": pipeline.variant,
         "working_size": [int(v) for v in pipeline.working_size],
-        "depth_working_size": None if getattr(pipeline, "depth_working_size", None) is None
+        "depth_working_size": None if pipeline.depth_working_size is None
         else [int(v) for v in pipeline.depth_working_size],
         "pnp_mask": pipeline.pnp_mask,
         "photo_thresh": float(pipeline.photo_thresh),

@@ -269,8 +269,9 @@ class StageModel(nn.Module):
         """Metric depth ``fx·B / max(disp, MIN_DISP_PX)`` ``(B, 1, H, W)`` for the batch's cameras."""
         return disp_to_depth(disp.clamp(min=MIN_DISP_PX), batch["K"][:, 0, 0], batch["baseline"])
 
-    def camera_pose(self, batch: dict[str, Tensor], flow_o: Tensor, depth: Tensor, noc: Tensor) -> tuple[Tensor, Tensor]:
-        """``(T_t1_t (B, 4, 4), valid (B,))``: PoseNet in the −dnn variant, else PnP on (F^o, D) over ``noc``."""
+    def camera_pose(self, batch: dict[str, Tensor], flow_o: Tensor, depth: Tensor, noc: Tensor | None) -> tuple[Tensor, Tensor]:
+        """``(T_t1_t (B, 4, 4), valid (B,))``: PoseNet in the −dnn variant (``noc`` unused, may be
+        None), else PnP on (F^o, D) over ``noc``."""
         if self.pose is not None:
             T = self.pose.forward_matrix(batch["img1"], batch["img2"])
             return T, torch.ones(T.shape[0], dtype=torch.bool, device=T.device)
@@ -312,7 +313,7 @@ class StageModel(nn.Module):
             )
             noc = out.pop("noc")
         else:  # distillation alone: the photometric terms (most of a step's cost) are not computed
-            out, noc = {}, noc_mask(fw[-1], bw[-1], **self._occ_kw())
+            out, noc = {}, None
         if "teacher_fw" in b:  # cached teacher flows (effiscene.train.teacher)
             out["L_t"] = distillation_loss(fw_l, bw_l, b["teacher_fw"], b["teacher_bw"], gamma=gamma)
         elif self._teacher is not None:
@@ -328,7 +329,7 @@ class StageModel(nn.Module):
         )
         if self.pose is not None:  # −dnn: PoseNet + depth by the rigid photometric term, M_R ≡ 1
             depth = self.depth_from_disp(disp_l, b)
-            T, _ = self.camera_pose(b, fw[-1], depth, noc)
+            T, _ = self.camera_pose(b, fw[-1], depth, noc)  # PoseNet: noc is not read
             flow_r, valid_r = rigid_flow(depth, T, b["K"])
             out["L_r"] = rigid_photometric_loss(b["img1"], b["img2"], flow_r, None, valid_r, lambda_rho=lc.lambda_rho)
         return out

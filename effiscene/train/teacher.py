@@ -24,11 +24,10 @@ pair with the shipped networks, what PoseNet learns to regress (L_p,
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +35,7 @@ import numpy as np
 import torch
 
 from effiscene.errors import InputError
+from effiscene.io.atomic import file_sha256
 from effiscene.progress import reporter
 
 __all__ = [
@@ -53,12 +53,30 @@ def crop_canvas(size: Sequence[int], crop_scale: float) -> tuple[int, int]:
     return max(H, int(round(H * s))), max(W, int(round(W * s)))
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+def _open_matching(path: Path, want: dict[str, Any], opener: Callable[[Path], Any], what: str) -> Any:
+    """``opener(path)`` when the folder exists and its meta.json agrees with ``want``, None when it
+    does not exist; another run's folder is refused (InputError naming the keys that differ)."""
+    if not path.exists():
+        return None
+    opened = opener(path)
+    diff = [k for k in want if opened.meta.get(k) != want[k]]
+    if diff:
+        raise InputError(path, f"{what} made for another {', '.join(diff)}; delete the folder to rebuild")
+    return opened
+
+
+def _partial_folder(path: Path) -> Path:
+    """A fresh ``PATH.partial`` folder to build into (an earlier interrupted build is discarded)."""
+    tmp = path.with_name(path.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    return tmp
+
+
+def _publish(tmp: Path, path: Path, meta: dict[str, Any]) -> None:
+    """Write ``meta.json`` last and rename the finished folder into place (atomic)."""
+    (tmp / "meta.json").write_text(json.dumps(meta, indent=1))
+    os.replace(tmp, path)
 
 
 class TeacherCache:
@@ -85,7 +103,7 @@ class TeacherCache:
 
 
 def _expected_meta(teacher: Path, root: str, canvas: tuple[int, int], indices: Sequence[int]) -> dict[str, Any]:
-    return {"format": CACHE_FORMAT, "teacher": str(teacher), "teacher_sha256": _sha256(teacher),
+    return {"format": CACHE_FORMAT, "teacher": str(teacher), "teacher_sha256": file_sha256(teacher),
             "data_root": str(Path(root).resolve()), "canvas": list(canvas), "indices": [int(i) for i in indices]}
 
 
@@ -118,17 +136,12 @@ def ensure_teacher_cache(
 
     path, teacher = Path(path), Path(teacher)
     want = _expected_meta(teacher, data_root, canvas, indices)
-    if path.exists():
-        cache = TeacherCache(path)
-        diff = [k for k in want if cache.meta.get(k) != want[k]]
-        if diff:
-            raise InputError(path, f"teacher cache made for another {', '.join(diff)}; delete it to rebuild")
+    cache = _open_matching(path, want, TeacherCache, "teacher cache")
+    if cache is not None:
         return cache
     net = load_nets(teacher, require=("flow",))["flow"].eval()
     div = int(getattr(net, "size_divisor", 8))
-    tmp = path.with_name(path.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    tmp = _partial_folder(path)
     flows = np.lib.format.open_memmap(tmp / "flows.npy", mode="w+", dtype=np.float16, shape=(len(indices), 4, *canvas))
     report = reporter(progress, "teacher flows", len(indices))
     t = lambda im: torch.from_numpy(np.ascontiguousarray(resize_image(im, canvas).transpose(2, 0, 1), dtype=np.float32))
@@ -146,8 +159,7 @@ def ensure_teacher_cache(
             report(start + n, len(indices), chunk[-1].name)
     flows.flush()
     del flows
-    (tmp / "meta.json").write_text(json.dumps(want, indent=1))
-    os.replace(tmp, path)
+    _publish(tmp, path, want)
     return TeacherCache(path)
 
 
@@ -209,13 +221,10 @@ def ensure_pose_targets(
 
     path, models_dir = Path(path), Path(models_dir)
     files = sorted(p for p in models_dir.glob("*.onnx") if ".int8." not in p.name and p.stem != "pose")
-    want = {"format": POSE_FORMAT, "models": {p.name: _sha256(p) for p in files},
+    want = {"format": POSE_FORMAT, "models": {p.name: file_sha256(p) for p in files},
             "data_root": str(Path(data_root).resolve()), "indices": [int(i) for i in indices]}
-    if path.exists():
-        targets = PoseTargets(path)
-        diff = [k for k in want if targets.meta.get(k) != want[k]]
-        if diff:
-            raise InputError(path, f"pose targets made for another {', '.join(diff)}; delete the folder to rebuild")
+    targets = _open_matching(path, want, PoseTargets, "pose targets")
+    if targets is not None:
         return targets
     pipe = Pipeline.from_dir(models_dir, threads=threads)
     pose6 = np.zeros((len(indices), 6), np.float32)
@@ -226,10 +235,7 @@ def ensure_pose_targets(
         res = pipe(s.left_t, s.left_t1, s.right_t, s.K, s.baseline)
         pose6[r], valid[r] = pose6_from_matrix(res.T_t1_t), bool(res.pose_valid) and np.all(np.isfinite(res.T_t1_t))
         report(r + 1, len(indices), s.name)
-    tmp = path.with_name(path.name + ".partial")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    tmp = _partial_folder(path)
     np.savez(tmp / "poses.npz", pose6=pose6, valid=valid)
-    (tmp / "meta.json").write_text(json.dumps(want, indent=1))
-    os.replace(tmp, path)
+    _publish(tmp, path, want)
     return PoseTargets(path)

@@ -242,21 +242,20 @@ def _train(config, out: Path, resume: bool, on_step, on_val, info: DistInfo, tea
         from effiscene.train.teacher import crop_canvas, ensure_teacher_cache
 
         canvas = crop_canvas(config.data.size, config.data.crop_scale)
+        args = (config.data.teacher_cache, config.loss.teacher, base, train_idx, canvas, config.data.root)
         if info.is_main:  # built once, by the main process; the others open it after the barrier
-            ensure_teacher_cache(config.data.teacher_cache, config.loss.teacher, base, train_idx, canvas,
-                                 config.data.root, progress=teacher_progress)
+            teacher = ensure_teacher_cache(*args, progress=teacher_progress)
         barrier(info)
-        teacher = ensure_teacher_cache(config.data.teacher_cache, config.loss.teacher, base, train_idx, canvas,
-                                       config.data.root)
+        teacher = teacher or ensure_teacher_cache(*args)
     poses = None
     if config.loss.lambda_p > 0:
         from effiscene.train.teacher import ensure_pose_targets
 
         args = (config.data.pose_targets, config.loss.pose_teacher, base, train_idx, config.data.root)
         if info.is_main:
-            ensure_pose_targets(*args, threads=config.threads or None, progress=teacher_progress)
+            poses = ensure_pose_targets(*args, threads=config.threads or None, progress=teacher_progress)
         barrier(info)
-        poses = ensure_pose_targets(*args)
+        poses = poses or ensure_pose_targets(*args)
     ds = PairDataset(base, train_idx, config.data, train=True, seed=config.seed, teacher=teacher, poses=poses)
     sampler = EpochSampler(ds, num_replicas=info.world_size, rank=info.rank, seed=config.seed)
     batch = config.data.batch
