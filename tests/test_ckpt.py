@@ -142,6 +142,13 @@ def test_fork_changes_a_key_keeps_the_optimizer_state_and_resumes(run_dir, tmp_p
         assert not (tmp_path / "bad").exists() and not (tmp_path / "bad.partial").exists()
     with pytest.raises(InputError, match="exists"):
         fork_run(run_dir, tmp_path / "dst", ["loss.lambda_d=0"])
+    # a run saved before a config key existed can still be forked with that key set
+    old_run = tmp_path / "old"
+    old_run.mkdir()
+    src["config"]["data"].pop("still_pairs")
+    torch.save(src, old_run / "last.ckpt")
+    forked = load_checkpoint(fork_run(old_run, tmp_path / "old_fork", ["data.still_pairs=0.1"]))
+    assert forked["config"]["data"]["still_pairs"] == 0.1
 
 
 def test_parse_assignment_reads_toml_values():

@@ -22,6 +22,7 @@ from effiscene.geometry.camera import resize_intrinsics
 from effiscene.train.checkpoint import load_checkpoint, load_nets
 from effiscene.train.config import (
     DataConfig,
+    TrainConfig,
     config_from_dict,
     config_to_toml,
     default_config,
@@ -182,6 +183,47 @@ def _sample(h=40, w=64) -> FrameSample:
     img = rng.random((h, w, 3), dtype=np.float32)
     K = np.array([[50.0, 0, 30.5], [0, 45.0, 18.25], [0, 0, 1]])
     return FrameSample("x", img, img.copy(), rng.random((h, w, 3), dtype=np.float32), K, 0.54)
+
+
+def test_still_pairs_are_motionless_with_zero_targets():
+    """data.still_pairs: that fraction of training samples becomes a pair where nothing moves
+    (the first frame twice, or one textureless field for all three frames, each with its own
+    noise), and their teacher flows and pose targets become zero; other samples are untouched."""
+
+    class Flows:  # a teacher cache whose flows are never zero
+        canvas, path = (44, 70), "cache"
+
+        def crop(self, index, oy, ox, h, w):
+            return np.full((2, h, w), 3.0, np.float32), np.full((2, h, w), -3.0, np.float32)
+
+    class Poses:
+        def get(self, index):
+            return np.full(6, 0.5, np.float32), False
+
+    rng = np.random.default_rng(1)
+    imgs = [rng.random((40, 64, 3), dtype=np.float32) for _ in range(3)]
+    base = [FrameSample("x", *imgs, np.array([[50.0, 0, 30.5], [0, 45.0, 18.25], [0, 0, 1]]), 0.54)]
+    kinds = []
+    cfg = DataConfig(size=[40, 64], crop_scale=1.1, still_pairs=0.99)
+    ds = PairDataset(base, [0], cfg, train=True, seed=0, teacher=Flows(), poses=Poses())
+    for epoch in range(16):
+        item = ds[(0, epoch)]
+        a, b, r = item["img1"], item["img2"], item["right"]
+        assert float(item["teacher_fw"].abs().max()) == 0 and float(item["teacher_bw"].abs().max()) == 0
+        assert float(item["teacher_pose"].abs().max()) == 0 and bool(item["teacher_pose_valid"])
+        assert 0 < float((a - b).abs().mean()) < 0.03  # the same frame, its own noise
+        if float(a.std(dim=(1, 2)).max()) < 0.05:  # textureless: one field for all three frames
+            assert float((a - r).abs().mean()) < 0.03
+            kinds.append("blank")
+        else:
+            assert float((a - r).abs().mean()) > 0.2  # the stereo partner stays the real one
+            kinds.append("copy")
+    assert set(kinds) == {"blank", "copy"}
+    plain = PairDataset(base, [0], DataConfig(size=[40, 64], crop_scale=1.1), train=True, seed=0, teacher=Flows())[(0, 0)]
+    assert float(plain["teacher_fw"].min()) == 3.0 and float((plain["img1"] - plain["img2"]).abs().mean()) > 0.1
+    for bad in (1.0, -0.1):
+        with pytest.raises(InputError, match="still_pairs"):
+            TrainConfig(data=DataConfig(still_pairs=bad)).validate()
 
 
 def test_crop_shifts_principal_point_and_photometric_is_shared():

@@ -125,7 +125,7 @@ def fork_run(src: PathArg, dst: PathArg, changes: list[str]) -> Path:
     """Copy run folder ``src`` to ``dst`` with the saved config keys ``changes`` set.
 
     ``changes`` are ``KEY=VALUE`` texts (dotted keys of the saved config, TOML
-    values). The copy keeps the networks, optimiser and scheduler states, the
+    values; keys the code gained after the run began are accepted at their defaults). The copy keeps the networks, optimiser and scheduler states, the
     step and the logs (``log.jsonl``, ``val.jsonl``); its ``config.toml`` and
     ``last.ckpt`` carry the new config (validated), and ``forked_from`` records
     the source. An existing ``dst`` is refused; nothing is left behind on error.
@@ -137,7 +137,8 @@ def fork_run(src: PathArg, dst: PathArg, changes: list[str]) -> Path:
     if not changes:
         raise InputError(None, "no KEY=VALUE to change")
     ckpt = load_checkpoint(src / "last.ckpt")
-    cfg_dict = ckpt["config"]
+    # the saved config with today's defaults filled in: keys added since the run began can be set
+    cfg_dict = config_from_dict(dict(ckpt["config"])).to_dict()
     for text in changes:
         path, value = parse_assignment(text)
         node = cfg_dict

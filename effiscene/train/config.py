@@ -289,7 +289,11 @@ class DataConfig:
     to ``crop_scale × size`` and randomly cropped to ``size`` (1 = no crop);
     ``photometric``: random brightness / contrast / gamma, the same for all
     images of a sample, with ranges ``brightness`` (±, multiplicative),
-    ``contrast`` (±) and ``gamma`` (±, on the exponent's log).
+    ``contrast`` (±) and ``gamma`` (±, on the exponent's log);
+    ``still_pairs``: fraction of training samples turned into pairs in which nothing
+    moves (:func:`effiscene.train.dataset.make_still`): half of them the sample's first
+    frame twice, half a textureless frame (flat colour, faint ramp) twice, each copy with
+    its own sensor noise; their flow targets (teacher flows, PnP pose) are zero.
     """
 
     root: str = ""
@@ -305,6 +309,7 @@ class DataConfig:
     brightness: float = 0.2
     contrast: float = 0.2
     gamma: float = 0.2
+    still_pairs: float = 0.0
 
 
 @dataclass
@@ -361,6 +366,8 @@ class TrainConfig:
             bad("data.batch", f"must be positive, got {self.data.batch}")
         if self.data.crop_scale < 1.0:
             bad("data.crop_scale", f"must be >= 1, got {self.data.crop_scale}")
+        if not 0.0 <= self.data.still_pairs < 1.0:
+            bad("data.still_pairs", f"must be in [0, 1), got {self.data.still_pairs}")
         if not 0.0 <= self.loss.lambda_rho <= 1.0:
             bad("loss.lambda_rho", f"must lie in [0, 1], got {self.loss.lambda_rho}")
         if self.loss.lambda_t < 0 or (self.loss.lambda_t > 0) != bool(self.loss.teacher):

@@ -140,6 +140,33 @@ def prepare_sample(sample: FrameSample, size: Sequence[int], aug: dict | None = 
     return imgs, K
 
 
+#: Textureless still pairs: flat colour in [0.05, 0.95] per channel, a linear ramp of at
+#: most this amplitude across the frame, and per-frame Gaussian noise up to this sigma.
+STILL_RAMP, STILL_NOISE = 0.05, 0.01
+
+
+def make_still(imgs: list[np.ndarray], rng: np.random.Generator) -> list[np.ndarray]:
+    """A pair in which nothing moves, from one prepared sample ``[left_t, left_t1, right_t]``.
+
+    Half the time (one draw of ``rng``) frame t1 becomes frame t: real texture, zero motion,
+    the stereo pair untouched. Otherwise all three frames become one textureless field (a
+    flat colour with a faint linear ramp, :data:`STILL_RAMP`): nothing to match, zero flow
+    and zero disparity are the small answers. Every frame gets its own Gaussian noise
+    (sigma drawn up to :data:`STILL_NOISE`), so that noise alone is never read as motion.
+    """
+    h, w = imgs[0].shape[:2]
+    sigma = float(rng.uniform(0.0, STILL_NOISE))
+    if rng.uniform() < 0.5:
+        base = [imgs[0], imgs[0], imgs[2]]
+    else:
+        colour = rng.uniform(0.05, 0.95, size=3).astype(np.float32)
+        gy, gx = rng.uniform(-STILL_RAMP, STILL_RAMP, size=2)
+        ramp = gy * np.linspace(-0.5, 0.5, h, dtype=np.float32)[:, None] + gx * np.linspace(-0.5, 0.5, w, dtype=np.float32)[None, :]
+        field = np.clip(colour[None, None, :] + ramp[:, :, None], 0.0, 1.0).astype(np.float32)
+        base = [field, field, field]
+    return [np.clip(im + rng.normal(0.0, sigma, im.shape).astype(np.float32), 0.0, 1.0).astype(np.float32) for im in base]
+
+
 def sample_tensors(imgs: list[np.ndarray], K: np.ndarray, baseline: float, index: int) -> dict[str, torch.Tensor]:
     """Batch-less tensors of one prepared sample (see the module docstring for keys)."""
     t = [torch.from_numpy(np.ascontiguousarray(im.transpose(2, 0, 1), dtype=np.float32)) for im in imgs]
@@ -193,14 +220,21 @@ class PairDataset(Dataset):
             rng = np.random.default_rng([self.seed, epoch, i])
             aug = augment_params(rng, self.cfg, sample.hw, self.size)
         imgs, K = prepare_sample(sample, self.size, aug)
+        still = aug is not None and self.cfg.still_pairs > 0 and rng.uniform() < self.cfg.still_pairs
+        if still:
+            imgs = make_still(imgs, rng)
         out = sample_tensors(imgs, K, sample.baseline, self.indices[i])
         if self.teacher is not None and aug is not None:
             if tuple(aug["resize"]) != self.teacher.canvas:
                 raise InputError(self.teacher.path, f"canvas {self.teacher.canvas} is not this run's {tuple(aug['resize'])}")
             fw, bw = self.teacher.crop(self.indices[i], *aug["crop"], *self.size)
+            if still:
+                fw, bw = np.zeros_like(fw), np.zeros_like(bw)
             out["teacher_fw"], out["teacher_bw"] = torch.from_numpy(fw), torch.from_numpy(bw)
         if self.poses is not None:
             p6, ok = self.poses.get(self.indices[i])
+            if still:
+                p6, ok = np.zeros_like(p6), True
             out["teacher_pose"], out["teacher_pose_valid"] = torch.from_numpy(p6), torch.tensor(ok)
         return out
 
