@@ -6,11 +6,16 @@
 #   Round 2 (runs/fast_d2): distillation of the shipped RAFT-small FlowCNN alone (L_t), from
 #            scratch; the teacher's flows are computed once into runs/teacher_raft_128x416 on the
 #            first start (about 15 min here), then 4,000 steps (76 min here). The mean of the last five
-#            checkpoints was the named candidate; the tuning split picked the last one, which is exported.
+#            checkpoints was the named candidate; the tuning split picked the last one. Round 3 resumed
+#            it to 4,500 steps.
+#   Round 3 (runs/fast_d3): round 2's run at step 4,500 forked (`effiscene ckpt fork`, optimiser
+#            state kept) with data.still_pairs = 0.1 (a tenth of the samples are pairs in which
+#            nothing moves, targets zero: the textureless bar of issue 12), then resumed to STEPS3.
+#            Its last checkpoint is exported.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
-STEPS1=${STEPS1:-0}; STEPS2=${STEPS2:-4000}
+STEPS1=${STEPS1:-0}; STEPS2=${STEPS2:-4500}; STEPS3=${STEPS3:-12000}
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 
 run() {  # run CONFIG OUT STEPS
@@ -24,6 +29,6 @@ run() {  # run CONFIG OUT STEPS
 }
 run configs/fast/stage1_r1.toml      runs/fast_r1 "$STEPS1"
 run configs/fast/stage1_distill.toml runs/fast_d2 "$STEPS2"
-mapfile -t last5 < <(ls runs/fast_d2/step_*.ckpt | tail -5)
-effiscene ckpt average runs/fast_d2_avg.ckpt flow "${last5[@]}"
-python benchmarks/make_fast_models.py runs/fast_models --ckpt runs/fast_d2/last.ckpt --int8 --calib-data data/synth_train
+[ -d runs/fast_d3 ] || effiscene ckpt fork runs/fast_d2 runs/fast_d3 data.still_pairs=0.1
+effiscene train --stage 1 --data data/synth_train --out runs/fast_d3 --steps "$STEPS3" --resume
+python benchmarks/make_fast_models.py runs/fast_models --ckpt runs/fast_d3/last.ckpt --int8 --calib-data data/synth_train
