@@ -775,6 +775,9 @@ def test_posenet_learns_the_pipelines_pnp_poses(scenes, models_dir, tmp_path):
     with pytest.raises(InputError, match="model.pose"):
         tiny_config(1, scenes, loss__lambda_p=1.0, loss__pose_teacher=str(models_dir),
                     data__pose_targets=str(tmp_path / "p"))
+    with pytest.raises(InputError, match="PoseNet alone"):  # L_p beside the flow terms would go unused
+        tiny_config(1, scenes, model__pose="posenet", loss__lambda_p=1.0, loss__pose_teacher=str(models_dir),
+                    data__pose_targets=str(tmp_path / "p"))
 
     cfg = default_config(1, pose="posenet")
     cfg.data.root, cfg.data.size, cfg.data.batch, cfg.data.workers = str(scenes), list(SIZE), 2, 0

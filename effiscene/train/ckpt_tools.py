@@ -125,8 +125,8 @@ def fork_run(src: PathArg, dst: PathArg, changes: list[str]) -> Path:
     """Copy run folder ``src`` to ``dst`` with the saved config keys ``changes`` set.
 
     ``changes`` are ``KEY=VALUE`` texts (dotted keys of the saved config, TOML
-    values; keys the code gained after the run began are accepted at their defaults). The copy keeps the networks, optimiser and scheduler states, the
-    step and the logs (``log.jsonl``, ``val.jsonl``); its ``config.toml`` and
+    values; keys the code gained after the run began are accepted at their defaults).
+    The copy keeps the networks, optimiser and scheduler states, the step and the logs (``log.jsonl``, ``val.jsonl``); its ``config.toml`` and
     ``last.ckpt`` carry the new config (validated), and ``forked_from`` records
     the source. An existing ``dst`` is refused; nothing is left behind on error.
     Returns ``dst / "last.ckpt"``.

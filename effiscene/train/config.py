@@ -378,6 +378,9 @@ class TrainConfig:
             bad("loss.pose_teacher", "loss.lambda_p > 0 needs loss.pose_teacher (a models folder) and data.pose_targets")
         if self.loss.lambda_p > 0 and self.model.pose != "posenet":
             bad("loss.lambda_p", "L_p trains PoseNet: set model.pose = \"posenet\"")
+        others = ("lambda_f", "lambda_s", "lambda_d", "lambda_r", "lambda_t")
+        if self.loss.lambda_p > 0 and any(getattr(self.loss, k) for k in others):
+            bad("loss.lambda_p", f"L_p trains PoseNet alone: set {', '.join('loss.' + k for k in others)} to 0")
         if self.loss.teacher and not Path(self.loss.teacher).is_file():
             bad("loss.teacher", f"{self.loss.teacher}: no such checkpoint")
         if self.optim.lr <= 0 or not math.isfinite(self.optim.lr):

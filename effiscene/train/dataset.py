@@ -162,9 +162,9 @@ def make_still(imgs: list[np.ndarray], rng: np.random.Generator) -> list[np.ndar
         colour = rng.uniform(0.05, 0.95, size=3).astype(np.float32)
         gy, gx = rng.uniform(-STILL_RAMP, STILL_RAMP, size=2)
         ramp = gy * np.linspace(-0.5, 0.5, h, dtype=np.float32)[:, None] + gx * np.linspace(-0.5, 0.5, w, dtype=np.float32)[None, :]
-        field = np.clip(colour[None, None, :] + ramp[:, :, None], 0.0, 1.0).astype(np.float32)
+        field = np.clip(colour + ramp[:, :, None], 0.0, 1.0)
         base = [field, field, field]
-    return [np.clip(im + rng.normal(0.0, sigma, im.shape).astype(np.float32), 0.0, 1.0).astype(np.float32) for im in base]
+    return [np.clip(im + rng.normal(0.0, sigma, im.shape).astype(np.float32), 0.0, 1.0) for im in base]
 
 
 def sample_tensors(imgs: list[np.ndarray], K: np.ndarray, baseline: float, index: int) -> dict[str, torch.Tensor]:

@@ -295,8 +295,7 @@ class StageModel(nn.Module):
 
     def _stage1(self, b: dict[str, Tensor]) -> dict[str, Tensor]:
         lc = self.loss_cfg
-        if self.pose is not None and not (lc.lambda_f or lc.lambda_s or lc.lambda_t or lc.lambda_d or lc.lambda_r):
-            # PoseNet alone, against the pipeline's PnP poses (L_p): no other network runs
+        if lc.lambda_p:  # PoseNet alone, against the pipeline's PnP poses (validate: every other λ is 0)
             return {"L_p": pose_distillation_loss(self.pose(b["img1"], b["img2"]), b["teacher_pose"], b["teacher_pose_valid"])}
         if not (lc.lambda_f or lc.lambda_s or lc.lambda_t) and self.pose is None:  # DepthCNN alone: skip the flow net
             disp_l, disp_r = self._disp_both(b["img1"], b["right"])
