@@ -192,6 +192,36 @@ def test_posenet_shapes_and_near_identity():
     assert torch.allclose(T, torch.eye(4), atol=1e-3)
 
 
+def test_posenet_output_prior_sets_the_untrained_pose_and_is_saved():
+    centre = torch.tensor([0.001, -0.002, 0.0003, -0.01, 0.02, -1.0])
+    spread = torch.tensor([0.015, 0.02, 0.01, 0.09, 0.025, 0.28])
+    net = PoseNet()
+    assert not net.has_prior()
+    net.set_output_prior(centre, spread)
+    assert net.has_prior()
+    net.eval()
+    a, b = imgs(3, 64, 160)
+    with torch.no_grad():
+        p = net(a, b)
+    assert torch.all((p - centre).abs() < 0.1 * spread)  # untrained: the centre, to a tenth of the spread
+    twin = PoseNet()
+    twin.load_state_dict(net.state_dict())
+    assert twin.has_prior()
+    with torch.no_grad():
+        torch.testing.assert_close(twin.eval()(a, b), p)
+    with pytest.raises(ValueError, match="positive spread"):
+        net.set_output_prior(centre, torch.zeros(6))
+
+
+def test_posenet_archs_are_the_configs_choices():
+    from effiscene.nn.posenet import ARCHS
+    from effiscene.train.config import model_choices
+
+    assert model_choices("pose_arch") == ARCHS
+    with pytest.raises(ValueError, match="arch must be one of"):
+        PoseNet("mlp")
+
+
 @pytest.mark.parametrize(
     "net, div",
     [(tiny_raft(), 8), (build_flow_net("pwc", "small"), 64), (DepthCNN(), 32)],

@@ -139,9 +139,11 @@ def test_depth_onnx_parity_at_second_size(tmp_path):
     assert ref.shape == (1, 1, 96, 128) and (ref > 0).all()
 
 
-def test_posenet_onnx_parity_at_second_size(tmp_path):
+@pytest.mark.parametrize("arch", ["corr", "stack"])
+def test_posenet_onnx_parity_at_second_size(tmp_path, arch):
     torch.manual_seed(0)
-    net = PoseNet().eval()
+    net = PoseNet(arch).eval()
+    net.set_output_prior([0.001, -0.002, 0.0, 0.01, -0.02, -1.0], [0.015, 0.02, 0.01, 0.09, 0.025, 0.28])
     with torch.no_grad():  # larger outputs than the 1e-3-scaled head gives, to make the check bite
         net.pred.weight.mul_(100.0)
     model = _Matrix(net).eval()

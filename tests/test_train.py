@@ -28,7 +28,7 @@ from effiscene.train.config import (
     default_config,
     load_config,
 )
-from effiscene.train.dataset import EpochSampler, PairDataset, augment_params, open_dataset, prepare_sample
+from effiscene.train.dataset import EpochSampler, PairDataset, augment_params, open_dataset, prepare_sample, split_indices
 from effiscene.train.stages import StageModel, trainable_names
 from effiscene.train.trainer import read_log, train
 
@@ -798,4 +798,12 @@ def test_posenet_learns_the_pipelines_pnp_poses(scenes, models_dir, tmp_path):
     train(cfg, tmp_path / "run")
     rows = read_log(tmp_path / "run" / "log.jsonl")
     assert [r["step"] for r in rows] == [1, 2] and all(np.isfinite(r["L_p"]) for r in rows)
-    assert isinstance(PoseTargets(tmp_path / "run_poses"), PoseTargets)
+    run_targets = PoseTargets(tmp_path / "run_poses")
+    # the fresh PoseNet started at the targets' median, in units of their spread (saved with it)
+    train_idx, _ = split_indices(len(base), cfg.data.val_count)
+    centre, spread = run_targets.prior(train_idx)
+    saved = load_checkpoint(tmp_path / "run" / "last.ckpt")["nets"]["pose"]["state_dict"]
+    assert bool(saved["prior_set"])
+    np.testing.assert_allclose(saved["out_bias"].numpy()[0], centre, rtol=1e-6)
+    np.testing.assert_allclose(saved["out_scale"].numpy()[0], spread, rtol=1e-6)
+    assert np.all(spread > 0) and not np.allclose(centre, 0)

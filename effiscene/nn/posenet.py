@@ -2,19 +2,36 @@
 
 Interface:
 
-- ``PoseNet(channels=(16, 32, 64, 128, 256, 256, 256, 256, 6), scale=0.01, trans_scale=1.0)``:
-  9 convolutional layers — 8 stride-2 convs with ReLU (kernels 7, 5, 3, …)
-  and a final 1×1 conv to 6 channels — then a global average.
+- ``PoseNet(arch="corr", norm="batch")``: convolutions with batch norm (folded
+  into them at export) and ReLU, then a 1×1 conv to 6 channels and a global
+  average. Two architectures:
+
+  - ``"corr"`` (default): a siamese encoder (both images stacked in the batch;
+    strided 7×7, 5×5, 3×3 convs to 1/8, then a linear 3×3 conv), the local
+    correlation of the two 1/8 feature maps (radius ``radius`` = 4, ±32 input
+    pixels; :func:`~effiscene.nn.common.local_correlation_band`), concatenated
+    with image t's features and two channels of normalised pixel position
+    (a pose is read from how the matches vary across the image), then four
+    stride-2 convs.
+  - ``"stack"``: SfMLearner's, the two images concatenated into 6 channels and
+    eight stride-2 convs (kernels 7, 5, 3, …), channels ``channels``.
+
 - ``size_divisor = 1``: any H, W (strided convs with 'same' padding).
 - ``forward(img_t, img_t1) -> pose6 (B, 6)``: RGB float32 in [0, 1]
   ``(B, 3, H, W)`` each (concatenated inside, normalised inside);
   ``pose6 = (rx, ry, rz, tx, ty, tz)``: axis-angle rotation (radians) and
   translation (metres, once trained with metric stereo depth), describing ``T_t1_t``
-  (points of camera t → camera t+1). The rotation is the network's output × ``scale``
-  (0.01, as in SfMLearner); the translation × ``trans_scale`` (1.0): a street camera moves
-  about 1 m a frame, which an output scaled by 0.01 would need outputs near 100 to reach
-  (an lr-5e-4 Adam moves the last bias by about 5e-4 a step: a PoseNet with 0.01 on all six
-  did no better than the median pose after 900 steps of L_p).
+  (points of camera t → camera t+1).
+- **Output prior**: ``pose6 = raw · out_scale + out_bias``, two persistent
+  ``(1, 6)`` buffers (saved with the weights, constants of the exported graph).
+  They start as SfMLearner's scaling (0.01 on the rotation, 1 on the
+  translation, no bias); :meth:`PoseNet.set_output_prior` sets them to the
+  median and spread of the poses to be learnt, so that the untrained network
+  already predicts the median pose and every output is in units of its own
+  spread. The trainer does so from the pose targets when L_p trains a fresh
+  PoseNet (:mod:`effiscene.train.trainer`). Why (docs/HISTORY.md): without
+  batch norm and this prior the network stayed at the median pose's loss
+  through 2,500 steps of L_p; with both, it learns the rotation within 1,000.
 - ``forward_matrix(img_t, img_t1) -> T_t1_t (B, 4, 4)``: the exportable
   network + :func:`pose_vec_to_mat`.
 - :func:`pose_vec_to_mat` ``(B, 6) -> (B, 4, 4)``: Rodrigues, differentiable,
@@ -23,12 +40,17 @@ Interface:
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 from torch import Tensor, nn
 
-from .common import check_pair, conv
+from .common import check_pair, conv, coords_x, coords_y, local_correlation_band
 
-__all__ = ["PoseNet", "pose_vec_to_mat"]
+__all__ = ["ARCHS", "PoseNet", "pose_vec_to_mat"]
+
+#: PoseNet architectures (``model.pose_arch``).
+ARCHS = ("corr", "stack")
 
 
 def pose_vec_to_mat(pose6: Tensor) -> Tensor:
@@ -65,35 +87,79 @@ class PoseNet(nn.Module):
     size_divisor = 1
 
     def __init__(
-        self, channels: tuple[int, ...] = (16, 32, 64, 128, 256, 256, 256, 256, 6), scale: float = 0.01,
-        trans_scale: float = 1.0,
+        self,
+        arch: str = "corr",
+        norm: str = "batch",
+        channels: tuple[int, ...] = (16, 32, 64, 128, 256, 256, 256, 256, 6),
+        radius: int = 4,
     ) -> None:
         super().__init__()
-        if len(channels) != 9 or channels[-1] != 6:
-            raise ValueError(f"PoseNet: need 9 layer widths ending in 6, got {channels}")
-        kernels = (7, 5, 3, 3, 3, 3, 3, 3)
-        layers = []
-        c = 6
-        for ch, k in zip(channels[:-1], kernels):
-            layers.append(conv(c, ch, k, 2))
-            c = ch
-        self.features = nn.Sequential(*layers)
+        if arch not in ARCHS:
+            raise ValueError(f"PoseNet: arch must be one of {', '.join(ARCHS)}, got {arch!r}")
+        self.arch, self.norm, self.radius = arch, norm, int(radius)
+        if arch == "stack":
+            if len(channels) != 9 or channels[-1] != 6:
+                raise ValueError(f"PoseNet: need 9 layer widths ending in 6, got {channels}")
+            layers, c = [], 6
+            for ch, k in zip(channels[:-1], (7, 5, 3, 3, 3, 3, 3, 3)):
+                layers.append(conv(c, ch, k, 2, norm=norm))
+                c = ch
+            self.features = nn.Sequential(*layers)
+            self.channels = tuple(channels)
+        else:
+            enc = (16, 32, 64)
+            self.encoder = nn.Sequential(
+                conv(3, enc[0], 7, 2, norm=norm), conv(enc[0], enc[1], 5, 2, norm=norm),
+                conv(enc[1], enc[2], 3, 2, norm=norm), conv(enc[2], enc[2], 3, 1, act=None),
+            )
+            head, c = [], (2 * self.radius + 1) ** 2 + enc[2] + 2
+            for ch in (128, 256, 256, 256):
+                head.append(conv(c, ch, 3, 2, norm=norm))
+                c = ch
+            self.features = nn.Sequential(*head)
+            self.channels = enc + (128, 256, 256, 256, 6)
         self.pred = nn.Conv2d(c, 6, 1)
         nn.init.normal_(self.pred.weight, std=1e-3)
         nn.init.zeros_(self.pred.bias)
-        self.scale = float(scale)
-        self.trans_scale = float(trans_scale)
-        self.register_buffer(
-            "out_scale", torch.tensor([self.scale] * 3 + [self.trans_scale] * 3).reshape(1, 6), persistent=False
-        )
-        self.channels = tuple(channels)
+        self.register_buffer("out_scale", torch.tensor([[0.01] * 3 + [1.0] * 3]))
+        self.register_buffer("out_bias", torch.zeros(1, 6))
+        self.register_buffer("prior_set", torch.zeros((), dtype=torch.bool))
+
+    @torch.no_grad()
+    def set_output_prior(self, center: Sequence[float], spread: Sequence[float]) -> None:
+        """Make the untrained output ``center`` (6,) and each unit of it ``spread`` (6,).
+
+        ``spread`` entries must be positive (a pose component that never varies would get
+        no gradient through its output).
+        """
+        c = torch.as_tensor(center, dtype=torch.float32).reshape(1, 6)
+        s = torch.as_tensor(spread, dtype=torch.float32).reshape(1, 6)
+        if not (torch.isfinite(c).all() and torch.isfinite(s).all() and (s > 0).all()):
+            raise ValueError(f"PoseNet.set_output_prior: need finite centre and positive spread, got {c.tolist()}, {s.tolist()}")
+        self.out_bias.copy_(c)
+        self.out_scale.copy_(s)
+        self.prior_set.fill_(True)
+
+    def has_prior(self) -> bool:
+        """Whether :meth:`set_output_prior` has set the prior (it is saved with the weights)."""
+        return bool(self.prior_set)
 
     def forward(self, img_t: Tensor, img_t1: Tensor) -> Tensor:
         """``pose6 (B, 6)`` = (rx, ry, rz, tx, ty, tz) of ``T_t1_t``."""
         check_pair("PoseNet", img_t, img_t1)
-        x = (torch.cat([img_t, img_t1], dim=1) - 0.45) * (1.0 / 0.225)
+        if self.arch == "stack":
+            x = (torch.cat([img_t, img_t1], dim=1) - 0.45) * (1.0 / 0.225)
+        else:
+            b = img_t.shape[0]
+            f = self.encoder((torch.cat([img_t, img_t1], dim=0) - 0.45) * (1.0 / 0.225))
+            f1, f2 = f[:b], f[b:]
+            gx, gy = coords_x(f1), coords_y(f1)  # (1, 1, 1, w), (1, 1, h, 1), 0-based
+            gx = gx * (2.0 / gx.amax().clamp(min=1.0)) - 1.0  # −1 … 1 across the image
+            gy = gy * (2.0 / gy.amax().clamp(min=1.0)) - 1.0
+            ones = torch.ones_like(f1[:, :1])
+            x = torch.cat([local_correlation_band(f1, f2, self.radius), f1, ones * gx, ones * gy], dim=1)
         p = self.pred(self.features(x))  # (B, 6, h, w)
-        return p.mean(dim=(2, 3)) * self.out_scale
+        return p.mean(dim=(2, 3)) * self.out_scale + self.out_bias
 
     def forward_matrix(self, img_t: Tensor, img_t1: Tensor) -> Tensor:
         """``T_t1_t (B, 4, 4)``: the network and :func:`pose_vec_to_mat` in one graph."""

@@ -143,6 +143,10 @@ class ModelConfig:
     pose: str = _knob(
         "pnp", "pose", "pnp: PnP-RANSAC on detached F^o and D (paper); posenet: the -dnn variant", choices=("pnp", "posenet")
     )
+    pose_arch: str = _knob(
+        "corr", "pose", "PoseNet: corr (siamese + correlation) or stack (SfMLearner's)", arg="arch",
+        choices=("corr", "stack"), only=("pose", "posenet"), strict=False,
+    )
     pnp_step: int = _knob(4, "pose", "PnP sampling step (px)", minimum=1)
     pnp_reproj_px: float = _knob(1.0, "pose", "PnP inlier threshold (px)", minimum=0.0)
     pnp_iterations: int = _knob(100, "pose", "RANSAC iterations", minimum=1)

@@ -105,7 +105,7 @@ def build_nets(model_cfg: Any) -> dict[str, nn.Module]:
         "rfm": build_rfm(**rkw),
     }
     if model_cfg.pose == "posenet":
-        nets["pose"] = build_pose_net()
+        nets["pose"] = build_pose_net(**model_cfg.builder_args("pose")[1])
     return nets
 
 

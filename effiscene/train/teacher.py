@@ -197,6 +197,18 @@ class PoseTargets:
         r = self.row[int(index)]
         return self.pose6[r].astype(np.float32), bool(self.valid[r])
 
+    def prior(self, indices: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
+        """``(median (6,), std (6,))`` of the valid targets of ``indices``: PoseNet's output prior.
+
+        A component whose std is zero (or with fewer than two valid targets) gets 1e-3,
+        so that the network can still move it.
+        """
+        rows = [self.row[int(i)] for i in indices if int(i) in self.row]
+        p = self.pose6[rows][self.valid[rows]].astype(np.float64)
+        if len(p) < 2:
+            raise InputError(self.path, f"only {len(p)} valid pose target(s) among {len(indices)} training pairs")
+        return np.median(p, axis=0).astype(np.float32), np.maximum(p.std(axis=0), 1e-3).astype(np.float32)
+
 
 def ensure_pose_targets(
     path: str | os.PathLike[str],

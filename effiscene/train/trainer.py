@@ -256,6 +256,9 @@ def _train(config, out: Path, resume: bool, on_step, on_val, info: DistInfo, tea
             poses = ensure_pose_targets(*args, threads=config.threads or None, progress=teacher_progress)
         barrier(info)
         poses = poses or ensure_pose_targets(*args)
+        pose_net = model.nets()["pose"]
+        if ckpt is None and not pose_net.has_prior():  # a fresh PoseNet starts at the targets' median
+            pose_net.set_output_prior(*poses.prior(train_idx))
     ds = PairDataset(base, train_idx, config.data, train=True, seed=config.seed, teacher=teacher, poses=poses)
     sampler = EpochSampler(ds, num_replicas=info.world_size, rank=info.rank, seed=config.seed)
     batch = config.data.batch
