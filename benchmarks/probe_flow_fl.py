@@ -38,6 +38,8 @@ def main() -> None:
     ap.add_argument("--size", default="128x416")
     ap.add_argument("--dis", action="store_true", help="also score OpenCV DIS (medium)")
     ap.add_argument("--average", action="store_true", help="also score the mean of the FlowCNN weights")
+    ap.add_argument("--iters", type=int, nargs="*", default=None,
+                    help="score each checkpoint once per refinement count given (raft or fast FlowCNN)")
     a = ap.parse_args()
     *ckpts, data = a.ckpts
     torch.set_num_threads(2)
@@ -67,8 +69,17 @@ def main() -> None:
     for c in ckpts:
         net = load_nets(c, require=("flow",))["flow"]
         nets.append(net)
-        fl, epe = _score(run(net), full)
-        print(f"{c}: Fl-all {fl:.2f} %  EPE {epe:.2f} px  ({len(idx)} scenes {a.start}..{idx[-1]})", flush=True)
+        own = getattr(net, "iters", None)
+        if a.iters and own is None:
+            ap.error(f"{c}: its FlowCNN has no refinement count (--iters is for raft and fast)")
+        for it in a.iters or [own]:
+            if it is not None:
+                net.iters = it
+            fl, epe = _score(run(net), full)
+            print(f"{c} ({it} iterations): Fl-all {fl:.2f} %  EPE {epe:.2f} px  ({len(idx)} scenes {a.start}..{idx[-1]})",
+                  flush=True)
+        if own is not None:
+            net.iters = own
     if a.average and len(nets) > 1:
         avg = nets[0]  # already scored; reused as the container of the mean
         avg.load_state_dict(average_state_dicts([n.state_dict() for n in nets], name="flow"))

@@ -10,7 +10,7 @@ import typer
 from typer.testing import CliRunner
 
 from effiscene.errors import InputError, ModelError
-from effiscene.train.checkpoint import load_checkpoint, load_nets, save_checkpoint
+from effiscene.train.checkpoint import load_checkpoint, load_nets, load_nets_and_config, save_checkpoint
 from effiscene.train.ckpt_tools import (
     average_checkpoints,
     average_state_dicts,
@@ -19,7 +19,7 @@ from effiscene.train.ckpt_tools import (
     parse_assignment,
 )
 from effiscene.train.config import default_config
-from effiscene.train.stages import build_nets
+from effiscene.train.stages import StageModel, build_nets
 
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -103,6 +103,23 @@ def test_merge_takes_the_named_network_and_its_config_from_the_other(tmp_path):
     with pytest.raises(InputError, match="unknown network"):
         merge_checkpoints(a, {"nope": b}, tmp_path / "x.ckpt")
     assert not (tmp_path / "x.ckpt").exists()
+
+
+def test_merging_a_posenet_into_a_pnp_checkpoint_keeps_pnp(tmp_path):
+    """The PoseNet's architecture travels with its weights; the base's choice of PnP stays."""
+    a = _ckpt(tmp_path / "a.ckpt", 0, 3)
+    torch.manual_seed(1)
+    cfg = _cfg(pose="posenet", pose_arch="stack")
+    nets = build_nets(cfg.model)
+    b = save_checkpoint(tmp_path / "b.ckpt", nets=nets, config=cfg, step=7)
+    out = merge_checkpoints(a, {"pose": b}, tmp_path / "m.ckpt")
+    m = load_checkpoint(out)
+    assert m["config"]["model"]["pose"] == "pnp" and m["config"]["model"]["pose_arch"] == "stack"
+    mcfg, mnets = load_nets_and_config(m)
+    assert mcfg.model.pose == "pnp" and mnets["pose"].arch == "stack"
+    for k, v in mnets["pose"].state_dict().items():
+        assert torch.equal(v, nets["pose"].state_dict()[k])
+    assert StageModel(mcfg, nets=mnets).pose is None
 
 
 @pytest.fixture(scope="module")
@@ -211,8 +228,9 @@ def test_load_nets_and_config_is_the_one_builder(tmp_path):
     cfg2 = _cfg(pose="posenet")
     ck2 = {"format": "effiscene-train", "config": {**cfg2.to_dict(), "model": {**cfg2.to_dict()["model"], "pose": "pnp"}},
            "nets": {n: {"state_dict": m.state_dict()} for n, m in build_nets(cfg2.model).items()}}
-    cfg3, nets3 = load_nets_and_config(ck2)  # PoseNet weights build the -dnn variant
-    assert cfg3.model.pose == "posenet" and "pose" in nets3
+    cfg3, nets3 = load_nets_and_config(ck2)  # PoseNet weights build the -dnn variant's network
+    assert cfg3.model.pose == "pnp" and "pose" in nets3  # ... and the recorded choice stands
+    assert StageModel(cfg3, nets=nets3).pose is None  # a PnP model does not pose by PoseNet
 
 
 def test_shipped_checkpoint_loads_with_its_flat_config():

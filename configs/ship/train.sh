@@ -9,13 +9,17 @@
 #            round 2's stage 1 resumed with its own optimizer state; stage 2 on both.
 #   Round 4: FlowCNN alone with an lr warm-up, the mean of its last six checkpoints,
 #            stage 2 on it; export with the int8 twins.
+#   Round 5: PoseNet (the -dnn variant) alone, regressing the PnP poses of round 4's exported
+#            pipeline (targets computed once into runs/pose_targets), merged into round 4's
+#            checkpoint; export again (the other networks come out equal to float rounding:
+#            flow.onnx 1.5e-5 px from the round-4 file, depth and RfM byte-identical).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
 STEPS1A=${STEPS1A:-850}; STEPS1=${STEPS1:-300}; STEPS1L=${STEPS1L:-1000}
 STEPS2=${STEPS2:-150}; STEPSV=${STEPSV:-4000}; STEPS1C=${STEPS1C:-2000}
-STEPS4=${STEPS4:-3000}
-SHIP=${SHIP:-runs/r4_s2/last.ckpt}  # exported to models/
+STEPS4=${STEPS4:-3000}; STEPSP=${STEPSP:-6000}
+R4=runs/r4_s2/last.ckpt
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 [ -d data/synth_val ]   || effiscene synth data/synth_val -n 40 --seed 9001 --size 256x832
 
@@ -51,4 +55,11 @@ run 1 configs/ship/stage1_flow_r4.toml runs/r4b_s1  "$STEPS4" --init runs/r3_s2b
   runs/r4b_s1/step_0002{5,6,7,8,9}00.ckpt runs/r4b_s1/last.ckpt
 [ -f runs/r4_merged.ckpt ] || effiscene ckpt merge runs/r4_merged.ckpt runs/r3_s2b/last.ckpt flow=runs/r4_avg.ckpt
 run 2 configs/ship/stage2_vol.toml   runs/r4_s2     "$STEPS2"  --init runs/r4_merged.ckpt
-effiscene export --ckpt "$SHIP" -o models/ --size 128x416 --int8 --calib-data data/synth_train  # calibration images from training data, never validation
+export_to_models() {  # calibration images from training data, never validation
+  effiscene export --ckpt "$1" -o models/ --size 128x416 --int8 --calib-data data/synth_train
+}
+[ -f runs/r5_merged.ckpt ] || export_to_models "$R4"  # round 4's pipeline: PoseNet's teacher
+# round 5: PoseNet alone (configs/pose/stage1_posenet.toml: its targets come from models/)
+run 1 configs/pose/stage1_posenet.toml runs/posenet_corr "$STEPSP"
+[ -f runs/r5_merged.ckpt ] || effiscene ckpt merge runs/r5_merged.ckpt "$R4" pose=runs/posenet_corr/last.ckpt
+export_to_models runs/r5_merged.ckpt

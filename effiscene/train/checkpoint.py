@@ -22,6 +22,7 @@ checkpoint without optimiser, scheduler and RNG states (:func:`slim_checkpoint`)
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import random
 from os import PathLike
@@ -172,7 +173,8 @@ def load_nets_and_config(
     checkpoints lacking newer keys get their defaults). ``flow_iters`` overrides
     the RAFT or fast FlowCNN's refinement count (the weights are shared by all
     iterations; the returned config records it). PoseNet weights in the
-    checkpoint build the −dnn variant. Only the networks the checkpoint holds
+    checkpoint build the −dnn variant's network (the config keeps its recorded
+    ``model.pose``). Only the networks the checkpoint holds
     are returned; ``ModelError`` names the file when one of ``require`` is
     missing or the weights do not fit the configured networks.
     """
@@ -195,9 +197,10 @@ def load_nets_and_config(
                 source, f"--flow-iters applies to the RAFT and fast FlowCNNs, this one is {cfg.model.flow_kind!r}"
             )
         cfg.model.flow_iters = int(flow_iters)
-    if "pose" in recorded:
-        cfg.model.pose = "posenet"  # weights present: build the network that takes them
-    nets = {k: v for k, v in build_nets(cfg.model).items() if k in recorded}
+    # PoseNet weights present: build the network that takes them; the returned config keeps
+    # the recorded model.pose (a PnP pipeline may carry a PoseNet for its -dnn variant)
+    build = dataclasses.replace(cfg.model, pose="posenet") if "pose" in recorded else cfg.model
+    nets = {k: v for k, v in build_nets(build).items() if k in recorded}
     init_from_checkpoint(nets, ckpt, source=source)
     return cfg, {k: v.eval() for k, v in nets.items()}
 

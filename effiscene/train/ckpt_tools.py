@@ -7,7 +7,7 @@ operations the trainer does not do, run as ``effiscene ckpt average|merge|fork``
   checkpoints of a run (Polyak / SWA-style: the shipped FlowCNN is the mean of
   six; models/README.md gives why);
 - :func:`merge_checkpoints`: one checkpoint with some networks (and their
-  model-config keys, :data:`~effiscene.train.config.NET_CONFIG_KEYS`) taken
+  model-config keys that shape them, :data:`~effiscene.train.config.NET_BUILDER_KEYS`) taken
   from others, e.g. a FlowCNN from one run and a DepthCNN from a depth-only run;
 - :func:`fork_run`: a copy of a run folder with some saved config keys changed,
   to ``--resume`` it with its optimiser state (``--resume`` refuses a changed
@@ -31,7 +31,7 @@ import torch
 from effiscene.errors import InputError, ModelError
 from effiscene.io.atomic import atomic_write_text
 from effiscene.train.checkpoint import load_checkpoint, load_nets, slim_checkpoint, write_checkpoint
-from effiscene.train.config import NET_CONFIG_KEYS, config_from_dict, config_to_toml
+from effiscene.train.config import NET_BUILDER_KEYS, NET_CONFIG_KEYS, config_from_dict, config_to_toml
 
 __all__ = ["average_state_dicts", "average_checkpoints", "merge_checkpoints", "fork_run", "parse_assignment"]
 
@@ -87,8 +87,10 @@ def merge_checkpoints(base: PathArg, take: dict[str, PathArg], out: PathArg) -> 
     """Write ``out``: checkpoint ``base`` with some networks taken from others.
 
     ``take`` maps a network name (``"flow"``, ``"depth"``, ``"rfm"``, ``"pose"``) to
-    the checkpoint it comes from; its weights and its model-config keys
-    (:data:`NET_CONFIG_KEYS`) replace the base's.
+    the checkpoint it comes from; its weights and the model-config keys that shape it
+    (:data:`NET_BUILDER_KEYS`) replace the base's. How the pipeline uses it stays the
+    base's: a PoseNet merged into a PnP checkpoint rides along for the −dnn variant while
+    ``model.pose`` stays ``"pnp"``.
     """
     for name in take:
         _check_net(name)
@@ -102,7 +104,7 @@ def merge_checkpoints(base: PathArg, take: dict[str, PathArg], out: PathArg) -> 
             raise ModelError(src, f"holds no {name} network")
         merged["nets"][name] = rec
         om = other.get("config", {}).get("model", {})
-        for key in NET_CONFIG_KEYS[name]:
+        for key in NET_BUILDER_KEYS[name]:
             if key in om:
                 merged["config"]["model"][key] = om[key]
     load_nets(merged)  # refuse a merge whose networks do not fit the merged config

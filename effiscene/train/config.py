@@ -40,6 +40,7 @@ __all__ = [
     "config_to_toml",
     "config_from_dict",
     "NET_CONFIG_KEYS",
+    "NET_BUILDER_KEYS",
     "model_choices",
     "STAGE_LR",
 ]
@@ -204,9 +205,16 @@ def model_choices(key: str) -> tuple[Any, ...]:
     return tuple(f.metadata["choices"] or ())
 
 
-#: Model-config keys that belong to each network (a merge copies them with it).
+#: Model-config keys that belong to each network.
 NET_CONFIG_KEYS: dict[str, tuple[str, ...]] = {
     net: tuple(f.name for f in dataclasses.fields(ModelConfig) if f.metadata["net"] == net)
+    for net in ("flow", "depth", "rfm", "pose")
+}
+#: The keys among them that shape the network (builder arguments): a merge copies these with
+#: the network's weights. The others choose how the pipeline works (``model.pose``: PnP or
+#: PoseNet; the PnP settings) and stay the base checkpoint's.
+NET_BUILDER_KEYS: dict[str, tuple[str, ...]] = {
+    net: tuple(f.name for f in dataclasses.fields(ModelConfig) if f.metadata["net"] == net and f.metadata["arg"])
     for net in ("flow", "depth", "rfm", "pose")
 }
 

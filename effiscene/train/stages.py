@@ -168,7 +168,7 @@ class StageModel(nn.Module):
         self.flow = nets["flow"]
         self.depth = nets["depth"]
         self.rfm = nets["rfm"]
-        self.pose = nets.get("pose")
+        self.pose = nets.get("pose") if config.model.pose == "posenet" else None  # pnp: PoseNet unused
         self.energy = Energy(config.loss.weights())
         # the frozen teacher of L_t, kept out of the module tree: not trained, not checkpointed
         self.__dict__["_teacher"] = self._load_teacher(config)
