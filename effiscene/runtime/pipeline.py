@@ -20,7 +20,12 @@ Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
    (trained at 128×416) scores AbsRel 0.040 there and 0.064 at 256×832 (on real layered
    stereo pairs the larger size did better; docs/HISTORY.md);
 5. ``pose``: PnP-RANSAC + LM on (depth, F^o) (``pnp_from_flow``), or PoseNet for
-   variant ``"dnn"``. The PnP points are restricted by ``pnp_mask``:
+   variant ``"dnn"``, which runs on the pair resized to the size it was trained at
+   (its model's ``train_size``, aspect kept; :meth:`Pipeline.pose_size_for`): it reads
+   the motion in pixels, so at twice its training size it sees motions twice as large
+   as any it learnt (on the synthetic validation scenes at a 256×832 working size:
+   0.70° / 48 % at the working size against the figures of models/README.md at its
+   own). The PnP points are restricted by ``pnp_mask``:
 
    - ``"photometric"`` (default): pixels whose flow target in I_t+1 matches
      I_t photometrically (mean |ΔRGB| < ``photo_thresh``), evaluated only on
@@ -286,6 +291,15 @@ class Pipeline:
             return self.working_size_for(h, w)
         return _fit_size(int(h), int(w), self.depth_working_size, max(1, int(self.backend.size_divisor)))
 
+    def pose_size_for(self, h: int, w: int) -> tuple[int, int]:
+        """PoseNet's input size for an ``h × w`` input: its model's ``train_size`` (aspect kept),
+        else the working size."""
+        model = getattr(self.backend, "pose_model", None)
+        train = getattr(getattr(model, "info", None), "train_size", None)
+        if train is None:
+            return self.working_size_for(h, w)
+        return _fit_size(int(h), int(w), train, max(1, int(getattr(model.info, "size_divisor", 1) or 1)))
+
     # ------------------------------------------------------------------ the call
 
     def __call__(
@@ -380,7 +394,12 @@ class Pipeline:
 
         # 5. pose
         if self.variant == "dnn":
-            T = np.asarray(self.backend.pose(I_t, I_t1), dtype=np.float64)
+            ph, pw = self.pose_size_for(H, W)
+            P_t, P_t1 = I_t, I_t1
+            if (ph, pw) != (wh, ww):
+                P_t, P_t1 = run(*(lambda name=name: resize_image(imgs[name], (ph, pw)) for name in ("left_t", "left_t1")))
+                t0 = lap("resize", t0)
+            T = np.asarray(self.backend.pose(P_t, P_t1), dtype=np.float64)
             pose_valid, inliers = bool(np.all(np.isfinite(T))), 0
             if not pose_valid:
                 T = np.eye(4)
