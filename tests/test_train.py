@@ -740,6 +740,16 @@ def test_teacher_cache_gives_the_teachers_flows_under_each_crop(scenes, tmp_path
     with pytest.raises(InputError, match="indices"):
         ensure_teacher_cache(cache_dir, ckpt, base, [0, 1], canvas, str(scenes))
     assert isinstance(TeacherCache(cache_dir), TeacherCache)
+    # the cache belongs to the teacher's FlowCNN, not its file: a PoseNet added beside it keeps the
+    # cache, a changed FlowCNN does not
+    pose_cfg = tiny_config(1, scenes, model__pose="posenet")
+    save_checkpoint(ckpt, nets={**tnets, "pose": build_nets(pose_cfg.model)["pose"]}, config=pose_cfg, step=1)
+    assert ensure_teacher_cache(cache_dir, ckpt, base, [0, 2, 5], canvas, str(scenes)).flows.shape == cache.flows.shape
+    with torch.no_grad():
+        next(tnets["flow"].parameters()).add_(1e-3)
+    save_checkpoint(ckpt, nets=tnets, config=teacher_cfg, step=1)
+    with pytest.raises(InputError, match="teacher_flow_sha256"):
+        ensure_teacher_cache(cache_dir, ckpt, base, [0, 2, 5], canvas, str(scenes))
     # a run builds its own cache (the training split), has no live teacher, and learns from L_t
     cfg.data.teacher_cache = str(tmp_path / "run_cache")
     train(cfg, tmp_path / "run")

@@ -12,8 +12,10 @@ crop of the canvas flows (a crop does not change flow values).
 
 Cache layout (a folder): ``flows.npy`` ``(N, 4, Hc, Wc)`` float16 — forward (t → t+1)
 and backward flow of each training pair, in canvas pixels — and ``meta.json``: the
-format, the teacher file and its sha256, the data root, the canvas and the dataset
-indices of the N rows. A cache whose meta does not match the run is refused
+format, the teacher file, the sha256 of its FlowCNN (weights and construction, not
+the file: a checkpoint that gains another network, as ``models/weights.pt`` gained
+PoseNet, keeps its cache), the data root, the canvas and the dataset indices of the N
+rows. A cache whose meta does not match the run is refused
 (delete it to rebuild). :func:`ensure_teacher_cache` builds it atomically (a
 temporary folder renamed at the end).
 
@@ -102,8 +104,26 @@ class TeacherCache:
         return f[:2], f[2:]
 
 
+def flow_net_sha256(checkpoint: str | os.PathLike[str]) -> str:
+    """sha256 of a checkpoint's FlowCNN: its construction record and every tensor, by name."""
+    import hashlib
+
+    from effiscene.train.checkpoint import load_checkpoint
+
+    rec = (load_checkpoint(checkpoint).get("nets") or {}).get("flow")
+    if rec is None:
+        raise InputError(checkpoint, "holds no flow network to be a teacher")
+    h = hashlib.sha256()
+    h.update(json.dumps({k: v for k, v in rec.items() if k != "state_dict"}, sort_keys=True, default=str).encode())
+    for name in sorted(rec["state_dict"]):
+        t = rec["state_dict"][name].detach().cpu().contiguous()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        h.update(t.numpy().tobytes())
+    return h.hexdigest()
+
+
 def _expected_meta(teacher: Path, root: str, canvas: tuple[int, int], indices: Sequence[int]) -> dict[str, Any]:
-    return {"format": CACHE_FORMAT, "teacher": str(teacher), "teacher_sha256": file_sha256(teacher),
+    return {"format": CACHE_FORMAT, "teacher": str(teacher), "teacher_flow_sha256": flow_net_sha256(teacher),
             "data_root": str(Path(root).resolve()), "canvas": list(canvas), "indices": [int(i) for i in indices]}
 
 
