@@ -2,7 +2,7 @@
 
 Interface:
 
-- ``PoseNet(arch="corr", norm="batch")``: convolutions with batch norm (folded
+- ``PoseNet(arch="corr", norm="batch", channels=..., radius=4)``: convolutions with batch norm (folded
   into them at export) and ReLU, then a 1×1 conv to 6 channels and a global
   average. Two architectures:
 
@@ -12,7 +12,8 @@ Interface:
     pixels; :func:`~effiscene.nn.common.local_correlation_band`), concatenated
     with image t's features and two channels of normalised pixel position
     (a pose is read from how the matches vary across the image), then four
-    stride-2 convs.
+    stride-2 convs. It learns L_p in about half the steps ``"stack"`` needs
+    (docs/HISTORY.md).
   - ``"stack"``: SfMLearner's, the two images concatenated into 6 channels and
     eight stride-2 convs (kernels 7, 5, 3, …), channels ``channels``.
 
