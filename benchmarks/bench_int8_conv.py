@@ -11,9 +11,9 @@ correlation MatMuls, softmax) and pays Quantize/Dequantize at every boundary, so
 this script asks the simpler question first: how much faster is one
 convolution, alone, when it is int8? For each layer shape (the FastFlowCNN's
 layers at 256x832, and a large dense one as the best case for int8) it builds a
-one-Conv ONNX graph with random weights, quantizes it the way the exporter does
-(``quantize_static``, QDQ, per-channel signed weights, unsigned activations;
-:mod:`export.quantize`), opens both with the runtime's session factory
+one-Conv ONNX graph with random weights, quantizes it with the exporter's recipe
+(:func:`export.quantize.quantize_qdq`: QDQ, per-channel signed weights, unsigned
+activations, calibrated on 8 random inputs), opens both with the runtime's session factory
 (:func:`effiscene.runtime.session.make_session`) and times them round-robin
 (median of ``--runs``). The CPU's int8 dot-product extensions (VNNI) are read
 from ``/proc/cpuinfo`` and printed: without them MLAS multiplies u8 x s8 with
@@ -75,26 +75,6 @@ def conv_model(c_in: int, c_out: int, k: tuple[int, int], groups: int, h: int, w
     return model
 
 
-def quantize(fp32: Path, out: Path, shape: tuple[int, ...], seed: int) -> None:
-    """Static QDQ int8 of ``fp32`` with the exporter's settings, calibrated on 8 random inputs."""
-    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
-
-    rng = np.random.default_rng(seed)
-
-    class Reader(CalibrationDataReader):
-        def __init__(self) -> None:
-            self.it = iter([{"x": np.abs(rng.standard_normal(shape)).astype(np.float32)} for _ in range(8)])
-
-        def get_next(self):
-            return next(self.it, None)
-
-    quantize_static(
-        str(fp32), str(out), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-        extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
-    )
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--threads", type=int, default=2)
@@ -104,6 +84,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import onnx
 
+    from effiscene.export.quantize import quantize_qdq
     from effiscene.runtime.session import make_session
 
     rows = []
@@ -112,7 +93,9 @@ def main(argv: list[str] | None = None) -> int:
         for i, (name, ci, co, k, g, h, w) in enumerate(LAYERS):
             fp32, q8 = Path(tmp) / f"{i}.onnx", Path(tmp) / f"{i}.int8.onnx"
             onnx.save(conv_model(ci, co, k, g, h, w, seed=i), fp32)
-            quantize(fp32, q8, (1, ci, h, w), seed=100 + i)
+            rng = np.random.default_rng(100 + i)
+            calib = [{"x": np.abs(rng.standard_normal((1, ci, h, w))).astype(np.float32)} for _ in range(8)]
+            quantize_qdq(fp32, q8, calib)
             x = np.abs(np.random.default_rng(200 + i).standard_normal((1, ci, h, w))).astype(np.float32)
             s32, s8 = make_session(fp32, threads=a.threads), make_session(q8, threads=a.threads)
             err = float(np.abs(s32.run(None, {"x": x})[0] - s8.run(None, {"x": x})[0]).mean())

@@ -76,7 +76,8 @@ def main() -> None:
             if it is not None:
                 net.iters = it
             fl, epe = _score(run(net), full)
-            print(f"{c} ({it} iterations): Fl-all {fl:.2f} %  EPE {epe:.2f} px  ({len(idx)} scenes {a.start}..{idx[-1]})",
+            label = f"{c} ({it} iterations)" if it is not None else c
+            print(f"{label}: Fl-all {fl:.2f} %  EPE {epe:.2f} px  ({len(idx)} scenes {a.start}..{idx[-1]})",
                   flush=True)
         if own is not None:
             net.iters = own

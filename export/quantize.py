@@ -53,6 +53,7 @@ __all__ = [
     "feeds_from_frames",
     "output_error",
     "quantize_model",
+    "quantize_qdq",
 ]
 
 #: Largest accepted int8-vs-fp32 error per kind (metric of :func:`output_error`).
@@ -297,6 +298,33 @@ def _index_path_nodes(model: Any) -> list[str]:
     return list(quantization_exclude(model))
 
 
+def quantize_qdq(
+    src: str | PathLike[str],
+    dst: str | PathLike[str],
+    calib_feeds: Sequence[dict[str, np.ndarray]],
+    *,
+    op_types: Sequence[str] = ("Conv", "Add", "Mul", "Concat", "Sigmoid", "Tanh"),
+    exclude: Sequence[str] = (),
+) -> None:
+    """The exporter's int8 recipe, file to file: static QDQ, per-channel symmetric s8 weights,
+    asymmetric u8 activations, MinMax calibration on ``calib_feeds``; ``exclude``: node names kept fp32."""
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    quantize_static(
+        str(src),
+        str(dst),
+        FeedReader(calib_feeds),
+        quant_format=QuantFormat.QDQ,
+        op_types_to_quantize=list(op_types),
+        per_channel=True,
+        activation_type=QuantType.QUInt8,
+        weight_type=QuantType.QInt8,
+        nodes_to_exclude=list(exclude) or None,
+        calibrate_method=CalibrationMethod.MinMax,
+        extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
+    )
+
+
 def quantize_model(
     kind: str,
     fp32_model: Any,
@@ -336,7 +364,6 @@ def quantize_model(
         :class:`Int8Result`; ``path`` is None when nothing was written.
     """
     import onnx
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
     out_path = Path(out_path)
     model = onnx.ModelProto()
@@ -367,19 +394,7 @@ def quantize_model(
                     qin, preprocessed = pre, True
                 except Exception:  # noqa: BLE001 - optional; fails on dynamic shapes
                     pass
-            quantize_static(
-                str(qin),
-                str(dst),
-                FeedReader(calib_feeds),
-                quant_format=QuantFormat.QDQ,
-                op_types_to_quantize=list(op_types),
-                per_channel=True,
-                activation_type=QuantType.QUInt8,
-                weight_type=QuantType.QInt8,
-                nodes_to_exclude=excluded or None,
-                calibrate_method=CalibrationMethod.MinMax,
-                extra_options={"ActivationSymmetric": False, "WeightSymmetric": True},
-            )
+            quantize_qdq(qin, dst, calib_feeds, op_types=op_types, exclude=excluded)
         finally:
             root.setLevel(level)
         qmodel = onnx.load(str(dst))

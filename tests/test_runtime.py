@@ -382,23 +382,25 @@ def test_dnn_variant_uses_pose_network(models_dir):
     assert r.pose_valid and r.pnp_inliers == 0 and r.variant == "dnn"
 
 
-def test_dnn_pose_runs_at_the_pose_models_training_size(models_dir):
-    """PoseNet reads motion in pixels: it gets the pair at the size it was trained at, not the working size."""
+def test_dnn_pose_runs_at_its_own_working_size(models_dir):
+    """PoseNet reads motion in pixels: by default it gets the pair at its model's training size,
+    not at the working size."""
     pl = Pipeline.from_dir(models_dir, threads=1, variant="dnn", working_size=(128, 416))
+    assert pl.pose_working_size == pl.backend.pose_model.info.train_size == (64, 208)
     seen = []
-    pose = pl.backend.pose
-    pl.backend.pose = lambda a, b: (seen.append(a.shape[:2]), pose(a, b))[1]
     rng = np.random.default_rng(0)
     a = rng.random((128, 416, 3), dtype=np.float32)
     b = np.clip(a + 0.5, 0.0, 1.0)
     K = np.array([[200.0, 0, 210.0], [0, 190.0, 60.0], [0, 0, 1]])
-    info = pl.backend.pose_model.info
-    info.meta["train_size"] = "64x208"
-    r = pl(a, b, a, K, 0.5)
-    info.meta.pop("train_size")
-    r_work = pl(a, b, a, K, 0.5)
-    assert seen == [(64, 208), (128, 416)]
+    results = []
+    for own in (pl.pose_working_size, None):  # its training size, then the working size
+        p = Pipeline.from_dir(models_dir, threads=1, variant="dnn", working_size=(128, 416), pose_working_size=own)
+        pose = p.backend.pose
+        p.backend.pose = lambda x, y, pose=pose: (seen.append(x.shape[:2]), pose(x, y))[1]
+        results.append(p(a, b, a, K, 0.5))
+    assert seen == [pl.pose_size_for(128, 416), (128, 416)]
     # the tiny pose net's tz is mean(image_t1 - image_t): the same at either size, to the resize's rounding
+    r, r_work = results
     assert r.pose_valid and abs(r.T_t1_t[2, 3] - r_work.T_t1_t[2, 3]) < 1e-2 and r_work.T_t1_t[2, 3] > 0.1
 
 

@@ -20,8 +20,9 @@ Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
    (trained at 128×416) scores AbsRel 0.040 there and 0.064 at 256×832 (on real layered
    stereo pairs the larger size did better; docs/HISTORY.md);
 5. ``pose``: PnP-RANSAC + LM on (depth, F^o) (``pnp_from_flow``), or PoseNet for
-   variant ``"dnn"``, which runs on the pair resized to the size it was trained at
-   (its model's ``train_size``, aspect kept; :meth:`Pipeline.pose_size_for`): it reads
+   variant ``"dnn"``, which runs on the pair resized to its own working size
+   (``pose_working_size``; by default, from ``from_dir``, the size it was trained at;
+   :meth:`Pipeline.pose_size_for`): it reads
    the motion in pixels, so at twice its training size it sees motions twice as large
    as any it learnt (on the synthetic validation scenes at a 256×832 working size:
    0.70° / 48 % at the working size against the figures of models/README.md at its
@@ -97,6 +98,16 @@ def _fit_size(h: int, w: int, target_hw: tuple[int, int], divisor: int) -> tuple
 
     out = fit_size(h, w, target_hw=tuple(target_hw), divisor=divisor)
     return int(out[0]), int(out[1])
+
+
+def _own_size(name: str, size: tuple[int, int] | None) -> tuple[int, int] | None:
+    """A network's own working size, checked: ``(H, W)`` with positive sides, or None."""
+    if size is None:
+        return None
+    hw = tuple(int(v) for v in size)
+    if len(hw) != 2 or min(hw) < 1:
+        raise ValueError(f"{name} must be (H, W) with positive sides, got {size!r}")
+    return hw
 
 
 #: PnP correspondences per frame: enough for the same pose error as twice as many
@@ -176,6 +187,7 @@ class Pipeline:
             backend's tau / delta, else the defaults).
         depth_working_size: ``(H, W)`` DepthCNN's working size aims at (aspect kept, as
             ``working_size``), or None: the flow's working size.
+        pose_working_size: the same for PoseNet (variant ``"dnn"``).
     """
 
     def __init__(
@@ -188,6 +200,7 @@ class Pipeline:
         pnp_kwargs: dict[str, Any] | None = None,
         evidence: bool | None = None,
         depth_working_size: tuple[int, int] | None = None,
+        pose_working_size: tuple[int, int] | None = None,
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
@@ -205,10 +218,8 @@ class Pipeline:
         self.photo_thresh = float(photo_thresh)
         self.pnp_kwargs = dict(pnp_kwargs or {})
         self.evidence = evidence
-        dws = None if depth_working_size is None else tuple(int(v) for v in depth_working_size)
-        if dws is not None and (len(dws) != 2 or min(dws) < 1):
-            raise ValueError(f"depth_working_size must be (H, W) with positive sides, got {depth_working_size!r}")
-        self.depth_working_size = dws
+        self.depth_working_size = _own_size("depth_working_size", depth_working_size)
+        self.pose_working_size = _own_size("pose_working_size", pose_working_size)
 
     @property
     def evidence_rule(self) -> tuple[float, float] | None:
@@ -267,6 +278,8 @@ class Pipeline:
             if depth_working_size not in ("model", "same"):
                 raise ValueError(f"depth_working_size must be 'model', 'same' or (H, W), got {depth_working_size!r}")
             depth_working_size = backend.depth_model.info.train_size if depth_working_size == "model" else None
+        if backend.pose_model is not None:  # PoseNet reads motion in pixels: run it at its training size
+            kwargs.setdefault("pose_working_size", backend.pose_model.info.train_size)
         return cls(backend, variant=variant, working_size=working_size, depth_working_size=depth_working_size, **kwargs)
 
     # ------------------------------------------------------------------ properties
@@ -287,18 +300,16 @@ class Pipeline:
 
     def depth_size_for(self, h: int, w: int) -> tuple[int, int]:
         """DepthCNN's working size for an ``h × w`` input (:meth:`working_size_for` without ``depth_working_size``)."""
-        if self.depth_working_size is None:
-            return self.working_size_for(h, w)
-        return _fit_size(int(h), int(w), self.depth_working_size, max(1, int(self.backend.size_divisor)))
+        return self._size_for(h, w, self.depth_working_size)
 
     def pose_size_for(self, h: int, w: int) -> tuple[int, int]:
-        """PoseNet's input size for an ``h × w`` input: its model's ``train_size`` (aspect kept),
-        else the working size."""
-        model = getattr(self.backend, "pose_model", None)
-        train = getattr(getattr(model, "info", None), "train_size", None)
-        if train is None:
+        """PoseNet's input size for an ``h × w`` input (:meth:`working_size_for` without ``pose_working_size``)."""
+        return self._size_for(h, w, self.pose_working_size)
+
+    def _size_for(self, h: int, w: int, own: tuple[int, int] | None) -> tuple[int, int]:
+        if own is None:
             return self.working_size_for(h, w)
-        return _fit_size(int(h), int(w), train, max(1, int(getattr(model.info, "size_divisor", 1) or 1)))
+        return _fit_size(int(h), int(w), own, max(1, int(self.backend.size_divisor)))
 
     # ------------------------------------------------------------------ the call
 
