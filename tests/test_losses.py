@@ -386,3 +386,30 @@ def test_distillation_loss_counts_only_where_the_teacher_is_consistent():
     assert float(last) > float(first) > floor
     with pytest.raises(ValueError, match="teacher flows"):
         distillation_loss([t_fw[:, :, :8]], [t_bw[:, :, :8]], t_fw, t_bw)
+
+
+def test_distillation_loss_weighs_the_teachers_inconsistent_pixels_by_occluded_weight():
+    from effiscene.losses import distillation_loss, teacher_masks
+    from effiscene.losses.distill import DISTILL_EPS, DISTILL_Q
+
+    B, H, W = 1, 24, 40
+    t_fw = torch.zeros(B, 2, H, W)
+    t_fw[:, 0] = 3.0
+    t_bw = -t_fw.clone()
+    t_bw[:, :, 10:14, 20:30] = 7.0  # the backward flow fails its check on this patch
+    _, m_bw = teacher_masks(t_fw, t_bw)
+    bad = m_bw.expand(B, 2, H, W) < 0.5
+    n_bad = float((m_bw < 0.5).sum())
+    n = float(H * W)
+    floor = DISTILL_EPS**DISTILL_Q
+    err = (5.0 + DISTILL_EPS) ** DISTILL_Q  # a 5 px error in x
+    s_bw = t_bw.clone()
+    s_bw[:, :1][bad[:, :1]] += 5.0  # the student is 5 px off on the inconsistent patch only
+    # weight 0 (the default, SMURF's mask): the patch teaches nothing
+    assert float(distillation_loss([t_fw], [s_bw], t_fw, t_bw)) == pytest.approx(floor, rel=1e-5)
+    for w in (0.5, 1.0):
+        got = float(distillation_loss([t_fw], [s_bw], t_fw, t_bw, occluded_weight=w))
+        mean_bw = ((n - n_bad) * floor + w * n_bad * err) / ((n - n_bad) + w * n_bad)
+        assert got == pytest.approx(0.5 * (floor + mean_bw), rel=1e-4), w
+    with pytest.raises(ValueError, match="occluded_weight"):
+        distillation_loss([t_fw], [t_bw], t_fw, t_bw, occluded_weight=1.5)

@@ -226,6 +226,15 @@ def test_still_pairs_are_motionless_with_zero_targets():
             TrainConfig(data=DataConfig(still_pairs=bad)).validate()
 
 
+def test_teacher_occluded_weight_is_validated():
+    from effiscene.train.config import LossConfig
+
+    for bad in (1.5, -0.1):
+        with pytest.raises(InputError, match="teacher_occluded"):
+            TrainConfig(loss=LossConfig(teacher_occluded=bad)).validate()
+    TrainConfig(loss=LossConfig(teacher_occluded=1.0)).validate()
+
+
 def test_crop_shifts_principal_point_and_photometric_is_shared():
     s = _sample()
     cfg = DataConfig(size=[32, 48], crop_scale=1.25)

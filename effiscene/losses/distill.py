@@ -5,16 +5,24 @@ No ground truth is involved in either: the teachers were trained, or computed, w
 The teacher is another FlowCNN trained without ground truth (for the CPU-shaped
 FastFlowCNN: the shipped RAFT-small FlowCNN). It sees the same augmented batch,
 forward and backward, and its flows are pseudo-labels where they pass its own
-forward-backward check (:func:`effiscene.geometry.torch_ops.fb_consistency`,
-so occluded and inconsistent pixels teach nothing), as in SMURF's
-self-supervision term:
+forward-backward check (:func:`effiscene.geometry.torch_ops.fb_consistency`),
+as in SMURF's self-supervision term. The pixels that fail it (occluded or
+inconsistent) weigh ``occluded_weight`` (``loss.teacher_occluded``; 0 =
+SMURF's mask, where they teach nothing):
 
-    L_t = Σ_i w_i · mean_{teacher-consistent p} (‖F_i(p) − F_teacher(p)‖₁ + 0.01)^0.4
+    L_t = Σ_i w_i · Σ_p m(p) (‖F_i(p) − F_teacher(p)‖₁ + 0.01)^0.4 / Σ_p m(p),
+    m(p) = 1 where the teacher is consistent, ``occluded_weight`` elsewhere
 
 over the student's sequence of estimates (``w_i = γ^(n−1−i)`` normalised,
 :func:`effiscene.losses.flow.sequence_weights`), averaged over the forward and
 the backward direction. The exponent 0.4 makes large teacher errors cost
 little, so the photometric terms keep the last word where the teacher is wrong.
+
+SMURF's student also has photometric and smoothness terms that shape its
+occluded pixels; a student trained by L_t alone (the FastFlowCNN) has nothing
+there under the mask, and on the street scenes a fifth of the pixels are
+occluded (the image borders of a forward-moving camera): the teacher's guess
+there is the better label (models/README.md, FastFlowCNN).
 """
 
 from __future__ import annotations
@@ -45,18 +53,25 @@ def distillation_loss(
     t_fw: torch.Tensor,
     t_bw: torch.Tensor,
     gamma: float = 0.8,
+    occluded_weight: float = 0.0,
 ) -> torch.Tensor:
     """L_t of the student's sequences ``flows_fw`` / ``flows_bw`` (each ``(B, 2, H, W)``) against the teacher's flows.
 
     ``t_fw`` / ``t_bw`` are the teacher's final forward and backward flows on the
-    same images (no gradient is taken through them). Returns a scalar.
+    same images (no gradient is taken through them); ``occluded_weight`` in
+    [0, 1]: the weight of the pixels where they fail their own check. Returns a scalar.
     """
+    if not 0.0 <= occluded_weight <= 1.0:
+        raise ValueError(f"occluded_weight must lie in [0, 1], got {occluded_weight}")
     if len(flows_fw) != len(flows_bw) or not flows_fw:
         raise ValueError(f"need equally many forward and backward flows, got {len(flows_fw)} and {len(flows_bw)}")
     if t_fw.shape != flows_fw[-1].shape or t_bw.shape != t_fw.shape:
         raise ValueError(f"teacher flows {tuple(t_fw.shape)} / {tuple(t_bw.shape)} do not match the student's {tuple(flows_fw[-1].shape)}")
     t_fw, t_bw = t_fw.detach(), t_bw.detach()
     m_fw, m_bw = teacher_masks(t_fw, t_bw)
+    if occluded_weight:
+        m_fw = m_fw + occluded_weight * (1.0 - m_fw)
+        m_bw = m_bw + occluded_weight * (1.0 - m_bw)
     total = t_fw.new_zeros(())
     for w, fw, bw in zip(sequence_weights(len(flows_fw), gamma), flows_fw, flows_bw):
         d_fw = ((fw - t_fw).abs().sum(1, keepdim=True) + DISTILL_EPS) ** DISTILL_Q

@@ -239,6 +239,8 @@ class LossConfig:
     still weighted γ^(n−1−i) — the loss is most of a CPU training step.
     ``lambda_t`` / ``teacher``: weight of L_t (:mod:`effiscene.losses.distill`) and the
     checkpoint (or ``weights.pt``) whose FlowCNN, frozen, is the teacher; stage 1 only.
+    ``teacher_occluded``: weight in L_t of the pixels where the teacher fails its own
+    forward-backward check (0 = SMURF's mask: they teach nothing).
     ``lambda_p`` / ``pose_teacher``: weight of L_p (PoseNet against the PnP poses of the
     models folder ``pose_teacher``, computed once into ``data.pose_targets``).
     """
@@ -251,6 +253,7 @@ class LossConfig:
     lambda_unc: float = 0.0
     lambda_t: float = 0.0
     teacher: str = ""
+    teacher_occluded: float = 0.0
     lambda_p: float = 0.0
     pose_teacher: str = ""
     lambda_rho: float = 0.003
@@ -384,6 +387,8 @@ class TrainConfig:
             bad("loss.lambda_rho", f"must lie in [0, 1], got {self.loss.lambda_rho}")
         if self.loss.lambda_t < 0 or (self.loss.lambda_t > 0) != bool(self.loss.teacher):
             bad("loss.teacher", "loss.lambda_t > 0 needs loss.teacher (a checkpoint with a FlowCNN), and a teacher needs lambda_t > 0")
+        if not 0.0 <= self.loss.teacher_occluded <= 1.0:
+            bad("loss.teacher_occluded", f"must lie in [0, 1], got {self.loss.teacher_occluded}")
         if self.loss.lambda_t > 0 and self.stage != 1:
             bad("loss.lambda_t", f"distillation is a stage-1 term, got stage {self.stage}")
         if self.loss.lambda_p > 0 and not (self.loss.pose_teacher and self.data.pose_targets):

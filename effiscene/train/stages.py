@@ -314,9 +314,11 @@ class StageModel(nn.Module):
         else:  # distillation alone: the photometric terms (most of a step's cost) are not computed
             out, noc = {}, None
         if "teacher_fw" in b:  # cached teacher flows (effiscene.train.teacher)
-            out["L_t"] = distillation_loss(fw_l, bw_l, b["teacher_fw"], b["teacher_bw"], gamma=gamma)
+            out["L_t"] = distillation_loss(fw_l, bw_l, b["teacher_fw"], b["teacher_bw"], gamma=gamma,
+                                           occluded_weight=lc.teacher_occluded)
         elif self._teacher is not None:
-            out["L_t"] = distillation_loss(fw_l, bw_l, *self.teacher_flows(b["img1"], b["img2"]), gamma=gamma)
+            out["L_t"] = distillation_loss(fw_l, bw_l, *self.teacher_flows(b["img1"], b["img2"]), gamma=gamma,
+                                           occluded_weight=lc.teacher_occluded)
         if not lc.lambda_d and self.pose is None:  # FlowCNN alone: skip the depth net
             return out
         disp_l, disp_r = self._disp_both(b["img1"], b["right"])
