@@ -58,6 +58,26 @@ def test_bench_json(models, tmp_path):
     assert "FPS" in res.output and "10.74" in res.output and "P40" in res.output
 
 
+def test_bench_torch_rows_run_depth_and_pose_where_the_onnx_rows_do(models, tmp_path):
+    """At a working size below the models' own (64x208), the torch rows still run DepthCNN and
+    PoseNet at the sizes their models declare, as the onnxruntime rows do: the same work is timed."""
+    ckpt, out = models
+    js = tmp_path / "bench.json"
+    res = CliRunner().invoke(app, ["bench", "--fps", "--runs", "1", "--warmup", "0", "--size", "64x192",
+                                   "--working-size", "48x144", "--models", str(out), "--threads", "1",
+                                   "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    rows = {(r["method"], r["backend"]): r for r in json.loads(js.read_text())["rows"]}
+    for method in ("EffiScene", "EffiScene (-dnn)"):
+        ort, tch = rows[(method, "onnxruntime")], rows[(method, "torch")]
+        assert ort["working_size"] == tch["working_size"]
+        assert ort["depth_working_size"] == tch["depth_working_size"] != tch["working_size"]
+        assert ort["pose_working_size"] == tch["pose_working_size"]
+    dnn = rows[("EffiScene (-dnn)", "torch")]
+    assert dnn["pose_working_size"] != dnn["working_size"]
+    assert rows[("EffiScene", "torch")]["pose_working_size"] is None
+
+
 def test_bench_missing_models(tmp_path):
     empty = tmp_path / "nomodels"
     empty.mkdir()

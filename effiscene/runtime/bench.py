@@ -27,7 +27,10 @@ resource usage (:func:`infer_peak_rss`): what a user's process needs, imports
 included, not what the parent happens to hold.
 
 Beyond the contract's keys, each row has ``flow_model`` (the flow model's
-metadata name; None for OpenCV) and ``flow_file`` (the flow ONNX file it ran),
+metadata name; None for OpenCV), ``flow_file`` (the flow ONNX file it ran),
+``depth_working_size`` and ``pose_working_size`` (where DepthCNN and, in the
+−dnn rows, PoseNet ran; None in the others; the torch rows run them at the
+sizes of the onnxruntime rows),
 and the result has ``flow_models`` (the folders benched) and, with ``memory``,
 ``memory``: ``size``, ``limit_mb``, ``threads``, ``peak_rss_mb`` (the largest)
 and ``runs`` (per flow model, backend and working size: ``peak_rss_kib``,
@@ -162,9 +165,14 @@ def _row(method: str, backend: str, precision: str, params: tuple[float, float],
              "seg_params_m": params[1], "providers": providers}, pipe)
 
 
-def _torch_rows(src: Path, variants: list[tuple[str, str]], threads: int, ws: Any, notes: list[str],
-                say: Say) -> list[tuple[dict[str, Any], Any]]:
-    """The torch-eager rows from a checkpoint or ``weights.pt`` (torch imported here only)."""
+def _torch_rows(src: Path, variants: list[tuple[str, str]], threads: int, ws: Any, own: dict[str, Any],
+                notes: list[str], say: Say) -> list[tuple[dict[str, Any], Any]]:
+    """The torch-eager rows from a checkpoint or ``weights.pt`` (torch imported here only).
+
+    ``own``: the ``depth_working_size`` / ``pose_working_size`` of the onnxruntime rows
+    (the sizes their models declare), so that the torch rows run every network at the
+    same size as the rows they are compared with.
+    """
     from effiscene.errors import InputError
     from effiscene.export.torch_bench import count_params_m, torch_backend_from_checkpoint
     from effiscene.runtime.pipeline import Pipeline
@@ -181,7 +189,7 @@ def _torch_rows(src: Path, variants: list[tuple[str, str]], threads: int, ws: An
             notes.append(f"{src}: no PoseNet weights, so no torch EffiScene (-dnn) row")
             continue
         rows.append(_row(method, "torch", "fp32", count_params_m(tb, variant),
-                         Pipeline(tb, variant=variant, working_size=ws), tb.providers))
+                         Pipeline(tb, variant=variant, working_size=ws, **own), tb.providers))
     return rows
 
 
@@ -204,9 +212,11 @@ def _learned_rows(models: Path, threads: int, ws: Any, ckpt: Optional[Path], tor
     if not has_pose:
         notes.append(f"{models}: no pose.onnx, so no EffiScene (-dnn) rows")
     rows = []
+    own: dict[str, Any] = {}
     for method, variant in variants:
         pipe = Pipeline.from_dir(models, threads=threads, variant=variant, working_size=ws)
         ws = pipe.working_size  # None ("model"): the declared size, for the int8 and torch rows too
+        own = {"depth_working_size": pipe.depth_working_size, "pose_working_size": pipe.pose_working_size}
         rows.append(_row(method, "onnxruntime", "fp32", _params_m(pipe.models, variant), pipe, pipe.providers))
     int8_present = [k for k in ("flow", "depth", "pose") if model_path(models, k, int8=True).is_file()]
     if int8_rows and int8_present:
@@ -220,7 +230,7 @@ def _learned_rows(models: Path, threads: int, ws: Any, ckpt: Optional[Path], tor
 
         src = Path(ckpt) if ckpt is not None else models / WEIGHTS_FILE
         if src.is_file():
-            rows += _torch_rows(src, variants, threads, ws, notes, say)
+            rows += _torch_rows(src, variants, threads, ws, own, notes, say)
         else:
             notes.append(f"no torch weights ({src} missing; pass --ckpt): no torch rows")
     return rows, ws
@@ -555,6 +565,7 @@ def run_bench(
             "providers": info["providers"],
             "working_size": [int(v) for v in pipe.working_size_for(*size)],
             "depth_working_size": [int(v) for v in pipe.depth_size_for(*size)],
+            "pose_working_size": [int(v) for v in pipe.pose_size_for(*size)] if pipe.variant == "dnn" else None,
             "flow_model": info.get("flow_model"),
             "flow_file": info.get("flow_file"),
         })
