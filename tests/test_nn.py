@@ -452,3 +452,19 @@ def test_fast_flow_presets_and_factory():
     assert full.config.upsample == "convex" and full.update.mask_head is not None
     with pytest.raises(ValueError, match="match"):
         build_flow_net("fast", "small", match="dense")
+    # wide: the encoder widened, the refinement block exactly the small preset's
+    wide = build_flow_net("fast", "wide")
+    assert count_parameters(small) < count_parameters(wide) < count_parameters(full)
+    assert wide.config.enc_channels[-1] > small.config.enc_channels[-1] and wide.config.preset == "wide"
+    assert [p.shape for p in wide.update.parameters()] == [p.shape for p in small.update.parameters()]
+    with pytest.raises(ValueError, match="preset"):
+        build_flow_net("raft", "wide")
+
+
+def test_wide_preset_is_the_fast_flowcnns_only():
+    from effiscene.errors import InputError
+    from effiscene.train.config import ModelConfig
+
+    ModelConfig(flow_kind="fast", flow_preset="wide").check()
+    with pytest.raises(InputError, match="flow_preset.*'fast'"):
+        ModelConfig(flow_kind="raft", flow_preset="wide").check()

@@ -4,7 +4,7 @@ Interface (the one :class:`effiscene.nn.flow_raft.FlowCNN` has, so the trainer,
 the exporter and the runtime take either):
 
 - ``FastFlowCNN(config: FastFlowConfig | None = None)``; presets
-  ``FastFlowConfig.small()`` / ``.full()`` (:data:`PRESETS`).
+  ``FastFlowConfig.small()`` / ``.wide()`` / ``.full()`` (:data:`PRESETS`).
 - ``size_divisor = 16``: H and W must be multiples of 16 (``forward`` raises
   ``ValueError`` naming the shape otherwise; pad with
   :func:`effiscene.nn.common.pad_to`).
@@ -133,10 +133,24 @@ class FastFlowConfig:
         return replace(FastFlowConfig(), **kw)
 
     @staticmethod
+    def wide(**kw) -> "FastFlowConfig":
+        """Small with the encoder widened (16/32/64/128, 2 + 3 blocks, 128-d matching features), 0.21 M parameters.
+
+        The encoder runs once per pair and onnxruntime's NCHWc convolutions make its
+        width cheap (about +4 ms at 256×832, 2 threads); the refinement, run once per
+        iteration, keeps the small preset's widths (each of its convs costs about 1 ms
+        per iteration there). Figures: docs/HISTORY.md.
+        """
+        return replace(FastFlowConfig(), **{**_WIDE, **kw})
+
+    @staticmethod
     def full(**kw) -> "FastFlowConfig":
         """Wider preset: 24/48/96/128 encoder, 64-d correlation features, 128-d refinement, 4 refinements, convex ×8."""
         return replace(FastFlowConfig(), **{**_FULL, **kw})
 
+
+#: What the wide preset changes.
+_WIDE = dict(enc_channels=(16, 32, 64, 128), enc_blocks=(2, 3), match_dim=128, preset="wide")
 
 #: What the full preset changes.
 _FULL = dict(
@@ -144,7 +158,7 @@ _FULL = dict(
     refine_dim=128, refine_blocks=3, upsample="convex", iters=4, preset="full",
 )
 
-PRESETS = {"small": FastFlowConfig.small, "full": FastFlowConfig.full}
+PRESETS = {"small": FastFlowConfig.small, "wide": FastFlowConfig.wide, "full": FastFlowConfig.full}
 
 
 class SepBlock(nn.Module):

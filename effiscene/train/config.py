@@ -94,7 +94,9 @@ class ModelConfig:
         "raft", "flow", "FlowCNN: RAFT-style, PWC-style or fast (CPU-shaped, effiscene.nn.flow_fast)", arg="kind",
         choices=("raft", "pwc", "fast"),
     )
-    flow_preset: str = _knob("small", "flow", "network size", arg="preset", choices=("small", "full"))
+    flow_preset: str = _knob(
+        "small", "flow", "network size (wide: the fast FlowCNN only)", arg="preset", choices=("small", "wide", "full")
+    )
     flow_iters: int | None = _knob(
         None, "flow", "refinements (RAFT: GRU steps; fast: 1/8 refinements)", arg="iters", minimum=1,
         only=("flow_kind", ("raft", "fast")), strict=False,
@@ -171,6 +173,8 @@ class ModelConfig:
                 isinstance(value, (int, float)) and not isinstance(value, bool) and value >= m["minimum"]
             ):
                 raise InputError(key, f"must be a number >= {m['minimum']:g}, got {value!r}")
+        if self.flow_preset == "wide" and self.flow_kind != "fast":
+            raise InputError("config model.flow_preset", f"'wide' is a preset of flow_kind = 'fast', not {self.flow_kind!r}")
         if self.depth_pyramid is not None and (
             not self.depth_pyramid or not all(isinstance(c, int) and c > 0 for c in self.depth_pyramid)
         ):
