@@ -1,4 +1,4 @@
-"""``effiscene ckpt average|merge|fork``: the checkpoint tools of :mod:`effiscene.train.ckpt_tools`."""
+"""``effiscene ckpt average|merge|fork|widen``: the checkpoint tools of :mod:`effiscene.train.ckpt_tools`."""
 
 from __future__ import annotations
 
@@ -9,11 +9,11 @@ import typer
 
 from effiscene.cli._common import console, guarded
 
-__all__ = ["register", "average_command", "merge_command", "fork_command"]
+__all__ = ["register", "average_command", "merge_command", "fork_command", "widen_command"]
 
 HELP = """Checkpoint tools for the training recipe (configs/ship/train.sh).
 
-average: one network's weights averaged over checkpoints of a run. merge: a checkpoint with some networks taken from others. fork: a copy of a run folder with saved config keys changed, to --resume with its optimizer state. Averages and merges drop optimizer state (they are for --init) and are checked to load before they are written.
+average: one network's weights averaged over checkpoints of a run. merge: a checkpoint with some networks taken from others. fork: a copy of a run folder with saved config keys changed, to --resume with its optimizer state. widen: the fast FlowCNN grown to a wider preset that computes what the trained one computes. Averages, merges and widenings drop optimizer state (they are for --init) and are checked to load before they are written.
 """
 
 
@@ -66,10 +66,25 @@ def fork_command(
     console.print(str(fork_run(src, dst, list(changes))), highlight=False)
 
 
+def widen_command(
+    src: Annotated[Path, typer.Argument(help="Checkpoint with a trained fast FlowCNN.")],
+    out: Annotated[Path, typer.Argument(help="Checkpoint to write.")],
+    preset: Annotated[str, typer.Option("--preset", help="The wider fast FlowCNN preset.")] = "wide",
+) -> None:
+    """Grow the fast FlowCNN of SRC to a wider preset, starting from what it computes; train OUT with --init.
+
+    Example: effiscene ckpt widen runs/fast_d4/last.ckpt runs/fast_wide_init.ckpt --preset wide
+    """
+    from effiscene.train.ckpt_tools import widen_checkpoint
+
+    console.print(str(widen_checkpoint(src, out, preset)), highlight=False)
+
+
 def register(app: typer.Typer) -> None:
-    """Add ``ckpt average|merge|fork`` to the ``effiscene`` app."""
+    """Add ``ckpt average|merge|fork|widen`` to the ``effiscene`` app."""
     sub = typer.Typer(help=HELP, no_args_is_help=True)
     sub.command("average", no_args_is_help=True)(guarded(average_command))
     sub.command("merge", no_args_is_help=True)(guarded(merge_command))
     sub.command("fork", no_args_is_help=True)(guarded(fork_command))
+    sub.command("widen", no_args_is_help=True)(guarded(widen_command))
     app.add_typer(sub, name="ckpt")

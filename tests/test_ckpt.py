@@ -1,4 +1,4 @@
-"""Checkpoint tools (effiscene.train.ckpt_tools) and `effiscene ckpt average|merge|fork`."""
+"""Checkpoint tools (effiscene.train.ckpt_tools) and `effiscene ckpt average|merge|fork|widen`."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ from effiscene.train.ckpt_tools import (
     fork_run,
     merge_checkpoints,
     parse_assignment,
+    widen_checkpoint,
 )
 from effiscene.train.config import default_config
 from effiscene.train.stages import StageModel, build_nets
@@ -251,3 +252,70 @@ def test_shipped_checkpoint_loads_with_its_flat_config():
     assert nets["rfm"].evidence_tau == saved["rfm_evidence_tau"] > 0
     assert nets["rfm"].alpha == saved["rfm_alpha"]
     assert config_from_dict(tomllib.loads(config_to_toml(cfg))) == cfg
+
+
+def _trained_looking(net, seed: int) -> None:
+    """Random non-trivial weights and BatchNorm statistics (a freshly built net has 1/0 ones)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, t in net.state_dict().items():
+            if t.is_floating_point():
+                t.copy_(torch.rand(t.shape, generator=g) + 0.5 if "running_var" in name
+                        else 0.3 * torch.randn(t.shape, generator=g))
+
+
+def test_widened_fast_flowcnn_computes_what_the_narrow_one_did():
+    """Every output of the wide net initialised from a small one equals the small one's: eval mode
+    (running statistics) and train mode (batch statistics), final flow and the whole sequence;
+    and its new channels do get gradients (the zeros are not a dead end)."""
+    from effiscene.nn.factory import build_flow_net
+    from effiscene.nn.flow_fast import widen_state_dict
+
+    small, wide = build_flow_net("fast", "small", iters=2), build_flow_net("fast", "wide", iters=2)
+    _trained_looking(small, 0)
+    wide.load_state_dict(widen_state_dict(small.state_dict(), wide))
+    torch.manual_seed(1)
+    a, b = torch.rand(2, 3, 64, 128), torch.rand(2, 3, 64, 128)
+    with torch.no_grad():
+        small.eval(), wide.eval()
+        ref = small(a, b)
+        assert float(ref.abs().mean()) > 0.05  # the test means something: the flow is not ~0
+        assert torch.allclose(wide(a, b), ref, atol=1e-4, rtol=1e-4)
+        small.train(), wide.train()
+        for x, y in zip(small.forward_train(a, b), wide.forward_train(a, b), strict=True):
+            assert torch.allclose(x, y, atol=1e-4, rtol=1e-4)
+    wide.zero_grad()
+    wide.forward_train(a, b)[-1].abs().mean().backward()
+    new_in = wide.encoder.proj8.weight.grad[:, small.encoder.proj8.weight.shape[1]:]
+    assert float(new_in.abs().sum()) > 0  # the zeroed weights from the new channels will move
+    # widths it cannot carry over exactly are refused by name
+    with pytest.raises(ValueError, match="match_dim|proj16"):
+        widen_state_dict(small.state_dict(), build_flow_net("fast", "wide", match_dim=128))
+    with pytest.raises(ValueError, match="update"):
+        widen_state_dict(small.state_dict(), build_flow_net("fast", "wide", refine_dim=96))
+    with pytest.raises(ValueError, match="narrower net"):
+        widen_state_dict(build_flow_net("fast", "wide").state_dict(), build_flow_net("fast", "small"))
+
+
+def test_widen_checkpoint_and_cli(app, tmp_path):
+    src = _ckpt(tmp_path / "small.ckpt", 0, 7, flow_kind="fast")
+    out = widen_checkpoint(src, tmp_path / "wide.ckpt", "wide")
+    ck = load_checkpoint(out)
+    assert ck["config"]["model"]["flow_preset"] == "wide" and ck["widened_from"]["step"] == 7
+    assert "optimizer" not in ck
+    cfg, nets = load_nets_and_config(out)
+    assert nets["flow"].config.preset == "wide" and cfg.model.flow_preset == "wide"
+    r = CliRunner()
+    res = r.invoke(app, ["ckpt", "widen", str(src), str(tmp_path / "w2.ckpt")])
+    assert res.exit_code == 0, res.output
+    raft = _ckpt(tmp_path / "raft.ckpt", 0, 1)
+    for args, what in (
+        (["ckpt", "widen", str(raft), str(tmp_path / "x.ckpt")], "fast FlowCNN"),
+        (["ckpt", "widen", str(out), str(tmp_path / "x.ckpt")], "already"),
+        (["ckpt", "widen", str(src), str(tmp_path / "x.ckpt"), "--preset", "huge"], "flow_preset"),
+        (["ckpt", "widen", str(src), str(tmp_path / "x.ckpt"), "--preset", "full"], "does not widen"),
+    ):
+        res = r.invoke(app, args)
+        assert res.exit_code == 2, (args, res.output)
+        assert what in res.output, (what, res.output)
+    assert not (tmp_path / "x.ckpt").exists()

@@ -81,7 +81,7 @@ from .common import (
 )
 from .flow_raft import MASK_SCALE, BilinearUpsampler, ConvexUpsampler, bilinear_mask_logits
 
-__all__ = ["FastFlowConfig", "PRESETS", "SepBlock", "FastEncoder", "Matcher", "Refiner", "FastFlowCNN"]
+__all__ = ["FastFlowConfig", "PRESETS", "SepBlock", "FastEncoder", "Matcher", "Refiner", "FastFlowCNN", "widen_state_dict"]
 
 
 @dataclass(frozen=True)
@@ -134,12 +134,14 @@ class FastFlowConfig:
 
     @staticmethod
     def wide(**kw) -> "FastFlowConfig":
-        """Small with the encoder widened (16/32/64/128, 2 + 3 blocks, 128-d matching features), 0.21 M parameters.
+        """Small with the encoder's trunk widened (16/32/64/128 channels, 2 + 3 blocks), 0.20 M parameters.
 
         The encoder runs once per pair and onnxruntime's NCHWc convolutions make its
         width cheap (about +4 ms at 256×832, 2 threads); the refinement, run once per
         iteration, keeps the small preset's widths (each of its convs costs about 1 ms
-        per iteration there). Figures: docs/HISTORY.md.
+        per iteration there), and so do the correlated features, so that a trained
+        small net's weights carry over exactly (:func:`widen_state_dict`).
+        Figures: docs/HISTORY.md.
         """
         return replace(FastFlowConfig(), **{**_WIDE, **kw})
 
@@ -150,7 +152,7 @@ class FastFlowConfig:
 
 
 #: What the wide preset changes.
-_WIDE = dict(enc_channels=(16, 32, 64, 128), enc_blocks=(2, 3), match_dim=128, preset="wide")
+_WIDE = dict(enc_channels=(16, 32, 64, 128), enc_blocks=(2, 3), preset="wide")
 
 #: What the full preset changes.
 _FULL = dict(
@@ -361,3 +363,50 @@ class FastFlowCNN(FlowNetBase):
         for _ in range(self.iters):
             flow, h = self._step(f1, f2, c_ctx, flow, h)
         return self.upsampler(flow, self.update.mask(h))
+
+
+def widen_state_dict(small: dict[str, Tensor], net: FastFlowCNN) -> dict[str, Tensor]:
+    """A state dict for ``net`` that computes what the narrower FastFlowCNN ``small`` computes (Net2Net-style).
+
+    ``small``: the state dict of a FastFlowCNN whose every tensor is at most as
+    large as ``net``'s in each dimension (e.g. the small preset, for the wide one).
+    Each of ``net``'s tensors gets ``small``'s values in its leading block; a
+    convolution's weights from the *new* input channels into the *old* output
+    channels are zeroed, so the old channels see exactly what they saw before,
+    and the new channels (``net``'s own random initialisation) feed nothing old
+    until training moves those zeros. A :class:`SepBlock` that ``small`` lacks
+    gets a zero batch-norm scale on its pointwise conv: the block adds 0 to its
+    input, which is post-ReLU, so it passes it unchanged. The matching features
+    (``match_dim``) and the refinement's widths must not change: the correlation
+    is normalised by its channel count. Raises ``ValueError`` naming the tensor
+    that does not fit.
+    """
+    out: dict[str, Tensor] = {}
+    own = net.state_dict()
+    unknown = sorted(set(small) - set(own))
+    if unknown:
+        raise ValueError(f"widen: tensors of the narrower net that the wider one lacks: {', '.join(unknown[:4])}")
+    for key, init in own.items():
+        t = init.clone()
+        src = small.get(key)
+        if src is None:  # a SepBlock the narrower net lacks: make it the identity
+            if key.endswith(".pw.1.weight"):
+                t.zero_()
+            out[key] = t
+            continue
+        if src.dim() != t.dim() or any(a > b for a, b in zip(src.shape, t.shape)):
+            raise ValueError(f"widen: {key} is {tuple(src.shape)} in the narrower net, {tuple(t.shape)} here")
+        if (key.startswith("update.") and src.shape != t.shape) or (
+            key.startswith("encoder.proj") and src.shape[0] != t.shape[0]
+        ):
+            raise ValueError(
+                f"widen: {key} changes width ({tuple(src.shape)} -> {tuple(t.shape)}); only the encoder's trunk may"
+            )
+        if src.dim() == 0:
+            out[key] = src.clone()
+            continue
+        t[tuple(slice(0, n) for n in src.shape)] = src
+        if t.dim() >= 2 and t.shape[1] > src.shape[1]:
+            t[: src.shape[0], src.shape[1]:] = 0.0
+        out[key] = t
+    return out

@@ -1,4 +1,4 @@
-"""Checkpoint tools: average one network over checkpoints, merge networks, fork a run.
+"""Checkpoint tools: average one network over checkpoints, merge networks, fork a run, widen a FlowCNN.
 
 The recipe of the shipped weights (``configs/ship/train.sh``) needs three
 operations the trainer does not do, run as ``effiscene ckpt average|merge|fork``:
@@ -11,9 +11,12 @@ operations the trainer does not do, run as ``effiscene ckpt average|merge|fork``
   from others, e.g. a FlowCNN from one run and a DepthCNN from a depth-only run;
 - :func:`fork_run`: a copy of a run folder with some saved config keys changed,
   to ``--resume`` it with its optimiser state (``--resume`` refuses a changed
-  config, ``--init`` starts a fresh optimiser state).
+  config, ``--init`` starts a fresh optimiser state);
+- :func:`widen_checkpoint`: a checkpoint whose fast FlowCNN is a wider preset
+  initialised to compute exactly what the trained narrower one computes
+  (:func:`effiscene.nn.flow_fast.widen_state_dict`), to go on training with ``--init``.
 
-Averages and merges drop optimiser, scheduler and RNG states (they are meant
+Averages, merges and widenings drop optimiser, scheduler and RNG states (they are meant
 for ``--init``) and are checked to load (:func:`~effiscene.train.checkpoint.load_nets`)
 before anything is written; every file is written atomically.
 """
@@ -33,7 +36,8 @@ from effiscene.io.atomic import atomic_write_text
 from effiscene.train.checkpoint import load_checkpoint, load_nets, slim_checkpoint, write_checkpoint
 from effiscene.train.config import NET_BUILDER_KEYS, NET_CONFIG_KEYS, config_from_dict, config_to_toml
 
-__all__ = ["average_state_dicts", "average_checkpoints", "merge_checkpoints", "fork_run", "parse_assignment"]
+__all__ = ["average_state_dicts", "average_checkpoints", "merge_checkpoints", "fork_run", "widen_checkpoint",
+           "parse_assignment"]
 
 PathArg = str | PathLike[str]
 
@@ -168,3 +172,39 @@ def fork_run(src: PathArg, dst: PathArg, changes: list[str]) -> Path:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return dst / "last.ckpt"
+
+
+def widen_checkpoint(src: PathArg, out: PathArg, preset: str) -> Path:
+    """Write ``out``: checkpoint ``src`` with its fast FlowCNN grown to ``preset`` (``model.flow_preset``).
+
+    The wider network starts from the narrower one's function (the new channels
+    are not read yet; :func:`~effiscene.nn.flow_fast.widen_state_dict`); the other
+    networks are ``src``'s. ``widened_from`` records the source and its step.
+    Refused (``InputError``) for another FlowCNN kind, a preset the config
+    does not allow, or one that does not widen ``src``'s network.
+    """
+    from dataclasses import replace
+
+    from effiscene.nn.flow_fast import widen_state_dict
+    from effiscene.train.stages import build_nets
+
+    ckpt = slim_checkpoint(load_checkpoint(src))
+    cfg = config_from_dict(dict(ckpt["config"]))
+    if cfg.model.flow_kind != "fast":
+        raise InputError(src, f"widening is for the fast FlowCNN, this one is {cfg.model.flow_kind!r}")
+    if "flow" not in (ckpt.get("nets") or {}):
+        raise ModelError(src, "holds no flow network")
+    if preset == cfg.model.flow_preset:
+        raise InputError(preset, f"is already {src}'s FlowCNN preset")
+    cfg.model = replace(cfg.model, flow_preset=preset)
+    cfg = config_from_dict(cfg.to_dict())  # validated: the preset must exist for this kind
+    net = build_nets(cfg.model)["flow"]
+    try:
+        sd = widen_state_dict(ckpt["nets"]["flow"]["state_dict"], net)
+    except ValueError as exc:
+        raise InputError(preset, f"does not widen {src}'s FlowCNN: {exc}") from None
+    ckpt["config"] = cfg.to_dict()
+    ckpt["nets"]["flow"] = dict(ckpt["nets"]["flow"], state_dict=sd)
+    ckpt["widened_from"] = {"checkpoint": str(src), "step": int(ckpt["step"]), "preset": preset}
+    load_nets(ckpt)  # refuse a result that does not load
+    return write_checkpoint(ckpt, out)
