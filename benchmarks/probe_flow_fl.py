@@ -9,6 +9,10 @@ OpenCV DIS (medium) on the full-resolution images. Several CKPTs given with
 ``--average`` are scored once more as the mean of their FlowCNN weights.
 Synthetic scenes are not KITTI; report with ``effiscene eval``.
 
+``--regions`` splits each score by where the outliers fall (:func:`regions`):
+occluded pixels, motion boundaries, moving objects, large motions and the rest,
+each with its share of the pixels, its Fl and its share of all outliers.
+
     python benchmarks/probe_flow_fl.py runs/r4b_s1/step_0003000.ckpt runs/r4b_s1/last.ckpt data/synth_train --start 1460 --stop 1500 --dis
 """
 
@@ -20,14 +24,56 @@ import numpy as np
 import torch
 
 
-def _score(flows, full):
-    from effiscene.metrics.flow import FlowAccumulator
+#: Region of a pixel, first match wins (``--regions``).
+REGIONS = ("occluded", "boundary", "moving", "large", "rest")
+#: A motion boundary: the ground-truth flow's Sobel magnitude above this (px), dilated by 9x9.
+BOUNDARY_SOBEL = 8.0
+#: A large motion (px at the scene's resolution).
+LARGE_PX = 60.0
+
+
+def regions(s) -> dict[str, np.ndarray]:
+    """Disjoint boolean masks of the valid pixels of scene ``s``, in :data:`REGIONS` order.
+
+    occluded: valid in the all-pixels map, not in the non-occluded one; boundary:
+    within 4 px of a motion boundary; moving: on a moving object; large: |flow| > 60 px;
+    rest: every other valid pixel.
+    """
+    import cv2
+
+    valid, noc = s.valid_occ > 0, s.valid_noc > 0
+    gt = s.flow_occ.astype(np.float32)
+    sob = sum(np.abs(cv2.Sobel(gt, cv2.CV_32F, dx, 1 - dx)).sum(-1) for dx in (0, 1))
+    bnd = cv2.dilate((sob > BOUNDARY_SOBEL).astype(np.uint8), np.ones((9, 9), np.uint8)) > 0
+    moving = s.obj_map > 0 if s.obj_map is not None else np.zeros_like(valid)
+    large = np.linalg.norm(gt, axis=-1) > LARGE_PX
+    out, left = {}, valid.copy()
+    for name, m in zip(REGIONS, (valid & ~noc, bnd, moving, large, np.ones_like(valid)), strict=True):
+        out[name] = left & m
+        left &= ~m
+    return out
+
+
+def _score(flows, full, by_region: bool = False):
+    from effiscene.metrics.flow import FlowAccumulator, flow_epe, flow_outliers
 
     acc = FlowAccumulator()
+    counts = {k: [0, 0] for k in REGIONS}
     for f, s in zip(flows, full, strict=True):
         acc.add(f, s.flow_occ, s.valid_occ, s.flow_noc, s.valid_noc, s.obj_map)
+        if by_region:
+            bad = flow_outliers(flow_epe(f, s.flow_occ), np.linalg.norm(s.flow_occ, axis=-1))
+            for k, m in regions(s).items():
+                counts[k][0] += int(m.sum())
+                counts[k][1] += int((bad & m).sum())
     r = acc.result()
-    return r["fl_all"], r["epe_all"]
+    if not by_region:
+        return r["fl_all"], r["epe_all"], ""
+    n = sum(c[0] for c in counts.values())
+    nbad = max(sum(c[1] for c in counts.values()), 1)
+    text = "; ".join(f"{k} {100 * c[0] / n:.1f} % of px: Fl {100 * c[1] / max(c[0], 1):.1f} %, "
+                     f"{100 * c[1] / nbad:.0f} % of outliers" for k, c in counts.items())
+    return r["fl_all"], r["epe_all"], "\n    " + text
 
 
 def main() -> None:
@@ -40,6 +86,7 @@ def main() -> None:
     ap.add_argument("--average", action="store_true", help="also score the mean of the FlowCNN weights")
     ap.add_argument("--iters", type=int, nargs="*", default=None,
                     help="score each checkpoint once per refinement count given (raft or fast FlowCNN)")
+    ap.add_argument("--regions", action="store_true", help="split Fl by where the outliers fall (occluded, ...)")
     a = ap.parse_args()
     *ckpts, data = a.ckpts
     torch.set_num_threads(2)
@@ -75,23 +122,23 @@ def main() -> None:
         for it in a.iters or [own]:
             if it is not None:
                 net.iters = it
-            fl, epe = _score(run(net), full)
+            fl, epe, extra = _score(run(net), full, a.regions)
             label = f"{c} ({it} iterations)" if it is not None else c
-            print(f"{label}: Fl-all {fl:.2f} %  EPE {epe:.2f} px  ({len(idx)} scenes {a.start}..{idx[-1]})",
+            print(f"{label}: Fl-all {fl:.2f} %  EPE {epe:.2f} px  ({len(idx)} scenes {a.start}..{idx[-1]}){extra}",
                   flush=True)
         if own is not None:
             net.iters = own
     if a.average and len(nets) > 1:
         avg = nets[0]  # already scored; reused as the container of the mean
         avg.load_state_dict(average_state_dicts([n.state_dict() for n in nets], name="flow"))
-        fl, epe = _score(run(avg), full)
-        print(f"average of {len(nets)}: Fl-all {fl:.2f} %  EPE {epe:.2f} px", flush=True)
+        fl, epe, extra = _score(run(avg), full, a.regions)
+        print(f"average of {len(nets)}: Fl-all {fl:.2f} %  EPE {epe:.2f} px{extra}", flush=True)
     if a.dis:
         from effiscene.runtime.classical import ClassicalBackend
 
         cl = ClassicalBackend("medium", threads=2)
-        fl, epe = _score([cl.flow(s.left_t, s.left_t1) for s in full], full)
-        print(f"DIS medium: Fl-all {fl:.2f} %  EPE {epe:.2f} px", flush=True)
+        fl, epe, extra = _score([cl.flow(s.left_t, s.left_t1) for s in full], full, a.regions)
+        print(f"DIS medium: Fl-all {fl:.2f} %  EPE {epe:.2f} px{extra}", flush=True)
 
 
 if __name__ == "__main__":
