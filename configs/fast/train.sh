@@ -22,7 +22,7 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
-STEPS1=${STEPS1:-0}; STEPS2=${STEPS2:-4500}; STEPS3=${STEPS3:-12000}; STEPS4=${STEPS4:-12750}; STEPS5=${STEPS5:-4000}
+STEPS1=${STEPS1:-0}; STEPS2=${STEPS2:-4500}; STEPS3=${STEPS3:-12000}; STEPS4=${STEPS4:-12750}; STEPS5=${STEPS5:-6000}
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 
 run() {  # run CONFIG OUT STEPS
