@@ -10,7 +10,8 @@ Each variant is a preset (``--preset NAME``, any of ``effiscene.nn.flow_fast.PRE
 or ``NAME=KEY=VALUE,KEY=VALUE`` overrides of the small preset (tuples written
 ``a:b:c``). Random weights (speed does not depend on them), exported at one static
 size (``export_to_model(..., dynamic=False)``), timed round-robin by sessions of the
-runtime's own factory (:func:`effiscene.runtime.session.make_session`). ``--profile``
+runtime's own factory (:func:`effiscene.runtime.session.make_session`) through the
+bench's :func:`effiscene.runtime.bench.time_rows`. ``--profile``
 adds onnxruntime's per-operator profile: milliseconds per run by operator type and
 the costliest nodes. The load average is printed: figures from a busy machine are
 pessimistic and noisy.
@@ -22,10 +23,8 @@ import argparse
 import collections
 import json
 import os
-import statistics
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -102,6 +101,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from effiscene.export.onnx_export import export_to_model, wrap_network
     from effiscene.nn.flow_fast import PRESETS, FastFlowCNN
+    from effiscene.runtime.bench import time_rows
     from effiscene.runtime.session import make_session
 
     presets = a.preset if a.preset is not None else (["small", "wide"] if not a.variant else [])
@@ -121,20 +121,16 @@ def main(argv: list[str] | None = None) -> int:
             rng = np.random.default_rng(0)
             feeds = {i.name: rng.random([d if isinstance(d, int) else 1 for d in i.shape], dtype=np.float32)
                      for i in sess.get_inputs()}
-            for _ in range(a.warmup):
-                sess.run(None, feeds)
-            rows.append({"name": name, "path": path, "sess": sess, "feeds": feeds, "ms": [],
+            rows.append({"name": name, "path": path, "sess": sess, "feeds": feeds,
                          "params_m": sum(p.numel() for p in net.parameters()) / 1e6, "gflops": gflops(net, a.size)})
-        for _ in range(a.runs):  # round-robin: slow periods hit every variant alike
-            for r in rows:
-                t = time.perf_counter()
-                r["sess"].run(None, r["feeds"])
-                r["ms"].append((time.perf_counter() - t) * 1e3)
+        # round-robin, so that slow periods of a shared machine hit every variant alike
+        t = time_rows({r["name"]: (lambda r=r: r["sess"].run(None, r["feeds"])) for r in rows}, a.runs, a.warmup)
         print(f"load average after: {os.getloadavg()}")
         print(f"{a.size[0]}x{a.size[1]}, {a.threads} threads, median of {a.runs}:")
         for r in rows:
+            m = t[r["name"]]
             print(f"  {r['name']:10s} {r['params_m']:.3f} M params  {r['gflops']:.2f} GFLOPs  "
-                  f"{statistics.median(r['ms']):6.1f} ms  (min {min(r['ms']):.1f}, max {max(r['ms']):.1f})")
+                  f"{m['median_ms']:6.1f} ms  (min {m['min_ms']:.1f}, max {m['max_ms']:.1f})")
         if a.profile:
             for r in rows:
                 ops, nodes = profile(r["path"], r["feeds"], a.threads, a.runs, a.top)

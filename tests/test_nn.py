@@ -466,5 +466,5 @@ def test_wide_preset_is_the_fast_flowcnns_only():
     from effiscene.train.config import ModelConfig
 
     ModelConfig(flow_kind="fast", flow_preset="wide").check()
-    with pytest.raises(InputError, match="flow_preset.*'fast'"):
+    with pytest.raises(InputError, match="flow_preset.*raft preset 'wide'"):
         ModelConfig(flow_kind="raft", flow_preset="wide").check()

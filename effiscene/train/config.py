@@ -173,8 +173,13 @@ class ModelConfig:
                 isinstance(value, (int, float)) and not isinstance(value, bool) and value >= m["minimum"]
             ):
                 raise InputError(key, f"must be a number >= {m['minimum']:g}, got {value!r}")
-        if self.flow_preset == "wide" and self.flow_kind != "fast":
-            raise InputError("config model.flow_preset", f"'wide' is a preset of flow_kind = 'fast', not {self.flow_kind!r}")
+        if self.flow_kind in ("raft", "pwc", "fast"):  # each kind has its own presets (the fast one has "wide")
+            from effiscene.nn.factory import flow_config
+
+            try:
+                flow_config(self.flow_kind, self.flow_preset)
+            except ValueError as exc:
+                raise InputError("config model.flow_preset", str(exc)) from None
         if self.depth_pyramid is not None and (
             not self.depth_pyramid or not all(isinstance(c, int) and c > 0 for c in self.depth_pyramid)
         ):
