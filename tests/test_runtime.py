@@ -79,6 +79,24 @@ def test_resolve_threads_env(monkeypatch):
         resolve_threads(0)
 
 
+def test_spinning_is_off_unless_asked(monkeypatch, models_dir):
+    """onnxruntime's workers sleep between kernels by default; EFFISCENE_SPIN=1 or spin=True makes
+    them busy-wait, the argument wins over the environment, and a bad value is refused."""
+    from effiscene.runtime.session import resolve_spinning
+
+    def spinning(**kw) -> str:
+        opts = make_session(models_dir / "rfm_boundary.onnx", threads=1, **kw).get_session_options()
+        return opts.get_session_config_entry("session.intra_op.allow_spinning")
+
+    monkeypatch.delenv("EFFISCENE_SPIN", raising=False)
+    assert spinning() == "0" and spinning(spin=True) == "1"
+    monkeypatch.setenv("EFFISCENE_SPIN", "1")
+    assert spinning() == "1" and spinning(spin=False) == "0"
+    monkeypatch.setenv("EFFISCENE_SPIN", "yes")
+    with pytest.raises(ValueError, match="EFFISCENE_SPIN"):
+        resolve_spinning()
+
+
 def test_make_session_records_providers(models_dir):
     s = make_session(models_dir / "flow.onnx", threads=1)
     assert s.get_providers() == ["CPUExecutionProvider"]

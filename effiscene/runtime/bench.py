@@ -576,8 +576,11 @@ def run_bench(
     load_after = load_avg()
     if machine_busy(load_after) and not any("busy" in n for n in notes):
         notes.append(f"machine busy during the run: load average {load_after[0]:.2f} after it")
+    from effiscene.runtime.session import resolve_spinning
+
     return {
         "threads": threads,
+        "spinning": resolve_spinning(),
         "size": [int(size[0]), int(size[1])],
         "runs": runs,
         "warmup": warmup,
@@ -606,7 +609,8 @@ def bench_tables(result: dict[str, Any]) -> tuple[Any, ...]:
     rows = result["rows"]
     wss = sorted({tuple(r.get("working_size", (h, w))) for r in rows} - {(h, w)})
     at = f"{h}x{w}" + (" input, networks at " + ", ".join(f"{a}x{b}" for a, b in wss) if wss else "")
-    title = (f"EffiScene complexity (paper Table 5) at {at}, {result['threads']} threads, "
+    title = (f"EffiScene complexity (paper Table 5) at {at}, {result['threads']} threads"
+             f"{' (spinning)' if result.get('spinning') else ''}, "
              f"median of {result['runs']} runs after {result['warmup']} warm-up")
     stage_keys = list(rows[0]["stages_ms"]) if rows else list(STAGES)
     def size_label(r: dict[str, Any]) -> str:

@@ -7,10 +7,12 @@ execution providers, thread count and spinning policy are set in one place:
   providers the session actually obtained are checked afterwards;
 - ``intra_op_num_threads`` comes from the argument, else ``$EFFISCENE_THREADS``,
   else 2; ``inter_op_num_threads`` is 1 (the graphs run sequentially);
-- ``session.intra_op.allow_spinning = 0``: worker threads that busy-wait
-  between kernels steal CPU time from every other thread and process (OpenCV's,
-  a second session's), which costs more than the wake-up latency they save on
-  a machine with few cores;
+- ``session.intra_op.allow_spinning = 0`` unless ``$EFFISCENE_SPIN`` is ``1``:
+  worker threads that busy-wait between kernels steal CPU time from every other
+  thread and process (OpenCV's, a second session's), which costs more than the
+  wake-up latency they save on a machine with few cores and a shared load;
+  ``EFFISCENE_SPIN=1`` trades that for the latency on a machine given to the
+  pipeline alone (``effiscene bench`` records the setting in its report);
 - graph optimisation level ALL.
 """
 
@@ -22,7 +24,8 @@ from typing import Any, Sequence
 
 from effiscene.errors import ModelError
 
-__all__ = ["DEFAULT_THREADS", "DEFAULT_PROVIDERS", "resolve_threads", "make_session", "session_providers"]
+__all__ = ["DEFAULT_THREADS", "DEFAULT_PROVIDERS", "resolve_threads", "resolve_spinning", "make_session",
+           "session_providers"]
 
 #: Thread count when neither the argument nor ``$EFFISCENE_THREADS`` gives one.
 DEFAULT_THREADS = 2
@@ -50,10 +53,26 @@ def resolve_threads(threads: int | None = None) -> int:
     return threads
 
 
+def resolve_spinning(spin: bool | None = None) -> bool:
+    """Whether onnxruntime's worker threads busy-wait: ``spin`` if given, else ``$EFFISCENE_SPIN``
+    (``0`` or ``1``), else no.
+
+    Raises:
+        ValueError: the environment variable is set to anything but ``0`` or ``1``.
+    """
+    if spin is not None:
+        return bool(spin)
+    env = os.environ.get("EFFISCENE_SPIN", "").strip()
+    if env not in ("", "0", "1"):
+        raise ValueError(f"EFFISCENE_SPIN must be 0 or 1, got {env!r}")
+    return env == "1"
+
+
 def make_session(
     path: str | os.PathLike[str],
     threads: int | None = None,
     providers: Sequence[str] | None = None,
+    spin: bool | None = None,
 ) -> Any:
     """Open an ONNX model as an ``onnxruntime.InferenceSession``.
 
@@ -61,6 +80,8 @@ def make_session(
         path: the ``.onnx`` file.
         threads: intra-op threads (``None``: ``$EFFISCENE_THREADS`` or 2).
         providers: execution providers in priority order (default CPU only).
+        spin: whether worker threads busy-wait between kernels (``None``:
+            :func:`resolve_spinning`).
 
     Returns:
         The session. ``session.effiscene_providers`` (also
@@ -81,7 +102,7 @@ def make_session(
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "1" if resolve_spinning(spin) else "0")
     opts.log_severity_level = 3  # errors only: no warnings on stderr for users
     try:
         sess = ort.InferenceSession(str(path), sess_options=opts, providers=wanted)
