@@ -254,6 +254,32 @@ def test_shipped_checkpoint_loads_with_its_flat_config():
     assert config_from_dict(tomllib.loads(config_to_toml(cfg))) == cfg
 
 
+def test_kept_fast_flowcnn_weights_track_a_shifted_photograph():
+    """models/fast_flow.pt, the FastFlowCNN's trained weights kept in git so that a new checkout
+    can export or go on training them (``--init``), loads as the recorded fast preset, and on a
+    real photograph shifted by a known sub-image offset it recovers the offset (an untrained or
+    damaged net does not: its flow is a few px of noise)."""
+    import numpy as np
+    from skimage import data as skdata
+
+    from effiscene.nn.flow_fast import FastFlowCNN
+
+    path = Path(__file__).resolve().parents[1] / "models" / "fast_flow.pt"
+    cfg, nets = load_nets_and_config(load_checkpoint(path))
+    flow = nets["flow"].eval()
+    assert isinstance(flow, FastFlowCNN) and cfg.model.flow_kind == "fast"
+    assert cfg.model.flow_preset == "wide"
+    img = skdata.astronaut().astype(np.float32) / 255.0  # 512x512 RGB, not a reserved photograph
+    dx, dy, (y0, x0) = 6, -4, (200, 48)
+    crop = lambda y, x: torch.from_numpy(img[y : y + 128, x : x + 416].transpose(2, 0, 1).copy())[None]
+    a, b = crop(y0, x0), crop(y0 - dy, x0 - dx)  # b at p + (dx, dy) shows what a shows at p
+    with torch.no_grad():
+        f = flow(a, b)[0].numpy()
+    inner = (slice(16, -16), slice(16, -16))
+    assert abs(float(np.median(f[0][inner])) - dx) < 0.5
+    assert abs(float(np.median(f[1][inner])) - dy) < 0.5
+
+
 def _trained_looking(net, seed: int) -> None:
     """Random non-trivial weights and BatchNorm statistics (a freshly built net has 1/0 ones)."""
     g = torch.Generator().manual_seed(seed)
