@@ -118,6 +118,32 @@ def test_bench_int8_rows(models, tmp_path):
     assert next(r for r in rows if r["backend"] == "onnxruntime-int8")["precision"] == "int8 (flow)"
 
 
+def test_bench_names_the_int8_networks_of_a_partial_int8_row(models, tmp_path):
+    """A folder whose only int8 twin is the DepthCNN's gets int8 rows whose table says so
+    ("onnxruntime-int8 (depth only)"), not rows that look like an int8 FlowCNN."""
+    import shutil
+
+    from rich.console import Console
+
+    from effiscene.runtime.bench import bench_tables
+
+    ckpt, out = models
+    folder = tmp_path / "m"
+    shutil.copytree(out, folder)
+    shutil.copy(folder / "depth.onnx", folder / "depth.int8.onnx")  # stands in for a quantized file
+    js = tmp_path / "b.json"
+    res = CliRunner().invoke(app, ["bench", "--runs", "1", "--warmup", "0", "--size", "64x192", "--no-torch",
+                                   "--models", str(folder), "--threads", "1", "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    result = json.loads(js.read_text())
+    assert {r["precision"] for r in result["rows"] if r["backend"] == "onnxruntime-int8"} == {"int8 (depth)"}
+    con = Console(width=300, record=True)
+    for t in bench_tables(result):
+        con.print(t)
+    text = con.export_text()
+    assert "onnxruntime-int8 (depth only)" in text and "onnxruntime-int8 │" not in text
+
+
 def test_bench_bad_size():
     res = CliRunner().invoke(app, ["bench", "--size", "big"])
     assert res.exit_code != 0 and "HxW" in res.output

@@ -633,8 +633,14 @@ def bench_tables(result: dict[str, Any]) -> tuple[Any, ...]:
                 t.add_column(col, justify="right", min_width=max(len(w) for w in col.split()))
         return t
 
+    def backend(r: dict[str, Any]) -> str:
+        # an int8 row whose folder has no flow twin runs only some networks in int8: say which
+        prec = str(r.get("precision", ""))
+        partial = prec.startswith("int8 (") and "flow" not in prec
+        return f"{r['backend']} ({prec[6:-1]} only)" if partial else r["backend"]
+
     def first(r: dict[str, Any]) -> list[str]:
-        return [r["method"], r["backend"]] + ([size_label(r)] if by_size else [])
+        return [r["method"], backend(r)] + ([size_label(r)] if by_size else [])
 
     main = table(title, lead + ("RunTime (ms)", "min–max", "FPS", "#Params (M)", "#SegParams (M)"))
     stages = table("per-stage median (ms); resize = to the working size and back; io = checks, conversions",
