@@ -265,8 +265,8 @@ def test_kept_fast_flowcnn_weights_track_a_shifted_photograph():
     from effiscene.nn.flow_fast import FastFlowCNN
 
     path = Path(__file__).resolve().parents[1] / "models" / "fast_flow.pt"
-    cfg, nets = load_nets_and_config(load_checkpoint(path))
-    flow = nets["flow"].eval()
+    cfg, nets = load_nets_and_config(path)
+    flow = nets["flow"]
     assert isinstance(flow, FastFlowCNN) and cfg.model.flow_kind == "fast"
     assert cfg.model.flow_preset == "wide"
     img = skdata.astronaut().astype(np.float32) / 255.0  # 512x512 RGB, not a reserved photograph

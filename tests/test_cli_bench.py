@@ -99,44 +99,43 @@ def test_bench_classical_only(tmp_path):
     assert rows[0]["seg_params_m"] == 0.0  # fixed g: no learned boundary without models
 
 
-def test_bench_int8_rows(models, tmp_path):
-    """With an int8 twin in the folder, int8 rows appear (the runtime picks *.int8.onnx)."""
+def _bench_with_twin(models, tmp_path, kind: str) -> dict:
+    """The JSON of a one-run bench of a copy of the exported folder in which ``kind``'s fp32 file
+    stands in for its int8 twin."""
     import shutil
 
     ckpt, out = models
     folder = tmp_path / "m"
     shutil.copytree(out, folder)
-    shutil.copy(folder / "flow.onnx", folder / "flow.int8.onnx")  # stands in for a quantized file
+    shutil.copy(folder / f"{kind}.onnx", folder / f"{kind}.int8.onnx")  # stands in for a quantized file
     js = tmp_path / "b.json"
     res = CliRunner().invoke(app, ["bench", "--runs", "1", "--warmup", "0", "--size", "64x192", "--no-torch",
                                    "--models", str(folder), "--threads", "1", "--json", str(js)])
     assert res.exit_code == 0, res.output
-    rows = json.loads(js.read_text())["rows"]
+    return json.loads(js.read_text())
+
+
+def test_bench_int8_rows(models, tmp_path):
+    """With an int8 twin in the folder, int8 rows appear (the runtime picks *.int8.onnx)."""
+    rows = _bench_with_twin(models, tmp_path, "flow")["rows"]
     backends = [(r["method"], r["backend"]) for r in rows]
     assert ("EffiScene", "onnxruntime-int8") in backends and ("EffiScene (-dnn)", "onnxruntime-int8") in backends
     assert not any(b == "torch" for _, b in backends)
-    assert next(r for r in rows if r["backend"] == "onnxruntime-int8")["precision"] == "int8 (flow)"
+    int8 = next(r for r in rows if r["backend"] == "onnxruntime-int8")
+    assert int8["precision"] == "int8 (flow)" and int8["int8_networks"] == ["flow"]
+    assert all(r["int8_networks"] is None for r in rows if r["backend"] != "onnxruntime-int8")
 
 
 def test_bench_names_the_int8_networks_of_a_partial_int8_row(models, tmp_path):
     """A folder whose only int8 twin is the DepthCNN's gets int8 rows whose table says so
     ("onnxruntime-int8 (depth only)"), not rows that look like an int8 FlowCNN."""
-    import shutil
-
     from rich.console import Console
 
     from effiscene.runtime.bench import bench_tables
 
-    ckpt, out = models
-    folder = tmp_path / "m"
-    shutil.copytree(out, folder)
-    shutil.copy(folder / "depth.onnx", folder / "depth.int8.onnx")  # stands in for a quantized file
-    js = tmp_path / "b.json"
-    res = CliRunner().invoke(app, ["bench", "--runs", "1", "--warmup", "0", "--size", "64x192", "--no-torch",
-                                   "--models", str(folder), "--threads", "1", "--json", str(js)])
-    assert res.exit_code == 0, res.output
-    result = json.loads(js.read_text())
-    assert {r["precision"] for r in result["rows"] if r["backend"] == "onnxruntime-int8"} == {"int8 (depth)"}
+    result = _bench_with_twin(models, tmp_path, "depth")
+    int8 = [r for r in result["rows"] if r["backend"] == "onnxruntime-int8"]
+    assert int8 and all(r["precision"] == "int8 (depth)" and r["int8_networks"] == ["depth"] for r in int8)
     con = Console(width=300, record=True)
     for t in bench_tables(result):
         con.print(t)

@@ -3,7 +3,8 @@
 # scratch in one run (configs/fast/stage1_w6.toml) by distillation of the shipped RAFT-small
 # FlowCNN, with what rounds 2-5 found (configs/fast/train_chain.sh is their record) switched on
 # from step 0. The teacher's flows are computed once into runs/teacher_raft_128x416 on the first
-# start (about 15 min here). Rerun after an interruption and it resumes from runs/fast_w6/last.ckpt.
+# start (5 min here on 2026-12-21). Rerun after an interruption and it resumes from
+# runs/fast_w6/last.ckpt.
 #   STEPS6   total steps of the run (default 6,500).
 #   INIT6    a checkpoint to start from instead of scratch when runs/fast_w6 does not exist yet,
 #            e.g. models/fast_flow.pt, the weights kept from the last round (fresh optimiser).

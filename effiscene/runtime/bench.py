@@ -59,6 +59,7 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from effiscene.runtime.result import TIMING_KEYS
+from effiscene.runtime.session import resolve_spinning
 
 __all__ = [
     "PAPER_ROW",
@@ -223,8 +224,9 @@ def _learned_rows(models: Path, threads: int, ws: Any, ckpt: Optional[Path], tor
         for method, variant in variants:
             pipe = Pipeline.from_dir(models, threads=threads, variant=variant, working_size=ws, int8=True)
             used = [k for k in int8_present if variant == "dnn" or k != "pose"]
-            rows.append(_row(method, "onnxruntime-int8", "int8 (" + ", ".join(used) + ")",
-                             _params_m(pipe.models, variant), pipe, pipe.providers))
+            info, pipe = _row(method, "onnxruntime-int8", "int8 (" + ", ".join(used) + ")",
+                              _params_m(pipe.models, variant), pipe, pipe.providers)
+            rows.append((dict(info, int8_networks=used), pipe))
     if torch_rows:
         from effiscene.export.onnx_export import WEIGHTS_FILE
 
@@ -562,6 +564,7 @@ def run_bench(
             "seg_params_m": round(info["seg_params_m"], 4),
             "stages_ms": {k: round(float(np.median([s[k] for s in st])), 2) for k in STAGES},
             "precision": info["precision"],
+            "int8_networks": info.get("int8_networks"),  # None: an fp32 row
             "providers": info["providers"],
             "working_size": [int(v) for v in pipe.working_size_for(*size)],
             "depth_working_size": [int(v) for v in pipe.depth_size_for(*size)],
@@ -576,8 +579,6 @@ def run_bench(
     load_after = load_avg()
     if machine_busy(load_after) and not any("busy" in n for n in notes):
         notes.append(f"machine busy during the run: load average {load_after[0]:.2f} after it")
-    from effiscene.runtime.session import resolve_spinning
-
     return {
         "threads": threads,
         "spinning": resolve_spinning(),
@@ -635,9 +636,8 @@ def bench_tables(result: dict[str, Any]) -> tuple[Any, ...]:
 
     def backend(r: dict[str, Any]) -> str:
         # an int8 row whose folder has no flow twin runs only some networks in int8: say which
-        prec = str(r.get("precision", ""))
-        partial = prec.startswith("int8 (") and "flow" not in prec
-        return f"{r['backend']} ({prec[6:-1]} only)" if partial else r["backend"]
+        nets = r.get("int8_networks")
+        return f"{r['backend']} ({', '.join(nets)} only)" if nets and "flow" not in nets else r["backend"]
 
     def first(r: dict[str, Any]) -> list[str]:
         return [r["method"], backend(r)] + ([size_label(r)] if by_size else [])
