@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# FastFlowCNN round 6 (issue 13; models/README.md has its figures): the wide preset trained from
+# FastFlowCNN rounds 6 and 7 (issue 13; models/README.md has their figures). Round 6: the wide preset trained from
 # scratch in one run (configs/fast/stage1_w6.toml) by distillation of the shipped RAFT-small
 # FlowCNN, with what rounds 2-5 found (configs/fast/train_chain.sh is their record) switched on
 # from step 0. The teacher's flows are computed once into runs/teacher_raft_128x416 on the first
@@ -8,19 +8,34 @@
 #   STEPS6   total steps of the run (default 6,500).
 #   INIT6    a checkpoint to start from instead of scratch when runs/fast_w6 does not exist yet,
 #            e.g. models/fast_flow.pt, the weights kept from the last round (fresh optimiser).
-# At the end the mean of the last five checkpoints (the candidate, named before any probe) is
-# written to runs/fast_w6_avg.ckpt and exported to runs/fast_models.
+# At the end of round 6 the mean of its last five checkpoints (the candidate, named before any
+# probe) is written to runs/fast_w6_avg.ckpt; a round already averaged is not run again.
+# Round 7 (configs/fast/stage1_w7.toml) trains on from that mean with a fresh optimiser, the lr
+# back at 3e-4, and resumes from runs/fast_w7/last.ckpt the same way.
+#   STEPS7   total steps of round 7 (default 7,000).
+# Its last five checkpoints are averaged into runs/fast_w7_avg.ckpt, exported to runs/fast_models.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
 STEPS6=${STEPS6:-6500}; INIT6=${INIT6:-}
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
-if [ -f runs/fast_w6/last.ckpt ]; then
-  effiscene train --stage 1 --data data/synth_train --out runs/fast_w6 --steps "$STEPS6" --resume
-else
-  effiscene train --stage 1 --data data/synth_train --config configs/fast/stage1_w6.toml \
-    ${INIT6:+--init "$INIT6"} --out runs/fast_w6 --steps "$STEPS6"
+STEPS7=${STEPS7:-7000}
+if [ ! -f runs/fast_w6_avg.ckpt ]; then
+  if [ -f runs/fast_w6/last.ckpt ]; then
+    effiscene train --stage 1 --data data/synth_train --out runs/fast_w6 --steps "$STEPS6" --resume
+  else
+    effiscene train --stage 1 --data data/synth_train --config configs/fast/stage1_w6.toml \
+      ${INIT6:+--init "$INIT6"} --out runs/fast_w6 --steps "$STEPS6"
+  fi
+  mapfile -t LAST5 < <(ls runs/fast_w6/step_*.ckpt | sort | tail -5)
+  effiscene ckpt average runs/fast_w6_avg.ckpt flow "${LAST5[@]}"
 fi
-mapfile -t LAST5 < <(ls runs/fast_w6/step_*.ckpt | sort | tail -5)
-effiscene ckpt average runs/fast_w6_avg.ckpt flow "${LAST5[@]}"
-python benchmarks/make_fast_models.py runs/fast_models --ckpt runs/fast_w6_avg.ckpt --int8 --calib-data data/synth_train
+if [ -f runs/fast_w7/last.ckpt ]; then
+  effiscene train --stage 1 --data data/synth_train --out runs/fast_w7 --steps "$STEPS7" --resume
+else
+  effiscene train --stage 1 --data data/synth_train --config configs/fast/stage1_w7.toml \
+    --init runs/fast_w6_avg.ckpt --out runs/fast_w7 --steps "$STEPS7"
+fi
+mapfile -t LAST5 < <(ls runs/fast_w7/step_*.ckpt | sort | tail -5)
+effiscene ckpt average runs/fast_w7_avg.ckpt flow "${LAST5[@]}"
+python benchmarks/make_fast_models.py runs/fast_models --ckpt runs/fast_w7_avg.ckpt --int8 --calib-data data/synth_train
