@@ -105,7 +105,7 @@ def train_command(
     config: Annotated[Optional[Path], typer.Option("--config", help="TOML config (see configs/stage1.toml).")] = None,
     init: Annotated[Optional[Path], typer.Option("--init", help="Start the networks from this checkpoint (previous stage).")] = None,
     flow_kind: Annotated[Optional[str], typer.Option("--flow-kind", help="FlowCNN kind: raft, pwc or fast (CPU-shaped).")] = None,
-    preset: Annotated[Optional[str], typer.Option("--preset", help="Network size for FlowCNN and DepthCNN: small or full.")] = None,
+    preset: Annotated[Optional[str], typer.Option("--preset", help="Network size: small or full sets FlowCNN and DepthCNN; wide (the fast FlowCNN only) sets FlowCNN alone.")] = None,
     flow_iters: Annotated[Optional[int], typer.Option("--flow-iters", min=1, help="Refinement iterations (raft, fast).")] = None,
     pose: Annotated[Optional[str], typer.Option("--pose", help="Pose source: pnp (paper) or posenet (-dnn variant).")] = None,
     workers: Annotated[Optional[int], typer.Option("--workers", min=0, help="DataLoader worker processes.")] = None,
@@ -147,7 +147,8 @@ def train_command(
         "init": None if init is None else str(init),
         "model.flow_kind": flow_kind,
         "model.flow_preset": preset,
-        "model.depth_preset": preset,
+        # "wide" exists for the fast FlowCNN only: the DepthCNN keeps its config's preset
+        "model.depth_preset": preset if preset in model_choices("depth_preset") else None,
         "model.flow_iters": flow_iters,
         "model.pose": pose,
         "data.workers": workers,

@@ -460,19 +460,21 @@ def test_cli_help_and_two_step_run(scenes, tmp_path):
 
 
 def test_cli_stage1_smoke_run_of_the_fast_flowcnn(scenes, tmp_path):
-    """`effiscene train --flow-kind fast`: a few stage-1 steps, a finite loss, a checkpoint that
-    rebuilds the FastFlowCNN with its refinement count."""
+    """`effiscene train --flow-kind fast --preset wide`: a few stage-1 steps, a finite loss, a
+    checkpoint that rebuilds the wide FastFlowCNN with its refinement count."""
     from effiscene.cli.main import app
     from effiscene.nn import FastFlowCNN
 
     out = tmp_path / "fast"
     r = CliRunner().invoke(app, ["train", "--stage", "1", "--data", str(scenes), "--steps", "3", "--size", "64x128",
                                  "--batch", "2", "--out", str(out), "--flow-kind", "fast", "--flow-iters", "2",
-                                 "--workers", "0", "--log-every", "1"])
+                                 "--preset", "wide", "--workers", "0", "--log-every", "1"])
     assert r.exit_code == 0, r.output
     rows = read_log(out / "log.jsonl")
     assert [row["step"] for row in rows] == [1, 2, 3] and all(np.isfinite(row["L_f"]) for row in rows)
-    assert load_config(out / "config.toml").model.flow_kind == "fast"
+    saved = load_config(out / "config.toml").model
+    # --preset wide is the fast FlowCNN's alone: the DepthCNN keeps its default preset
+    assert (saved.flow_kind, saved.flow_preset, saved.depth_preset) == ("fast", "wide", "small")
     flow = load_nets(out / "last.ckpt")["flow"]
     assert isinstance(flow, FastFlowCNN) and flow.iters == 2
 
