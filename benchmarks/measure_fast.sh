@@ -1,0 +1,40 @@
+#!/usr/bin/env bash
+# Accuracy figures of one FastFlowCNN candidate beside the shipped RAFT-small FlowCNN, in one run
+# (the tables of models/README.md's FastFlowCNN section):
+#   bash benchmarks/measure_fast.sh CKPT OUT
+# CKPT: a checkpoint whose model.flow_kind is "fast" (e.g. runs/fast_w7_avg.ckpt); OUT: a folder.
+# WITH_RAFT=1 also probes the shipped RAFT-small FlowCNN (models/weights.pt) on the same pairs.
+#   OUT/probe_*.txt    F^o Fl-all / EPE on the tuning split (scenes 1460-1499 of data/synth_train,
+#                      held aside by the trainer) at 128x416 and at 256x832, with 3 and 6
+#                      refinements, the shipped RAFT-small beside it; and where the outliers fall
+#   OUT/models/        the candidate exported beside the shipped DepthCNN and RfM (fp32 and int8)
+#   OUT/real_checks.json, real_checks.txt
+#                      the real-photograph known-motion checks (tune and val splits, DIS and zero
+#                      flow in the same run) at the default working size and at 256x832
+#   OUT/motorcycle.json  the Middlebury motorcycle pair (SGBM / DIS in the same run)
+#   OUT/eval.json      the held-aside synthetic validation (data/synth_val) of the pipeline with it
+# No timing here: run `effiscene bench --fps --flow-models OUT/models ...` on an idle machine.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+[ $# -eq 2 ] || { echo "usage: $0 CKPT OUT" >&2; exit 2; }
+CKPT=$1; OUT=$2
+[ -f "$CKPT" ] || { echo "error: $CKPT: no such file" >&2; exit 2; }
+mkdir -p "$OUT"
+TRAIN=${TRAIN:-data/synth_train}; VAL=${VAL:-data/synth_val}
+probe() {  # probe NAME CKPT OPTIONS...: the table goes to OUT/probe_NAME.txt once complete
+  local name=$1 ckpt=$2; shift 2
+  python benchmarks/probe_flow_fl.py "$ckpt" "$TRAIN" --start 1460 --stop 1500 "$@" \
+    > "$OUT/probe_$name.txt.part" && mv "$OUT/probe_$name.txt.part" "$OUT/probe_$name.txt"
+}
+probe 128x416 "$CKPT" --iters 3 6 --regions
+probe 256x832 "$CKPT" --size 256x832 --iters 3 6
+if [ -n "${WITH_RAFT:-}" ]; then  # the shipped RAFT-small (8 refinements) on the same pairs
+  probe raft_128x416 models/weights.pt --regions
+  probe raft_256x832 models/weights.pt --size 256x832
+fi
+python benchmarks/make_fast_models.py "$OUT/models" --ckpt "$CKPT" --int8 --calib-data "$TRAIN"
+python benchmarks/real_checks.py --models "$OUT/models" --split tune --split val --size default --size 256x832 \
+  --json "$OUT/real_checks.json" > "$OUT/real_checks.txt"
+python benchmarks/real_motorcycle.py --models "$OUT/models" --json "$OUT/motorcycle.json"
+[ -d "$VAL" ] || effiscene synth "$VAL" -n 40 --seed 9001 --size 256x832
+effiscene eval kitti2015 "$VAL" --models "$OUT/models" -o "$OUT/eval_pred" --overwrite --json "$OUT/eval.json"
