@@ -6,20 +6,23 @@
 # start (5 min here on 2026-12-21). Rerun after an interruption and it resumes from
 # runs/fast_w6/last.ckpt.
 #   STEPS6   total steps of the run (default 6,500).
-#   INIT6    a checkpoint to start from instead of scratch when runs/fast_w6 does not exist yet,
-#            e.g. models/fast_flow.pt, the weights kept from the last round (fresh optimiser).
+#   INIT6    a checkpoint to start round 6 from instead of scratch when runs/fast_w6 does not
+#            exist yet (fresh optimiser).
 # At the end of round 6 the mean of its last five checkpoints (the candidate, named before any
 # probe) is written to runs/fast_w6_avg.ckpt; a round already averaged is not run again.
 # Round 7 (configs/fast/stage1_w7.toml) trains on from that mean with a fresh optimiser, the lr
 # back at 3e-4, and resumes from runs/fast_w7/last.ckpt the same way.
-#   STEPS7   total steps of round 7 (default 7,000).
-# Its last five checkpoints are averaged into runs/fast_w7_avg.ckpt, exported to runs/fast_models.
+#   STEPS7   total steps of round 7 (default 6,500).
+# Its last five checkpoints are averaged into runs/fast_w7_avg.ckpt, exported to runs/fast_models;
+# that mean is what models/fast_flow.pt keeps (cp runs/fast_w7_avg.ckpt models/fast_flow.pt), so a
+# next round in a checkout without runs/ starts from it with --init models/fast_flow.pt. From a
+# clean checkout both rounds take about 4 h here (round 6: 101 min, round 7: 119 min).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
 STEPS6=${STEPS6:-6500}; INIT6=${INIT6:-}
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
-STEPS7=${STEPS7:-7000}
+STEPS7=${STEPS7:-6500}
 if [ ! -f runs/fast_w6_avg.ckpt ]; then
   if [ -f runs/fast_w6/last.ckpt ]; then
     effiscene train --stage 1 --data data/synth_train --out runs/fast_w6 --steps "$STEPS6" --resume
