@@ -9,36 +9,54 @@
 #   INIT6    a checkpoint to start round 6 from instead of scratch when runs/fast_w6 does not
 #            exist yet (fresh optimiser).
 # At the end of round 6 the mean of its last five checkpoints (the candidate, named before any
-# probe) is written to runs/fast_w6_avg.ckpt; a round already averaged is not run again.
+# probe) is written to runs/fast_w6_avg.ckpt; a round whose mean exists is not run again.
 # Round 7 (configs/fast/stage1_w7.toml) trains on from that mean with a fresh optimiser, the lr
 # back at 3e-4, and resumes from runs/fast_w7/last.ckpt the same way.
 #   STEPS7   total steps of round 7 (default 6,500).
 # Its last five checkpoints are averaged into runs/fast_w7_avg.ckpt, exported to runs/fast_models;
-# that mean is what models/fast_flow.pt keeps (cp runs/fast_w7_avg.ckpt models/fast_flow.pt), so a
-# next round in a checkout without runs/ starts from it with --init models/fast_flow.pt. From a
-# clean checkout both rounds take about 4 h here (round 6: 101 min, round 7: 119 min).
+# that mean is what models/fast_flow.pt keeps (cp runs/fast_w7_avg.ckpt models/fast_flow.pt). From a
+# clean checkout both rounds take about 4 h here (round 6: 101 min, round 7: 119 min); to skip
+# them, cp models/fast_flow.pt runs/fast_w7_avg.ckpt first (a mean already there is kept).
+# ROUND8=1 goes on with round 8 (configs/fast/stage1_w8.toml, started 2026-12-22, not finished):
+# round 7's recipe again from runs/fast_w7_avg.ckpt, STEPS8 steps (default 6,500), resumable in
+# runs/fast_w8; its last five checkpoints are averaged into runs/fast_w8_avg.ckpt, which is then
+# exported to runs/fast_models instead of round 7's mean.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
 STEPS6=${STEPS6:-6500}; INIT6=${INIT6:-}
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
-STEPS7=${STEPS7:-6500}
-if [ ! -f runs/fast_w6_avg.ckpt ]; then
-  if [ -f runs/fast_w6/last.ckpt ]; then
-    effiscene train --stage 1 --data data/synth_train --out runs/fast_w6 --steps "$STEPS6" --resume
-  else
-    effiscene train --stage 1 --data data/synth_train --config configs/fast/stage1_w6.toml \
-      ${INIT6:+--init "$INIT6"} --out runs/fast_w6 --steps "$STEPS6"
+STEPS7=${STEPS7:-6500}; STEPS8=${STEPS8:-6500}
+if [ ! -f runs/fast_w7_avg.ckpt ]; then
+  if [ ! -f runs/fast_w6_avg.ckpt ]; then
+    if [ -f runs/fast_w6/last.ckpt ]; then
+      effiscene train --stage 1 --data data/synth_train --out runs/fast_w6 --steps "$STEPS6" --resume
+    else
+      effiscene train --stage 1 --data data/synth_train --config configs/fast/stage1_w6.toml \
+        ${INIT6:+--init "$INIT6"} --out runs/fast_w6 --steps "$STEPS6"
+    fi
+    mapfile -t LAST5 < <(ls runs/fast_w6/step_*.ckpt | sort | tail -5)
+    effiscene ckpt average runs/fast_w6_avg.ckpt flow "${LAST5[@]}"
   fi
-  mapfile -t LAST5 < <(ls runs/fast_w6/step_*.ckpt | sort | tail -5)
-  effiscene ckpt average runs/fast_w6_avg.ckpt flow "${LAST5[@]}"
+  if [ -f runs/fast_w7/last.ckpt ]; then
+    effiscene train --stage 1 --data data/synth_train --out runs/fast_w7 --steps "$STEPS7" --resume
+  else
+    effiscene train --stage 1 --data data/synth_train --config configs/fast/stage1_w7.toml \
+      --init runs/fast_w6_avg.ckpt --out runs/fast_w7 --steps "$STEPS7"
+  fi
+  mapfile -t LAST5 < <(ls runs/fast_w7/step_*.ckpt | sort | tail -5)
+  effiscene ckpt average runs/fast_w7_avg.ckpt flow "${LAST5[@]}"
 fi
-if [ -f runs/fast_w7/last.ckpt ]; then
-  effiscene train --stage 1 --data data/synth_train --out runs/fast_w7 --steps "$STEPS7" --resume
-else
-  effiscene train --stage 1 --data data/synth_train --config configs/fast/stage1_w7.toml \
-    --init runs/fast_w6_avg.ckpt --out runs/fast_w7 --steps "$STEPS7"
+FINAL=runs/fast_w7_avg.ckpt
+if [ -n "${ROUND8:-}" ]; then
+  if [ -f runs/fast_w8/last.ckpt ]; then
+    effiscene train --stage 1 --data data/synth_train --out runs/fast_w8 --steps "$STEPS8" --resume
+  else
+    effiscene train --stage 1 --data data/synth_train --config configs/fast/stage1_w8.toml \
+      --init runs/fast_w7_avg.ckpt --out runs/fast_w8 --steps "$STEPS8"
+  fi
+  mapfile -t LAST5 < <(ls runs/fast_w8/step_*.ckpt | sort | tail -5)
+  effiscene ckpt average runs/fast_w8_avg.ckpt flow "${LAST5[@]}"
+  FINAL=runs/fast_w8_avg.ckpt
 fi
-mapfile -t LAST5 < <(ls runs/fast_w7/step_*.ckpt | sort | tail -5)
-effiscene ckpt average runs/fast_w7_avg.ckpt flow "${LAST5[@]}"
-python benchmarks/make_fast_models.py runs/fast_models --ckpt runs/fast_w7_avg.ckpt --int8 --calib-data data/synth_train
+python benchmarks/make_fast_models.py runs/fast_models --ckpt "$FINAL" --int8 --calib-data data/synth_train
