@@ -6,7 +6,7 @@
 # WITH_RAFT=1 also probes the shipped RAFT-small FlowCNN (models/weights.pt) on the same pairs.
 #   OUT/probe_*.txt    F^o Fl-all / EPE on the tuning split (scenes 1460-1499 of data/synth_train,
 #                      held aside by the trainer) at 128x416 and at 256x832, with 3 and 6
-#                      refinements, the shipped RAFT-small beside it; and where the outliers fall
+#                      refinements, and where the outliers fall (at 128x416)
 #   OUT/models/        the candidate exported beside the shipped DepthCNN and RfM (fp32 and int8)
 #   OUT/real_checks.json, real_checks.txt
 #                      the real-photograph known-motion checks (tune and val splits, DIS and zero
@@ -21,10 +21,13 @@ CKPT=$1; OUT=$2
 [ -f "$CKPT" ] || { echo "error: $CKPT: no such file" >&2; exit 2; }
 mkdir -p "$OUT"
 TRAIN=${TRAIN:-data/synth_train}; VAL=${VAL:-data/synth_val}
-probe() {  # probe NAME CKPT OPTIONS...: the table goes to OUT/probe_NAME.txt once complete
+to() {  # to FILE COMMAND...: COMMAND's stdout into FILE, which appears only once COMMAND succeeds
+  local file=$1; shift
+  "$@" > "$file.part" && mv "$file.part" "$file"
+}
+probe() {  # probe NAME CKPT OPTIONS...: the tuning-split table into OUT/probe_NAME.txt
   local name=$1 ckpt=$2; shift 2
-  python benchmarks/probe_flow_fl.py "$ckpt" "$TRAIN" --start 1460 --stop 1500 "$@" \
-    > "$OUT/probe_$name.txt.part" && mv "$OUT/probe_$name.txt.part" "$OUT/probe_$name.txt"
+  to "$OUT/probe_$name.txt" python benchmarks/probe_flow_fl.py "$ckpt" "$TRAIN" --start 1460 --stop 1500 "$@"
 }
 probe 128x416 "$CKPT" --iters 3 6 --regions
 probe 256x832 "$CKPT" --size 256x832 --iters 3 6
@@ -33,8 +36,8 @@ if [ -n "${WITH_RAFT:-}" ]; then  # the shipped RAFT-small (8 refinements) on th
   probe raft_256x832 models/weights.pt --size 256x832
 fi
 python benchmarks/make_fast_models.py "$OUT/models" --ckpt "$CKPT" --int8 --calib-data "$TRAIN"
-python benchmarks/real_checks.py --models "$OUT/models" --split tune --split val --size default --size 256x832 \
-  --json "$OUT/real_checks.json" > "$OUT/real_checks.txt"
+to "$OUT/real_checks.txt" python benchmarks/real_checks.py --models "$OUT/models" --split tune --split val \
+  --size default --size 256x832 --json "$OUT/real_checks.json"
 python benchmarks/real_motorcycle.py --models "$OUT/models" --json "$OUT/motorcycle.json"
 [ -d "$VAL" ] || effiscene synth "$VAL" -n 40 --seed 9001 --size 256x832
 effiscene eval kitti2015 "$VAL" --models "$OUT/models" -o "$OUT/eval_pred" --overwrite --json "$OUT/eval.json"

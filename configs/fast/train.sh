@@ -17,8 +17,8 @@
 # that mean is what models/fast_flow.pt keeps (cp runs/fast_w7_avg.ckpt models/fast_flow.pt). From a
 # clean checkout both rounds take about 4 h here (round 6: 101 min, round 7: 119 min); to skip
 # them, cp models/fast_flow.pt runs/fast_w7_avg.ckpt first (a mean already there is kept).
-# ROUND8=1 goes on with round 8 (configs/fast/stage1_w8.toml, started 2026-12-22, not finished):
-# round 7's recipe again from runs/fast_w7_avg.ckpt, STEPS8 steps (default 6,500), resumable in
+# ROUND8=1 goes on with round 8 (started 2026-12-22, not finished): round 7's config again with
+# seed 8, from runs/fast_w7_avg.ckpt, STEPS8 steps (default 6,500), resumable in
 # runs/fast_w8; its last five checkpoints are averaged into runs/fast_w8_avg.ckpt, which is then
 # exported to runs/fast_models instead of round 7's mean.
 set -euo pipefail
@@ -27,36 +27,26 @@ export OMP_WAIT_POLICY=PASSIVE
 STEPS6=${STEPS6:-6500}; INIT6=${INIT6:-}
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 STEPS7=${STEPS7:-6500}; STEPS8=${STEPS8:-6500}
-if [ ! -f runs/fast_w7_avg.ckpt ]; then
-  if [ ! -f runs/fast_w6_avg.ckpt ]; then
-    if [ -f runs/fast_w6/last.ckpt ]; then
-      effiscene train --stage 1 --data data/synth_train --out runs/fast_w6 --steps "$STEPS6" --resume
-    else
-      effiscene train --stage 1 --data data/synth_train --config configs/fast/stage1_w6.toml \
-        ${INIT6:+--init "$INIT6"} --out runs/fast_w6 --steps "$STEPS6"
-    fi
-    mapfile -t LAST5 < <(ls runs/fast_w6/step_*.ckpt | sort | tail -5)
-    effiscene ckpt average runs/fast_w6_avg.ckpt flow "${LAST5[@]}"
-  fi
-  if [ -f runs/fast_w7/last.ckpt ]; then
-    effiscene train --stage 1 --data data/synth_train --out runs/fast_w7 --steps "$STEPS7" --resume
+train_round() {  # train_round N CONFIG INIT STEPS [OPTIONS...]: round N in runs/fast_wN (resumed
+  # if begun; INIT and OPTIONS apply to a new start only), then the mean of its last five
+  # checkpoints into runs/fast_wN_avg.ckpt
+  local n=$1 config=$2 init=$3 steps=$4 out=runs/fast_w$1; shift 4
+  if [ -f "$out/last.ckpt" ]; then
+    effiscene train --stage 1 --data data/synth_train --out "$out" --steps "$steps" --resume
   else
-    effiscene train --stage 1 --data data/synth_train --config configs/fast/stage1_w7.toml \
-      --init runs/fast_w6_avg.ckpt --out runs/fast_w7 --steps "$STEPS7"
+    effiscene train --stage 1 --data data/synth_train --config "$config" ${init:+--init "$init"} \
+      --out "$out" --steps "$steps" "$@"
   fi
-  mapfile -t LAST5 < <(ls runs/fast_w7/step_*.ckpt | sort | tail -5)
-  effiscene ckpt average runs/fast_w7_avg.ckpt flow "${LAST5[@]}"
+  mapfile -t LAST5 < <(ls "$out"/step_*.ckpt | sort | tail -5)
+  effiscene ckpt average "runs/fast_w${n}_avg.ckpt" flow "${LAST5[@]}"
+}
+if [ ! -f runs/fast_w7_avg.ckpt ]; then
+  [ -f runs/fast_w6_avg.ckpt ] || train_round 6 configs/fast/stage1_w6.toml "$INIT6" "$STEPS6"
+  train_round 7 configs/fast/stage1_w7.toml runs/fast_w6_avg.ckpt "$STEPS7"
 fi
 FINAL=runs/fast_w7_avg.ckpt
 if [ -n "${ROUND8:-}" ]; then
-  if [ -f runs/fast_w8/last.ckpt ]; then
-    effiscene train --stage 1 --data data/synth_train --out runs/fast_w8 --steps "$STEPS8" --resume
-  else
-    effiscene train --stage 1 --data data/synth_train --config configs/fast/stage1_w8.toml \
-      --init runs/fast_w7_avg.ckpt --out runs/fast_w8 --steps "$STEPS8"
-  fi
-  mapfile -t LAST5 < <(ls runs/fast_w8/step_*.ckpt | sort | tail -5)
-  effiscene ckpt average runs/fast_w8_avg.ckpt flow "${LAST5[@]}"
+  train_round 8 configs/fast/stage1_w7.toml runs/fast_w7_avg.ckpt "$STEPS8" --seed 8
   FINAL=runs/fast_w8_avg.ckpt
 fi
 python benchmarks/make_fast_models.py runs/fast_models --ckpt "$FINAL" --int8 --calib-data data/synth_train
