@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# FastFlowCNN rounds 6 and 7 (issue 13; models/README.md has their figures). Round 6: the wide preset trained from
+# FastFlowCNN rounds 6 to 8 (issue 13; models/README.md has their figures). Round 6: the wide preset trained from
 # scratch in one run (configs/fast/stage1_w6.toml) by distillation of the shipped RAFT-small
 # FlowCNN, with what rounds 2-5 found (configs/fast/train_chain.sh is their record) switched on
 # from step 0. The teacher's flows are computed once into runs/teacher_raft_128x416 on the first
@@ -13,23 +13,27 @@
 # Round 7 (configs/fast/stage1_w7.toml) trains on from that mean with a fresh optimiser, the lr
 # back at 3e-4, and resumes from runs/fast_w7/last.ckpt the same way.
 #   STEPS7   total steps of round 7 (default 6,500).
-# Its last five checkpoints are averaged into runs/fast_w7_avg.ckpt, exported to runs/fast_models;
-# that mean is what models/fast_flow.pt keeps (cp runs/fast_w7_avg.ckpt models/fast_flow.pt). From a
-# clean checkout both rounds take about 4 h here (round 6: 101 min, round 7: 119 min); to skip
-# them, cp models/fast_flow.pt runs/fast_w7_avg.ckpt first (a mean already there is kept).
-# ROUND8=1 goes on with round 8 (started 2026-12-22, not finished): round 7's config again with
-# seed 8, from runs/fast_w7_avg.ckpt, STEPS8 steps (default 6,500), resumable in
-# runs/fast_w8; its last five checkpoints are averaged into runs/fast_w8_avg.ckpt, which is then
-# exported to runs/fast_models instead of round 7's mean.
+# Round 8 is round 7's config again with seed 8, from round 7's mean (runs/fast_w7_avg.ckpt),
+# resumable in runs/fast_w8.
+#   STEPS8   total steps of round 8 (default 6,500).
+# Round 8's mean, runs/fast_w8_avg.ckpt, is exported to runs/fast_models and is what
+# models/fast_flow.pt keeps (cp runs/fast_w8_avg.ckpt models/fast_flow.pt). From a clean checkout
+# the three rounds take about 6 h here (round 6: 101 min, round 7: 119 min, round 8: 120 min); to
+# skip them, cp models/fast_flow.pt runs/fast_w8_avg.ckpt first (a mean already there is kept).
+# ROUND9=1 goes on with round 9 (started 2026-12-22, not finished): the same config with seed 9,
+# from runs/fast_w8_avg.ckpt, STEPS9 steps (default 6,500), resumable in runs/fast_w9; its mean is
+# runs/fast_w9_avg.ckpt, which is then exported to runs/fast_models instead of round 8's.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
 STEPS6=${STEPS6:-6500}; INIT6=${INIT6:-}
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
-STEPS7=${STEPS7:-6500}; STEPS8=${STEPS8:-6500}
+STEPS7=${STEPS7:-6500}; STEPS8=${STEPS8:-6500}; STEPS9=${STEPS9:-6500}
 train_round() {  # train_round N CONFIG INIT STEPS [OPTIONS...]: round N in runs/fast_wN (resumed
   # if begun; INIT and OPTIONS apply to a new start only), then the mean of its last five
-  # checkpoints into runs/fast_wN_avg.ckpt
+  # checkpoints, steps STEPS-1000 to STEPS, into runs/fast_wN_avg.ckpt. The trainer writes no
+  # step file at the last step (last.ckpt holds it), so the mean is the four step files before
+  # STEPS and last.ckpt; a step file at STEPS itself (a run stopped there) is the same state.
   local n=$1 config=$2 init=$3 steps=$4 out=runs/fast_w$1; shift 4
   if [ -f "$out/last.ckpt" ]; then
     effiscene train --stage 1 --data data/synth_train --out "$out" --steps "$steps" --resume
@@ -37,16 +41,19 @@ train_round() {  # train_round N CONFIG INIT STEPS [OPTIONS...]: round N in runs
     effiscene train --stage 1 --data data/synth_train --config "$config" ${init:+--init "$init"} \
       --out "$out" --steps "$steps" "$@"
   fi
-  mapfile -t LAST5 < <(ls "$out"/step_*.ckpt | sort | tail -5)
-  effiscene ckpt average "runs/fast_w${n}_avg.ckpt" flow "${LAST5[@]}"
+  mapfile -t LAST4 < <(ls "$out"/step_*.ckpt | sort | grep -v "step_$(printf %07d "$steps").ckpt" | tail -4)
+  effiscene ckpt average "runs/fast_w${n}_avg.ckpt" flow "${LAST4[@]}" "$out/last.ckpt"
 }
-if [ ! -f runs/fast_w7_avg.ckpt ]; then
-  [ -f runs/fast_w6_avg.ckpt ] || train_round 6 configs/fast/stage1_w6.toml "$INIT6" "$STEPS6"
-  train_round 7 configs/fast/stage1_w7.toml runs/fast_w6_avg.ckpt "$STEPS7"
-fi
-FINAL=runs/fast_w7_avg.ckpt
-if [ -n "${ROUND8:-}" ]; then
+if [ ! -f runs/fast_w8_avg.ckpt ]; then
+  if [ ! -f runs/fast_w7_avg.ckpt ]; then
+    [ -f runs/fast_w6_avg.ckpt ] || train_round 6 configs/fast/stage1_w6.toml "$INIT6" "$STEPS6"
+    train_round 7 configs/fast/stage1_w7.toml runs/fast_w6_avg.ckpt "$STEPS7"
+  fi
   train_round 8 configs/fast/stage1_w7.toml runs/fast_w7_avg.ckpt "$STEPS8" --seed 8
-  FINAL=runs/fast_w8_avg.ckpt
+fi
+FINAL=runs/fast_w8_avg.ckpt
+if [ -n "${ROUND9:-}" ]; then
+  train_round 9 configs/fast/stage1_w7.toml runs/fast_w8_avg.ckpt "$STEPS9" --seed 9
+  FINAL=runs/fast_w9_avg.ckpt
 fi
 python benchmarks/make_fast_models.py runs/fast_models --ckpt "$FINAL" --int8 --calib-data data/synth_train
