@@ -39,3 +39,52 @@ def test_measure_fast_names_a_missing_checkpoint_and_writes_nothing(tmp_path):
     assert r.returncode == 2
     assert r.stderr.strip().splitlines() == [f"error: {ckpt}: no such file"]
     assert not out.exists()
+
+
+MEAN_INPUTS = REPO / "configs" / "fast" / "mean_inputs.sh"
+
+
+def _run_dir(tmp_path, steps):
+    d = tmp_path / "run"
+    d.mkdir()
+    for n in steps:
+        (d / f"step_{n:07d}.ckpt").touch()
+    (d / "last.ckpt").touch()
+    (d / "config.toml").touch()
+    return d
+
+
+def _mean_inputs(d, steps):
+    return subprocess.run(["bash", str(MEAN_INPUTS), str(d), str(steps)], capture_output=True, text=True)
+
+
+def test_mean_of_a_finished_run_ends_with_last_ckpt(tmp_path):
+    # a finished run: step files every 250 steps up to 6,250; the last step (6,500) is only in last.ckpt
+    d = _run_dir(tmp_path, range(250, 6500, 250))
+    r = _mean_inputs(d, 6500)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == [str(d / f"step_{n:07d}.ckpt") for n in (5500, 5750, 6000, 6250)] + [str(d / "last.ckpt")]
+
+
+def test_mean_of_a_run_stopped_at_its_last_step_takes_that_state_once(tmp_path):
+    # a run stopped by hand at 6,500 of a longer plan also has step_0006500.ckpt, the same state as last.ckpt
+    d = _run_dir(tmp_path, range(250, 6750, 250))
+    r = _mean_inputs(d, 6500)
+    assert r.returncode == 0, r.stderr
+    names = [Path(p).name for p in r.stdout.split()]
+    assert names == ["step_0005500.ckpt", "step_0005750.ckpt", "step_0006000.ckpt", "step_0006250.ckpt", "last.ckpt"]
+
+
+@pytest.mark.parametrize("steps, files, message", [
+    (6500, range(5750, 6500, 250), "3 step files before step 6500, need 4"),
+    (6500, None, "no last.ckpt"),
+])
+def test_mean_inputs_refuses_a_run_it_cannot_average(tmp_path, steps, files, message):
+    if files is None:
+        d = tmp_path / "run"
+        d.mkdir()
+    else:
+        d = _run_dir(tmp_path, files)
+    r = _mean_inputs(d, steps)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.strip().splitlines() == [f"error: {d}: {message}"]

@@ -31,9 +31,7 @@ STEPS6=${STEPS6:-6500}; INIT6=${INIT6:-}
 STEPS7=${STEPS7:-6500}; STEPS8=${STEPS8:-6500}; STEPS9=${STEPS9:-6500}
 train_round() {  # train_round N CONFIG INIT STEPS [OPTIONS...]: round N in runs/fast_wN (resumed
   # if begun; INIT and OPTIONS apply to a new start only), then the mean of its last five
-  # checkpoints, steps STEPS-1000 to STEPS, into runs/fast_wN_avg.ckpt. The trainer writes no
-  # step file at the last step (last.ckpt holds it), so the mean is the four step files before
-  # STEPS and last.ckpt; a step file at STEPS itself (a run stopped there) is the same state.
+  # checkpoints, steps STEPS-1000 to STEPS (configs/fast/mean_inputs.sh), into runs/fast_wN_avg.ckpt
   local n=$1 config=$2 init=$3 steps=$4 out=runs/fast_w$1; shift 4
   if [ -f "$out/last.ckpt" ]; then
     effiscene train --stage 1 --data data/synth_train --out "$out" --steps "$steps" --resume
@@ -41,8 +39,9 @@ train_round() {  # train_round N CONFIG INIT STEPS [OPTIONS...]: round N in runs
     effiscene train --stage 1 --data data/synth_train --config "$config" ${init:+--init "$init"} \
       --out "$out" --steps "$steps" "$@"
   fi
-  mapfile -t LAST4 < <(ls "$out"/step_*.ckpt | sort | grep -v "step_$(printf %07d "$steps").ckpt" | tail -4)
-  effiscene ckpt average "runs/fast_w${n}_avg.ckpt" flow "${LAST4[@]}" "$out/last.ckpt"
+  mapfile -t LAST5 < <(bash configs/fast/mean_inputs.sh "$out" "$steps")
+  [ ${#LAST5[@]} -eq 5 ] || exit 2
+  effiscene ckpt average "runs/fast_w${n}_avg.ckpt" flow "${LAST5[@]}"
 }
 if [ ! -f runs/fast_w8_avg.ckpt ]; then
   if [ ! -f runs/fast_w7_avg.ckpt ]; then
