@@ -5,14 +5,17 @@
 # CKPT: a checkpoint whose model.flow_kind is "fast" (e.g. runs/fast_w7_avg.ckpt); OUT: a folder.
 # WITH_RAFT=1 also probes the shipped RAFT-small FlowCNN (models/weights.pt) on the same pairs.
 #   OUT/probe_*.txt    F^o Fl-all / EPE on the tuning split (scenes 1460-1499 of data/synth_train,
-#                      held aside by the trainer) at 128x416 and at 256x832, with 3 and 6
-#                      refinements, and where the outliers fall (at 128x416)
+#                      held aside by the trainer) at 128x416, 160x512, 192x624 and 256x832,
+#                      with 3 and 6 refinements, and where the outliers fall (at 128x416)
 #   OUT/models/        the candidate exported beside the shipped DepthCNN and RfM (fp32 and int8)
 #   OUT/real_checks.json, real_checks.txt
 #                      the real-photograph known-motion checks (tune and val splits, DIS and zero
 #                      flow in the same run) at the default working size and at 256x832
 #   OUT/motorcycle.json  the Middlebury motorcycle pair (SGBM / DIS in the same run)
 #   OUT/eval.json      the held-aside synthetic validation (data/synth_val) of the pipeline with it
+#   OUT/models_it6/, OUT/eval_it6_160x512.json, OUT/eval_it6_192x624.json
+#                      the same validation with the candidate exported with 6 refinements, run at
+#                      160x512 and 192x624 (DepthCNN at 128x416): where it scores best
 # No timing here: run `effiscene bench --fps --flow-models OUT/models ...` on an idle machine.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -30,6 +33,8 @@ probe() {  # probe NAME CKPT OPTIONS...: the tuning-split table into OUT/probe_N
   to "$OUT/probe_$name.txt" python benchmarks/probe_flow_fl.py "$ckpt" "$TRAIN" --start 1460 --stop 1500 "$@"
 }
 probe 128x416 "$CKPT" --iters 3 6 --regions
+probe 160x512 "$CKPT" --size 160x512 --iters 3 6
+probe 192x624 "$CKPT" --size 192x624 --iters 3 6
 probe 256x832 "$CKPT" --size 256x832 --iters 3 6
 if [ -n "${WITH_RAFT:-}" ]; then  # the shipped RAFT-small (8 refinements) on the same pairs
   probe raft_128x416 models/weights.pt --regions
@@ -41,3 +46,8 @@ to "$OUT/real_checks.txt" python benchmarks/real_checks.py --models "$OUT/models
 python benchmarks/real_motorcycle.py --models "$OUT/models" --json "$OUT/motorcycle.json"
 [ -d "$VAL" ] || effiscene synth "$VAL" -n 40 --seed 9001 --size 256x832
 effiscene eval kitti2015 "$VAL" --models "$OUT/models" -o "$OUT/eval_pred" --overwrite --json "$OUT/eval.json"
+python benchmarks/make_fast_models.py "$OUT/models_it6" --ckpt "$CKPT" --flow-iters 6
+for size in 160x512 192x624; do
+  effiscene eval kitti2015 "$VAL" --models "$OUT/models_it6" --size "$size" --depth-size 128x416 \
+    -o "$OUT/eval_pred_it6_$size" --overwrite --json "$OUT/eval_it6_$size.json"
+done

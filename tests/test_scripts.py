@@ -75,16 +75,16 @@ def test_mean_of_a_run_stopped_at_its_last_step_takes_that_state_once(tmp_path):
     assert names == ["step_0005500.ckpt", "step_0005750.ckpt", "step_0006000.ckpt", "step_0006250.ckpt", "last.ckpt"]
 
 
-@pytest.mark.parametrize("steps, files, message", [
-    (6500, range(5750, 6500, 250), "3 step files before step 6500, need 4"),
-    (6500, None, "no last.ckpt"),
-])
-def test_mean_inputs_refuses_a_run_it_cannot_average(tmp_path, steps, files, message):
-    if files is None:
-        d = tmp_path / "run"
-        d.mkdir()
-    else:
-        d = _run_dir(tmp_path, files)
-    r = _mean_inputs(d, steps)
+def test_mean_inputs_refuses_a_run_with_too_few_step_files(tmp_path):
+    d = _run_dir(tmp_path, range(5750, 6500, 250))
+    r = _mean_inputs(d, 6500)
     assert r.returncode == 2 and r.stdout == ""
-    assert r.stderr.strip().splitlines() == [f"error: {d}: {message}"]
+    assert r.stderr.strip().splitlines() == [f"error: {d}: 3 step files before step 6500, need 4"]
+
+
+def test_mean_inputs_refuses_a_run_without_last_ckpt(tmp_path):
+    d = _run_dir(tmp_path, range(250, 6500, 250))
+    (d / "last.ckpt").unlink()
+    r = _mean_inputs(d, 6500)
+    assert r.returncode == 2 and r.stdout == ""
+    assert r.stderr.strip().splitlines() == [f"error: {d}: no last.ckpt"]
