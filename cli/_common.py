@@ -100,8 +100,14 @@ Int8Opt = Annotated[bool, typer.Option("--int8", help="Use the *.int8.onnx model
 SizeOpt = Annotated[
     Optional[str],
     typer.Option("--size", help="Working size the networks run at, HxW (aspect ratio of the input kept, sides "
-                 "rounded to the models' multiple; at least 32x32). Default: the train_size the flow model "
-                 "declares (128x416 for the bundled models), else 256x832; 256x832 with --classical."),
+                 "rounded to the models' multiple; at least 32x32). Default: the working size the flow model "
+                 "declares (its train_size if none; 128x416 for the bundled RAFT-small), else 256x832; "
+                 "256x832 with --classical."),
+]
+FlowNetOpt = Annotated[
+    Optional[str],
+    typer.Option("--flow-net", help="Run the models folder's flow_NAME.onnx instead of flow.onnx (the bundled "
+                 "folder has 'fast': the CPU-shaped FastFlowCNN). Default: flow.onnx."),
 ]
 DepthSizeOpt = Annotated[
     str,
@@ -170,24 +176,32 @@ class PipelineOptions:
     pnp_mask: str = "photometric"
     evidence: Optional[bool] = None
     depth_size: Any = "model"
+    flow_net: Optional[str] = None
 
     @classmethod
     def from_cli(cls, models: Optional[Path] = None, threads: Optional[int] = None, variant: str = "pnp",
                  classical: bool = False, int8: bool = False, size: Optional[str] = None,
                  pnp_mask: str = "photometric", rfm_evidence: Optional[bool] = None,
-                 depth_size: str = "model") -> "PipelineOptions":
+                 depth_size: str = "model", flow_net: Optional[str] = None) -> "PipelineOptions":
         """Check the raw option values.
 
         Raises:
-            InputError: a bad ``--variant``, ``--pnp-mask`` or ``--size``, or ``--classical --variant dnn``.
+            InputError: a bad ``--variant``, ``--pnp-mask``, ``--size`` or ``--flow-net``, or
+                ``--classical`` with ``--variant dnn`` or ``--flow-net``.
         """
         from effiscene.runtime.checks import MIN_SIDE
+        from effiscene.runtime.models import FLOW_NET_RE
         from effiscene.runtime.pipeline import PNP_MASKS, VARIANTS
 
         if variant not in VARIANTS:
             raise InputError(None, f"--variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
         if classical and variant == "dnn":
             raise InputError(None, "--classical has no pose network: use --variant pnp")
+        if flow_net is not None and not FLOW_NET_RE.fullmatch(flow_net):
+            raise InputError(None, f"--flow-net takes a name of lower-case letters, digits and '-' "
+                             f"(flow_NAME.onnx), got {flow_net!r}")
+        if classical and flow_net is not None:
+            raise InputError(None, "--classical runs no flow network: drop --flow-net")
         if pnp_mask not in PNP_MASKS:
             raise InputError(None, f"--pnp-mask must be one of {', '.join(PNP_MASKS)}, got {pnp_mask!r}")
         hw = parse_size_option(size)
@@ -197,7 +211,7 @@ class PipelineOptions:
         dsize: Any = depth_size if depth_size in ("model", "same") else parse_size_option(depth_size, "--depth-size")
         if isinstance(dsize, tuple) and min(dsize) < MIN_SIDE:
             raise InputError(None, f"--depth-size sides must be at least {MIN_SIDE} px, got {depth_size!r}")
-        return cls(models, threads, variant, classical, int8, hw, pnp_mask, rfm_evidence, dsize)
+        return cls(models, threads, variant, classical, int8, hw, pnp_mask, rfm_evidence, dsize, flow_net)
 
     def build(self, hint: str = "") -> Any:
         """The ONNX pipeline from the models folder, or the OpenCV classical one with ``--classical``.
@@ -221,7 +235,7 @@ class PipelineOptions:
 
         return Pipeline.from_dir(models, threads=self.threads, variant=self.variant, working_size=self.size,
                                  int8=self.int8, pnp_mask=self.pnp_mask, evidence=self.evidence,
-                                 depth_working_size=self.depth_size)
+                                 depth_working_size=self.depth_size, flow_net=self.flow_net)
 
 
 #: The parameters :func:`pipeline_options` adds: (name, annotation, default), in --help order.
@@ -235,6 +249,7 @@ _PIPELINE_PARAMS = (
     ("pnp_mask", PnpMaskOpt, "photometric"),
     ("rfm_evidence", RfmEvidenceOpt, None),
     ("depth_size", DepthSizeOpt, "model"),
+    ("flow_net", FlowNetOpt, None),
 )
 
 
@@ -243,7 +258,7 @@ def pipeline_options(fn: F) -> F:
 
     The decorated command declares ``pipe: PipelineOptions``; its command line
     shows ``--models --threads --variant --classical --int8 --size --pnp-mask
-    --rfm-evidence --depth-size`` there instead, and the command receives them checked
+    --rfm-evidence --depth-size --flow-net`` there instead, and the command receives them checked
     (:meth:`PipelineOptions.from_cli`) as ``pipe``. Put :func:`guarded` above it
     so that a bad value is a one-line error.
     """

@@ -33,6 +33,16 @@ def export_cmd(
         Optional[int],
         typer.Option("--flow-iters", min=1, help="Refinement iterations to export, raft or fast FlowCNN (default: the checkpoint's)."),
     ] = None,
+    flow_net: Annotated[
+        Optional[str],
+        typer.Option("--flow-net", help="Write only the FlowCNN, as OUT/flow_NAME.onnx (and its int8 twin): "
+                     "another flow network beside a models folder's own, run with `--flow-net NAME`."),
+    ] = None,
+    working_size: Annotated[
+        Optional[str],
+        typer.Option("--working-size", help="HxW the runtime runs the FlowCNN at unless told otherwise "
+                     "(metadata; default: its training size)."),
+    ] = None,
     json_out: JsonOpt = None,
 ) -> None:
     """Export FlowCNN, DepthCNN, the RfM boundary MLP (and PoseNet) to ONNX, verified.
@@ -42,9 +52,18 @@ def export_cmd(
     pose ≤ 1e-4); a model that disagrees is refused and nothing is written.
 
     Example: effiscene export --ckpt runs/stage3/last.pt -o models/ --int8 --calib-data data/synth
+
+    Another flow network for the same folder (run with `effiscene infer --flow-net fast`):
+    effiscene export --ckpt models/fast_flow.pt -o models/ --flow-net fast --flow-iters 6 --working-size 192x624
     """
+    from effiscene.errors import InputError
+    from effiscene.runtime.models import FLOW_NET_RE
+
     hw = hw_param(size, "--size")
     vhw = None if verify_size is None else hw_param(verify_size, "--verify-size")
+    whw = None if working_size is None else hw_param(working_size, "--working-size")
+    if flow_net is not None and not FLOW_NET_RE.fullmatch(flow_net):
+        raise InputError(None, f"--flow-net takes a name of lower-case letters, digits and '-', got {flow_net!r}")
     from effiscene.export.onnx_export import export_all
     from effiscene.train.checkpoint import load_nets_and_config
 
@@ -58,6 +77,8 @@ def export_cmd(
     steps = 3 + (1 if nets.get("pose") is not None else 0)
     if int8:
         steps += 2 + (1 if nets.get("pose") is not None else 0)
+    if flow_net is not None:
+        steps = 1 + int(int8)
     with staged_output(out) as tmp, make_progress(transient=True) as progress:
         task = progress.add_task("export", total=steps, status="")
 
@@ -83,27 +104,36 @@ def export_cmd(
             calib_frames=frames,
             weights_from=ckpt,
             on_step=step,
+            flow_net=flow_net,
+            flow_working_size=whw,
         )
         progress.advance(task)
     report.out_dir = Path(out)
-    report.notes.extend(_remove_stale(Path(out), set(report.files.values())))
+    report.notes.extend(_remove_stale(Path(out), set(report.files.values()), flow_net))
     info = report.as_dict()
     _print_report(info)
     if json_out is not None:
         write_json(json_out, info)
 
 
-def _remove_stale(out: Path, written: set[str]) -> list[str]:
+def _remove_stale(out: Path, written: set[str], flow_net: str | None = None) -> list[str]:
     """Delete model files of an earlier export that this one did not rewrite.
 
     A folder must never mix generations: e.g. an old ``flow.int8.onnx`` beside a
     new ``flow.onnx`` would be picked up by ``--int8`` runs with other weights.
+    With ``flow_net`` only that network's files are this export's own
+    (an old ``flow_NAME.int8.onnx`` goes; the folder's other models stay).
     """
     from effiscene.export.metadata import INT8_FILES, MODEL_FILES
     from effiscene.export.onnx_export import WEIGHTS_FILE
+    from effiscene.runtime.models import model_path
 
+    if flow_net is not None:
+        own = {model_path(out, "flow", int8=i, flow_net=flow_net).name for i in (False, True)}
+    else:
+        own = {*MODEL_FILES.values(), *INT8_FILES.values(), WEIGHTS_FILE}
     notes = []
-    for name in sorted({*MODEL_FILES.values(), *INT8_FILES.values(), WEIGHTS_FILE} - written):
+    for name in sorted(own - written):
         path = out / name
         if path.is_file():
             path.unlink()

@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import io
 import warnings
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from os import PathLike
 from pathlib import Path
@@ -41,13 +41,13 @@ from torch import nn
 
 from effiscene.errors import InputError, ModelError
 from effiscene.io import atomic_write_bytes
+from effiscene.runtime.models import model_path
 from effiscene.rfm.constants import ALPHA, BOUNDARY_HIDDEN, EVIDENCE_DELTA, FLOOR_PX, N_BINS, RESIDUAL_Q
 from effiscene.sizes import format_hw, parse_hw
 
 from .metadata import (
     INPUT_NAMES,
     KINDS,
-    MODEL_FILES,
     OUTPUT_NAMES,
     build_metadata,
     set_metadata,
@@ -351,7 +351,8 @@ class ExportReport:
         }
 
 
-def _metadata_for(kind: str, net: Any, cfg: Mapping[str, Any], train_size: tuple[int, int] | None) -> dict[str, str]:
+def _metadata_for(kind: str, net: Any, cfg: Mapping[str, Any], train_size: tuple[int, int] | None,
+                  working_size: tuple[int, int] | None = None) -> dict[str, str]:
     module = _boundary_of(net) if kind == "rfm_boundary" else net
     name = type(net).__name__
     if kind == "flow":
@@ -367,6 +368,8 @@ def _metadata_for(kind: str, net: Any, cfg: Mapping[str, Any], train_size: tuple
     up = getattr(getattr(net, "config", None), "upsample", None) if kind == "flow" else None
     if up is not None:  # RAFT: how its 1/8-resolution flow is brought to full size
         extra["upsample"] = str(up)
+    if kind == "flow" and working_size is not None:  # where the runtime runs it unless told otherwise
+        extra["working_size"] = format_hw(working_size)
     root = _lookup(cfg, "data.root", default="")
     stage = _lookup(cfg, "stage")
     train_data = f"{root or 'unknown'} ({_lookup(cfg, 'data.format', default='auto')} layout)" + (
@@ -420,6 +423,8 @@ def export_all(
     int8_size: tuple[int, int] | None = None,
     weights_from: str | PathLike[str] | None = None,
     on_step: Callable[[str], None] | None = None,
+    flow_net: str | None = None,
+    flow_working_size: tuple[int, int] | None = None,
 ) -> ExportReport:
     """Export flow, depth, rfm_boundary (and pose when present) into ``out_dir``.
 
@@ -436,6 +441,11 @@ def export_all(
         weights_from: a checkpoint to copy (slimmed) as ``weights.pt`` beside
             the models, for the benchmark's torch rows.
         on_step: called with a label before each step (progress bars).
+        flow_net: export only the FlowCNN, as ``flow_NAME.onnx`` (and its int8 twin):
+            another flow network for a models folder that already holds the rest
+            (``--flow-net NAME`` at run time).
+        flow_working_size: the flow model's declared ``working_size`` (where the
+            runtime runs it by default; None: not declared, so its train size).
 
     Raises:
         ModelError: a model disagrees with torch; nothing of that model is written.
@@ -448,6 +458,8 @@ def export_all(
     plan = [("flow", "flow"), ("depth", "depth"), ("rfm_boundary", "rfm")]
     if nets.get("pose") is not None:
         plan.append(("pose", "pose"))
+    if flow_net is not None:
+        plan = [("flow", "flow")]
     for kind, key in plan:
         net = nets.get(key)
         if net is None:
@@ -455,21 +467,22 @@ def export_all(
         net.eval()
         if on_step:
             on_step(f"export {kind}")
-        meta = _metadata_for(kind, net, cfg, train_size)
+        meta = _metadata_for(kind, net, cfg, train_size, flow_working_size)
         vsize = verify_size
         if vsize is not None and kind != "rfm_boundary":
             div = size_divisor_of(kind, net)
             if vsize[0] % div or vsize[1] % div:
                 vsize = verify_size_for(size, div)
         path, res = export_network(
-            kind, net, out_dir / MODEL_FILES[kind], size=size, verify_size=vsize, metadata=meta
+            kind, net, model_path(out_dir, kind, flow_net=flow_net), size=size, verify_size=vsize, metadata=meta
         )
         report.files[kind] = path.name
         report.verify[kind] = res.as_dict()
         report.params[kind] = int(meta["effiscene.params"])
     if int8:
-        _export_int8(nets, report, cfg, train_size, calib_frames, int8_size or tuple(size), on_step)
-    if weights_from is not None:
+        _export_int8(nets, report, cfg, train_size, calib_frames, int8_size or tuple(size), on_step,
+                     kinds=[k for k, _ in plan], flow_net=flow_net, flow_working_size=flow_working_size)
+    if weights_from is not None and flow_net is None:
         save_weights(weights_from, out_dir / WEIGHTS_FILE, config=config)
         report.files["weights"] = WEIGHTS_FILE
     return report
@@ -501,8 +514,10 @@ def _export_int8(
     frames: list | None,
     size: tuple[int, int],
     on_step: Callable[[str], None] | None,
+    kinds: Sequence[str] = ("flow", "depth", "pose"),
+    flow_net: str | None = None,
+    flow_working_size: tuple[int, int] | None = None,
 ) -> None:
-    from .metadata import INT8_FILES
     from .quantize import calibration_frames, feeds_from_frames, quantize_model
 
     if frames is None:
@@ -511,7 +526,7 @@ def _export_int8(
         raise InputError(None, f"int8 needs at least 2 calibration frames, got {len(frames)}")
     n_cal = max(1, (len(frames) * 3) // 4)
     cal, ev = frames[:n_cal], frames[n_cal:]
-    kinds = [k for k in ("flow", "depth", "pose") if nets.get(k) is not None]
+    kinds = [k for k in ("flow", "depth", "pose") if k in kinds and nets.get(k) is not None]
     for kind in kinds:
         if on_step:
             on_step(f"int8 {kind}")
@@ -519,7 +534,7 @@ def _export_int8(
         div = size_divisor_of(kind, net)
         if size[0] % div or size[1] % div:
             raise ValueError(f"{kind}: int8 size {format_hw(size)} is not a multiple of {div}")
-        meta = _metadata_for(kind, net, cfg, train_size)
+        meta = _metadata_for(kind, net, cfg, train_size, flow_working_size)
         # Quantize the dynamic-shape graph: measured as fast as a static export
         # at 256x832 (both ~280 ms for RAFT-small int8) and it keeps working at
         # every size, so the runtime needs no special case for int8.
@@ -529,7 +544,7 @@ def _export_int8(
         best = None
         for label, op_types, excl in attempts:
             res = quantize_model(
-                kind, graph, report.out_dir / INT8_FILES[kind], cfeeds, efeeds,
+                kind, graph, model_path(report.out_dir, kind, int8=True, flow_net=flow_net), cfeeds, efeeds,
                 op_types=op_types, exclude=excl, metadata=meta,
             )
             entry = res.as_dict() | {"strategy": label}

@@ -38,9 +38,11 @@ import numpy as np
 from effiscene.errors import ModelError
 from effiscene.rfm.constants import ALPHA, FLOOR_PX, RESIDUAL_Q
 from effiscene.runtime.models import (
+    FLOW_NET_RE,
     HIST_BINS,
-    LoadedModel,
     REQUIRED_KINDS,
+    LoadedModel,
+    flow_nets,
     load_model,
     model_path,
 )
@@ -312,22 +314,31 @@ class OnnxBackend(Backend):
         need_pose: bool = False,
         int8: bool = False,
         providers: Sequence[str] | None = None,
+        flow_net: str | None = None,
     ) -> "OnnxBackend":
         """Load ``flow``, ``depth``, ``rfm_boundary`` (and ``pose`` if ``need_pose``) from a folder.
 
         With ``int8`` the ``*.int8.onnx`` twin of each model is used where it exists.
+        ``flow_net`` takes the folder's ``flow_NAME.onnx`` in place of ``flow.onnx``
+        (:func:`~effiscene.runtime.models.flow_nets`).
 
         Raises:
-            ModelError: the folder or a required model is missing or invalid.
+            ModelError: the folder or a required model is missing or invalid, or the
+                folder has no flow network ``flow_net``.
         """
         d = Path(models_dir)
         if not d.is_dir():
             raise ModelError(d, "no such models folder (pass --models DIR, set EFFISCENE_MODELS, or use --classical)")
+        if flow_net is not None and (not FLOW_NET_RE.fullmatch(flow_net)
+                                     or not model_path(d, "flow", flow_net=flow_net).is_file()):
+            have = ", ".join(flow_nets(d)) or "none"
+            raise ModelError(d, f"no flow network {flow_net!r} here (no flow_{flow_net}.onnx; "
+                             f"the folder's other flow networks: {have})")
 
         def _load(kind: str) -> LoadedModel:
-            p = model_path(d, kind, int8=True) if int8 else None
+            p = model_path(d, kind, int8=True, flow_net=flow_net) if int8 else None
             if p is None or not p.is_file():
-                p = model_path(d, kind)
+                p = model_path(d, kind, flow_net=flow_net)
             return load_model(p, kind, threads=threads, providers=providers)
 
         from effiscene.runtime.session import resolve_threads

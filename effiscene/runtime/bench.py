@@ -12,10 +12,11 @@ on one stereo frame pair (:func:`bench_frames`) at the bench size:
 - ``OpenCV (DIS + SGBM)``: the classical peer, same PnP / RfM;
 - the paper's row (:data:`PAPER_ROW`), printed for reference.
 
-Flow networks side by side (``flow_models``): each extra flow model (a models
-folder, or a folder holding only ``flow*.onnx`` whose other models come from
-the models folder, :func:`flow_source`) gets its own EffiScene rows beside the
-models folder's own, labelled by the flow model's metadata name, e.g.
+Flow networks side by side: each other flow network of the models folder
+(``flow_NAME.onnx``, :func:`flow_net_view`) and each extra flow model of
+``flow_models`` (a models folder, or a folder holding only ``flow*.onnx`` whose
+other models come from the models folder, :func:`flow_source`) gets its own
+EffiScene rows beside the models folder's ``flow.onnx``, labelled by the flow model's metadata name, e.g.
 ``EffiScene [FastFlowCNN (fast-small)]`` and ``EffiScene [FlowCNN (raft-small)]``,
 so that both networks are timed in one round-robin run. Several working sizes
 (e.g. the model's own and 256×832) give one set of rows each.
@@ -302,6 +303,25 @@ def flow_source(flow_dir: Path, models: Path, tmp: Path) -> Path:
     return out
 
 
+def flow_net_view(models: Path, net: str, tmp: Path) -> Path:
+    """A models folder (of links, under ``tmp``) whose ``flow.onnx`` is ``models``' ``flow_NET.onnx``.
+
+    Its ``flow.int8.onnx`` is ``flow_NET.int8.onnx`` where that exists (never the
+    default network's twin); every other kind links to ``models``' own files.
+    """
+    from effiscene.runtime.models import KINDS, model_path
+
+    Path(tmp).mkdir(parents=True, exist_ok=True)
+    out = Path(tmp) / f"{sum(1 for _ in Path(tmp).iterdir()):02d}-flow_{net}"
+    out.mkdir()
+    for kind in KINDS:
+        for int8 in (False, True):
+            f = model_path(models, kind, int8=int8, flow_net=net)
+            if f.is_file():
+                model_path(out, kind, int8=int8).symlink_to(f.resolve())
+    return out
+
+
 def _flow_name(folder: Path) -> Optional[str]:
     """The metadata name of a folder's flow model (None when it cannot be read)."""
     from effiscene.runtime.models import load_model, model_path
@@ -415,15 +435,21 @@ def _memory(sources: list[dict[str, Any]], size: tuple[int, int], wss: list[Any]
 
 
 def _sources(models: Path, flow_models: Optional[list[Path]], tmp: Path) -> list[dict[str, Any]]:
-    """The flow models to bench: the models folder's own, then each ``flow_models`` entry (deduplicated).
+    """The flow models to bench: the models folder's ``flow.onnx``, its other flow networks
+    (``flow_NAME.onnx``, :func:`flow_net_view`), then each ``flow_models`` entry (deduplicated).
 
     Each: ``folder`` (what the pipeline loads), ``shown`` (what the user named),
     ``name`` (the flow model's metadata name), ``label`` (the name, made unique
-    with the folder name where two are alike; None without ``flow_models``:
+    with the folder name where two are alike; None when there is one flow model:
     the rows keep their plain method names), ``own_weights`` (the folder's
     ``weights.pt`` matches its flow model: torch rows are possible).
     """
+    from effiscene.runtime.models import flow_nets, model_path
+
     out: list[dict[str, Any]] = [{"folder": models, "shown": models, "own_weights": True, "is_models": True}]
+    for net in flow_nets(models):
+        out.append({"folder": flow_net_view(models, net, tmp), "shown": model_path(models, "flow", flow_net=net),
+                    "own_weights": False, "is_models": False})
     seen = {models.resolve()}
     for d in flow_models or []:
         d = Path(d)
@@ -439,8 +465,8 @@ def _sources(models: Path, flow_models: Optional[list[Path]], tmp: Path) -> list
         if label in names:
             label = f"{label} ({Path(src['shown']).name})"
         names.append(label)
-        src["label"] = label if flow_models else None
-        src["method"] = f"EffiScene [{label}]" if flow_models else "EffiScene"
+        src["label"] = label if len(out) > 1 else None
+        src["method"] = f"EffiScene [{label}]" if len(out) > 1 else "EffiScene"
     return out
 
 

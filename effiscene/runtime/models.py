@@ -11,6 +11,8 @@ A models folder holds::
     rfm_boundary.onnx   RfM boundary   hist (B,100)                       -> g (B,1)
     pose.onnx           PoseNet (opt.) image_t, image_t1 (B,3,H,W)        -> T_t1_t (B,4,4)
     flow.int8.onnx ...  optional static-int8 twins of any of the above
+    flow_NAME.onnx      optional other FlowCNNs (and their flow_NAME.int8.onnx twins),
+                        chosen with ``--flow-net NAME`` in place of flow.onnx
 
 Images are float32 RGB in [0, 1]; any normalisation happens inside the graph.
 ``flow`` is in pixels of the input (channel 0 = u to the right, 1 = v down),
@@ -20,7 +22,9 @@ camera t+1 (metres).
 Every file carries ``metadata_props`` (keys prefixed ``effiscene.``):
 ``kind`` (one of :data:`KINDS`), ``format_version`` (:data:`FORMAT_VERSION`),
 ``version``, ``name``, ``train_size`` ("HxW"), ``size_divisor``, ``iters``,
-``params``, ``normalisation``, ``train_data``; ``rfm_boundary`` also carries
+``params``, ``normalisation``, ``train_data``; a flow model may carry
+``working_size`` ("HxW", the size the runtime runs it at when none is asked
+for; without it, ``train_size``); ``rfm_boundary`` also carries
 ``alpha``, ``residual_q``, ``floor_px`` (the RfM constants it was trained with).
 A missing file, a wrong kind, a missing/unknown ``format_version``, wrong
 tensor names, or a file that is not ONNX is a :class:`~effiscene.errors.ModelError`.
@@ -29,6 +33,7 @@ tensor names, or a file that is not ONNX is a :class:`~effiscene.errors.ModelErr
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -52,6 +57,8 @@ __all__ = [
     "HIST_BINS",
     "meta_key",
     "model_path",
+    "flow_nets",
+    "FLOW_NET_RE",
     "default_models_dir",
     "ModelInfo",
     "LoadedModel",
@@ -83,6 +90,8 @@ OUTPUT_NAMES: dict[str, tuple[str, ...]] = {
     "rfm_boundary": ("g",),
     "pose": ("T_t1_t",),
 }
+#: Name of an extra flow network: ``flow_NAME.onnx`` beside ``flow.onnx`` (lower case, digits, '-').
+FLOW_NET_RE = re.compile(r"[a-z0-9][a-z0-9-]*")
 #: Prefix of every metadata key.
 META_PREFIX = "effiscene."
 #: Metadata keys (without prefix) every model carries.
@@ -109,11 +118,30 @@ def meta_key(name: str) -> str:
     return name if name.startswith(META_PREFIX) else META_PREFIX + name
 
 
-def model_path(models_dir: str | os.PathLike[str], kind: str, int8: bool = False) -> Path:
-    """Path of the ``kind`` model inside ``models_dir`` (the int8 twin when ``int8``)."""
+def model_path(models_dir: str | os.PathLike[str], kind: str, int8: bool = False,
+               flow_net: str | None = None) -> Path:
+    """Path of the ``kind`` model inside ``models_dir`` (the int8 twin when ``int8``).
+
+    ``flow_net`` names one of the folder's extra flow networks (:func:`flow_nets`):
+    ``flow_NAME.onnx`` (``flow_NAME.int8.onnx``) instead of ``flow.onnx``; it is
+    ignored for the other kinds, which every flow network shares.
+    """
     if kind not in KINDS:
         raise ValueError(f"kind must be one of {KINDS}, got {kind!r}")
+    if kind == "flow" and flow_net is not None:
+        if not FLOW_NET_RE.fullmatch(flow_net):
+            raise ValueError(f"flow network names are lower-case letters, digits and '-', got {flow_net!r}")
+        return Path(models_dir) / (f"flow_{flow_net}.int8.onnx" if int8 else f"flow_{flow_net}.onnx")
     return Path(models_dir) / (INT8_FILES if int8 else MODEL_FILES)[kind]
+
+
+def flow_nets(models_dir: str | os.PathLike[str]) -> list[str]:
+    """The names of the extra flow networks of a folder (its ``flow_NAME.onnx`` files), sorted."""
+    d = Path(models_dir)
+    if not d.is_dir():
+        return []
+    names = (p.name[len("flow_"):-len(".onnx")] for p in d.glob("flow_*.onnx"))
+    return sorted(n for n in names if FLOW_NET_RE.fullmatch(n))
 
 
 def default_models_dir() -> Path:
@@ -169,6 +197,15 @@ class ModelInfo:
             return parse_hw(self.meta.get("train_size", ""), "train_size")
         except ValueError:
             return None
+
+    @property
+    def working_size(self) -> tuple[int, int] | None:
+        """``(H, W)`` the runtime runs this network at by default: ``working_size`` if
+        declared (chosen by measurement at export), else :attr:`train_size`."""
+        try:
+            return parse_hw(self.meta["working_size"], "working_size")
+        except (KeyError, ValueError):
+            return self.train_size
 
     @property
     def alpha(self) -> float:

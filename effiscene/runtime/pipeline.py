@@ -8,7 +8,8 @@ Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
 1. validate (same size for the three images, K ``(3, 3)``, baseline > 0);
 2. ``resize``: choose the working size keeping the aspect ratio
    (``effiscene.data.transforms.fit_size`` towards the working size: by default the
-   flow model's declared ``train_size`` — 128×416 for the bundled models — else 256×832; sides multiples of
+   flow model's declared ``working_size``, else its ``train_size`` — 128×416 for the bundled RAFT-small —
+   else 256×832; sides multiples of
    the lcm of the models' ``size_divisor``), resize the images with cv2 and K
    with ``resize_intrinsics`` (cv2's half-pixel alignment);
 3. ``flow``: F^o = FlowCNN(I_t, I_t+1);
@@ -245,6 +246,7 @@ class Pipeline:
         int8: bool = False,
         providers: list[str] | None = None,
         depth_working_size: tuple[int, int] | str | None = "model",
+        flow_net: str | None = None,
         **kwargs: Any,
     ) -> "Pipeline":
         """Load the ONNX models of a folder (see :mod:`effiscene.runtime.models`).
@@ -255,13 +257,16 @@ class Pipeline:
             threads: onnxruntime intra-op threads (``None``: ``$EFFISCENE_THREADS`` or 2).
             variant: ``"pnp"`` or ``"dnn"``.
             working_size: target working size (H, W). Default: the size the
-                flow model declares it was trained at (``effiscene.train_size``;
-                a network runs best at the resolution it learned), else 256×832.
+                flow model declares it runs best at (``effiscene.working_size``,
+                chosen by measurement at export), else the size it was trained at
+                (``effiscene.train_size``), else 256×832.
             int8: use the ``*.int8.onnx`` twins where they exist.
             providers: onnxruntime providers (default CPU).
             depth_working_size: ``"model"`` (default): the size the depth model declares
                 it was trained at (none declared: the flow's working size); ``"same"`` or
                 None: the flow's working size; or an ``(H, W)``.
+            flow_net: the folder's ``flow_NAME.onnx`` to use in place of ``flow.onnx``
+                (None: ``flow.onnx``).
             **kwargs: passed to :class:`Pipeline` (``pnp_mask``, ``pnp_kwargs``, …).
 
         Raises:
@@ -270,10 +275,11 @@ class Pipeline:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
         backend = OnnxBackend.from_dir(
-            models_dir, threads=threads, need_pose=variant == "dnn", int8=int8, providers=providers
+            models_dir, threads=threads, need_pose=variant == "dnn", int8=int8, providers=providers,
+            flow_net=flow_net,
         )
         if working_size is None:
-            working_size = backend.flow_model.info.train_size
+            working_size = backend.flow_model.info.working_size
         if isinstance(depth_working_size, str):
             if depth_working_size not in ("model", "same"):
                 raise ValueError(f"depth_working_size must be 'model', 'same' or (H, W), got {depth_working_size!r}")

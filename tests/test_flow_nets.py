@@ -1,0 +1,193 @@
+"""Other flow networks in one models folder (``flow_NAME.onnx``, ``--flow-net NAME``).
+
+The folder's ``flow.onnx`` stays the default; ``effiscene export --flow-net NAME``
+writes another FlowCNN beside it without touching the rest, with the working
+size it should run at in its metadata; ``infer``/``eval`` take it with
+``--flow-net``; ``bench`` times every flow network of the folder in one run.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+pytest.importorskip("onnx")
+from typer.testing import CliRunner  # noqa: E402
+
+from effiscene.cli.main import app  # noqa: E402
+from effiscene.errors import ModelError  # noqa: E402
+
+EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
+
+
+# ----------------------------------------------------------------------------- runtime, tiny models
+
+
+def test_flow_nets_lists_named_flow_files_only(tiny, tmp_path):
+    from effiscene.runtime.models import flow_nets, model_path
+
+    tiny.make_tiny_models(tmp_path)
+    for name in ("flow_fast.onnx", "flow_fast.int8.onnx", "flow_b-2.onnx", "flow_Bad.onnx", "flow_.onnx"):
+        tiny.save_tiny(tmp_path / name, "flow")
+    assert flow_nets(tmp_path) == ["b-2", "fast"]  # no twins, no names the CLI could not take
+    assert flow_nets(tmp_path / "missing") == []
+    assert model_path(tmp_path, "flow", flow_net="fast").name == "flow_fast.onnx"
+    assert model_path(tmp_path, "flow", int8=True, flow_net="fast").name == "flow_fast.int8.onnx"
+    assert model_path(tmp_path, "depth", flow_net="fast").name == "depth.onnx"  # shared by every flow net
+    with pytest.raises(ValueError, match="lower-case"):
+        model_path(tmp_path, "flow", flow_net="../flow")
+
+
+def test_pipeline_takes_the_named_flow_net_and_its_declared_working_size(tiny, tmp_path):
+    """flow_alt.onnx declares working_size 48x160: the pipeline runs it there by default, never with
+    the default network's int8 twin, while flow.onnx keeps its train_size 64x208."""
+    from effiscene.runtime import Pipeline
+
+    tiny.make_tiny_models(tmp_path)
+    tiny.save_tiny(tmp_path / "flow_alt.onnx", "flow", tiny.tiny_meta("flow", name="alt", working_size="48x160"))
+    tiny.save_tiny(tmp_path / "flow.int8.onnx", "flow")  # the default network's twin only
+    base = Pipeline.from_dir(tmp_path, threads=1)
+    assert base.working_size == (64, 208) and base.backend.flow_model.info.path.name == "flow.onnx"
+    alt = Pipeline.from_dir(tmp_path, threads=1, flow_net="alt")
+    assert alt.backend.flow_model.info.name == "alt" and alt.working_size == (48, 160)
+    assert alt.depth_working_size == (64, 208)  # DepthCNN at its own train size, whatever the flow net
+    assert Pipeline.from_dir(tmp_path, threads=1, flow_net="alt", working_size=(32, 96)).working_size == (32, 96)
+    q = Pipeline.from_dir(tmp_path, threads=1, flow_net="alt", int8=True)
+    assert q.backend.flow_model.info.path.name == "flow_alt.onnx"
+    tiny.save_tiny(tmp_path / "flow_alt.int8.onnx", "flow", tiny.tiny_meta("flow", name="alt-q"))
+    q = Pipeline.from_dir(tmp_path, threads=1, flow_net="alt", int8=True)
+    assert q.backend.flow_model.info.path.name == "flow_alt.int8.onnx"
+    with pytest.raises(ModelError, match=r"no flow network 'nope'.*flow_nope\.onnx.*: alt"):
+        Pipeline.from_dir(tmp_path, threads=1, flow_net="nope")
+
+
+def test_a_malformed_working_size_falls_back_to_the_train_size(tiny, tmp_path):
+    from effiscene.runtime.models import parse_metadata
+
+    meta = {f"effiscene.{k}": v for k, v in tiny.tiny_meta("flow", working_size="wide").items()}
+    assert parse_metadata(tmp_path / "f.onnx", meta).working_size == (64, 208)
+    meta["effiscene.working_size"] = "96x320"
+    assert parse_metadata(tmp_path / "f.onnx", meta).working_size == (96, 320)
+
+
+# ----------------------------------------------------------------------------- export, infer, bench
+
+
+@pytest.fixture(scope="module")
+def two_nets(exported_models, tmp_path_factory):
+    """(models folder, fast checkpoint): the shared RAFT-small export with a fast FlowCNN (3 refinements,
+    working size 48x144) exported beside it by `effiscene export --flow-net fast`."""
+    from effiscene.train.checkpoint import save_checkpoint
+    from effiscene.train.config import default_config
+    from effiscene.train.stages import build_nets
+
+    root = tmp_path_factory.mktemp("two-nets")
+    cfg = default_config(stage=1)
+    cfg.model.flow_kind, cfg.model.flow_iters = "fast", 2
+    cfg.model.depth_pyramid = [8, 8, 8, 8, 8]
+    cfg.data.size = [64, 128]
+    torch.manual_seed(1)
+    nets = build_nets(cfg.model)
+    with torch.no_grad():  # refinement steps of a few pixels, as a trained net takes
+        nets["flow"].update.flow_head.weight.mul_(10.0)
+    ckpt = save_checkpoint(root / "fast.pt", nets=nets, config=cfg, step=1)
+    folder = root / "models"
+    shutil.copytree(exported_models[1], folder)
+    shutil.copy(folder / "flow.onnx", folder / "flow.int8.onnx")  # a stand-in twin of the default net
+    (folder / "flow_fast.int8.onnx").write_bytes(b"left from an older export")
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    js = root / "export.json"
+    res = CliRunner().invoke(app, ["export", "--ckpt", str(ckpt), "-o", str(folder), "--size", "64x128",
+                                   "--flow-net", "fast", "--flow-iters", "3", "--working-size", "48x144",
+                                   "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    report = json.loads(js.read_text())
+    assert report["files"] == {"flow": "flow_fast.onnx"} and report["verify"]["flow"]["ok"]
+    after = {p.name: p.read_bytes() for p in folder.iterdir()}
+    assert set(after) == set(before) - {"flow_fast.int8.onnx"} | {"flow_fast.onnx"}  # the stale twin went
+    assert all(after[n] == before[n] for n in after if n != "flow_fast.onnx")  # the rest untouched
+    assert "removed flow_fast.int8.onnx" in " ".join(res.output.split())
+    return folder, ckpt
+
+
+def test_exported_flow_net_is_the_fast_net_with_its_metadata(two_nets):
+    """flow_fast.onnx is the checkpoint's FastFlowCNN with the exported refinements (torch parity on
+    a size that is no multiple of 16), and declares the working size it was given."""
+    from effiscene.export.metadata import read_metadata
+    from effiscene.export.torch_bench import TorchBackend
+    from effiscene.runtime.backends import OnnxBackend
+    from effiscene.train.checkpoint import load_nets_and_config
+
+    folder, ckpt = two_nets
+    meta = read_metadata(folder / "flow_fast.onnx")
+    assert meta["effiscene.name"] == "FastFlowCNN (fast-small)" and meta["effiscene.iters"] == "3"
+    assert meta["effiscene.working_size"] == "48x144" and meta["effiscene.train_size"] == "64x128"
+    assert "effiscene.working_size" not in read_metadata(folder / "flow.onnx")
+    _, nets = load_nets_and_config(ckpt, flow_iters=3)
+    rng = np.random.default_rng(5)
+    a, b = (rng.random((72, 104, 3), dtype=np.float32) for _ in range(2))
+    got = OnnxBackend.from_dir(folder, threads=1, flow_net="fast").flow(a, b)
+    ref = TorchBackend(nets, threads=1).flow(a, b)
+    assert np.abs(ref).max() > 0.1
+    np.testing.assert_allclose(got, ref, atol=1e-3)
+    raft = OnnxBackend.from_dir(folder, threads=1).flow(a, b)
+    assert np.abs(raft - got).max() > 0.1  # flow.onnx is still the other network
+
+
+def test_infer_with_flow_net_on_the_example_files(two_nets, tmp_path):
+    from effiscene.io.images import read_image
+    from effiscene.runtime import Pipeline
+
+    folder, _ = two_nets
+    ex = [str(EXAMPLES / n) for n in ("left_t.png", "left_t1.png", "right_t.png")]
+    out = tmp_path / "out"
+    res = CliRunner().invoke(app, ["infer", *ex, "--calib", str(EXAMPLES / "calib.txt"), "--models", str(folder),
+                                   "--flow-net", "fast", "--threads", "1", "-o", str(out)])
+    assert res.exit_code == 0, res.output
+    report = json.loads((out / "report.json").read_text())
+    assert report["models"]["flow"]["file"] == "flow_fast.onnx"
+    assert report["models"]["depth"]["file"] == "depth.onnx"
+    h, w = read_image(ex[0]).shape[:2]
+    want = Pipeline.from_dir(folder, threads=1, flow_net="fast").working_size_for(h, w)
+    assert tuple(report["working_size"]) == want and want[0] <= 48  # about the declared 48x144's area
+    bad = tmp_path / "bad"
+    res = CliRunner().invoke(app, ["infer", *ex, "--calib", str(EXAMPLES / "calib.txt"), "--models", str(folder),
+                                   "--flow-net", "slow", "-o", str(bad)])
+    line = res.output.strip().splitlines()[-1]
+    assert res.exit_code != 0 and "flow_slow.onnx" in line and str(folder) in line and "fast" in line
+    assert not bad.exists()
+    res = CliRunner().invoke(app, ["infer", *ex, "--calib", str(EXAMPLES / "calib.txt"), "--classical",
+                                   "--flow-net", "fast", "-o", str(bad)])
+    assert res.exit_code == 2 and "--classical" in res.output and not bad.exists()
+
+
+def test_bench_times_every_flow_net_of_the_folder(two_nets, tmp_path):
+    """A models folder with flow_fast.onnx: both networks' rows in one run, labelled by name, the fast
+    one at its declared working size, never with the default network's int8 twin."""
+    folder, _ = two_nets
+    js = tmp_path / "b.json"
+    res = CliRunner().invoke(app, ["bench", "--fps", "--runs", "1", "--warmup", "0", "--size", "64x192",
+                                   "--working-size", "model", "--no-torch", "--models", str(folder),
+                                   "--threads", "1", "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    data = json.loads(js.read_text())
+    assert data["flow_models"] == [str(folder), str(folder / "flow_fast.onnx")]
+    rows = {(r["method"], r["backend"]): r for r in data["rows"]}
+    fast = rows[("EffiScene [FastFlowCNN (fast-small)]", "onnxruntime")]
+    raft = rows[("EffiScene [FlowCNN (raft-small)]", "onnxruntime")]
+    from effiscene.runtime import Pipeline
+
+    own = [list(Pipeline.from_dir(folder, threads=1, flow_net=n).working_size_for(64, 192)) for n in ("fast", None)]
+    assert [fast["working_size"], raft["working_size"]] == own and own[0] != own[1]  # each at its own size
+    assert fast["flow_file"] == str((folder / "flow_fast.onnx").resolve())
+    assert raft["flow_file"] == str((folder / "flow.onnx").resolve())
+    assert ("EffiScene (-dnn) [FastFlowCNN (fast-small)]", "onnxruntime") in rows  # pose.onnx shared
+    assert rows[("EffiScene [FlowCNN (raft-small)]", "onnxruntime-int8")]["int8_networks"] == ["flow"]
+    q = rows.get(("EffiScene [FastFlowCNN (fast-small)]", "onnxruntime-int8"))
+    assert q is None or "flow" not in q["int8_networks"]
+    assert ("OpenCV (DIS + SGBM)", "opencv") in rows
