@@ -66,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--int8", action="store_true", help="also write the static-int8 twins")
     ap.add_argument("--calib-data", type=Path, default=None, help="KITTI layout for int8 calibration")
     ap.add_argument("--flow-iters", type=int, default=None, help="refinements to export (default: the net's)")
+    ap.add_argument("--working-size", default=None,
+                    help="HxW the runtime runs the flow network at by default (flow.onnx metadata)")
     ap.add_argument("--keep-exported-depth", action="store_true",
                     help="keep the re-exported depth/rfm instead of copying the shipped files")
     args = ap.parse_args(argv)
@@ -79,6 +81,7 @@ def main(argv: list[str] | None = None) -> int:
         cmd += ["--int8"] * args.int8
         cmd += ["--calib-data", str(args.calib_data)] if args.calib_data else []
         cmd += ["--flow-iters", str(args.flow_iters)] if args.flow_iters and args.ckpt else []
+        cmd += ["--working-size", args.working_size] if args.working_size else []
         print("+", " ".join(cmd), flush=True)
         rc = subprocess.call(cmd)
         if rc:

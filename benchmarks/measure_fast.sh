@@ -16,6 +16,9 @@
 #   OUT/models_it6/, OUT/eval_it6_160x512.json, OUT/eval_it6_192x624.json
 #                      the same validation with the candidate exported with 6 refinements, run at
 #                      160x512 and 192x624 (DepthCNN at 128x416): where it scores best
+#   OUT/real_checks_it6.json, real_checks_it6.txt, motorcycle_it6.json
+#                      the real checks and the motorcycle pair of that export at its declared
+#                      working size (192x624, DepthCNN at its own 128x416): what --flow-net fast runs
 # No timing here: run `effiscene bench --fps --flow-models OUT/models ...` on an idle machine.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -46,7 +49,10 @@ to "$OUT/real_checks.txt" python benchmarks/real_checks.py --models "$OUT/models
 python benchmarks/real_motorcycle.py --models "$OUT/models" --json "$OUT/motorcycle.json"
 [ -d "$VAL" ] || effiscene synth "$VAL" -n 40 --seed 9001 --size 256x832
 effiscene eval kitti2015 "$VAL" --models "$OUT/models" -o "$OUT/eval_pred" --overwrite --json "$OUT/eval.json"
-python benchmarks/make_fast_models.py "$OUT/models_it6" --ckpt "$CKPT" --flow-iters 6
+python benchmarks/make_fast_models.py "$OUT/models_it6" --ckpt "$CKPT" --flow-iters 6 --working-size 192x624
+to "$OUT/real_checks_it6.txt" python benchmarks/real_checks.py --models "$OUT/models_it6" --split tune --split val \
+  --size default --json "$OUT/real_checks_it6.json"
+python benchmarks/real_motorcycle.py --models "$OUT/models_it6" --json "$OUT/motorcycle_it6.json"
 for size in 160x512 192x624; do
   effiscene eval kitti2015 "$VAL" --models "$OUT/models_it6" --size "$size" --depth-size 128x416 \
     -o "$OUT/eval_pred_it6_$size" --overwrite --json "$OUT/eval_it6_$size.json"

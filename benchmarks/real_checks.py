@@ -8,8 +8,9 @@ draws from the reserved photographs (reporting only), ``--split tune`` from
 the tuning ones; both need ``effiscene photos fetch`` first.
 
 Each method runs as the runtime does, at a working size (``--size``, repeatable;
-``default`` = each pipeline's own: the flow model's training size for the
-networks, 256×832 for OpenCV), its flow resized back to the pair's 375×1242
+``default`` = each pipeline's own: the flow model's declared working size,
+else its training size, for the networks, 256×832 for OpenCV; ``--flow-net
+NAME`` takes the models folder's ``flow_NAME.onnx``), its flow resized back to the pair's 375×1242
 and scored there: EPE-all (valid pixels incl. occluded), EPE-noc, Fl-all
 (pooled, KITTI: > 3 px and > 5 %), and max |F| (on textureless pairs: the
 motion a method invents). ``--stereo`` adds layered fronto-parallel stereo
@@ -39,7 +40,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _pipelines(models: Path, threads: int, size: str) -> dict:
+def _pipelines(models: Path, threads: int, size: str, flow_net: str | None = None) -> dict:
     """``{method: pipeline or None}`` for one ``--size`` (None: zero flow)."""
     from effiscene.runtime.classical import ClassicalPipeline
     from effiscene.runtime.pipeline import Pipeline
@@ -49,7 +50,8 @@ def _pipelines(models: Path, threads: int, size: str) -> dict:
     out: dict = {}
     try:
         # both networks at --size (DepthCNN too, not at its training size): the columns are per size
-        out["learned"] = Pipeline.from_dir(models, threads=threads, working_size=ws, depth_working_size="same")
+        out["learned"] = Pipeline.from_dir(models, threads=threads, working_size=ws, depth_working_size="same",
+                                          flow_net=flow_net)
     except Exception as exc:  # noqa: BLE001 - report and go on with the peers
         print(f"note: no learned models ({exc}); only the OpenCV and zero rows", file=sys.stderr)
     out["dis"] = ClassicalPipeline(threads=threads, working_size=ws)
@@ -115,6 +117,7 @@ def _print_tables(split: str, flow_rows: list[dict], stereo_rows: list[dict], n_
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--models", type=Path, default=ROOT / "models")
+    ap.add_argument("--flow-net", default=None, help="the models folder's flow_NAME.onnx instead of flow.onnx")
     ap.add_argument("--split", action="append", choices=("val", "tune"), help="repeatable; default val")
     ap.add_argument("--size", action="append", help="working size HxW or 'default'; repeatable")
     ap.add_argument("-n", type=int, default=8, help="pairs per photograph family (default 8)")
@@ -141,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         flow_rows, stereo_rows = [], []
         for size in sizes:
-            pipes = _pipelines(args.models, args.threads, size)
+            pipes = _pipelines(args.models, args.threads, size, args.flow_net)
             flow_rows += _flow_rows(pairs, pipes, size)
             if stereo:
                 stereo_rows += _stereo_rows(stereo, pipes, size)

@@ -9,11 +9,11 @@ runtime backends) beside the OpenCV peers, on the same inputs:
    For a rectified pair the ground truth is ``u = −disparity, v = 0``.
    FlowCNN F^o vs OpenCV DIS (medium).
 
-Both are run at a working size that keeps the aspect ratio
-(``effiscene.data.transforms.fit_size`` to about the area the pipeline
-works at: the flow model's training size, else 256×832; sides a multiple of
-the models' divisor) and resized back to the full 500×741 before
-scoring, exactly as the runtime does. Scores: EPE (px) over valid GT pixels
+Each network runs at the working size the runtime gives it by default, the
+aspect ratio kept (``effiscene.data.transforms.fit_size`` to about the area
+its model declares: ``working_size``, else ``train_size``, else 256×832;
+sides a multiple of the models' divisor), and its output is resized back to
+the full 500×741 before scoring, exactly as the runtime does. Scores: EPE (px) over valid GT pixels
 and the bad-3 rate (EPE > 3 px and > 5 % of |GT|, the KITTI D1/Fl rule), in
 percent.
 
@@ -23,7 +23,7 @@ domain-transfer check, not a benchmark.
 
 Usage::
 
-    python benchmarks/real_motorcycle.py [--models models/] [--json FILE]
+    python benchmarks/real_motorcycle.py [--models models/] [--flow-net NAME] [--json FILE]
 """
 
 from __future__ import annotations
@@ -47,6 +47,7 @@ def _score(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> dict:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--models", type=Path, default=Path(__file__).resolve().parent.parent / "models")
+    ap.add_argument("--flow-net", default=None, help="the models folder's flow_NAME.onnx instead of flow.onnx")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -67,27 +68,29 @@ def main(argv: list[str] | None = None) -> int:
 
     backends = {"opencv": ClassicalBackend(dis_preset="medium", threads=args.threads)}
     try:
-        backends["effiscene"] = OnnxBackend.from_dir(args.models, threads=args.threads)
+        backends["effiscene"] = OnnxBackend.from_dir(args.models, threads=args.threads, flow_net=args.flow_net)
     except Exception as exc:  # noqa: BLE001 - report and go on with the peer
         print(f"note: no learned models ({exc}); only the OpenCV row", file=sys.stderr)
 
     rows = {}
+    def size_of(be, attr: str) -> tuple[int, int]:
+        """The runtime's default working size of one network of ``be`` (``Pipeline.from_dir``'s rule)."""
+        info = getattr(getattr(be, attr, None), "info", None)
+        return fit_size(H, W, (info.working_size if info is not None else None) or (256, 832), be.size_divisor)
+
     for name, be in backends.items():
-        # the runtime's working size: the flow model's training size when it declares one
-        target = getattr(getattr(be, "flow_model", None), "info", None)
-        target = (target.train_size if target is not None else None) or (256, 832)
-        hw = fit_size(H, W, target, be.size_divisor)
-        lw, rw = resize_image(left, hw), resize_image(right, hw)
-        disp = resize_disp(be.disparity(lw, rw), (H, W))
-        flow = resize_flow(be.flow(lw, rw), (H, W))
+        hw, dhw = size_of(be, "flow_model"), size_of(be, "depth_model")
+        disp = resize_disp(be.disparity(resize_image(left, dhw), resize_image(right, dhw)), (H, W))
+        flow = resize_flow(be.flow(resize_image(left, hw), resize_image(right, hw)), (H, W))
         rows[name] = {
             "working_size": list(hw),
+            "depth_working_size": list(dhw),
             "disparity": _score(disp, disp_gt, valid & (disp > 0)) | {"coverage_pct": float(100 * (valid & (disp > 0)).sum() / valid.sum())},
             "flow_left_to_right": _score(flow, flow_gt, valid),
         }
 
     print(f"Middlebury motorcycle (skimage), {H}x{W}, GT valid {valid.mean():.1%}")
-    print(f"{'method':<10} {'size':>9} {'disp EPE':>9} {'disp bad3%':>10} {'cover%':>7} {'flow EPE':>9} {'flow bad3%':>10}")
+    print(f"{'method':<10} {'flow at':>9} {'disp EPE':>9} {'disp bad3%':>10} {'cover%':>7} {'flow EPE':>9} {'flow bad3%':>10}")
     for name, r in rows.items():
         d, f = r["disparity"], r["flow_left_to_right"]
         print(

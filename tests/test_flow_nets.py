@@ -191,3 +191,33 @@ def test_bench_times_every_flow_net_of_the_folder(two_nets, tmp_path):
     q = rows.get(("EffiScene [FastFlowCNN (fast-small)]", "onnxruntime-int8"))
     assert q is None or "flow" not in q["int8_networks"]
     assert ("OpenCV (DIS + SGBM)", "opencv") in rows
+
+
+# ----------------------------------------------------------------------------- the shipped fast network
+
+
+def test_shipped_fast_flow_net_is_the_kept_weights_and_tracks_a_real_shift():
+    """models/flow_fast.onnx (``--flow-net fast``) is models/fast_flow.pt exported with the refinements
+    and working size its metadata declares (torch parity on a real photograph), and at that size it
+    recovers a known shift of that photograph."""
+    from skimage import data as skdata
+
+    from effiscene.export.metadata import read_metadata
+    from effiscene.export.torch_bench import TorchBackend
+    from effiscene.runtime.backends import OnnxBackend
+    from effiscene.train.checkpoint import load_nets_and_config
+
+    models = Path(__file__).resolve().parents[1] / "models"
+    meta = read_metadata(models / "flow_fast.onnx")
+    assert meta["effiscene.name"].startswith("FastFlowCNN") and meta["effiscene.working_size"] == "192x624"
+    _, nets = load_nets_and_config(models / "fast_flow.pt", flow_iters=int(meta["effiscene.iters"]))
+    img = skdata.astronaut().astype(np.float32) / 255.0  # 512x512, not a reserved photograph
+    wide = np.concatenate([img, img[:, ::-1]], axis=1)  # 512x1024, so that a 192x624 crop fits
+    dx, dy, (y0, x0) = 5, -3, (160, 200)
+    a = np.ascontiguousarray(wide[y0:y0 + 192, x0:x0 + 624])
+    b = np.ascontiguousarray(wide[y0 - dy:y0 - dy + 192, x0 - dx:x0 - dx + 624])
+    got = OnnxBackend.from_dir(models, threads=2, flow_net="fast").flow(a, b)
+    ref = TorchBackend(nets, threads=2).flow(a, b)
+    np.testing.assert_allclose(got, ref, atol=1e-2)
+    inner = got[16:-16, 16:-16]
+    assert abs(float(np.median(inner[..., 0])) - dx) < 0.5 and abs(float(np.median(inner[..., 1])) - dy) < 0.5
