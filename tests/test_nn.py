@@ -468,3 +468,33 @@ def test_wide_preset_is_the_fast_flowcnns_only():
     ModelConfig(flow_kind="fast", flow_preset="wide").check()
     with pytest.raises(InputError, match="flow_preset.*raft preset 'wide'"):
         ModelConfig(flow_kind="raft", flow_preset="wide").check()
+
+
+def test_fast_matcher_prior_answers_zero_where_the_correlation_cannot_tell():
+    """Identical uniform-content features whose norm grows down the rows (as a zero-padded encoder's
+    do with the distance to the border): the dot-product match drifts towards the larger norms, the
+    zero-motion prior keeps it at rest; a distinctive shift of 2 cells is still found with it."""
+    from effiscene.nn.flow_fast import Matcher
+
+    direction = torch.randn(1, 16, 1, 1)
+    direction = direction / direction.norm()
+    rows = torch.linspace(2.0, 6.0, 12).view(1, 1, 12, 1)
+    f = (direction * rows).expand(1, 16, 12, 20).contiguous()  # the same vector, norm 2 .. 6 by row
+    plain, prior = Matcher("local", radius=3), Matcher("local", radius=3, prior=1.0)
+    inner = (slice(None), slice(None), slice(3, -3), slice(3, -3))
+    drift = plain(f, f)[inner].abs().max()
+    assert plain(f, f)[inner][:, 1].mean() > 1.0  # downwards (cells), towards the larger norms
+    assert prior(f, f)[inner].abs().max() < 0.15 * drift  # the stronger the prior, the smaller
+    assert Matcher("local", radius=3, prior=3.0)(f, f)[inner].abs().max() < 0.05
+    torch.manual_seed(3)
+    f2 = torch.randn(1, 32, 12, 20)
+    f2 = 24.0 * f2 / f2.norm(dim=1, keepdim=True)
+    f1 = torch.roll(f2, shifts=(0, -2), dims=(2, 3))  # f1(x, y) = f2(x + 2, y)
+    torch.testing.assert_close(prior(f1, f2)[:, 0, 2:-2, 3:-3], torch.full((1, 8, 14), 2.0), atol=1e-2, rtol=0)
+    assert prior.state_dict().keys() == plain.state_dict().keys()  # no new weights: old checkpoints load
+    with pytest.raises(ValueError, match="prior"):
+        Matcher("global", prior=0.5)
+    with pytest.raises(ValueError, match="prior"):
+        Matcher("local", prior=-1.0)
+    net = build_flow_net("fast", "small", match_prior=0.3)
+    assert net.matcher.prior == 0.3 and net.config.match_prior == 0.3

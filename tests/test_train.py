@@ -173,9 +173,9 @@ def test_every_config_in_configs_loads_and_builds(tmp_path):
     assert named and all((REPO / n).is_file() for n in named), named
     assert "python configs/ship" not in recipe  # the checkpoint tools are `effiscene ckpt`
     assert {p.relative_to(REPO).as_posix() for p in (REPO / "configs" / "ship").glob("*.toml")} == named
-    # the FastFlowCNN's recipe (rounds 6-7) and the record of rounds 1-5 between them name every
+    # the FastFlowCNN's recipe (rounds 6-9), the record of rounds 1-5 and the prior fine-tune name every
     # configs/fast file, and only files that exist
-    fast = [(REPO / "configs" / "fast" / s).read_text() for s in ("train.sh", "train_chain.sh")]
+    fast = [(REPO / "configs" / "fast" / s).read_text() for s in ("train.sh", "train_chain.sh", "train_prior.sh")]
     named_fast = [set(__import__("re").findall(r"configs/fast/[\w.]+\.toml", r)) for r in fast]
     assert all(named_fast), named_fast
     assert set().union(*named_fast) == {p.relative_to(REPO).as_posix() for p in (REPO / "configs" / "fast").glob("*.toml")}

@@ -94,7 +94,10 @@ class FastFlowConfig:
     ``feat_dim`` / ``match_dim``: channels of the 1/8 (refinement) and 1/16
     (matching) features; ``match``: ``"local"`` or ``"global"``;
     ``match_radius``: R of the local matching window at 1/16 (``(2R+1)²``
-    candidates, ±16·R input pixels); ``corr_radius``: r of the refinement's
+    candidates, ±16·R input pixels); ``match_prior``: λ of the local match's
+    zero-motion prior (λ·|d|² off each candidate's logit, d in 1/16 cells; 0:
+    none), which decides where the correlation cannot (a uniform wall, the
+    sky) instead of the features' norms; ``corr_radius``: r of the refinement's
     correlation at 1/8; ``hidden_dim`` / ``context_dim``: refinement state and
     context channels; ``refine_dim`` / ``refine_blocks``: the refinement's
     width and :class:`SepBlock` count; ``upsample``: ``"bilinear"`` or
@@ -112,6 +115,7 @@ class FastFlowConfig:
     match_dim: int = 96
     match: str = "local"
     match_radius: int = 4
+    match_prior: float = 0.0
     corr_radius: int = 2
     # refinement at 1/8 and upsampling
     hidden_dim: int = 64
@@ -224,17 +228,30 @@ class Matcher(nn.Module):
     probabilities with the fixed ``(K², 2)`` offsets — 0 for uniform
     probabilities. ``"global"``: all pairs by one MatMul (queries as rows), expectation of the
     target grid by a second MatMul, minus the query's own position.
+
+    ``prior`` λ > 0 (local only) subtracts λ·|d|² from the logit of candidate d:
+    a zero-motion prior. With a dot-product correlation a uniform region does not
+    score its own position highest (the candidate with the larger feature norm
+    wins, and the norms vary with the distance to the image border), so without
+    it a textureless pair gets a flow the pixels never showed; the prior makes
+    "no motion" the answer where the correlation is flat, and costs the true
+    match little where it is peaked (figures: docs/HISTORY.md).
     """
 
-    def __init__(self, mode: str = "local", radius: int = 4) -> None:
+    def __init__(self, mode: str = "local", radius: int = 4, prior: float = 0.0) -> None:
         super().__init__()
         if mode not in ("local", "global"):
             raise ValueError(f"unknown match {mode!r}; expected 'local' or 'global'")
+        if not prior >= 0.0 or (prior > 0.0 and mode != "local"):
+            raise ValueError(f"match prior must be >= 0 and only with the local match, got {prior!r} ({mode})")
         self.mode = mode
         self.radius = int(radius)
+        self.prior = float(prior)
         d = torch.arange(-self.radius, self.radius + 1, dtype=torch.float32)
         dy, dx = torch.meshgrid(d, d, indexing="ij")  # channel order (dy, dx) of local_correlation
-        self.register_buffer("offsets", torch.stack([dx.reshape(-1), dy.reshape(-1)], dim=1), persistent=False)
+        offsets = torch.stack([dx.reshape(-1), dy.reshape(-1)], dim=1)
+        self.register_buffer("offsets", offsets, persistent=False)
+        self.register_buffer("prior_bias", -self.prior * (offsets**2).sum(dim=1), persistent=False)  # (K²,)
 
     def forward(self, f1: Tensor, f2: Tensor) -> Tensor:
         b, c, h, w = f1.shape
@@ -242,6 +259,8 @@ class Matcher(nn.Module):
             # the band correlation averages over channels: ×√C makes it f1·f2/√C. Softmax and
             # expectation in its own (B, h, w, K²) layout: over the innermost axis, no transpose
             corr = local_correlation_band(f1 * float(c) ** 0.5, f2, self.radius, channels_last=True)
+            if self.prior > 0.0:
+                corr = corr + self.prior_bias
             disp = torch.matmul(torch.softmax(corr, dim=-1), self.offsets)  # (B, h, w, 2)
             return disp.permute(0, 3, 1, 2)
         q = f1.permute(0, 2, 3, 1).reshape(b, -1, c) * (1.0 / float(c) ** 0.5)  # (B, N, C)
@@ -310,7 +329,7 @@ class FastFlowCNN(FlowNetBase):
         self.iters = int(cfg.iters)
         self.encoder = FastEncoder(cfg)
         self.context_head = conv(self.encoder.trunk_dim, cfg.hidden_dim + cfg.context_dim, 1)
-        self.matcher = Matcher(cfg.match, cfg.match_radius)
+        self.matcher = Matcher(cfg.match, cfg.match_radius, cfg.match_prior)
         if cfg.upsample == "bilinear":
             self.upsampler: nn.Module = BilinearUpsampler()
         elif cfg.upsample == "convex":

@@ -101,6 +101,10 @@ class ModelConfig:
         None, "flow", "refinements (RAFT: GRU steps; fast: 1/8 refinements)", arg="iters", minimum=1,
         only=("flow_kind", ("raft", "fast")), strict=False,
     )
+    flow_match_prior: float | None = _knob(
+        None, "flow", "zero-motion prior of the fast FlowCNN's 1/16 match: lambda |d|^2 off each logit (preset 0)",
+        arg="match_prior", minimum=0, only=("flow_kind", "fast"),
+    )
     flow_upsample: str | None = _knob(
         None, "flow", "x8 upsampling (RAFT small, fast small: bilinear; full presets: convex)", arg="upsample",
         choices=("bilinear", "convex"), only=("flow_kind", ("raft", "fast")),
