@@ -9,6 +9,12 @@ OpenCV DIS (medium) on the full-resolution images. Several CKPTs given with
 ``--average`` are scored once more as the mean of their FlowCNN weights.
 Synthetic scenes are not KITTI; report with ``effiscene eval``.
 
+``--match-prior L`` gives a FastFlowCNN's 1/16 match the zero-motion prior λ = L at probe time
+(``model.flow_match_prior``; no weights change): what the prior costs a net trained without it.
+``--textureless`` also reports the motion each net invents on the textureless pairs of the real
+checks (``effiscene.metrics.realcheck.textureless_pairs``: uniform grey, faint noise; the right
+answer is 0), run at --size and scored at their 375×1242: mean and max |F|.
+
 ``--regions`` splits each score by where the outliers fall (:func:`regions`):
 occluded pixels, motion boundaries, moving objects, large motions and the rest,
 each with its share of the pixels, its Fl and its share of all outliers.
@@ -87,6 +93,9 @@ def main() -> None:
     ap.add_argument("--iters", type=int, nargs="*", default=None,
                     help="score each checkpoint once per refinement count given (raft or fast FlowCNN)")
     ap.add_argument("--regions", action="store_true", help="split Fl by where the outliers fall (occluded, ...)")
+    ap.add_argument("--match-prior", type=float, default=None,
+                    help="a FastFlowCNN's match prior lambda, set at probe time")
+    ap.add_argument("--textureless", action="store_true", help="also mean / max |F| on the textureless pairs")
     a = ap.parse_args()
     *ckpts, data = a.ckpts
     torch.set_num_threads(2)
@@ -112,9 +121,27 @@ def main() -> None:
                 out.append(resize_flow(f, f_s.left_t.shape[:2]))
         return out
 
+    def textureless(net) -> str:
+        from effiscene.metrics.realcheck import textureless_pairs
+        from effiscene.runtime.backends import resize_image
+
+        mags = []
+        with torch.inference_mode():
+            for p in textureless_pairs():
+                f = net(t(resize_image(p.img1, (H, W))), t(resize_image(p.img2, (H, W))))[0]
+                mags.append(np.linalg.norm(resize_flow(f.permute(1, 2, 0).numpy(), p.img1.shape[:2]), axis=-1))
+        return (f"; textureless |F| mean {np.mean([m.mean() for m in mags]):.2f} px, "
+                f"max {max(m.max() for m in mags):.1f} px ({len(mags)} pairs)")
+
     nets = []
     for c in ckpts:
         net = load_nets(c, require=("flow",))["flow"]
+        if a.match_prior is not None:
+            from effiscene.nn.flow_fast import Matcher
+
+            if not hasattr(net, "matcher"):
+                ap.error(f"{c}: --match-prior is for the fast FlowCNN")
+            net.matcher = Matcher(net.matcher.mode, net.matcher.radius, a.match_prior)
         nets.append(net)
         own = getattr(net, "iters", None)
         if a.iters and own is None:
@@ -123,6 +150,7 @@ def main() -> None:
             if it is not None:
                 net.iters = it
             fl, epe, extra = _score(run(net), full, a.regions)
+            extra = (textureless(net) if a.textureless else "") + extra
             label = f"{c} ({it} iterations)" if it is not None else c
             print(f"{label}: Fl-all {fl:.2f} %  EPE {epe:.2f} px  ({len(idx)} scenes {a.start}..{idx[-1]}){extra}",
                   flush=True)

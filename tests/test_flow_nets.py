@@ -168,17 +168,24 @@ def test_infer_with_flow_net_on_the_example_files(two_nets, tmp_path):
 
 def test_bench_times_every_flow_net_of_the_folder(two_nets, tmp_path):
     """A models folder with flow_fast.onnx: both networks' rows in one run, labelled by name, the fast
-    one at its declared working size, never with the default network's int8 twin."""
-    folder, _ = two_nets
+    one at its declared working size, never with the default network's int8 twin; the same network
+    exported with other refinements (--flow-models) is told apart by its refinement count."""
+    folder, ckpt = two_nets
+    other = tmp_path / "fast2"
+    res = CliRunner().invoke(app, ["export", "--ckpt", str(ckpt), "-o", str(other), "--size", "64x128",
+                                   "--flow-net", "x"])
+    assert res.exit_code == 0, res.output
+    (other / "flow_x.onnx").rename(other / "flow.onnx")  # a flow-only folder, the checkpoint's 2 refinements
     js = tmp_path / "b.json"
     res = CliRunner().invoke(app, ["bench", "--fps", "--runs", "1", "--warmup", "0", "--size", "64x192",
                                    "--working-size", "model", "--no-torch", "--models", str(folder),
-                                   "--threads", "1", "--json", str(js)])
+                                   "--flow-models", str(other), "--threads", "1", "--json", str(js)])
     assert res.exit_code == 0, res.output
     data = json.loads(js.read_text())
-    assert data["flow_models"] == [str(folder), str(folder / "flow_fast.onnx")]
+    assert data["flow_models"] == [str(folder), str(folder / "flow_fast.onnx"), str(other)]
     rows = {(r["method"], r["backend"]): r for r in data["rows"]}
-    fast = rows[("EffiScene [FastFlowCNN (fast-small)]", "onnxruntime")]
+    assert ("EffiScene [FastFlowCNN (fast-small), 2 iters]", "onnxruntime") in rows
+    fast = rows[("EffiScene [FastFlowCNN (fast-small), 3 iters]", "onnxruntime")]
     raft = rows[("EffiScene [FlowCNN (raft-small)]", "onnxruntime")]
     from effiscene.runtime import Pipeline
 
@@ -186,9 +193,9 @@ def test_bench_times_every_flow_net_of_the_folder(two_nets, tmp_path):
     assert [fast["working_size"], raft["working_size"]] == own and own[0] != own[1]  # each at its own size
     assert fast["flow_file"] == str((folder / "flow_fast.onnx").resolve())
     assert raft["flow_file"] == str((folder / "flow.onnx").resolve())
-    assert ("EffiScene (-dnn) [FastFlowCNN (fast-small)]", "onnxruntime") in rows  # pose.onnx shared
+    assert ("EffiScene (-dnn) [FastFlowCNN (fast-small), 3 iters]", "onnxruntime") in rows  # pose.onnx shared
     assert rows[("EffiScene [FlowCNN (raft-small)]", "onnxruntime-int8")]["int8_networks"] == ["flow"]
-    q = rows.get(("EffiScene [FastFlowCNN (fast-small)]", "onnxruntime-int8"))
+    q = rows.get(("EffiScene [FastFlowCNN (fast-small), 3 iters]", "onnxruntime-int8"))
     assert q is None or "flow" not in q["int8_networks"]
     assert ("OpenCV (DIS + SGBM)", "opencv") in rows
 

@@ -322,14 +322,14 @@ def flow_net_view(models: Path, net: str, tmp: Path) -> Path:
     return out
 
 
-def _flow_name(folder: Path) -> Optional[str]:
-    """The metadata name of a folder's flow model (None when it cannot be read)."""
+def _flow_meta(folder: Path) -> dict[str, str]:
+    """The metadata of a folder's flow model (empty when it cannot be read)."""
     from effiscene.runtime.models import load_model, model_path
 
     try:
-        return load_model(model_path(folder, "flow"), "flow", threads=1).info.name
+        return dict(load_model(model_path(folder, "flow"), "flow", threads=1).info.meta)
     except Exception:  # noqa: BLE001 - reported by the rows' own loading, with its reason
-        return None
+        return {}
 
 
 def _working_sizes(working_size: WorkingSize | list[WorkingSize], size: tuple[int, int]) -> list[Any]:
@@ -458,10 +458,14 @@ def _sources(models: Path, flow_models: Optional[list[Path]], tmp: Path) -> list
         seen.add(d.resolve())
         folder = flow_source(d, models, tmp)
         out.append({"folder": folder, "shown": d, "own_weights": folder == d, "is_models": False})
+    metas = [_flow_meta(src["folder"]) for src in out]
+    plain = [m.get("name") for m in metas]
     names: list[str] = []
-    for src in out:
-        src["name"] = _flow_name(src["folder"])
+    for src, meta in zip(out, metas):
+        src["name"] = meta.get("name")
         label = src["name"] or Path(src["shown"]).name
+        if plain.count(src["name"]) > 1 and meta.get("iters"):  # one network exported twice: by refinements
+            label = f"{label}, {meta['iters']} iters"
         if label in names:
             label = f"{label} ({Path(src['shown']).name})"
         names.append(label)
