@@ -398,8 +398,14 @@ def test_odometry_with_the_calibration_of_another_resolution(odo, models, tmp_pa
 def test_infer_help_tells_the_true_default_working_size():
     res = runner.invoke(app, ["infer", "--help"], env={"COLUMNS": "200"})
     assert res.exit_code == 0
-    text = " ".join(res.output.split())
-    assert "train_size the flow model declares (128x416 for the bundled models)" in text
+    text = " ".join(res.output.replace("│", " ").split())  # rich's box, wrapped lines joined
+    from effiscene.runtime.models import default_models_dir, load_model, model_path
+
+    shipped = {net: load_model(model_path(default_models_dir(), "flow", flow_net=net), "flow").info.working_size
+               for net in (None, "fast")}
+    assert "working size the flow model declares (its train_size if none;" in text
+    assert f"{shipped[None][0]}x{shipped[None][1]} for the bundled RAFT-small" in text
+    assert f"{shipped['fast'][0]}x{shipped['fast'][1]} for the FastFlowCNN" in text
     assert "Default 256x832." not in text
 
 
