@@ -228,3 +228,22 @@ def test_shipped_fast_flow_net_is_the_kept_weights_and_tracks_a_real_shift():
     np.testing.assert_allclose(got, ref, atol=1e-2)
     inner = got[16:-16, 16:-16]
     assert abs(float(np.median(inner[..., 0])) - dx) < 0.5 and abs(float(np.median(inner[..., 1])) - dy) < 0.5
+
+
+def test_bench_gives_no_torch_rows_for_weights_of_another_flow_network(two_nets, tmp_path):
+    """A folder whose flow.onnx is the fast net beside a weights.pt holding RAFT-small: the torch rows
+    would time another network under the same label, so there are none, and the notes say why."""
+    folder, _ = two_nets
+    swapped = tmp_path / "swapped"
+    shutil.copytree(folder, swapped)
+    (swapped / "flow.int8.onnx").unlink()
+    shutil.copy(swapped / "flow_fast.onnx", swapped / "flow.onnx")
+    (swapped / "flow_fast.onnx").unlink()
+    js = tmp_path / "b.json"
+    res = CliRunner().invoke(app, ["bench", "--fps", "--runs", "1", "--warmup", "0", "--size", "64x192",
+                                   "--models", str(swapped), "--threads", "1", "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    data = json.loads(js.read_text())
+    assert not [r for r in data["rows"] if r["backend"] == "torch"]
+    assert any("no torch rows" in n and "parameters" in n for n in data["notes"]), data["notes"]
+    assert ("EffiScene", "onnxruntime") in {(r["method"], r["backend"]) for r in data["rows"]}

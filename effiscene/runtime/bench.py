@@ -168,12 +168,14 @@ def _row(method: str, backend: str, precision: str, params: tuple[float, float],
 
 
 def _torch_rows(src: Path, variants: list[tuple[str, str]], threads: int, ws: Any, own: dict[str, Any],
-                notes: list[str], say: Say) -> list[tuple[dict[str, Any], Any]]:
+                notes: list[str], say: Say, flow_meta: dict[str, Any] | None = None) -> list[tuple[dict[str, Any], Any]]:
     """The torch-eager rows from a checkpoint or ``weights.pt`` (torch imported here only).
 
     ``own``: the ``depth_working_size`` / ``pose_working_size`` of the onnxruntime rows
     (the sizes their models declare), so that the torch rows run every network at the
-    same size as the rows they are compared with.
+    same size as the rows they are compared with. ``flow_meta``: the onnxruntime rows'
+    flow model metadata; weights whose FlowCNN has another parameter count give no rows
+    (they are another network, e.g. a folder whose flow.onnx was replaced).
     """
     from effiscene.errors import InputError
     from effiscene.export.torch_bench import count_params_m, torch_backend_from_checkpoint
@@ -184,6 +186,11 @@ def _torch_rows(src: Path, variants: list[tuple[str, str]], threads: int, ws: An
         tb = torch_backend_from_checkpoint(src, threads=threads)
     except InputError as exc:  # stale weights.pt (networks changed since export)
         notes.append(f"no torch rows: {exc}")
+        return []
+    declared = (flow_meta or {}).get("params")
+    if declared not in (None, "") and str(tb.params.get("flow")) != str(declared):
+        notes.append(f"no torch rows: {src} holds a FlowCNN of {tb.params.get('flow')} parameters, "
+                     f"the flow model of these rows has {declared}")
         return []
     rows = []
     for method, variant in variants:
@@ -233,7 +240,7 @@ def _learned_rows(models: Path, threads: int, ws: Any, ckpt: Optional[Path], tor
 
         src = Path(ckpt) if ckpt is not None else models / WEIGHTS_FILE
         if src.is_file():
-            rows += _torch_rows(src, variants, threads, ws, own, notes, say)
+            rows += _torch_rows(src, variants, threads, ws, own, notes, say, rows[0][1].models.get("flow"))
         else:
             notes.append(f"no torch weights ({src} missing; pass --ckpt): no torch rows")
     return rows, ws
