@@ -173,9 +173,9 @@ def test_every_config_in_configs_loads_and_builds(tmp_path):
     assert named and all((REPO / n).is_file() for n in named), named
     assert "python configs/ship" not in recipe  # the checkpoint tools are `effiscene ckpt`
     assert {p.relative_to(REPO).as_posix() for p in (REPO / "configs" / "ship").glob("*.toml")} == named
-    # the FastFlowCNN's recipe (rounds 6-9), the record of rounds 1-5 and the prior fine-tune name every
+    # the FastFlowCNN's recipe (rounds 6-9), the record of rounds 1-5 and the fine-tunes name every
     # configs/fast file, and only files that exist
-    fast = [(REPO / "configs" / "fast" / s).read_text() for s in ("train.sh", "train_chain.sh", "train_prior.sh")]
+    fast = [(REPO / "configs" / "fast" / s).read_text() for s in ("train.sh", "train_chain.sh", "finetune.sh")]
     named_fast = [set(__import__("re").findall(r"configs/fast/[\w.]+\.toml", r)) for r in fast]
     assert all(named_fast), named_fast
     assert set().union(*named_fast) == {p.relative_to(REPO).as_posix() for p in (REPO / "configs" / "fast").glob("*.toml")}
@@ -834,3 +834,47 @@ def test_posenet_learns_the_pipelines_pnp_poses(scenes, models_dir, tmp_path):
     np.testing.assert_allclose(saved["out_bias"].numpy()[0], centre, rtol=1e-6)
     np.testing.assert_allclose(saved["out_scale"].numpy()[0], spread, rtol=1e-6)
     assert np.all(spread > 0) and not np.allclose(centre, 0)
+
+
+def test_a_teacher_cache_of_a_smaller_size_serves_a_larger_run(scenes, tmp_path):
+    """data.teacher_size: a cache made on a 64x128 run's canvas serves a 96x192 run. A sample's teacher
+    flows are the cached canvas flows resized to the run's canvas, values scaled by the same factors
+    (x and y apart: the canvases differ in aspect), then cropped as the images are; without the key
+    the other canvas is refused, and a run with it trains on the resized flows."""
+    from effiscene.runtime.backends import resize_flow
+    from effiscene.train.checkpoint import save_checkpoint
+    from effiscene.train.stages import build_nets
+    from effiscene.train.teacher import crop_canvas, ensure_teacher_cache
+
+    teacher_cfg = tiny_config(1, scenes)
+    torch.manual_seed(3)
+    tnets = build_nets(teacher_cfg.model)
+    with torch.no_grad():
+        for p in tnets["flow"].parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    ckpt = save_checkpoint(tmp_path / "teacher.ckpt", nets=tnets, config=teacher_cfg, step=1)
+    base = open_dataset(scenes)
+    small = crop_canvas((64, 128), 1.1)
+    cache = ensure_teacher_cache(tmp_path / "cache", ckpt, base, list(range(len(base))), small, str(scenes), batch=2)
+    cfg = tiny_config(1, scenes, model__flow_kind="fast", loss__lambda_d=0.0, loss__lambda_f=0.0, loss__lambda_s=0.0,
+                      loss__lambda_t=1.0, loss__teacher=str(ckpt), data__teacher_cache=str(tmp_path / "cache"),
+                      data__size=[96, 192], steps=2)
+    with pytest.raises(InputError, match="canvas"):  # no teacher_size: the other canvas is refused
+        PairDataset(base, [0, 1], cfg.data, train=True, seed=0, teacher=cache)[(1, 2)]
+    cfg.data.teacher_size = [64, 128]
+    item = PairDataset(base, [0, 1], cfg.data, train=True, seed=0, teacher=cache)[(1, 2)]
+    aug = augment_params(np.random.default_rng([0, 2, 1]), cfg.data, base[1].hw, (96, 192))
+    big = tuple(aug["resize"])
+    assert big == crop_canvas((96, 192), 1.1) == (106, 211) and small == (70, 141)
+    (oy, ox), (H, W) = aug["crop"], (96, 192)
+    full = np.asarray(cache.flows[cache.row[1]], dtype=np.float32)
+    want = resize_flow(full[:2].transpose(1, 2, 0), big)[oy : oy + H, ox : ox + W].transpose(2, 0, 1)
+    assert item["teacher_fw"].shape == (2, 96, 192)
+    np.testing.assert_allclose(item["teacher_fw"].numpy(), want, atol=1e-5)
+    u_ratio = float(np.abs(want[0]).mean()) / float(np.abs(full[0]).mean())
+    assert u_ratio == pytest.approx(211 / 141, rel=0.1)  # values scaled up with the canvas
+    train(cfg, tmp_path / "run")
+    rows = read_log(tmp_path / "run" / "log.jsonl")
+    assert [r["step"] for r in rows] == [1, 2] and all(np.isfinite(r["L_t"]) for r in rows)
+    with pytest.raises(InputError, match="teacher_size"):
+        tiny_config(1, scenes, data__teacher_size=[0, 128]).validate()

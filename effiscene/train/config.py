@@ -322,6 +322,11 @@ class DataConfig:
     moves (:func:`effiscene.train.dataset.make_still`): half of them the sample's first
     frame twice, half a textureless frame (flat colour, faint ramp) twice, each copy with
     its own sensor noise; their flow targets (teacher flows, PnP pose) are zero.
+    ``teacher_size``: the ``[H, W]`` whose crop canvas the teacher cache holds when it
+    is not ``size`` (None): a cache made for a 128×416 run serves a 192×624 one, its
+    flows resized to this run's canvas with their values scaled
+    (:meth:`effiscene.train.teacher.TeacherCache.crop`), so that a network can be
+    trained at the size it runs at from a teacher that is best at its own.
     """
 
     root: str = ""
@@ -331,6 +336,7 @@ class DataConfig:
     workers: int = 2
     val_count: int = 0
     teacher_cache: str = ""
+    teacher_size: list[int] | None = None
     pose_targets: str = ""
     crop_scale: float = 1.1
     photometric: bool = True
@@ -390,6 +396,11 @@ class TrainConfig:
             bad("data.format", f"must be auto, kitti2015 or raw, got {self.data.format!r}")
         if len(self.data.size) != 2 or min(self.data.size) <= 0:
             bad("data.size", f"must be [H, W] with positive sides, got {self.data.size}")
+        ts = self.data.teacher_size
+        if ts is not None and (len(ts) != 2 or not all(isinstance(v, int) and v > 0 for v in ts)):
+            bad("data.teacher_size", f"must be [H, W] with positive sides, got {ts}")
+        if ts is not None and not self.data.teacher_cache:
+            bad("data.teacher_size", "names the size of a teacher cache: set data.teacher_cache too")
         if self.data.batch <= 0:
             bad("data.batch", f"must be positive, got {self.data.batch}")
         if self.data.crop_scale < 1.0:

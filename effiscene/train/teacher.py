@@ -97,11 +97,26 @@ class TeacherCache:
             raise InputError(self.path, f"flows.npy has shape {self.flows.shape}, meta.json says "
                              f"{(len(self.row), 4, *self.canvas)}")
 
-    def crop(self, index: int, oy: int, ox: int, H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    def crop(self, index: int, oy: int, ox: int, H: int, W: int,
+             canvas: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Forward and backward flow ``(2, H, W)`` of pair ``index`` under the crop at ``(oy, ox)``.
+
+        ``canvas``: the run's canvas when it is not the cache's (``data.teacher_size``): the
+        pair's canvas flows are first resized to it, their values scaled by the same factors
+        (:func:`effiscene.runtime.backends.resize_flow`), then cropped.
+        """
         if int(index) not in self.row:
             raise InputError(self.path, f"has no teacher flows for pair {index}")
-        f = np.asarray(self.flows[self.row[int(index)], :, oy : oy + H, ox : ox + W], dtype=np.float32)
-        return f[:2], f[2:]
+        row = self.row[int(index)]
+        if canvas is None or tuple(int(v) for v in canvas) == self.canvas:
+            f = np.asarray(self.flows[row, :, oy : oy + H, ox : ox + W], dtype=np.float32)
+            return f[:2], f[2:]
+        from effiscene.runtime.backends import resize_flow
+
+        hw = (int(canvas[0]), int(canvas[1]))
+        full = np.asarray(self.flows[row], dtype=np.float32)
+        fw, bw = (resize_flow(full[k : k + 2].transpose(1, 2, 0), hw)[oy : oy + H, ox : ox + W] for k in (0, 2))
+        return (np.ascontiguousarray(fw.transpose(2, 0, 1)), np.ascontiguousarray(bw.transpose(2, 0, 1)))
 
 
 def flow_net_sha256(checkpoint: str | os.PathLike[str]) -> str:

@@ -241,7 +241,7 @@ def _train(config, out: Path, resume: bool, on_step, on_val, info: DistInfo, tea
     if config.loss.lambda_t > 0 and config.data.teacher_cache:
         from effiscene.train.teacher import crop_canvas, ensure_teacher_cache
 
-        canvas = crop_canvas(config.data.size, config.data.crop_scale)
+        canvas = crop_canvas(config.data.teacher_size or config.data.size, config.data.crop_scale)
         args = (config.data.teacher_cache, config.loss.teacher, base, train_idx, canvas, config.data.root)
         if info.is_main:  # built once, by the main process; the others open it after the barrier
             teacher = ensure_teacher_cache(*args, progress=teacher_progress)
