@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# FastFlowCNN rounds 6 to 8 (issue 13; models/README.md has their figures). Round 6: the wide preset trained from
+# FastFlowCNN rounds 6 to 9 (issue 13; models/README.md has their figures). Round 6: the wide preset trained from
 # scratch in one run (configs/fast/stage1_w6.toml) by distillation of the shipped RAFT-small
 # FlowCNN, with what rounds 2-5 found (configs/fast/train_chain.sh is their record) switched on
 # from step 0. The teacher's flows are computed once into runs/teacher_raft_128x416 on the first
@@ -13,16 +13,14 @@
 # Round 7 (configs/fast/stage1_w7.toml) trains on from that mean with a fresh optimiser, the lr
 # back at 3e-4, and resumes from runs/fast_w7/last.ckpt the same way.
 #   STEPS7   total steps of round 7 (default 6,500).
-# Round 8 is round 7's config again with seed 8, from round 7's mean (runs/fast_w7_avg.ckpt),
-# resumable in runs/fast_w8.
-#   STEPS8   total steps of round 8 (default 6,500).
-# Round 8's mean, runs/fast_w8_avg.ckpt, is exported to runs/fast_models and is what
-# models/fast_flow.pt keeps (cp runs/fast_w8_avg.ckpt models/fast_flow.pt). From a clean checkout
-# the three rounds take about 6 h here (round 6: 101 min, round 7: 119 min, round 8: 120 min); to
-# skip them, cp models/fast_flow.pt runs/fast_w8_avg.ckpt first (a mean already there is kept).
-# ROUND9=1 goes on with round 9 (started 2026-12-22, not finished): the same config with seed 9,
-# from runs/fast_w8_avg.ckpt, STEPS9 steps (default 6,500), resumable in runs/fast_w9; its mean is
-# runs/fast_w9_avg.ckpt, which is then exported to runs/fast_models instead of round 8's.
+# Rounds 8 and 9 are round 7's config again with seeds 8 and 9, each from the previous round's
+# mean, resumable in runs/fast_w8 and runs/fast_w9.
+#   STEPS8, STEPS9   total steps of rounds 8 and 9 (default 6,500 each).
+# Round 9's mean, runs/fast_w9_avg.ckpt, is exported to runs/fast_models and is what
+# models/fast_flow.pt keeps (cp runs/fast_w9_avg.ckpt models/fast_flow.pt; models/flow_fast.onnx is
+# its export, models/README.md). From a clean checkout the four rounds take about 8 h here (round 6:
+# 101 min, round 7: 119 min, round 8: 120 min, round 9: about 2 h); to skip them,
+# cp models/fast_flow.pt runs/fast_w9_avg.ckpt first (a mean already there is kept).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
@@ -43,16 +41,14 @@ train_round() {  # train_round N CONFIG INIT STEPS [OPTIONS...]: round N in runs
   [ ${#LAST5[@]} -eq 5 ] || exit 2
   effiscene ckpt average "runs/fast_w${n}_avg.ckpt" flow "${LAST5[@]}"
 }
-if [ ! -f runs/fast_w8_avg.ckpt ]; then
-  if [ ! -f runs/fast_w7_avg.ckpt ]; then
-    [ -f runs/fast_w6_avg.ckpt ] || train_round 6 configs/fast/stage1_w6.toml "$INIT6" "$STEPS6"
-    train_round 7 configs/fast/stage1_w7.toml runs/fast_w6_avg.ckpt "$STEPS7"
+if [ ! -f runs/fast_w9_avg.ckpt ]; then
+  if [ ! -f runs/fast_w8_avg.ckpt ]; then
+    if [ ! -f runs/fast_w7_avg.ckpt ]; then
+      [ -f runs/fast_w6_avg.ckpt ] || train_round 6 configs/fast/stage1_w6.toml "$INIT6" "$STEPS6"
+      train_round 7 configs/fast/stage1_w7.toml runs/fast_w6_avg.ckpt "$STEPS7"
+    fi
+    train_round 8 configs/fast/stage1_w7.toml runs/fast_w7_avg.ckpt "$STEPS8" --seed 8
   fi
-  train_round 8 configs/fast/stage1_w7.toml runs/fast_w7_avg.ckpt "$STEPS8" --seed 8
-fi
-FINAL=runs/fast_w8_avg.ckpt
-if [ -n "${ROUND9:-}" ]; then
   train_round 9 configs/fast/stage1_w7.toml runs/fast_w8_avg.ckpt "$STEPS9" --seed 9
-  FINAL=runs/fast_w9_avg.ckpt
 fi
-python benchmarks/make_fast_models.py runs/fast_models --ckpt "$FINAL" --int8 --calib-data data/synth_train
+python benchmarks/make_fast_models.py runs/fast_models --ckpt runs/fast_w9_avg.ckpt --int8 --calib-data data/synth_train
