@@ -225,10 +225,11 @@ class PairDataset(Dataset):
             imgs = make_still(imgs, rng)
         out = sample_tensors(imgs, K, sample.baseline, self.indices[i])
         if self.teacher is not None and aug is not None:
-            resized = getattr(self.cfg, "teacher_size", None) is not None
-            if tuple(aug["resize"]) != self.teacher.canvas and not resized:
+            other = tuple(aug["resize"]) != self.teacher.canvas
+            if other and getattr(self.cfg, "teacher_size", None) is None:
                 raise InputError(self.teacher.path, f"canvas {self.teacher.canvas} is not this run's {tuple(aug['resize'])}")
-            fw, bw = self.teacher.crop(self.indices[i], *aug["crop"], *self.size, canvas=aug["resize"])
+            extra = {"canvas": tuple(aug["resize"])} if other else {}  # data.teacher_size: resized
+            fw, bw = self.teacher.crop(self.indices[i], *aug["crop"], *self.size, **extra)
             if still:
                 fw, bw = np.zeros_like(fw), np.zeros_like(bw)
             out["teacher_fw"], out["teacher_bw"] = torch.from_numpy(fw), torch.from_numpy(bw)
