@@ -1,20 +1,22 @@
 #!/usr/bin/env bash
 # Fine-tune the newest FastFlowCNN round's mean with another config, resumably:
 #   bash configs/fast/finetune.sh CONFIG RUN [STEPS]
-# from runs/fast_w9_avg.ckpt, else runs/fast_w8_avg.ckpt (models/fast_flow.pt; cp it there in a
-# clean checkout), into RUN (runs/...), STEPS total (default 1,500); a rerun resumes from
+# from $INIT (default: round 9's mean runs/fast_w9_avg.ckpt, configs/fast/train.sh; else round
+# 8's, runs/fast_w8_avg.ckpt), into RUN (runs/...), STEPS total (default 1,500); a rerun resumes from
 # RUN/last.ckpt. At the end the mean of its last five checkpoints (configs/fast/mean_inputs.sh) is
 # RUN_avg.ckpt, for benchmarks/measure_fast.sh. The fine-tunes:
 #   configs/fast/stage1_prior.toml  the match's zero-motion prior on (issue 12, textureless pairs):
-#                                   runs/fast_prior, 1,500 steps (25 min here); train_prior.sh
+#                                   runs/fast_prior, 1,500 steps (26 min here); train_prior.sh. Its
+#                                   mean is models/fast_flow.pt (the last step of train.sh)
 #   configs/fast/stage1_192.toml    trained at the working size it runs at, 192x624, from the
 #                                   128x416 teacher cache resized (data.teacher_size): runs/fast_192
+#                                   (not run yet): INIT=runs/fast_prior_avg.ckpt, the shipped weights
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 [ $# -ge 2 ] || { echo "usage: $0 CONFIG RUN [STEPS]" >&2; exit 2; }
 CONFIG=$1; OUT=$2; STEPS=${3:-1500}
 export OMP_WAIT_POLICY=PASSIVE
-INIT=runs/fast_w9_avg.ckpt; [ -f "$INIT" ] || INIT=runs/fast_w8_avg.ckpt
+INIT=${INIT:-runs/fast_w9_avg.ckpt}; [ -f "$INIT" ] || [ "$INIT" != runs/fast_w9_avg.ckpt ] || INIT=runs/fast_w8_avg.ckpt
 if [ -f "$OUT/last.ckpt" ]; then
   effiscene train --stage 1 --data data/synth_train --out "$OUT" --steps "$STEPS" --resume
 else

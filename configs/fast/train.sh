@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# FastFlowCNN rounds 6 to 9 (issue 13; models/README.md has their figures). Round 6: the wide preset trained from
+# FastFlowCNN rounds 6 to 9 and a fine-tune (issue 13; models/README.md has their figures). Round 6: the wide preset trained from
 # scratch in one run (configs/fast/stage1_w6.toml) by distillation of the shipped RAFT-small
 # FlowCNN, with what rounds 2-5 found (configs/fast/train_chain.sh is their record) switched on
 # from step 0. The teacher's flows are computed once into runs/teacher_raft_128x416 on the first
@@ -16,11 +16,13 @@
 # Rounds 8 and 9 are round 7's config again with seeds 8 and 9, each from the previous round's
 # mean, resumable in runs/fast_w8 and runs/fast_w9.
 #   STEPS8, STEPS9   total steps of rounds 8 and 9 (default 6,500 each).
-# Round 9's mean, runs/fast_w9_avg.ckpt, is exported to runs/fast_models and is what
-# models/fast_flow.pt keeps (cp runs/fast_w9_avg.ckpt models/fast_flow.pt; models/flow_fast.onnx is
-# its export, models/README.md). From a clean checkout the four rounds take about 8 h here (round 6:
-# 101 min, round 7: 119 min, round 8: 120 min, round 9: about 2 h); to skip them,
-# cp models/fast_flow.pt runs/fast_w9_avg.ckpt first (a mean already there is kept).
+# Then round 9's mean, runs/fast_w9_avg.ckpt, is fine-tuned 1,500 steps with the match's
+# zero-motion prior on (configs/fast/train_prior.sh, resumable in runs/fast_prior); that mean,
+# runs/fast_prior_avg.ckpt, is exported to runs/fast_models and is what models/fast_flow.pt keeps
+# (cp runs/fast_prior_avg.ckpt models/fast_flow.pt; models/flow_fast.onnx is its export,
+# models/README.md). From a clean checkout this takes about 8.5 h here (round 6: 101 min, round 7:
+# 119 min, round 8: 120 min, round 9: 126 min, the fine-tune: 26 min); to skip it all,
+# cp models/fast_flow.pt runs/fast_prior_avg.ckpt first (a mean already there is kept).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
@@ -41,7 +43,7 @@ train_round() {  # train_round N CONFIG INIT STEPS [OPTIONS...]: round N in runs
   [ ${#LAST5[@]} -eq 5 ] || exit 2
   effiscene ckpt average "runs/fast_w${n}_avg.ckpt" flow "${LAST5[@]}"
 }
-if [ ! -f runs/fast_w9_avg.ckpt ]; then
+if [ ! -f runs/fast_prior_avg.ckpt ] && [ ! -f runs/fast_w9_avg.ckpt ]; then
   if [ ! -f runs/fast_w8_avg.ckpt ]; then
     if [ ! -f runs/fast_w7_avg.ckpt ]; then
       [ -f runs/fast_w6_avg.ckpt ] || train_round 6 configs/fast/stage1_w6.toml "$INIT6" "$STEPS6"
@@ -51,4 +53,5 @@ if [ ! -f runs/fast_w9_avg.ckpt ]; then
   fi
   train_round 9 configs/fast/stage1_w7.toml runs/fast_w8_avg.ckpt "$STEPS9" --seed 9
 fi
-python benchmarks/make_fast_models.py runs/fast_models --ckpt runs/fast_w9_avg.ckpt --int8 --calib-data data/synth_train
+[ -f runs/fast_prior_avg.ckpt ] || bash configs/fast/train_prior.sh
+python benchmarks/make_fast_models.py runs/fast_models --ckpt runs/fast_prior_avg.ckpt --int8 --calib-data data/synth_train
