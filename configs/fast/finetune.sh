@@ -10,7 +10,7 @@
 #                                   mean is models/fast_flow.pt (the last step of train.sh)
 #   configs/fast/stage1_192.toml    trained at the working size it runs at, 192x624, from the
 #                                   128x416 teacher cache resized (data.teacher_size): runs/fast_192
-#                                   (started 2026-12-22, not finished): INIT=runs/fast_prior_avg.ckpt.
+#                                   (started 2026-12-22, not finished): INIT=runs/fast_prior_avg.ckpt
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 [ $# -ge 2 ] || { echo "usage: $0 CONFIG RUN [STEPS]" >&2; exit 2; }
