@@ -8,6 +8,8 @@
 - ``exported_models``: ``(checkpoint, models folder)`` of tiny random torch networks
   (small presets, 2 RAFT iterations, PoseNet) exported once per session at 64x128 through
   ``effiscene export`` (needs torch; skipped without it).
+- ``tiny.make_fast_checkpoint(path, seed, head_gain)``: a trainer checkpoint of a random fast
+  FlowCNN (flow-only, stage 1), for the export, bench and flow-network tests.
 - Synthetic scenes: ``scene`` (one rendered pair with ground truth), and
   ``tiny.synth_scene`` / ``tiny.smooth_mask`` / ``tiny.write_kitti_layout``.
 """
@@ -205,6 +207,7 @@ def tiny():
         FLOW_BIAS=FLOW_BIAS, RFM_SEED=RFM_SEED, tiny_meta=tiny_meta, rfm_weights=rfm_weights,
         build_tiny=build_tiny, save_tiny=save_tiny, make_tiny_models=make_tiny_models,
         synth_scene=synth_scene, smooth_mask=smooth_mask, write_kitti_layout=write_kitti_layout,
+        make_fast_checkpoint=make_fast_checkpoint,
     )
 
 
@@ -230,6 +233,27 @@ def make_checkpoint(path: Path) -> Path:
             p.add_(0.3 * torch.randn_like(p))
     save_checkpoint(path, nets=nets, config=cfg, step=1)
     return path
+
+
+def make_fast_checkpoint(path: Path, seed: int = 0, head_gain: float = 1.0) -> Path:
+    """A stage-1 checkpoint whose FlowCNN is a random fast one (small preset, 2 refinements, 64x128)
+    beside a small DepthCNN. ``head_gain`` scales its refinement's flow head: 10 gives steps of a
+    few pixels, as a trained net takes."""
+    import torch
+
+    from effiscene.train.checkpoint import save_checkpoint
+    from effiscene.train.config import default_config
+    from effiscene.train.stages import build_nets
+
+    cfg = default_config(stage=1)
+    cfg.model.flow_kind, cfg.model.flow_iters = "fast", 2
+    cfg.model.depth_pyramid = [8, 8, 8, 8, 8]  # a small DepthCNN: these checkpoints are about the flow net
+    cfg.data.size = [64, 128]
+    torch.manual_seed(seed)
+    nets = build_nets(cfg.model)
+    with torch.no_grad():
+        nets["flow"].update.flow_head.weight.mul_(head_gain)
+    return save_checkpoint(path, nets=nets, config=cfg, step=1)
 
 
 @pytest.fixture(scope="session")

@@ -208,22 +208,11 @@ def test_bench_module_needs_no_torch():
 
 
 @pytest.fixture(scope="module")
-def fast_models(tmp_path_factory):
+def fast_models(tiny, tmp_path_factory):
     """A models folder exported (64x128) from a checkpoint whose FlowCNN is the fast one (flow_kind
     "fast", 2 refinements) beside a small DepthCNN, with its own weights.pt."""
-    import torch
-
-    from effiscene.train.checkpoint import save_checkpoint
-    from effiscene.train.config import default_config
-    from effiscene.train.stages import build_nets
-
     root = tmp_path_factory.mktemp("fast-export")
-    cfg = default_config(stage=1)
-    cfg.model.flow_kind, cfg.model.flow_iters = "fast", 2
-    cfg.model.depth_pyramid = [8, 8, 8, 8, 8]  # a small DepthCNN: these tests are about the flow nets
-    cfg.data.size = [64, 128]
-    torch.manual_seed(0)
-    ckpt = save_checkpoint(root / "ckpt.pt", nets=build_nets(cfg.model), config=cfg, step=1)
+    ckpt = tiny.make_fast_checkpoint(root / "ckpt.pt")
     out = root / "models"
     res = CliRunner().invoke(app, ["export", "--ckpt", str(ckpt), "-o", str(out), "--size", "64x128"])
     assert res.exit_code == 0, res.output

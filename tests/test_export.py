@@ -471,7 +471,7 @@ def test_convex_upsampling_flow_exports_with_parity(tmp_path):
     np.testing.assert_allclose(got, ref, atol=1e-3)
 
 
-def test_fast_flow_exports_with_parity_and_int8_covering_its_refinement(tmp_path):
+def test_fast_flow_exports_with_parity_and_int8_covering_its_refinement(tiny, tmp_path):
     """flow_kind = "fast" (issue 13): `effiscene export --int8` writes it with its metadata, the
     int8 twin quantises the refinement block too and stays close to fp32 on a smooth shift, and the
     runtime runs it at a size that is no multiple of 16 as torch does."""
@@ -479,19 +479,9 @@ def test_fast_flow_exports_with_parity_and_int8_covering_its_refinement(tmp_path
     from effiscene.export.torch_bench import TorchBackend
     from effiscene.export.verify import run_onnx, shift_image, smooth_texture
     from effiscene.runtime.backends import OnnxBackend
-    from effiscene.train.checkpoint import load_nets, save_checkpoint
-    from effiscene.train.config import default_config
-    from effiscene.train.stages import build_nets
+    from effiscene.train.checkpoint import load_nets
 
-    cfg = default_config(stage=1)
-    cfg.model.flow_kind, cfg.model.flow_iters = "fast", 2
-    cfg.model.depth_pyramid = [8, 8, 8, 8, 8]  # a small DepthCNN: this test is about the flow net
-    cfg.data.size = [64, 128]
-    torch.manual_seed(0)
-    nets = build_nets(cfg.model)
-    with torch.no_grad():  # refinement steps of a few pixels, as a trained net takes
-        nets["flow"].update.flow_head.weight.mul_(10.0)
-    ckpt = save_checkpoint(tmp_path / "ckpt.pt", nets=nets, config=cfg, step=1)
+    ckpt = tiny.make_fast_checkpoint(tmp_path / "ckpt.pt", head_gain=10.0)
     out, js = tmp_path / "models", tmp_path / "export.json"
     res = CliRunner().invoke(app, ["export", "--ckpt", str(ckpt), "-o", str(out), "--size", "64x128", "--int8",
                                    "--json", str(js)])

@@ -79,23 +79,11 @@ def test_a_malformed_working_size_falls_back_to_the_train_size(tiny, tmp_path):
 
 
 @pytest.fixture(scope="module")
-def two_nets(exported_models, tmp_path_factory):
+def two_nets(exported_models, tiny, tmp_path_factory):
     """(models folder, fast checkpoint): the shared RAFT-small export with a fast FlowCNN (3 refinements,
     working size 48x144) exported beside it by `effiscene export --flow-net fast`."""
-    from effiscene.train.checkpoint import save_checkpoint
-    from effiscene.train.config import default_config
-    from effiscene.train.stages import build_nets
-
     root = tmp_path_factory.mktemp("two-nets")
-    cfg = default_config(stage=1)
-    cfg.model.flow_kind, cfg.model.flow_iters = "fast", 2
-    cfg.model.depth_pyramid = [8, 8, 8, 8, 8]
-    cfg.data.size = [64, 128]
-    torch.manual_seed(1)
-    nets = build_nets(cfg.model)
-    with torch.no_grad():  # refinement steps of a few pixels, as a trained net takes
-        nets["flow"].update.flow_head.weight.mul_(10.0)
-    ckpt = save_checkpoint(root / "fast.pt", nets=nets, config=cfg, step=1)
+    ckpt = tiny.make_fast_checkpoint(root / "fast.pt", seed=1, head_gain=10.0)
     folder = root / "models"
     shutil.copytree(exported_models[1], folder)
     shutil.copy(folder / "flow.onnx", folder / "flow.int8.onnx")  # a stand-in twin of the default net

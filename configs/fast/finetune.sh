@@ -1,8 +1,7 @@
 #!/usr/bin/env bash
 # Fine-tune the newest FastFlowCNN round's mean with another config, resumably:
 #   bash configs/fast/finetune.sh CONFIG RUN [STEPS]
-# from $INIT (default: round 9's mean runs/fast_w9_avg.ckpt, configs/fast/train.sh; else round
-# 8's, runs/fast_w8_avg.ckpt), into RUN (runs/...), STEPS total (default 1,500); a rerun resumes from
+# from $INIT (default: round 9's mean runs/fast_w9_avg.ckpt, from configs/fast/train.sh), into RUN (runs/...), STEPS total (default 1,500); a rerun resumes from
 # RUN/last.ckpt. At the end the mean of its last five checkpoints (configs/fast/mean_inputs.sh) is
 # RUN_avg.ckpt, for benchmarks/measure_fast.sh. The fine-tunes:
 #   configs/fast/stage1_prior.toml  the match's zero-motion prior on (issue 12, textureless pairs):
@@ -16,7 +15,7 @@ cd "$(dirname "$0")/../.."
 [ $# -ge 2 ] || { echo "usage: $0 CONFIG RUN [STEPS]" >&2; exit 2; }
 CONFIG=$1; OUT=$2; STEPS=${3:-1500}
 export OMP_WAIT_POLICY=PASSIVE
-INIT=${INIT:-runs/fast_w9_avg.ckpt}; [ -f "$INIT" ] || [ "$INIT" != runs/fast_w9_avg.ckpt ] || INIT=runs/fast_w8_avg.ckpt
+INIT=${INIT:-runs/fast_w9_avg.ckpt}
 if [ -f "$OUT/last.ckpt" ]; then
   effiscene train --stage 1 --data data/synth_train --out "$OUT" --steps "$STEPS" --resume
 else
