@@ -38,6 +38,11 @@ def export_cmd(
         typer.Option("--flow-net", help="Write only the FlowCNN, as OUT/flow_NAME.onnx (and its int8 twin): "
                      "another flow network beside a models folder's own, run with `--flow-net NAME`."),
     ] = None,
+    flow_only: Annotated[
+        bool,
+        typer.Option("--flow-only", help="Write only the FlowCNN (OUT/flow.onnx, or flow_NAME.onnx with --flow-net) "
+                     "and its int8 twin, into a folder that keeps its other models (no weights.pt)."),
+    ] = False,
     working_size: Annotated[
         Optional[str],
         typer.Option("--working-size", help="HxW the runtime runs the FlowCNN at unless told otherwise "
@@ -53,8 +58,11 @@ def export_cmd(
 
     Example: effiscene export --ckpt runs/stage3/last.pt -o models/ --int8 --calib-data data/synth
 
-    Another flow network for the same folder (run with `effiscene infer --flow-net fast`):
-    effiscene export --ckpt models/fast_flow.pt -o models/ --flow-net fast --flow-iters 6 --working-size 192x624
+    Another flow network for the same folder (run with `effiscene infer --flow-net raft`):
+    effiscene export --ckpt models/weights.pt -o models/ --flow-net raft --int8 --size 128x416
+
+    A new default flow network, the folder's other models kept:
+    effiscene export --ckpt models/fast_flow.pt -o models/ --flow-only --flow-iters 6 --working-size 192x624
     """
     from effiscene.errors import InputError
     from effiscene.runtime.models import FLOW_NET_RE
@@ -77,7 +85,8 @@ def export_cmd(
     steps = 3 + (1 if nets.get("pose") is not None else 0)
     if int8:
         steps += 2 + (1 if nets.get("pose") is not None else 0)
-    if flow_net is not None:
+    flow_only = flow_only or flow_net is not None
+    if flow_only:
         steps = 1 + int(int8)
     with staged_output(out) as tmp, make_progress(transient=True) as progress:
         task = progress.add_task("export", total=steps, status="")
@@ -106,29 +115,30 @@ def export_cmd(
             on_step=step,
             flow_net=flow_net,
             flow_working_size=whw,
+            flow_only=flow_only,
         )
         progress.advance(task)
     report.out_dir = Path(out)
-    report.notes.extend(_remove_stale(Path(out), set(report.files.values()), flow_net))
+    report.notes.extend(_remove_stale(Path(out), set(report.files.values()), flow_net, flow_only))
     info = report.as_dict()
     _print_report(info)
     if json_out is not None:
         write_json(json_out, info)
 
 
-def _remove_stale(out: Path, written: set[str], flow_net: str | None = None) -> list[str]:
+def _remove_stale(out: Path, written: set[str], flow_net: str | None = None, flow_only: bool = False) -> list[str]:
     """Delete model files of an earlier export that this one did not rewrite.
 
     A folder must never mix generations: e.g. an old ``flow.int8.onnx`` beside a
     new ``flow.onnx`` would be picked up by ``--int8`` runs with other weights.
-    With ``flow_net`` only that network's files are this export's own
-    (an old ``flow_NAME.int8.onnx`` goes; the folder's other models stay).
+    With ``flow_net`` or ``flow_only`` only that network's files are this export's own
+    (an old ``flow_NAME.int8.onnx`` or ``flow.int8.onnx`` goes; the folder's other models stay).
     """
     from effiscene.export.metadata import INT8_FILES, MODEL_FILES
     from effiscene.export.onnx_export import WEIGHTS_FILE
     from effiscene.runtime.models import model_path
 
-    if flow_net is not None:
+    if flow_only or flow_net is not None:
         own = {model_path(out, "flow", int8=i, flow_net=flow_net).name for i in (False, True)}
     else:
         own = {*MODEL_FILES.values(), *INT8_FILES.values(), WEIGHTS_FILE}

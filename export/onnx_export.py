@@ -425,6 +425,7 @@ def export_all(
     on_step: Callable[[str], None] | None = None,
     flow_net: str | None = None,
     flow_working_size: tuple[int, int] | None = None,
+    flow_only: bool = False,
 ) -> ExportReport:
     """Export flow, depth, rfm_boundary (and pose when present) into ``out_dir``.
 
@@ -446,6 +447,9 @@ def export_all(
             (``--flow-net NAME`` at run time).
         flow_working_size: the flow model's declared ``working_size`` (where the
             runtime runs it by default; None: not declared, so its train size).
+        flow_only: export only the FlowCNN (as ``flow.onnx``, or ``flow_NAME.onnx`` with
+            ``flow_net``): a new default flow network for a folder that keeps its other
+            models; no ``weights.pt`` is written (``flow_net`` implies it).
 
     Raises:
         ModelError: a model disagrees with torch; nothing of that model is written.
@@ -458,7 +462,8 @@ def export_all(
     plan = [("flow", "flow"), ("depth", "depth"), ("rfm_boundary", "rfm")]
     if nets.get("pose") is not None:
         plan.append(("pose", "pose"))
-    if flow_net is not None:
+    flow_only = flow_only or flow_net is not None
+    if flow_only:
         plan = [("flow", "flow")]
     for kind, key in plan:
         net = nets.get(key)
@@ -482,7 +487,7 @@ def export_all(
     if int8:
         _export_int8(nets, report, cfg, train_size, calib_frames, int8_size or tuple(size), on_step,
                      kinds=[k for k, _ in plan], flow_net=flow_net, flow_working_size=flow_working_size)
-    if weights_from is not None and flow_net is None:
+    if weights_from is not None and not flow_only:
         save_weights(weights_from, out_dir / WEIGHTS_FILE, config=config)
         report.files["weights"] = WEIGHTS_FILE
     return report

@@ -127,6 +127,36 @@ def test_exported_flow_net_is_the_fast_net_with_its_metadata(two_nets):
     assert np.abs(raft - got).max() > 0.1  # flow.onnx is still the other network
 
 
+def test_flow_only_export_replaces_the_default_flow_net_and_keeps_the_rest(two_nets, tmp_path):
+    """`export --flow-only` makes a checkpoint's FlowCNN the folder's default flow.onnx: the old
+    flow.int8.onnx (another network's twin) goes, every other file stays byte for byte, no weights.pt
+    is written, and the runtime's default pipeline then runs the new network at its declared size."""
+    from effiscene.export.metadata import read_metadata
+    from effiscene.runtime import Pipeline
+
+    src, ckpt = two_nets
+    folder = tmp_path / "models"
+    shutil.copytree(src, folder)
+    before = {p.name: p.read_bytes() for p in folder.iterdir()}
+    assert "flow.int8.onnx" in before and "weights.pt" in before
+    res = CliRunner().invoke(app, ["export", "--ckpt", str(ckpt), "-o", str(folder), "--size", "64x128",
+                                   "--flow-only", "--flow-iters", "3", "--working-size", "48x144"])
+    assert res.exit_code == 0, res.output
+    after = {p.name: p.read_bytes() for p in folder.iterdir()}
+    assert set(after) == set(before) - {"flow.int8.onnx"}
+    assert after["flow.onnx"] != before["flow.onnx"]
+    assert all(after[n] == before[n] for n in after if n != "flow.onnx")
+    assert "removed flow.int8.onnx" in " ".join(res.output.split())
+    meta = read_metadata(folder / "flow.onnx")
+    assert meta["effiscene.name"] == "FastFlowCNN (fast-small)" and meta["effiscene.working_size"] == "48x144"
+    p = Pipeline.from_dir(folder, threads=1)
+    assert p.working_size == (48, 144) and p.backend.depth_model.info.path.name == "depth.onnx"
+    rng = np.random.default_rng(2)
+    a, b = (rng.random((72, 104, 3), dtype=np.float32) for _ in range(2))
+    np.testing.assert_allclose(p.backend.flow(a, b), Pipeline.from_dir(src, threads=1, flow_net="fast").backend.flow(a, b),
+                               atol=1e-5)
+
+
 def test_infer_with_flow_net_on_the_example_files(two_nets, tmp_path):
     from effiscene.io.images import read_image
     from effiscene.runtime import Pipeline
