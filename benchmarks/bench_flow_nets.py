@@ -4,7 +4,7 @@ Usage (from the repository root, venv active)::
 
     python benchmarks/bench_flow_nets.py                         # 256x832 and 128x416, 2 threads, 7 runs
     python benchmarks/bench_flow_nets.py --runs 5 --json flow_nets.json
-    python benchmarks/bench_flow_nets.py --raft-models models    # RAFT rows from the shipped flow(.int8).onnx
+    python benchmarks/bench_flow_nets.py --raft-models models    # RAFT rows from the shipped flow_raft(.int8).onnx
 
 For each network (``--nets``, default ``raft,fast``: RAFT-small with 8 iterations,
 the shipped shape, and the small FastFlowCNN with 3 refinements; random
@@ -25,8 +25,8 @@ weights, ``torch.manual_seed(0)``) and each size:
    (:func:`effiscene.runtime.session.make_session`: CPUExecutionProvider,
    ``--threads`` intra-op threads, no spinning). Median, min and max in ms.
 
-``--raft-models DIR`` times ``DIR/flow.onnx`` / ``DIR/flow.int8.onnx`` (the shipped
-RAFT-small; its int8 error is the one its metadata records) instead of the
+``--raft-models DIR`` times ``DIR/flow_raft.onnx`` / ``DIR/flow_raft.int8.onnx`` (the
+shipped RAFT-small; ``DIR/flow.onnx`` in a folder without them; its int8 error is the one its metadata records) instead of the
 random-weight export for the RAFT onnxruntime rows (the torch row keeps the
 random weights of the same shape). The load
 average is printed before and after: on a shared machine every figure is
@@ -82,12 +82,16 @@ def export_pair(net, size: tuple[int, int], folder: Path, int8: bool) -> dict:
 
 
 def shipped_pair(folder: Path, int8: bool) -> dict:
-    """The shipped ``flow.onnx`` (+ ``flow.int8.onnx``) of ``folder`` and the int8 error its metadata records."""
+    """The RAFT-small FlowCNN of ``folder`` (``flow_raft.onnx`` where the folder has it, as the bundled
+    one does, else ``flow.onnx``), its int8 twin, and the int8 error its metadata records."""
     from effiscene.export.metadata import read_metadata
+    from effiscene.runtime.models import model_path
 
-    out = {"fp32": folder / "flow.onnx"}
-    if int8 and (folder / "flow.int8.onnx").is_file():
-        out["int8"] = folder / "flow.int8.onnx"
+    net = "raft" if model_path(folder, "flow", flow_net="raft").is_file() else None
+    out = {"fp32": model_path(folder, "flow", flow_net=net)}
+    twin = model_path(folder, "flow", int8=True, flow_net=net)
+    if int8 and twin.is_file():
+        out["int8"] = twin
         out["int8_error_px"] = float(read_metadata(out["int8"]).get("effiscene.int8_epe_vs_fp32", "nan"))
     return out
 
@@ -100,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-int8", action="store_true")
     ap.add_argument("--no-torch", action="store_true", help="skip the torch-eager rows")
-    ap.add_argument("--raft-models", type=Path, help="folder with the shipped RAFT flow.onnx / flow.int8.onnx")
+    ap.add_argument("--raft-models", type=Path, help="folder with the shipped RAFT-small flow_raft.onnx (or flow.onnx) and its int8 twin")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args(argv)
 

@@ -101,8 +101,8 @@ SizeOpt = Annotated[
     Optional[str],
     typer.Option("--size", help="Working size the networks run at, HxW (aspect ratio of the input kept, sides "
                  "rounded to the models' multiple; at least 32x32). Default: the working size the flow model "
-                 "declares (its train_size if none; 128x416 for the bundled RAFT-small, 192x624 for the FastFlowCNN "
-                 "of --flow-net fast), else 256x832; "
+                 "declares (its train_size if none; 192x624 for the bundled FastFlowCNN, 128x416 for the RAFT-small "
+                 "of --flow-net raft), else 256x832; "
                  "256x832 with --classical."),
 ]
 FlowNetOpt = Annotated[

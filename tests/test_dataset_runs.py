@@ -402,20 +402,21 @@ def test_infer_help_tells_the_true_default_working_size():
     from effiscene.runtime.models import default_models_dir, load_model, model_path
 
     shipped = {net: load_model(model_path(default_models_dir(), "flow", flow_net=net), "flow").info.working_size
-               for net in (None, "fast")}
+               for net in (None, "raft")}
     assert "working size the flow model declares (its train_size if none;" in text
-    assert f"{shipped[None][0]}x{shipped[None][1]} for the bundled RAFT-small" in text
-    assert f"{shipped['fast'][0]}x{shipped['fast'][1]} for the FastFlowCNN" in text
+    assert f"{shipped[None][0]}x{shipped[None][1]} for the bundled FastFlowCNN" in text
+    assert f"{shipped['raft'][0]}x{shipped['raft'][1]} for the RAFT-small of --flow-net raft" in text
     assert "Default 256x832." not in text
 
 
 def test_bundled_models_declare_the_size_the_help_names():
     from effiscene.runtime.models import default_models_dir, load_model
 
-    p = default_models_dir() / "flow.onnx"
-    if not p.is_file():
+    d = default_models_dir()
+    if not (d / "flow.onnx").is_file():
         pytest.skip("no bundled models")
-    assert load_model(p, "flow", threads=1).info.train_size == (128, 416)
+    assert load_model(d / "flow.onnx", "flow", threads=1).info.working_size == (192, 624)
+    assert load_model(d / "flow_raft.onnx", "flow", threads=1).info.train_size == (128, 416)
 
 
 def test_eval_out_is_resumable_and_shares_the_infer_layout(models, tmp_path):

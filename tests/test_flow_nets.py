@@ -221,31 +221,63 @@ def test_bench_times_every_flow_net_of_the_folder(two_nets, tmp_path):
 # ----------------------------------------------------------------------------- the shipped fast network
 
 
-def test_shipped_fast_flow_net_is_the_kept_weights_and_tracks_a_real_shift():
-    """models/flow_fast.onnx (``--flow-net fast``) is models/fast_flow.pt exported with the refinements
-    and working size its metadata declares (torch parity on a real photograph), and at that size it
-    recovers a known shift of that photograph."""
+def _shifted_real_pair(dx: int, dy: int) -> tuple[np.ndarray, np.ndarray]:
+    """A 192x624 crop of a real photograph and the same crop moved by (dx, dy) px."""
     from skimage import data as skdata
 
+    img = skdata.astronaut().astype(np.float32) / 255.0  # 512x512, not a reserved photograph
+    wide = np.concatenate([img, img[:, ::-1]], axis=1)  # 512x1024, so that a 192x624 crop fits
+    y0, x0 = 160, 200
+    a = np.ascontiguousarray(wide[y0:y0 + 192, x0:x0 + 624])
+    b = np.ascontiguousarray(wide[y0 - dy:y0 - dy + 192, x0 - dx:x0 - dx + 624])
+    return a, b
+
+
+SHIPPED_NETS = {  # flow_net -> (weights file, metadata name's start, declared working size)
+    None: ("fast_flow.pt", "FastFlowCNN", "192x624"),
+    "raft": ("weights.pt", "FlowCNN (raft-small)", None),
+}
+
+
+@pytest.mark.parametrize("flow_net", list(SHIPPED_NETS), ids=lambda n: n or "default")
+def test_shipped_flow_nets_are_their_kept_weights_and_track_a_real_shift(flow_net):
+    """models/flow.onnx (the default) is models/fast_flow.pt and models/flow_raft.onnx (``--flow-net
+    raft``) the FlowCNN of models/weights.pt, each exported with the refinements and working size its
+    metadata declares (torch parity on a real photograph), and each recovers a known shift of it."""
     from effiscene.export.metadata import read_metadata
     from effiscene.export.torch_bench import TorchBackend
     from effiscene.runtime.backends import OnnxBackend
+    from effiscene.runtime.models import model_path
     from effiscene.train.checkpoint import load_nets_and_config
 
     models = Path(__file__).resolve().parents[1] / "models"
-    meta = read_metadata(models / "flow_fast.onnx")
-    assert meta["effiscene.name"].startswith("FastFlowCNN") and meta["effiscene.working_size"] == "192x624"
-    _, nets = load_nets_and_config(models / "fast_flow.pt", flow_iters=int(meta["effiscene.iters"]))
-    img = skdata.astronaut().astype(np.float32) / 255.0  # 512x512, not a reserved photograph
-    wide = np.concatenate([img, img[:, ::-1]], axis=1)  # 512x1024, so that a 192x624 crop fits
-    dx, dy, (y0, x0) = 5, -3, (160, 200)
-    a = np.ascontiguousarray(wide[y0:y0 + 192, x0:x0 + 624])
-    b = np.ascontiguousarray(wide[y0 - dy:y0 - dy + 192, x0 - dx:x0 - dx + 624])
-    got = OnnxBackend.from_dir(models, threads=2, flow_net="fast").flow(a, b)
+    weights, name, working = SHIPPED_NETS[flow_net]
+    meta = read_metadata(model_path(models, "flow", flow_net=flow_net))
+    assert meta["effiscene.name"].startswith(name) and meta.get("effiscene.working_size") == working
+    _, nets = load_nets_and_config(models / weights, flow_iters=int(meta["effiscene.iters"]))
+    dx, dy = 5, -3
+    a, b = _shifted_real_pair(dx, dy)
+    got = OnnxBackend.from_dir(models, threads=2, flow_net=flow_net).flow(a, b)
     ref = TorchBackend(nets, threads=2).flow(a, b)
     np.testing.assert_allclose(got, ref, atol=1e-2)
     inner = got[16:-16, 16:-16]
     assert abs(float(np.median(inner[..., 0])) - dx) < 0.5 and abs(float(np.median(inner[..., 1])) - dy) < 0.5
+
+
+def test_shipped_folder_keeps_the_paper_network_one_flag_away():
+    """The bundled folder: the FastFlowCNN is flow.onnx with no int8 twin (its int8 error is above the
+    exporter's bar), RAFT-small is flow_raft.onnx with its twin, and --int8 never pairs a twin with
+    another network."""
+    from effiscene.runtime import Pipeline
+    from effiscene.runtime.models import flow_nets
+
+    models = Path(__file__).resolve().parents[1] / "models"
+    assert flow_nets(models) == ["raft"] and not (models / "flow.int8.onnx").exists()
+    fast = Pipeline.from_dir(models, threads=1, int8=True)
+    raft = Pipeline.from_dir(models, threads=1, int8=True, flow_net="raft")
+    assert fast.backend.flow_model.info.path.name == "flow.onnx" and fast.working_size == (192, 624)
+    assert raft.backend.flow_model.info.path.name == "flow_raft.int8.onnx" and raft.working_size == (128, 416)
+    assert fast.backend.depth_model.info.path.name == raft.backend.depth_model.info.path.name == "depth.int8.onnx"
 
 
 def test_bench_gives_no_torch_rows_for_weights_of_another_flow_network(two_nets, tmp_path):

@@ -1,7 +1,9 @@
 """The runtime reproduces its recorded outputs on the bundled example frames.
 
 ``tests/data/golden_examples.npz`` was written by ``tests/data/record_golden.py``
-before the issue-11 refactor (one home per formula). Any change to the runtime's
+before the issue-11 refactor (one home per formula), and recorded again when the
+FastFlowCNN became the default FlowCNN (2026-12-22; the ``raft`` cases, the paper's
+network, were recorded then and matched the earlier file's default). Any change to the runtime's
 numbers shows here: flows and disparities must stay within 1e-4 px, the motion
 masks must be identical, and the pose within 1e-6.
 """

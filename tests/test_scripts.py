@@ -88,3 +88,14 @@ def test_mean_inputs_refuses_a_run_without_last_ckpt(tmp_path):
     r = _mean_inputs(d, 6500)
     assert r.returncode == 2 and r.stdout == ""
     assert r.stderr.strip().splitlines() == [f"error: {d}: no last.ckpt"]
+
+
+def test_flow_nets_names_a_missing_checkpoint_and_leaves_models_alone(tmp_path):
+    models = REPO / "models"
+    before = {p.name: p.stat().st_mtime_ns for p in models.iterdir()}
+    missing = tmp_path / "nope.ckpt"
+    r = subprocess.run(["bash", str(REPO / "configs" / "ship" / "flow_nets.sh")], capture_output=True, text=True,
+                       env={"PATH": "/usr/bin:/bin", "FAST": str(missing)})
+    assert r.returncode == 2
+    assert r.stderr.strip().splitlines() == [f"error: {missing}: no such file (bash configs/fast/train.sh)"]
+    assert {p.name: p.stat().st_mtime_ns for p in models.iterdir()} == before

@@ -13,6 +13,9 @@
 #            pipeline (targets computed once into runs/pose_targets), merged into round 4's
 #            checkpoint; export again (the other networks come out equal to float rounding:
 #            flow.onnx 1.5e-5 px from the round-4 file, depth and RfM byte-identical).
+#   Round 6 on: the CPU-shaped FastFlowCNN distilled from that export's RAFT-small FlowCNN
+#            (configs/fast/train.sh: rounds 6-9 and two fine-tunes); configs/ship/flow_nets.sh makes
+#            it models/flow.onnx, the default, and RAFT-small models/flow_raft.onnx (--flow-net raft).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
@@ -63,3 +66,5 @@ export_to_models() {  # calibration images from training data, never validation
 run 1 configs/pose/stage1_posenet.toml runs/posenet_corr "$STEPSP"
 [ -f runs/r5_merged.ckpt ] || effiscene ckpt merge runs/r5_merged.ckpt "$R4" pose=runs/posenet_corr/last.ckpt
 export_to_models runs/r5_merged.ckpt
+bash configs/fast/train.sh
+bash configs/ship/flow_nets.sh

@@ -8,7 +8,8 @@ Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
 1. validate (same size for the three images, K ``(3, 3)``, baseline > 0);
 2. ``resize``: choose the working size keeping the aspect ratio
    (``effiscene.data.transforms.fit_size`` towards the working size: by default the
-   flow model's declared ``working_size``, else its ``train_size`` — 128×416 for the bundled RAFT-small —
+   flow model's declared ``working_size`` (192×624 for the bundled FastFlowCNN), else its
+   ``train_size`` (128×416 for the RAFT-small of ``flow_net="raft"``),
    else 256×832; sides multiples of
    the lcm of the models' ``size_divisor``), resize the images with cv2 and K
    with ``resize_intrinsics`` (cv2's half-pixel alignment);

@@ -4,7 +4,9 @@ Run from the repository root (``python tests/data/record_golden.py``) only when
 an output change is intended; ``tests/test_golden_examples.py`` compares the
 current pipeline against this file. Flows and disparities are kept on a strided
 grid (every 2nd pixel for the default pipeline, every 4th for the others) to
-keep the file small; the motion masks are kept whole (bit-packed).
+keep the file small; the motion masks are kept whole (bit-packed). ``default`` runs the
+bundled default FlowCNN (the FastFlowCNN since 2026-12-22), ``raft`` and ``raft_int8``
+the paper's RAFT-small of ``flow_raft.onnx``.
 """
 
 from __future__ import annotations
@@ -23,6 +25,8 @@ CASES = {
     "noevidence": (False, {"evidence": False}, 4),
     "int8": (False, {"int8": True}, 4),
     "full": (False, {"working_size": (256, 832), "depth_working_size": "same"}, 4),
+    "raft": (False, {"flow_net": "raft"}, 4),
+    "raft_int8": (False, {"flow_net": "raft", "int8": True}, 4),
 }
 
 
