@@ -6,10 +6,11 @@
 # RUN_avg.ckpt, for benchmarks/measure_fast.sh. The fine-tunes:
 #   configs/fast/stage1_prior.toml  the match's zero-motion prior on (issue 12, textureless pairs):
 #                                   runs/fast_prior, 1,500 steps (26 min here); train_prior.sh. Its
-#                                   mean is models/fast_flow.pt (the last step of train.sh)
+#                                   mean is the working-size fine-tune's INIT
 #   configs/fast/stage1_192.toml    trained at the working size it runs at, 192x624, from the
 #                                   128x416 teacher cache resized (data.teacher_size): runs/fast_192
-#                                   (started 2026-12-22, not finished): INIT=runs/fast_prior_avg.ckpt
+#                                   1,500 steps (63 min here, 0.40 steps/s): INIT=runs/fast_prior_avg.ckpt.
+#                                   Its mean is models/fast_flow.pt since 2026-12-22
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 [ $# -ge 2 ] || { echo "usage: $0 CONFIG RUN [STEPS]" >&2; exit 2; }

@@ -22,9 +22,9 @@
 # configs/fast/stage1_192.toml through finetune.sh, resumable in runs/fast_192; STEPS192 its total).
 # That mean, runs/fast_192_avg.ckpt, is exported to runs/fast_models and is what
 # models/fast_flow.pt keeps (configs/ship/flow_nets.sh copies it there and exports it as
-# models/flow.onnx, the default FlowCNN). From a clean checkout this takes about 9.7 h here
+# models/flow.onnx, the default FlowCNN). From a clean checkout this takes about 9.3 h here
 # (round 6: 101 min, round 7: 119 min, round 8: 120 min, round 9: 126 min, the prior fine-tune:
-# 26 min, the working-size one: 73 min); to skip it all, cp models/fast_flow.pt
+# 26 min, the working-size one: 63 min); to skip it all, cp models/fast_flow.pt
 # runs/fast_192_avg.ckpt first (a mean already there is kept).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
