@@ -327,15 +327,18 @@ def local_correlation_band(f1: Tensor, f2: Tensor, radius: int, channels_last: b
 
     ``f1, f2 (B, C, H, W)`` → ``(B, (2r+1)², H, W)`` (``channels_last``:
     ``(B, H, W, (2r+1)²)``, the layout it is computed in), channel order (dy, dx),
-    ``mean_c f1[c, y, x] · f2[c, y + dy, x + dx]``, zeros outside. For each dy
-    the all-pairs products of image rows, ``A[x, x'] = f1(y, x)·f2(y + dy, x')``
-    ``(B, H, W, W)``, then the band ``x' = x + dx`` is cut out by the skew trick
-    of :func:`correlation_1d_band` (pad each row of A by r on both sides, the
-    flat rows by W at the end, view as ``(W, W + 2r + 1)``: columns ``0..2r``
-    hold ``dx = −r..r``) — pads, reshapes and slices, no gather. It multiplies
-    W/(2r+1) times more pairs than stacked shifted views, yet runs faster in
-    onnxruntime, where the stacked views' broadcast Mul and ReduceSum over a
-    non-innermost axis are slow (figures in docs/HISTORY.md).
+    ``mean_c f1[c, y, x] · f2[c, y + dy, x + dx]``, zeros outside. ``f2`` is
+    zero-padded by r on every side once; for each dy the products of image row
+    y of ``f1`` with the padded row y + dy of ``f2``, ``A[x, c] = f1(y, x)·f2(y + dy,
+    c − r)`` ``(B, H, W', L)`` with ``L = W + 2r``, are cut to the band ``c = x + dx + r``
+    by a skew: ``f1``'s rows get ``2r + 1`` zero rows more (``W' = L + 1``), so
+    that the flat ``A`` of ``L (L + 1)`` values viewed as ``(L, L + 1)`` holds
+    ``A[x, x + j]`` at ``[x, j]``, and the first W rows and ``2r + 1`` columns
+    are the band (``dx = j − r``). A MatMul, a Reshape and a small Slice per dy:
+    no gather and no copy of a ``W × W`` product. It multiplies about W/(2r+1)
+    times more pairs than stacked shifted views, yet runs faster in onnxruntime,
+    where the stacked views' broadcast Mul and ReduceSum over a non-innermost
+    axis are slow (figures in docs/HISTORY.md).
     """
     if f1.dim() != 4 or f1.shape != f2.shape:
         raise ValueError(f"local_correlation_band: expected two equal (B, C, H, W), got {tuple(f1.shape)}, {tuple(f2.shape)}")
@@ -343,15 +346,12 @@ def local_correlation_band(f1: Tensor, f2: Tensor, radius: int, channels_last: b
     r = int(radius)
     k = 2 * r + 1
     L = W + 2 * r
-    a = f1.permute(0, 2, 3, 1) * (1.0 / C)  # (B, H, W, C)
-    fp = F.pad(f2, (0, 0, r, r))  # rows y − r .. y + r exist for every y
+    a = F.pad(f1.permute(0, 2, 3, 1) * (1.0 / C), (0, 0, 0, k))  # (B, H, L + 1, C), zero rows after W
+    fp = F.pad(f2, (r, r, r, r)).permute(0, 2, 1, 3)  # (B, H + 2r, C, L)
     out = []
     for dy in range(k):
-        ye = dy - 2 * r
-        rows = fp[:, :, dy : (ye if ye != 0 else None)]  # (B, C, H, W)
-        A = torch.matmul(a, rows.permute(0, 2, 1, 3))  # (B, H, W, W)
-        P = F.pad(F.pad(A, (r, r)).reshape(B, H, W * L), (0, W))
-        out.append(P.reshape(B, H, W, L + 1)[..., :k])  # (B, H, W, 2r+1), dx = −r..r
+        A = torch.matmul(a, fp[:, dy : dy + H])  # (B, H, L + 1, L)
+        out.append(A.reshape(B, H, L, L + 1)[:, :, :W, :k])  # (B, H, W, 2r+1), dx = −r..r
     out = torch.cat(out, dim=3)
     return out if channels_last else out.permute(0, 3, 1, 2)
 
