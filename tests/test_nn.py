@@ -385,7 +385,8 @@ def test_local_correlation_band_equals_stacked_views():
     from effiscene.nn.common import local_correlation_band
 
     torch.manual_seed(1)
-    for r, (h, w) in ((1, (5, 7)), (2, (6, 9)), (4, (4, 13))):
+    # the last two: a window wider than the image (every dx but one falls outside), and one column
+    for r, (h, w) in ((1, (5, 7)), (2, (6, 9)), (4, (4, 13)), (3, (2, 3)), (2, (3, 1))):
         f1, f2 = torch.randn(2, 6, h, w), torch.randn(2, 6, h, w)
         ref = local_correlation(f1, f2, r)
         torch.testing.assert_close(local_correlation_band(f1, f2, r), ref, atol=1e-5, rtol=0)
