@@ -3,22 +3,27 @@
 # (the tables of models/README.md's FastFlowCNN section):
 #   bash benchmarks/measure_fast.sh CKPT OUT
 # CKPT: a checkpoint whose model.flow_kind is "fast" (e.g. runs/fast_w7_avg.ckpt); OUT: a folder.
-# WITH_RAFT=1 also probes the shipped RAFT-small FlowCNN (models/weights.pt) on the same pairs.
+# WITH_RAFT=1 also probes the shipped RAFT-small FlowCNN (models/weights.pt) on the same pairs and
+# runs the real checks with it (models/flow_raft.onnx: OUT/real_checks_raft.json, real_checks_raft.txt).
 #   OUT/probe_*.txt    F^o Fl-all / EPE on the tuning split (scenes 1460-1499 of data/synth_train,
 #                      held aside by the trainer) at 128x416, 160x512, 192x624 and 256x832,
-#                      with 3 and 6 refinements, and where the outliers fall (at 128x416)
+#                      with 3 and 6 refinements, where the outliers fall (at 128x416), and the
+#                      invented motion on textureless pairs (at 192x624 and 256x832)
 #   OUT/models/        the candidate exported beside the shipped DepthCNN and RfM (fp32 and int8)
 #   OUT/real_checks.json, real_checks.txt
 #                      the real-photograph known-motion checks (tune and val splits, DIS and zero
 #                      flow in the same run) at the default working size and at 256x832
 #   OUT/motorcycle.json  the Middlebury motorcycle pair (SGBM / DIS in the same run)
 #   OUT/eval.json      the held-aside synthetic validation (data/synth_val) of the pipeline with it
-#   OUT/models_it6/, OUT/eval_it6_160x512.json, OUT/eval_it6_192x624.json
+#   OUT/models_it6/, OUT/eval_it6_{160x512,192x624,256x832}.json
 #                      the same validation with the candidate exported with 6 refinements, run at
-#                      160x512 and 192x624 (DepthCNN at 128x416): where it scores best
+#                      160x512, 192x624 and 256x832 (DepthCNN at 128x416): where it scores best
 #   OUT/real_checks_it6.json, real_checks_it6.txt, motorcycle_it6.json
-#                      the real checks and the motorcycle pair of that export at its declared
-#                      working size (192x624, DepthCNN at its own 128x416): what --flow-net fast runs
+#                      the real checks (at its declared working size 192x624 and at 256x832) and the
+#                      motorcycle pair of that export (DepthCNN at its own 128x416): what the
+#                      runtime runs as the default flow.onnx
+#   OUT/models_it3/, OUT/real_checks_it3.*, OUT/eval_it3_256x832.json
+#                      the candidate with 3 refinements, declared at 256x832 (the paper's size)
 # No timing here: run `effiscene bench --fps --flow-models OUT/models ...` on an idle machine.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -37,8 +42,8 @@ probe() {  # probe NAME CKPT OPTIONS...: the tuning-split table into OUT/probe_N
 }
 probe 128x416 "$CKPT" --iters 3 6 --regions
 probe 160x512 "$CKPT" --size 160x512 --iters 3 6
-probe 192x624 "$CKPT" --size 192x624 --iters 3 6
-probe 256x832 "$CKPT" --size 256x832 --iters 3 6
+probe 192x624 "$CKPT" --size 192x624 --iters 3 6 --textureless
+probe 256x832 "$CKPT" --size 256x832 --iters 3 6 --textureless
 if [ -n "${WITH_RAFT:-}" ]; then  # the shipped RAFT-small (8 refinements) on the same pairs
   probe raft_128x416 models/weights.pt --regions
   probe raft_256x832 models/weights.pt --size 256x832
@@ -51,9 +56,18 @@ python benchmarks/real_motorcycle.py --models "$OUT/models" --json "$OUT/motorcy
 effiscene eval kitti2015 "$VAL" --models "$OUT/models" -o "$OUT/eval_pred" --overwrite --json "$OUT/eval.json"
 python benchmarks/make_fast_models.py "$OUT/models_it6" --ckpt "$CKPT" --flow-iters 6 --working-size 192x624
 to "$OUT/real_checks_it6.txt" python benchmarks/real_checks.py --models "$OUT/models_it6" --split tune --split val \
-  --size default --json "$OUT/real_checks_it6.json"
+  --size default --size 256x832 --json "$OUT/real_checks_it6.json"
 python benchmarks/real_motorcycle.py --models "$OUT/models_it6" --json "$OUT/motorcycle_it6.json"
-for size in 160x512 192x624; do
+for size in 160x512 192x624 256x832; do
   effiscene eval kitti2015 "$VAL" --models "$OUT/models_it6" --size "$size" --depth-size 128x416 \
     -o "$OUT/eval_pred_it6_$size" --overwrite --json "$OUT/eval_it6_$size.json"
 done
+python benchmarks/make_fast_models.py "$OUT/models_it3" --ckpt "$CKPT" --flow-iters 3 --working-size 256x832
+to "$OUT/real_checks_it3.txt" python benchmarks/real_checks.py --models "$OUT/models_it3" --split tune --split val \
+  --size default --json "$OUT/real_checks_it3.json"
+effiscene eval kitti2015 "$VAL" --models "$OUT/models_it3" --size 256x832 --depth-size 128x416 \
+  -o "$OUT/eval_pred_it3_256x832" --overwrite --json "$OUT/eval_it3_256x832.json"
+if [ -n "${WITH_RAFT:-}" ]; then  # the shipped RAFT-small at its own size, on the same real pairs
+  to "$OUT/real_checks_raft.txt" python benchmarks/real_checks.py --models models --flow-net raft --split tune \
+    --split val --size default --json "$OUT/real_checks_raft.json"
+fi

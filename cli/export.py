@@ -131,14 +131,14 @@ def _remove_stale(out: Path, written: set[str], flow_net: str | None = None, flo
 
     A folder must never mix generations: e.g. an old ``flow.int8.onnx`` beside a
     new ``flow.onnx`` would be picked up by ``--int8`` runs with other weights.
-    With ``flow_net`` or ``flow_only`` only that network's files are this export's own
-    (an old ``flow_NAME.int8.onnx`` or ``flow.int8.onnx`` goes; the folder's other models stay).
+    With ``flow_only`` (which a ``flow_net`` export always is) only that network's files are this
+    export's own (an old ``flow_NAME.int8.onnx`` or ``flow.int8.onnx`` goes; the folder's other models stay).
     """
     from effiscene.export.metadata import INT8_FILES, MODEL_FILES
     from effiscene.export.onnx_export import WEIGHTS_FILE
     from effiscene.runtime.models import model_path
 
-    if flow_only or flow_net is not None:
+    if flow_only:
         own = {model_path(out, "flow", int8=i, flow_net=flow_net).name for i in (False, True)}
     else:
         own = {*MODEL_FILES.values(), *INT8_FILES.values(), WEIGHTS_FILE}
