@@ -66,6 +66,7 @@ __all__ = [
     "Int8Opt",
     "SizeOpt",
     "PnpMaskOpt",
+    "PnpRefineOpt",
     "RfmEvidenceOpt",
     "WorkersOpt",
     "OverwriteOpt",
@@ -117,6 +118,10 @@ DepthSizeOpt = Annotated[
 ]
 PnpMaskOpt = Annotated[
     str, typer.Option("--pnp-mask", help="PnP point filter: photometric, fb (2nd flow pass) or none.")
+]
+PnpRefineOpt = Annotated[
+    Optional[str], typer.Option("--pnp-refine", help="PnP points: lk (Lucas-Kanade refinement of the flow at "
+                                "them) or none. Default: lk for the networks, none for --classical.")
 ]
 RfmEvidenceOpt = Annotated[
     Optional[bool],
@@ -178,21 +183,23 @@ class PipelineOptions:
     evidence: Optional[bool] = None
     depth_size: Any = "model"
     flow_net: Optional[str] = None
+    pnp_refine: Optional[str] = None
 
     @classmethod
     def from_cli(cls, models: Optional[Path] = None, threads: Optional[int] = None, variant: str = "pnp",
                  classical: bool = False, int8: bool = False, size: Optional[str] = None,
                  pnp_mask: str = "photometric", rfm_evidence: Optional[bool] = None,
-                 depth_size: str = "model", flow_net: Optional[str] = None) -> "PipelineOptions":
+                 depth_size: str = "model", flow_net: Optional[str] = None,
+                 pnp_refine: Optional[str] = None) -> "PipelineOptions":
         """Check the raw option values.
 
         Raises:
-            InputError: a bad ``--variant``, ``--pnp-mask``, ``--size`` or ``--flow-net``, or
+            InputError: a bad ``--variant``, ``--pnp-mask``, ``--pnp-refine``, ``--size`` or ``--flow-net``, or
                 ``--classical`` with ``--variant dnn`` or ``--flow-net``.
         """
         from effiscene.runtime.checks import MIN_SIDE
         from effiscene.runtime.models import FLOW_NET_RE
-        from effiscene.runtime.pipeline import PNP_MASKS, VARIANTS
+        from effiscene.runtime.pipeline import PNP_MASKS, PNP_REFINES, VARIANTS
 
         if variant not in VARIANTS:
             raise InputError(None, f"--variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
@@ -205,6 +212,8 @@ class PipelineOptions:
             raise InputError(None, "--classical runs no flow network: drop --flow-net")
         if pnp_mask not in PNP_MASKS:
             raise InputError(None, f"--pnp-mask must be one of {', '.join(PNP_MASKS)}, got {pnp_mask!r}")
+        if pnp_refine is not None and pnp_refine not in PNP_REFINES:
+            raise InputError(None, f"--pnp-refine must be one of {', '.join(PNP_REFINES)}, got {pnp_refine!r}")
         hw = parse_size_option(size)
         if hw is not None and min(hw) < MIN_SIDE:
             raise InputError(None, f"--size sides must be at least {MIN_SIDE} px (the networks downsample by "
@@ -212,7 +221,7 @@ class PipelineOptions:
         dsize: Any = depth_size if depth_size in ("model", "same") else parse_size_option(depth_size, "--depth-size")
         if isinstance(dsize, tuple) and min(dsize) < MIN_SIDE:
             raise InputError(None, f"--depth-size sides must be at least {MIN_SIDE} px, got {depth_size!r}")
-        return cls(models, threads, variant, classical, int8, hw, pnp_mask, rfm_evidence, dsize, flow_net)
+        return cls(models, threads, variant, classical, int8, hw, pnp_mask, rfm_evidence, dsize, flow_net, pnp_refine)
 
     def build(self, hint: str = "") -> Any:
         """The ONNX pipeline from the models folder, or the OpenCV classical one with ``--classical``.
@@ -223,11 +232,12 @@ class PipelineOptions:
         Raises:
             ModelError: no models folder, or a model in it is missing or invalid.
         """
+        refine = {} if self.pnp_refine is None else {"pnp_refine": self.pnp_refine}
         if self.classical:
             from effiscene.runtime import ClassicalPipeline
 
             return ClassicalPipeline(threads=self.threads, models_dir=self.models, working_size=self.size,
-                                     pnp_mask=self.pnp_mask, evidence=self.evidence)
+                                     pnp_mask=self.pnp_mask, evidence=self.evidence, **refine)
         models = Path(self.models) if self.models is not None else default_models_dir()
         if not models.is_dir():
             raise ModelError(models, "no such models folder (export models with `effiscene export --ckpt CKPT "
@@ -236,7 +246,7 @@ class PipelineOptions:
 
         return Pipeline.from_dir(models, threads=self.threads, variant=self.variant, working_size=self.size,
                                  int8=self.int8, pnp_mask=self.pnp_mask, evidence=self.evidence,
-                                 depth_working_size=self.depth_size, flow_net=self.flow_net)
+                                 depth_working_size=self.depth_size, flow_net=self.flow_net, **refine)
 
 
 #: The parameters :func:`pipeline_options` adds: (name, annotation, default), in --help order.
@@ -248,6 +258,7 @@ _PIPELINE_PARAMS = (
     ("int8", Int8Opt, False),
     ("size", SizeOpt, None),
     ("pnp_mask", PnpMaskOpt, "photometric"),
+    ("pnp_refine", PnpRefineOpt, None),
     ("rfm_evidence", RfmEvidenceOpt, None),
     ("depth_size", DepthSizeOpt, "model"),
     ("flow_net", FlowNetOpt, None),

@@ -125,8 +125,8 @@ def test_ground_truth_through_the_file_path(tiny, pair, scene, tmp_path, monkeyp
     from effiscene.cli._common import PipelineOptions
     from effiscene.runtime import GroundTruthBackend, Pipeline
 
-    def gt_pipeline(self, hint=""):
-        return Pipeline(GroundTruthBackend(scene.flow, scene.disp), working_size=(64, 208))
+    def gt_pipeline(self, hint=""):  # exact flow: PnP reads it as it is
+        return Pipeline(GroundTruthBackend(scene.flow, scene.disp), working_size=(64, 208), pnp_refine="none")
 
     monkeypatch.setattr(PipelineOptions, "build", gt_pipeline)
     out = tmp_path / "out"

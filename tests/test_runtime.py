@@ -444,7 +444,8 @@ def test_pipeline_rejects_bad_inputs(models_dir):
 def test_ground_truth_backend_exact_without_resizing(scene):
     p = scene
     H, W = p.left_t.shape[:2]
-    pl = Pipeline(GroundTruthBackend(p.flow, p.disp), working_size=(H, W))
+    # exact flow: no Lucas-Kanade pass before PnP, which could only add the rendering's own noise
+    pl = Pipeline(GroundTruthBackend(p.flow, p.disp), working_size=(H, W), pnp_refine="none")
     r = pl(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
     assert r.working_size == (H, W)
     rot, trans, _ = pose_error(r.T_t1_t, p.T_t1_t)
@@ -475,7 +476,8 @@ def test_ground_truth_backend_exact_without_resizing(scene):
 def test_ground_truth_backend_through_resizing(tiny, scene, work):
     """GT flow/disparity resized to the working size and back: static flow, disparity and pose survive."""
     p = scene
-    r = Pipeline(GroundTruthBackend(p.flow, p.disp), working_size=work)(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    pl = Pipeline(GroundTruthBackend(p.flow, p.disp), working_size=work, pnp_refine="none")
+    r = pl(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
     assert r.working_size != p.left_t.shape[:2]
     rot, trans, _ = pose_error(r.T_t1_t, p.T_t1_t)
     assert rot < 0.01 and trans < 1e-3, (rot, trans)

@@ -232,6 +232,27 @@ def test_still_pairs_are_motionless_with_zero_targets():
             TrainConfig(data=DataConfig(still_pairs=bad)).validate()
 
 
+def test_still_textureless_sets_the_share_of_textureless_still_pairs():
+    """data.still_textureless: 1 makes every still pair a textureless field, 0 every one the
+    first frame twice, 0.75 about three in four textureless; outside [0, 1] it is refused."""
+    rng = np.random.default_rng(2)
+    imgs = [rng.random((40, 64, 3), dtype=np.float32) for _ in range(3)]
+    base = [FrameSample("x", *imgs, np.array([[50.0, 0, 30.5], [0, 45.0, 18.25], [0, 0, 1]]), 0.54)]
+
+    def blank_share(share: float, n: int) -> float:
+        cfg = DataConfig(size=[40, 64], crop_scale=1.1, still_pairs=0.99, still_textureless=share)
+        ds = PairDataset(base, [0], cfg, train=True, seed=3)
+        blank = [float(ds[(0, e)]["img1"].std(dim=(1, 2)).max()) < 0.05 for e in range(n)]
+        return float(np.mean(blank))
+
+    assert blank_share(1.0, 12) == 1.0
+    assert blank_share(0.0, 12) == 0.0
+    assert 0.6 < blank_share(0.75, 80) < 0.9
+    for bad in (1.5, -0.1):
+        with pytest.raises(InputError, match="still_textureless"):
+            TrainConfig(data=DataConfig(still_textureless=bad)).validate()
+
+
 def test_teacher_occluded_weight_is_validated():
     from effiscene.train.config import LossConfig
 

@@ -147,6 +147,10 @@ class ClassicalPipeline(Pipeline):
         dis_preset: DIS preset.
         models_dir: optional folder; its ``rfm_boundary.onnx`` is used for g when present.
         working_size: target working size (H, W), default 256×832.
+        pnp_refine: ``"none"`` (default): PnP reads DIS's flow as it is, the OpenCV peer
+            as defined. DIS is itself a patch-wise inverse-compositional (LK-like) search,
+            and on the synthetic tuning split a Lucas–Kanade pass on it was mixed (rotation
+            0.0115 → 0.0107°, translation 0.495 → 0.547 %; docs/HISTORY.md).
         **kwargs: passed to :class:`Pipeline` (``pnp_mask``, ``pnp_kwargs``, …).
     """
 
@@ -156,6 +160,7 @@ class ClassicalPipeline(Pipeline):
         dis_preset: str = "medium",
         models_dir: str | os.PathLike[str] | None = None,
         working_size: tuple[int, int] | None = None,
+        pnp_refine: str = "none",
         **kwargs: Any,
     ) -> None:
         from effiscene.runtime.session import resolve_threads
@@ -167,4 +172,4 @@ class ClassicalPipeline(Pipeline):
             if p.is_file():
                 rfm = load_model(p, "rfm_boundary", threads=threads)
         backend = ClassicalBackend(dis_preset=dis_preset, threads=threads, rfm_boundary=rfm)
-        super().__init__(backend, variant="pnp", working_size=working_size, **kwargs)
+        super().__init__(backend, variant="pnp", working_size=working_size, pnp_refine=pnp_refine, **kwargs)

@@ -36,6 +36,13 @@ Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
    - ``"fb"``: the forward-backward check of docs/DESIGN.md §3; it needs the
      backward flow, a second pass of the most costly stage, so it is opt-in;
    - ``"none"``: every pixel with valid depth (RANSAC alone rejects outliers).
+
+   With ``pnp_refine="lk"`` (default) the flow at those grid pixels is first refined by
+   Lucas–Kanade started from F^o (:func:`effiscene.geometry.lk.refine_flow_lk`), and the
+   tracks that fail or move more than 2 px are dropped; F^o itself is left as it is. A
+   learned flow is right to about a pixel, PnP wants a tenth: on the synthetic tuning
+   split the refinement takes the FastFlowCNN pipeline's pose error from 0.055° / 1.90 %
+   to 0.011° / 0.49 % (docs/HISTORY.md). ``"none"`` reads F^o as it is;
 6. ``rigid``: F^r from depth, pose and K (eq. 2);
 7. ``evidence``: where the backend declares a motion-evidence rule (the boundary
    model's ``evidence_tau`` / ``evidence_delta``; always for the OpenCV peer),
@@ -75,12 +82,15 @@ from effiscene.runtime.backends import (
 )
 from effiscene.runtime.result import TIMING_KEYS, SceneResult
 
-__all__ = ["Pipeline", "DEFAULT_WORKING_SIZE", "VARIANTS", "PNP_MASKS", "as_rgb_float"]
+__all__ = ["Pipeline", "DEFAULT_WORKING_SIZE", "VARIANTS", "PNP_MASKS", "PNP_REFINES", "as_rgb_float"]
 
 #: The working resolution (H, W) the networks were trained at (docs/DESIGN.md §2).
 DEFAULT_WORKING_SIZE = (256, 832)
 VARIANTS = ("pnp", "dnn")
 PNP_MASKS = ("photometric", "fb", "none")
+#: How the PnP correspondences are taken from F^o: refined by Lucas–Kanade at the PnP grid
+#: (:func:`effiscene.geometry.lk.refine_flow_lk`), or read from F^o as it is.
+PNP_REFINES = ("lk", "none")
 
 
 def as_rgb_float(img: np.ndarray, name: str) -> np.ndarray:
@@ -180,6 +190,7 @@ class Pipeline:
         variant: ``"pnp"`` (pose by PnP from flow and depth) or ``"dnn"`` (the backend's PoseNet).
         working_size: ``(H, W)`` the working size aims at (aspect ratio kept); default 256×832.
         pnp_mask: which pixels feed PnP: ``"photometric"``, ``"fb"`` or ``"none"`` (module docstring).
+        pnp_refine: ``"lk"`` (Lucas–Kanade refinement of F^o at the PnP points) or ``"none"``.
         photo_thresh: mean absolute RGB difference accepted by the photometric mask.
         pnp_kwargs: extra keyword arguments of ``effiscene.geometry.pnp.pnp_from_flow``
             (``step``, ``reproj_px``, ``iterations``, ``min_inliers``, ``max_depth``, ``seed``).
@@ -203,6 +214,7 @@ class Pipeline:
         evidence: bool | None = None,
         depth_working_size: tuple[int, int] | None = None,
         pose_working_size: tuple[int, int] | None = None,
+        pnp_refine: str = "lk",
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
@@ -210,6 +222,8 @@ class Pipeline:
             raise ValueError(f"variant 'dnn' needs a pose network, and the {backend.name} backend has none")
         if pnp_mask not in PNP_MASKS:
             raise ValueError(f"pnp_mask must be one of {PNP_MASKS}, got {pnp_mask!r}")
+        if pnp_refine not in PNP_REFINES:
+            raise ValueError(f"pnp_refine must be one of {PNP_REFINES}, got {pnp_refine!r}")
         ws = DEFAULT_WORKING_SIZE if working_size is None else tuple(int(v) for v in working_size)
         if len(ws) != 2 or min(ws) < 1:
             raise ValueError(f"working_size must be (H, W) with positive sides, got {working_size!r}")
@@ -217,6 +231,7 @@ class Pipeline:
         self.variant = variant
         self.working_size = ws
         self.pnp_mask = pnp_mask
+        self.pnp_refine = pnp_refine
         self.photo_thresh = float(photo_thresh)
         self.pnp_kwargs = dict(pnp_kwargs or {})
         self.evidence = evidence
@@ -344,6 +359,7 @@ class Pipeline:
         """
         from effiscene.geometry.camera import check_K, disp_to_depth, resize_intrinsics
         from effiscene.geometry.flow import fb_consistency, rigid_flow
+        from effiscene.geometry.lk import refine_flow_lk
         from effiscene.geometry.pnp import pnp_from_flow
         from effiscene.rfm.evidence import motion_evidence
         from effiscene.rfm.numpy_ops import rfm_fuse
@@ -431,7 +447,11 @@ class Pipeline:
                 mask = _photometric_mask(I_t, I_t1, flow_o, self.photo_thresh, kw["step"])
             else:
                 mask = None
-            res = pnp_from_flow(flow_o, depth_w, Kw, mask=mask, **kw)
+            flow_p = flow_o
+            if self.pnp_refine == "lk":
+                flow_p, tracked = refine_flow_lk(I_t, I_t1, flow_o, kw["step"])
+                mask = tracked if mask is None else mask & tracked
+            res = pnp_from_flow(flow_p, depth_w, Kw, mask=mask, **kw)
             T = np.asarray(res.T_t1_t, dtype=np.float64)
             pose_valid, inliers = bool(res.valid), int(res.inliers)
         t0 = lap("pose", t0)

@@ -163,6 +163,7 @@ def pipeline_fingerprint(pipeline: Any) -> dict[str, Any]:
         "depth_working_size": None if pipeline.depth_working_size is None
         else [int(v) for v in pipeline.depth_working_size],
         "pnp_mask": pipeline.pnp_mask,
+        "pnp_refine": pipeline.pnp_refine,
         "photo_thresh": float(pipeline.photo_thresh),
         "pnp_kwargs": dict(pipeline.pnp_kwargs),
         "rfm_evidence": None if rule is None else [float(v) for v in rule],

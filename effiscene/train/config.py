@@ -319,9 +319,10 @@ class DataConfig:
     images of a sample, with ranges ``brightness`` (±, multiplicative),
     ``contrast`` (±) and ``gamma`` (±, on the exponent's log);
     ``still_pairs``: fraction of training samples turned into pairs in which nothing
-    moves (:func:`effiscene.train.dataset.make_still`): half of them the sample's first
-    frame twice, half a textureless frame (flat colour, faint ramp) twice, each copy with
-    its own sensor noise; their flow targets (teacher flows, PnP pose) are zero.
+    moves (:func:`effiscene.train.dataset.make_still`): a share ``still_textureless`` of
+    them a textureless frame (flat colour, faint ramp) twice, the others the sample's first
+    frame twice, each copy with its own sensor noise; their flow targets (teacher flows,
+    PnP pose) are zero.
     ``teacher_size``: the ``[H, W]`` whose crop canvas the teacher cache holds when it
     is not ``size`` (None): a cache made for a 128×416 run serves a 192×624 one, its
     flows resized to this run's canvas with their values scaled
@@ -344,6 +345,7 @@ class DataConfig:
     contrast: float = 0.2
     gamma: float = 0.2
     still_pairs: float = 0.0
+    still_textureless: float = 0.5
 
 
 @dataclass
@@ -407,6 +409,8 @@ class TrainConfig:
             bad("data.crop_scale", f"must be >= 1, got {self.data.crop_scale}")
         if not 0.0 <= self.data.still_pairs < 1.0:
             bad("data.still_pairs", f"must be in [0, 1), got {self.data.still_pairs}")
+        if not 0.0 <= self.data.still_textureless <= 1.0:
+            bad("data.still_textureless", f"must lie in [0, 1], got {self.data.still_textureless}")
         if not 0.0 <= self.loss.lambda_rho <= 1.0:
             bad("loss.lambda_rho", f"must lie in [0, 1], got {self.loss.lambda_rho}")
         if self.loss.lambda_t < 0 or (self.loss.lambda_t > 0) != bool(self.loss.teacher):

@@ -145,18 +145,19 @@ def prepare_sample(sample: FrameSample, size: Sequence[int], aug: dict | None = 
 STILL_RAMP, STILL_NOISE = 0.05, 0.01
 
 
-def make_still(imgs: list[np.ndarray], rng: np.random.Generator) -> list[np.ndarray]:
+def make_still(imgs: list[np.ndarray], rng: np.random.Generator, textureless: float = 0.5) -> list[np.ndarray]:
     """A pair in which nothing moves, from one prepared sample ``[left_t, left_t1, right_t]``.
 
-    Half the time (one draw of ``rng``) frame t1 becomes frame t: real texture, zero motion,
-    the stereo pair untouched. Otherwise all three frames become one textureless field (a
-    flat colour with a faint linear ramp, :data:`STILL_RAMP`): nothing to match, zero flow
+    With probability ``1 - textureless`` (one draw of ``rng``) frame t1 becomes frame t:
+    real texture, zero motion, the stereo pair untouched. Otherwise all three frames become
+    one textureless field (a flat colour with a faint linear ramp, :data:`STILL_RAMP`):
+    nothing to match, zero flow
     and zero disparity are the small answers. Every frame gets its own Gaussian noise
     (sigma drawn up to :data:`STILL_NOISE`), so that noise alone is never read as motion.
     """
     h, w = imgs[0].shape[:2]
     sigma = float(rng.uniform(0.0, STILL_NOISE))
-    if rng.uniform() < 0.5:
+    if rng.uniform() < 1.0 - textureless:
         base = [imgs[0], imgs[0], imgs[2]]
     else:
         colour = rng.uniform(0.05, 0.95, size=3).astype(np.float32)
@@ -222,7 +223,7 @@ class PairDataset(Dataset):
         imgs, K = prepare_sample(sample, self.size, aug)
         still = aug is not None and self.cfg.still_pairs > 0 and rng.uniform() < self.cfg.still_pairs
         if still:
-            imgs = make_still(imgs, rng)
+            imgs = make_still(imgs, rng, self.cfg.still_textureless)
         out = sample_tensors(imgs, K, sample.baseline, self.indices[i])
         if self.teacher is not None and aug is not None:
             other = tuple(aug["resize"]) != self.teacher.canvas

@@ -1,0 +1,127 @@
+"""Lucas–Kanade refinement of a dense flow at the PnP grid (effiscene.geometry.lk), and the
+pipeline's use of it before PnP."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from effiscene.geometry import pose_error
+from effiscene.geometry.lk import LK_MAX_SHIFT_PX, refine_flow_lk
+
+H, W = 96, 160  # H != W
+SHIFT = (1.3, -0.7)  # (u, v) px, sub-pixel and different in x and y
+
+
+def texture(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    noise = rng.random((H, W, 3)).astype(np.float32)
+    return cv2.GaussianBlur(noise, (0, 0), 1.5)
+
+
+def shifted(img: np.ndarray, u: float, v: float) -> np.ndarray:
+    """``img`` moved by (u, v): out(x + u, y + v) = img(x, y)."""
+    M = np.array([[1.0, 0.0, u], [0.0, 1.0, v]])
+    return cv2.warpAffine(img, M, (W, H), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+
+
+def grid_mask(step: int, margin: int = 0) -> np.ndarray:
+    """The pixels ``refine_flow_lk(step=step)`` tracks, at least ``margin`` px inside the image."""
+    o = step // 2
+    m = np.zeros((H, W), bool)
+    m[o::step, o::step] = True
+    m[:margin] = m[H - margin:] = False
+    m[:, :margin] = m[:, W - margin:] = False
+    return m
+
+
+def test_refines_a_biased_flow_to_the_true_shift_on_the_grid_only():
+    a = texture()
+    b = shifted(a, *SHIFT)
+    true = np.broadcast_to(np.array(SHIFT, np.float32), (H, W, 2))
+    init = (true + np.array([0.6, -0.5], np.float32)).copy()  # 0.78 px off
+    refined, ok = refine_flow_lk(a, b, init, 5)
+    grid, inner = grid_mask(5), grid_mask(5, margin=12)
+    np.testing.assert_array_equal(refined[~grid], init[~grid])  # off the grid: untouched
+    assert not ok[~grid].any()
+    assert ok[inner].mean() > 0.95
+    sel = inner & ok
+    err = np.linalg.norm(refined[sel] - np.array(SHIFT), axis=1)
+    assert np.median(err) < 0.1 and np.percentile(err, 90) < 0.15, (np.median(err), np.percentile(err, 90))
+    before = np.linalg.norm(init[sel] - np.array(SHIFT), axis=1)
+    assert np.median(before) > 0.7  # the start does not pass the check above
+
+
+def test_tracks_that_move_too_far_are_dropped_and_left_as_they_were():
+    a = texture(1)
+    b = shifted(a, *SHIFT)
+    far = np.broadcast_to(np.array([SHIFT[0] + 2.8, SHIFT[1]], np.float32), (H, W, 2)).copy()
+    refined, ok = refine_flow_lk(a, b, far, 4)
+    # where LK finds the true shift it moves 2.8 px > LK_MAX_SHIFT_PX: rejected, flow as given
+    assert LK_MAX_SHIFT_PX < 2.8
+    inner = grid_mask(4, margin=12)
+    assert ok[inner].mean() < 0.2
+    np.testing.assert_array_equal(refined[~ok], far[~ok])
+    # a tighter bar drops the 0.78 px corrections that the default keeps
+    init = (np.broadcast_to(np.array(SHIFT, np.float32), (H, W, 2)) + np.array([0.6, -0.5], np.float32)).copy()
+    _, ok_tight = refine_flow_lk(a, b, init, 4, max_shift=0.3)
+    _, ok_loose = refine_flow_lk(a, b, init, 4)
+    assert ok_tight[inner].mean() < 0.1 and ok_loose[inner].mean() > 0.9
+
+
+def test_textureless_frames_give_no_track():
+    flat = np.full((H, W, 3), 0.4, np.float32)
+    init = np.full((H, W, 2), 0.5, np.float32)
+    refined, ok = refine_flow_lk(flat, flat.copy(), init, 4)
+    assert not ok.any()
+    np.testing.assert_array_equal(refined, init)
+
+
+def test_uint8_and_grey_inputs_agree_with_float_rgb():
+    a = texture(2)
+    b = shifted(a, *SHIFT)
+    init = np.broadcast_to(np.array(SHIFT, np.float32), (H, W, 2)).copy()
+    r1, ok1 = refine_flow_lk(a, b, init, 6)
+    u8 = lambda im: (np.clip(im, 0, 1) * 255 + 0.5).astype(np.uint8)  # noqa: E731
+    r2, ok2 = refine_flow_lk(u8(a), u8(b), init, 6)
+    g = lambda im: cv2.cvtColor(u8(im), cv2.COLOR_RGB2GRAY)  # noqa: E731
+    r3, ok3 = refine_flow_lk(g(a), g(b), init, 6)
+    np.testing.assert_array_equal(ok1, ok2)
+    np.testing.assert_array_equal(ok1, ok3)
+    np.testing.assert_array_equal(r1, r2)
+    np.testing.assert_array_equal(r1, r3)
+
+
+def test_bad_arguments():
+    a = texture()
+    init = np.zeros((H, W, 2), np.float32)
+    with pytest.raises(ValueError, match=r"\(H, W, 2\)"):
+        refine_flow_lk(a, a, init[..., 0], 4)
+    with pytest.raises(ValueError, match="img_t1 must be 96x160"):
+        refine_flow_lk(a, a[:, :-1], init, 4)
+    with pytest.raises(ValueError, match="step"):
+        refine_flow_lk(a, a, init, 0)
+
+
+def test_pipeline_pose_from_a_biased_flow_is_recovered_by_the_refinement(scene):
+    """A smooth 0.7 px bias on the true flow (a learned flow's kind of error) costs PnP; the
+    Lucas–Kanade refinement before PnP takes most of it back, and ``"none"`` reads F^o as given."""
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+
+    p = scene
+    h, w = p.left_t.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    bias = np.stack([0.7 * np.cos(xx / w * 3.0), 0.5 * np.sin(yy / h * 2.0 + 1.0)], axis=-1)
+    biased = (p.flow + bias).astype(np.float32)
+    errs = {}
+    for refine in ("none", "lk"):
+        pl = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w), pnp_refine=refine)
+        r = pl(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+        assert r.pose_valid
+        np.testing.assert_array_equal(r.flow_optical, biased)  # F^o itself is never changed
+        errs[refine] = pose_error(r.T_t1_t, p.T_t1_t)
+    assert errs["lk"][0] < 0.5 * errs["none"][0], errs
+    assert errs["lk"][1] < 0.5 * errs["none"][1], errs
+    with pytest.raises(ValueError, match="pnp_refine"):
+        Pipeline(GroundTruthBackend(biased, p.disp), pnp_refine="sift")
