@@ -179,6 +179,10 @@ def test_every_config_in_configs_loads_and_builds(tmp_path):
     named_fast = [set(__import__("re").findall(r"configs/fast/[\w.]+\.toml", r)) for r in fast]
     assert all(named_fast), named_fast
     assert set().union(*named_fast) == {p.relative_to(REPO).as_posix() for p in (REPO / "configs" / "fast").glob("*.toml")}
+    # the DepthCNN fine-tune names every configs/depth file
+    depth_recipe = (REPO / "configs" / "depth" / "train.sh").read_text()
+    depth = set(__import__("re").findall(r"configs/depth/[\w.]+\.toml", depth_recipe))
+    assert depth == {p.relative_to(REPO).as_posix() for p in (REPO / "configs" / "depth").glob("*.toml")}, depth
 
 
 # ------------------------------------------------------------------ data / aug

@@ -11,6 +11,9 @@
 #                                   128x416 teacher cache resized (data.teacher_size): runs/fast_192
 #                                   1,500 steps (63 min here, 0.40 steps/s): INIT=runs/fast_prior_avg.ckpt.
 #                                   Its mean is models/fast_flow.pt since 2026-12-22
+#   configs/fast/stage1_flat.toml   three times the textureless still pairs (15 % of the samples):
+#                                   runs/fast_flat, 1,000 steps (62 min here beside other runs):
+#                                   INIT=runs/fast_192_avg.ckpt (models/fast_flow.pt copied)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 [ $# -ge 2 ] || { echo "usage: $0 CONFIG RUN [STEPS]" >&2; exit 2; }

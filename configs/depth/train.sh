@@ -1,0 +1,28 @@
+#!/usr/bin/env bash
+# DepthCNN fine-tuned on street and layered scenes, resumably:
+#   bash configs/depth/train.sh [STEPS [LAYERS]]
+# from models/weights.pt's DepthCNN, on the street training scenes and LAYERS layered ones
+# (configs/depth/mix.sh; default 960), into RUN (a rerun resumes from its last.ckpt), STEPS total
+# (default 2,000). At the end the mean of its last five checkpoints (configs/fast/mean_inputs.sh)
+# is RUN_avg.ckpt, and RUN_merged.ckpt is models/weights.pt with that DepthCNN (effiscene ckpt
+# merge), the checkpoint to export and measure (benchmarks/measure_depth.sh). The runs:
+#   LAYERS 960: configs/depth/stage1_mix.toml, runs/depth_mix (2,000 steps, 30 min beside another run)
+#   LAYERS 480: configs/depth/stage1_mix3.toml, runs/depth_mix3: three street scenes to one layered
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+export OMP_WAIT_POLICY=PASSIVE
+STEPS=${1:-2000}; LAYERS=${2:-960}
+if [ "$LAYERS" -eq 960 ]; then OUT=runs/depth_mix; CONFIG=configs/depth/stage1_mix.toml; DATA=data/synth_mix
+else OUT=runs/depth_mix3; CONFIG=configs/depth/stage1_mix3.toml; DATA=data/synth_mix_$LAYERS; fi
+[ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
+[ -d data/synth_layers_train ] || effiscene synth data/synth_layers_train -n 1000 --seed 2 --size 256x832 --family layers
+bash configs/depth/mix.sh "$LAYERS"
+if [ -f "$OUT/last.ckpt" ]; then
+  effiscene train --stage 1 --data "$DATA" --out "$OUT" --steps "$STEPS" --resume
+else
+  effiscene train --stage 1 --data "$DATA" --config "$CONFIG" --init models/weights.pt --out "$OUT" --steps "$STEPS"
+fi
+mapfile -t LAST5 < <(bash configs/fast/mean_inputs.sh "$OUT" "$STEPS")
+[ ${#LAST5[@]} -eq 5 ] || exit 2
+effiscene ckpt average "${OUT}_avg.ckpt" depth "${LAST5[@]}"
+effiscene ckpt merge "${OUT}_merged.ckpt" models/weights.pt depth="${OUT}_avg.ckpt"
