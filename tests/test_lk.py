@@ -125,3 +125,37 @@ def test_pipeline_pose_from_a_biased_flow_is_recovered_by_the_refinement(scene):
     assert errs["lk"][1] < 0.5 * errs["none"][1], errs
     with pytest.raises(ValueError, match="pnp_refine"):
         Pipeline(GroundTruthBackend(biased, p.disp), pnp_refine="sift")
+
+
+def test_training_pnp_poses_refine_as_the_runtime_does(scene):
+    """``train.stages.pnp_poses`` (stage 2/3 and validation) with ``model.pnp_refine = "lk"`` refines
+    the biased flow as the pipeline does and gets its pose; ``"none"`` reads it as given; "lk"
+    without the images is refused."""
+    import torch
+
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+    from effiscene.train.config import ModelConfig
+    from effiscene.train.stages import pnp_poses
+
+    p = scene
+    h, w = p.left_t.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    bias = np.stack([0.7 * np.cos(xx / w * 3.0), 0.5 * np.sin(yy / h * 2.0 + 1.0)], axis=-1)
+    biased = (p.flow + bias).astype(np.float32)
+    t = lambda x: torch.from_numpy(np.ascontiguousarray(x))[None]  # noqa: E731
+    args = (t(biased.transpose(2, 0, 1)), t(p.depth_t[None].astype(np.float32)), t(p.K.astype(np.float32)), None)
+    imgs = (t(p.left_t.transpose(2, 0, 1)), t(p.left_t1.transpose(2, 0, 1)))
+    errs = {}
+    for refine in ("none", "lk"):
+        cfg = ModelConfig(pnp_refine=refine)
+        T, ok = pnp_poses(*args, cfg, *imgs)
+        assert bool(ok[0])
+        errs[refine] = pose_error(T[0].double().numpy(), p.T_t1_t)
+    assert errs["lk"][0] < 0.5 * errs["none"][0] and errs["lk"][1] < 0.5 * errs["none"][1], errs
+    with pytest.raises(ValueError, match="images"):
+        pnp_poses(*args, ModelConfig(pnp_refine="lk"))
+    # the same refinement as the runtime's: a pipeline on the same inputs lands on the same pose
+    pl = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w), pnp_mask="none")
+    r = pl(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    rot, trans, _ = pose_error(r.T_t1_t, p.T_t1_t)
+    assert abs(rot - errs["lk"][0]) < 0.02 and abs(trans - errs["lk"][1]) < 0.01, ((rot, trans), errs["lk"])

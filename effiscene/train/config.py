@@ -157,6 +157,10 @@ class ModelConfig:
     pnp_step: int = _knob(4, "pose", "PnP sampling step (px)", minimum=1)
     pnp_reproj_px: float = _knob(1.0, "pose", "PnP inlier threshold (px)", minimum=0.0)
     pnp_iterations: int = _knob(100, "pose", "RANSAC iterations", minimum=1)
+    pnp_refine: str = _knob(
+        "lk", "pose", "PnP points: lk (Lucas-Kanade refinement of F^o at them, as the runtime) or none",
+        choices=("lk", "none"),
+    )
 
     def check(self) -> "ModelConfig":
         """Every key against its declaration; ``InputError`` naming ``config model.KEY``."""

@@ -110,34 +110,58 @@ def build_nets(model_cfg: Any) -> dict[str, nn.Module]:
 
 
 def pnp_poses(
-    flow: Tensor, depth: Tensor, K: Tensor, mask: Tensor | None, model_cfg: Any
+    flow: Tensor, depth: Tensor, K: Tensor, mask: Tensor | None, model_cfg: Any,
+    img1: Tensor | None = None, img2: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
-    """Per-sample PnP-RANSAC + LM (numpy/OpenCV) on detached tensors.
+    """Per-sample PnP-RANSAC + LM (numpy/OpenCV) on detached tensors, as the runtime's pose stage.
 
     Args:
         flow: ``(B, 2, H, W)`` F^o t→t+1; depth: ``(B, 1, H, W)`` metres;
         K: ``(B, 3, 3)``; mask: ``(B, 1, H, W)`` usable pixels (fb-consistent) or None.
+        model_cfg: its ``pnp_*`` keys; with ``pnp_refine = "lk"`` the PnP points are first
+            refined by Lucas–Kanade on ``img1`` / ``img2`` ``(B, 3, H, W)`` in [0, 1]
+            (:func:`effiscene.geometry.lk.refine_flow_lk`, on the grid of
+            :func:`effiscene.runtime.pipeline.pnp_grid_step`), as the runtime does.
 
     Returns:
         ``(T (B, 4, 4) float32 T_t1_t on flow's device, valid (B,) bool)``;
         identity where PnP failed.
-    """
-    from effiscene.geometry.pnp import pnp_from_flow
 
+    Raises:
+        ValueError: ``pnp_refine = "lk"`` without the images.
+    """
+    from effiscene.geometry.lk import refine_flow_lk
+    from effiscene.geometry.pnp import pnp_from_flow
+    from effiscene.runtime.pipeline import pnp_grid_step
+
+    refine = getattr(model_cfg, "pnp_refine", "none") == "lk"
+    if refine and (img1 is None or img2 is None):
+        raise ValueError("pnp_refine 'lk' needs the images of the pair (img1, img2)")
     f = flow.detach().float().cpu().numpy()
     d = depth.detach().float().cpu().numpy()
     k = K.detach().double().cpu().numpy()
     m = None if mask is None else (mask.detach().cpu().numpy() > 0.5)
+    if refine:
+        a = img1.detach().float().cpu().numpy().transpose(0, 2, 3, 1)
+        b2 = img2.detach().float().cpu().numpy().transpose(0, 2, 3, 1)
+    max_points = 4000  # pnp_from_flow's default
+    step = pnp_grid_step(f.shape[2:], int(model_cfg.pnp_step), max_points)
     Ts, ok = [], []
     for b in range(f.shape[0]):
+        fb = f[b].transpose(1, 2, 0)
+        mb = None if m is None else m[b, 0]
+        if refine:
+            fb, tracked = refine_flow_lk(a[b], b2[b], fb, step)
+            mb = tracked if mb is None else mb & tracked
         res = pnp_from_flow(
-            f[b].transpose(1, 2, 0),
+            fb,
             d[b, 0],
             k[b],
-            mask=None if m is None else m[b, 0],
-            step=int(model_cfg.pnp_step),
+            mask=mb,
+            step=step,
             reproj_px=float(model_cfg.pnp_reproj_px),
             iterations=int(model_cfg.pnp_iterations),
+            max_points=max_points,
         )
         Ts.append(res.T_t1_t)
         ok.append(bool(res.valid))
@@ -275,7 +299,7 @@ class StageModel(nn.Module):
         if self.pose is not None:
             T = self.pose.forward_matrix(batch["img1"], batch["img2"])
             return T, torch.ones(T.shape[0], dtype=torch.bool, device=T.device)
-        return pnp_poses(flow_o, depth, batch["K"], noc, self.model_cfg)
+        return pnp_poses(flow_o, depth, batch["K"], noc, self.model_cfg, batch["img1"], batch["img2"])
 
     # ------------------------------------------------------------ stages
 
