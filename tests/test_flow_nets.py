@@ -269,9 +269,9 @@ def test_shipped_flow_nets_are_their_kept_weights_and_track_a_real_shift(flow_ne
 
 
 def test_shipped_folder_keeps_the_paper_network_one_flag_away():
-    """The bundled folder: the FastFlowCNN is flow.onnx with no int8 twin (its int8 error is above the
-    exporter's bar), RAFT-small is flow_raft.onnx with its twin, and --int8 never pairs a twin with
-    another network."""
+    """The bundled folder: the FastFlowCNN is flow.onnx and DepthCNN depth.onnx, neither with an int8
+    twin (their int8 errors are above the exporter's bar), RAFT-small is flow_raft.onnx with its twin,
+    and --int8 never pairs a twin with another network."""
     from effiscene.runtime import Pipeline
     from effiscene.runtime.models import flow_nets
 
@@ -281,7 +281,8 @@ def test_shipped_folder_keeps_the_paper_network_one_flag_away():
     raft = Pipeline.from_dir(models, threads=1, int8=True, flow_net="raft")
     assert fast.backend.flow_model.info.path.name == "flow.onnx" and fast.working_size == (192, 624)
     assert raft.backend.flow_model.info.path.name == "flow_raft.int8.onnx" and raft.working_size == (128, 416)
-    assert fast.backend.depth_model.info.path.name == raft.backend.depth_model.info.path.name == "depth.int8.onnx"
+    assert not (models / "depth.int8.onnx").exists()
+    assert fast.backend.depth_model.info.path.name == raft.backend.depth_model.info.path.name == "depth.onnx"
 
 
 def test_bench_gives_no_torch_rows_for_weights_of_another_flow_network(two_nets, tmp_path):

@@ -16,6 +16,9 @@
 #   Round 6 on: the CPU-shaped FastFlowCNN distilled from that export's RAFT-small FlowCNN
 #            (configs/fast/train.sh: rounds 6-9 and three fine-tunes); configs/ship/flow_nets.sh makes
 #            it models/flow.onnx, the default, and RAFT-small models/flow_raft.onnx (--flow-net raft).
+#   Then: DepthCNN fine-tuned on street and layered scenes (configs/depth/train.sh, 3 street
+#            scenes to 1 layered), exported into models/depth.onnx and models/weights.pt (no int8
+#            twin: its error, 0.11 px, is above the exporter's bar).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
@@ -68,3 +71,11 @@ run 1 configs/pose/stage1_posenet.toml runs/posenet_corr "$STEPSP"
 export_to_models runs/r5_merged.ckpt
 bash configs/fast/train.sh
 bash configs/ship/flow_nets.sh
+# DepthCNN on street + layered scenes, from round 5's (models/weights.pt): its export replaces
+# depth.onnx and weights.pt (the same RAFT-small, RfM and PoseNet) and drops the old int8 twin
+[ -f runs/depth_mix3_merged.ckpt ] || bash configs/depth/train.sh 2000 480
+[ -f runs/depth_export/depth.onnx ] || effiscene export --ckpt runs/depth_mix3_merged.ckpt -o runs/depth_export \
+  --size 128x416 --int8 --calib-data data/synth_train
+cp runs/depth_export/depth.onnx runs/depth_export/weights.pt models/
+rm -f models/depth.int8.onnx
+if [ -f runs/depth_export/depth.int8.onnx ]; then cp runs/depth_export/depth.int8.onnx models/; fi
