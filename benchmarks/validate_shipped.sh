@@ -18,7 +18,9 @@ score() {  # score NAME PIPELINE_OPTIONS...: eval predicts with infer's options,
 score effiscene
 score effiscene_paper_rfm --no-rfm-evidence
 score effiscene_256x832 --size 256x832
-if ls models/*.int8.onnx >/dev/null 2>&1; then score effiscene_int8 --int8; fi
+# the int8 row only where the default pipeline has a twin to run (flow_raft's and pose's are not its)
+rm -f "$OUT/eval_effiscene_int8.json"
+if [ -f models/flow.int8.onnx ] || [ -f models/depth.int8.onnx ]; then score effiscene_int8 --int8; fi
 score classical --classical
 score classical_paper_rfm --classical --no-rfm-evidence
 python benchmarks/real_motorcycle.py --json "$OUT/motorcycle.json"

@@ -143,6 +143,15 @@ def test_bench_names_the_int8_networks_of_a_partial_int8_row(models, tmp_path):
     assert "onnxruntime-int8 (depth only)" in text and "onnxruntime-int8 │" not in text
 
 
+def test_bench_gives_no_int8_row_to_a_variant_without_an_int8_network(models, tmp_path):
+    """A folder whose only int8 twin is PoseNet's: the -dnn variant gets its int8 row, the PnP
+    variant (which runs no PoseNet) none, since it would time the fp32 row again under an int8 label."""
+    result = _bench_with_twin(models, tmp_path, "pose")
+    int8 = [(r["method"], r["int8_networks"]) for r in result["rows"] if r["backend"] == "onnxruntime-int8"]
+    assert int8 == [("EffiScene (-dnn)", ["pose"])], int8
+    assert any("no int8 row" in n for n in result.get("notes", [])), result.get("notes")
+
+
 def test_bench_bad_size():
     res = CliRunner().invoke(app, ["bench", "--size", "big"])
     assert res.exit_code != 0 and "HxW" in res.output

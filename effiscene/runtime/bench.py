@@ -230,8 +230,11 @@ def _learned_rows(models: Path, threads: int, ws: Any, ckpt: Optional[Path], tor
     int8_present = [k for k in ("flow", "depth", "pose") if model_path(models, k, int8=True).is_file()]
     if int8_rows and int8_present:
         for method, variant in variants:
-            pipe = Pipeline.from_dir(models, threads=threads, variant=variant, working_size=ws, int8=True)
             used = [k for k in int8_present if variant == "dnn" or k != "pose"]
+            if not used:  # it would time the fp32 row again under an int8 label
+                notes.append(f"{models}: no int8 twin of a network {method} runs, so no int8 row for it")
+                continue
+            pipe = Pipeline.from_dir(models, threads=threads, variant=variant, working_size=ws, int8=True)
             info, pipe = _row(method, "onnxruntime-int8", "int8 (" + ", ".join(used) + ")",
                               _params_m(pipe.models, variant), pipe, pipe.providers)
             rows.append((dict(info, int8_networks=used), pipe))
