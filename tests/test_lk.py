@@ -83,7 +83,7 @@ def test_uint8_and_grey_inputs_agree_with_float_rgb():
     b = shifted(a, *SHIFT)
     init = np.broadcast_to(np.array(SHIFT, np.float32), (H, W, 2)).copy()
     r1, ok1 = refine_flow_lk(a, b, init, 6)
-    u8 = lambda im: (np.clip(im, 0, 1) * 255 + 0.5).astype(np.uint8)  # noqa: E731
+    u8 = lambda im: np.round(np.clip(im, 0, 1) * 255).astype(np.uint8)  # noqa: E731
     r2, ok2 = refine_flow_lk(u8(a), u8(b), init, 6)
     g = lambda im: cv2.cvtColor(u8(im), cv2.COLOR_RGB2GRAY)  # noqa: E731
     r3, ok3 = refine_flow_lk(g(a), g(b), init, 6)

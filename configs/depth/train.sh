@@ -12,8 +12,11 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
 STEPS=${1:-2000}; LAYERS=${2:-960}
-if [ "$LAYERS" -eq 960 ]; then OUT=runs/depth_mix; CONFIG=configs/depth/stage1_mix.toml; DATA=data/synth_mix
-else OUT=runs/depth_mix3; CONFIG=configs/depth/stage1_mix3.toml; DATA=data/synth_mix_$LAYERS; fi
+case $LAYERS in
+  960) OUT=runs/depth_mix; CONFIG=configs/depth/stage1_mix.toml; DATA=data/synth_mix ;;
+  480) OUT=runs/depth_mix3; CONFIG=configs/depth/stage1_mix3.toml; DATA=data/synth_mix_480 ;;
+  *) echo "error: LAYERS must be 960 (stage1_mix.toml) or 480 (stage1_mix3.toml), got $LAYERS" >&2; exit 2 ;;
+esac
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 [ -d data/synth_layers_train ] || effiscene synth data/synth_layers_train -n 1000 --seed 2 --size 256x832 --family layers
 bash configs/depth/mix.sh "$LAYERS"

@@ -20,19 +20,14 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from effiscene.io.images import gray_u8
+
 __all__ = ["LK_WINDOW", "LK_LEVELS", "LK_MAX_SHIFT_PX", "LK_ITERATIONS", "refine_flow_lk"]
 
 #: LK window side (pixels at the working size), pyramid levels above the image
 #: (0: the image alone), largest accepted move from the dense flow's end point (pixels),
 #: and iteration cap per level.
 LK_WINDOW, LK_LEVELS, LK_MAX_SHIFT_PX, LK_ITERATIONS = 9, 1, 2.0, 30
-
-
-def _gray_u8(img: np.ndarray) -> np.ndarray:
-    img = np.asarray(img)
-    if img.dtype != np.uint8:
-        img = (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
-    return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
 
 
 def refine_flow_lk(
@@ -66,7 +61,7 @@ def refine_flow_lk(
     if flow.ndim != 3 or flow.shape[2] != 2:
         raise ValueError(f"flow must have shape (H, W, 2), got {flow.shape}")
     H, W = flow.shape[:2]
-    g0, g1 = _gray_u8(img_t), _gray_u8(img_t1)
+    g0, g1 = gray_u8(img_t), gray_u8(img_t1)
     for name, g in (("img_t", g0), ("img_t1", g1)):
         if g.shape != (H, W):
             raise ValueError(f"{name} must be {H}x{W} (HxW) like flow, got {g.shape[:2]}")

@@ -16,7 +16,7 @@ import numpy as np
 from effiscene.errors import FormatError
 from effiscene.io.atomic import PathArg, atomic_write_bytes, read_bytes
 
-__all__ = ["read_image", "write_image", "decode_unchanged", "encode_image", "describe_array"]
+__all__ = ["read_image", "write_image", "decode_unchanged", "encode_image", "describe_array", "gray_u8"]
 
 
 def describe_array(img: np.ndarray) -> str:
@@ -75,6 +75,18 @@ def encode_image(arr: np.ndarray, ext: str = ".png") -> bytes:
     if not ok:
         raise ValueError(f"OpenCV could not encode a {arr.dtype} array of shape {arr.shape} as {ext}")
     return buf.tobytes()
+
+
+def gray_u8(img: np.ndarray) -> np.ndarray:
+    """``(H, W)`` uint8 grey of an RGB ``(H, W, 3)`` or grey ``(H, W)`` image, for OpenCV's
+    8-bit matchers (DIS, Lucas–Kanade): float values are clipped to [0, 1], scaled by 255 and
+    rounded as :func:`write_image` rounds them; uint8 is taken as it is."""
+    import cv2
+
+    a = np.asarray(img)
+    if a.dtype != np.uint8:
+        a = np.round(np.clip(a.astype(np.float32, copy=False), 0.0, 1.0) * 255.0).astype(np.uint8)
+    return cv2.cvtColor(a, cv2.COLOR_RGB2GRAY) if a.ndim == 3 else a
 
 
 def write_image(path: PathArg, rgb: np.ndarray) -> Path:

@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from effiscene.io.images import gray_u8
 from effiscene.rfm.constants import EVIDENCE_DELTA, EVIDENCE_TAU
 from effiscene.runtime.backends import Backend
 from effiscene.runtime.models import LoadedModel, load_model, model_path
@@ -44,13 +45,6 @@ def sgbm_num_disparities(width: int, fraction: float = 0.15) -> int:
     """SGBM disparity range for an image ``width`` pixels wide: a multiple of 16, 16..256."""
     n = int(round(width * fraction / 16.0)) * 16
     return int(min(256, max(16, n)))
-
-
-def _gray_u8(img: np.ndarray) -> np.ndarray:
-    import cv2
-
-    u8 = np.round(np.clip(np.asarray(img, dtype=np.float32), 0, 1) * 255).astype(np.uint8)
-    return cv2.cvtColor(u8, cv2.COLOR_RGB2GRAY)
 
 
 class ClassicalBackend(Backend):
@@ -97,7 +91,7 @@ class ClassicalBackend(Backend):
 
     def flow(self, img1: np.ndarray, img2: np.ndarray) -> np.ndarray:
         """DIS flow ``(H, W, 2)`` float32 from ``img1`` to ``img2`` (``(H, W, 3)`` RGB in [0, 1])."""
-        f = self._dis.calc(_gray_u8(img1), _gray_u8(img2), None)
+        f = self._dis.calc(gray_u8(img1), gray_u8(img2), None)
         return np.ascontiguousarray(f, dtype=np.float32)
 
     def _matcher(self, width: int) -> Any:

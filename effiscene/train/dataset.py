@@ -145,14 +145,14 @@ def prepare_sample(sample: FrameSample, size: Sequence[int], aug: dict | None = 
 STILL_RAMP, STILL_NOISE = 0.05, 0.01
 
 
-def make_still(imgs: list[np.ndarray], rng: np.random.Generator, textureless: float = 0.5) -> list[np.ndarray]:
+def make_still(imgs: list[np.ndarray], rng: np.random.Generator, textureless: float) -> list[np.ndarray]:
     """A pair in which nothing moves, from one prepared sample ``[left_t, left_t1, right_t]``.
 
     With probability ``1 - textureless`` (one draw of ``rng``) frame t1 becomes frame t:
     real texture, zero motion, the stereo pair untouched. Otherwise all three frames become
     one textureless field (a flat colour with a faint linear ramp, :data:`STILL_RAMP`):
-    nothing to match, zero flow
-    and zero disparity are the small answers. Every frame gets its own Gaussian noise
+    nothing to match, zero flow and zero disparity are the small answers. ``textureless``
+    is ``data.still_textureless``. Every frame gets its own Gaussian noise
     (sigma drawn up to :data:`STILL_NOISE`), so that noise alone is never read as motion.
     """
     h, w = imgs[0].shape[:2]

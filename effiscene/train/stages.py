@@ -120,8 +120,9 @@ def pnp_poses(
         K: ``(B, 3, 3)``; mask: ``(B, 1, H, W)`` usable pixels (fb-consistent) or None.
         model_cfg: its ``pnp_*`` keys; with ``pnp_refine = "lk"`` the PnP points are first
             refined by Lucas–Kanade on ``img1`` / ``img2`` ``(B, 3, H, W)`` in [0, 1]
-            (:func:`effiscene.geometry.lk.refine_flow_lk`, on the grid of
-            :func:`effiscene.runtime.pipeline.pnp_grid_step`), as the runtime does.
+            (:func:`effiscene.geometry.lk.refine_flow_lk`), as the runtime does; the grid
+            (:func:`effiscene.runtime.pipeline.pnp_grid_step`) and its point cap
+            (``PNP_MAX_POINTS``) are the runtime's either way.
 
     Returns:
         ``(T (B, 4, 4) float32 T_t1_t on flow's device, valid (B,) bool)``;
@@ -132,9 +133,9 @@ def pnp_poses(
     """
     from effiscene.geometry.lk import refine_flow_lk
     from effiscene.geometry.pnp import pnp_from_flow
-    from effiscene.runtime.pipeline import pnp_grid_step
+    from effiscene.runtime.pipeline import PNP_MAX_POINTS, pnp_grid_step
 
-    refine = getattr(model_cfg, "pnp_refine", "none") == "lk"
+    refine = model_cfg.pnp_refine == "lk"
     if refine and (img1 is None or img2 is None):
         raise ValueError("pnp_refine 'lk' needs the images of the pair (img1, img2)")
     f = flow.detach().float().cpu().numpy()
@@ -144,8 +145,7 @@ def pnp_poses(
     if refine:
         a = img1.detach().float().cpu().numpy().transpose(0, 2, 3, 1)
         b2 = img2.detach().float().cpu().numpy().transpose(0, 2, 3, 1)
-    max_points = 4000  # pnp_from_flow's default
-    step = pnp_grid_step(f.shape[2:], int(model_cfg.pnp_step), max_points)
+    step = pnp_grid_step(f.shape[2:], int(model_cfg.pnp_step), PNP_MAX_POINTS)
     Ts, ok = [], []
     for b in range(f.shape[0]):
         fb = f[b].transpose(1, 2, 0)
@@ -161,7 +161,7 @@ def pnp_poses(
             step=step,
             reproj_px=float(model_cfg.pnp_reproj_px),
             iterations=int(model_cfg.pnp_iterations),
-            max_points=max_points,
+            max_points=PNP_MAX_POINTS,
         )
         Ts.append(res.T_t1_t)
         ok.append(bool(res.valid))
