@@ -9,6 +9,9 @@
 #                      held aside by the trainer) at 128x416, 160x512, 192x624 and 256x832,
 #                      with 3 and 6 refinements, where the outliers fall (at 128x416), and the
 #                      invented motion on textureless pairs (at 192x624 and 256x832)
+#   OUT/probe_still.md the motion it invents on still pairs drawn as training draws them
+#                      (benchmarks/probe_still.py, at 192x624 and 256x832): the tuning-side probe
+#                      for the textureless bar
 #   OUT/models/        the candidate exported beside the shipped DepthCNN and RfM (fp32 and int8)
 #   OUT/real_checks.json, real_checks.txt
 #                      the real-photograph known-motion checks (tune and val splits, DIS and zero
@@ -44,6 +47,7 @@ probe 128x416 "$CKPT" --iters 3 6 --regions
 probe 160x512 "$CKPT" --size 160x512 --iters 3 6
 probe 192x624 "$CKPT" --size 192x624 --iters 3 6 --textureless
 probe 256x832 "$CKPT" --size 256x832 --iters 3 6 --textureless
+to "$OUT/probe_still.md" python benchmarks/probe_still.py "$CKPT" --size 192x624 --size 256x832
 if [ -n "${WITH_RAFT:-}" ]; then  # the shipped RAFT-small (8 refinements) on the same pairs
   probe raft_128x416 models/weights.pt --regions
   probe raft_256x832 models/weights.pt --size 256x832

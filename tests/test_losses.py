@@ -413,3 +413,40 @@ def test_distillation_loss_weighs_the_teachers_inconsistent_pixels_by_occluded_w
         assert got == pytest.approx(0.5 * (floor + mean_bw), rel=1e-4), w
     with pytest.raises(ValueError, match="occluded_weight"):
         distillation_loss([t_fw], [t_bw], t_fw, t_bw, occluded_weight=1.5)
+
+
+# ----------------------------------------------------------------------------- L_z (still pairs)
+
+
+def test_still_loss_is_the_weighted_squared_flow_of_the_still_samples_only():
+    from effiscene.losses import sequence_weights, still_loss
+
+    B, H, W = 3, 6, 10
+    fw = torch.zeros(B, 2, H, W)
+    fw[0, 0] = 2.0  # sample 0 still, a uniform (2, 0) px
+    fw[1, 1, :3] = 5.0  # sample 1 moves and is not still: it must not count
+    fw[2, 0, 0, 0] = 4.0  # sample 2 still, one pixel 4 px off
+    bw = torch.zeros(B, 2, H, W)
+    still = torch.tensor([1.0, 0.0, 1.0])
+    n = H * W
+    want0, want2 = 0.5 * 4.0, 0.5 * 16.0 / n
+    assert float(still_loss([fw], [bw], still)) == pytest.approx(0.5 * (want0 + want2), rel=1e-6)
+    # the largest errors cost most: one pixel 4 px off counts as much as 16 pixels 1 px off
+    one = torch.zeros(1, 2, H, W)
+    one[0, 0, 0, 0] = 4.0
+    many = torch.zeros(1, 2, H, W)
+    many[0, 0, :2, :8] = 1.0
+    s1 = torch.ones(1)
+    assert float(still_loss([one], [one], s1)) == pytest.approx(float(still_loss([many], [many], s1)), rel=1e-6)
+    # the sequence weights: an error in the last estimate costs more than in the first
+    w = sequence_weights(2, 0.8)
+    first = float(still_loss([fw, torch.zeros_like(fw)], [bw, bw], still))
+    last = float(still_loss([torch.zeros_like(fw), fw], [bw, bw], still))
+    assert first == pytest.approx(w[0] * 0.5 * (want0 + want2), rel=1e-6) and last > first
+    # no still sample: 0, and still differentiable
+    x = fw.clone().requires_grad_(True)
+    z = still_loss([x], [bw], torch.zeros(B))
+    z.backward()
+    assert float(z) == 0.0 and float(x.grad.abs().sum()) == 0.0
+    with pytest.raises(ValueError, match="still must be"):
+        still_loss([fw], [bw], torch.ones(2))

@@ -222,6 +222,7 @@ def test_still_pairs_are_motionless_with_zero_targets():
         assert float(item["teacher_fw"].abs().max()) == 0 and float(item["teacher_bw"].abs().max()) == 0
         assert float(item["teacher_pose"].abs().max()) == 0 and bool(item["teacher_pose_valid"])
         assert 0 < float((a - b).abs().mean()) < 0.03  # the same frame, its own noise
+        assert float(item["still"]) == 1.0
         if float(a.std(dim=(1, 2)).max()) < 0.05:  # textureless: one field for all three frames
             assert float((a - r).abs().mean()) < 0.03
             kinds.append("blank")
@@ -231,6 +232,7 @@ def test_still_pairs_are_motionless_with_zero_targets():
     assert set(kinds) == {"blank", "copy"}
     plain = PairDataset(base, [0], DataConfig(size=[40, 64], crop_scale=1.1), train=True, seed=0, teacher=Flows())[(0, 0)]
     assert float(plain["teacher_fw"].min()) == 3.0 and float((plain["img1"] - plain["img2"]).abs().mean()) > 0.1
+    assert float(plain["still"]) == 0.0
     for bad in (1.0, -0.1):
         with pytest.raises(InputError, match="still_pairs"):
             TrainConfig(data=DataConfig(still_pairs=bad)).validate()
@@ -255,6 +257,44 @@ def test_still_textureless_sets_the_share_of_textureless_still_pairs():
     for bad in (1.5, -0.1):
         with pytest.raises(InputError, match="still_textureless"):
             TrainConfig(data=DataConfig(still_textureless=bad)).validate()
+
+
+def test_still_loss_term_is_validated_and_reaches_only_the_flow_net(scenes):
+    """loss.lambda_z: refused below 0, outside stage 1 and without still pairs; in a stage-1 run
+    L_z is the squared flow of the batch's still samples and its gradient reaches the flow net only."""
+    from effiscene.train.config import LossConfig
+
+    with pytest.raises(InputError, match="lambda_z"):
+        TrainConfig(loss=LossConfig(lambda_z=-1.0), data=DataConfig(still_pairs=0.1)).validate()
+    with pytest.raises(InputError, match="still_pairs"):
+        TrainConfig(loss=LossConfig(lambda_z=1.0)).validate()
+    with pytest.raises(InputError, match="stage-1"):
+        tiny_config(2, scenes, loss__lambda_z=1.0, data__still_pairs=0.5)
+    torch.manual_seed(0)
+    cfg = tiny_config(1, scenes, model__flow_kind="fast", loss__lambda_d=0.0, loss__lambda_f=0.0, loss__lambda_s=0.0,
+                      loss__lambda_z=1.0, data__still_pairs=0.5)
+    model = StageModel(cfg)
+    batch = _batch(scenes, cfg)
+    for flags in ([0.0, 0.0], [1.0, 0.0], [0.0, 1.0]):
+        batch["still"] = torch.tensor(flags)
+        out = model(batch)
+        assert set(out) == {"L_z", "loss"}
+        if not any(flags):
+            assert float(out["L_z"]) == 0.0
+            continue
+        k = flags.index(1.0)
+        with torch.no_grad():
+            fw, bw = model._flows_train(batch["img1"], batch["img2"])
+            fw_l, bw_l, gamma = model.sequence_loss_inputs(fw, bw)
+        from effiscene.losses.flow import sequence_weights
+
+        want = sum(w * 0.5 * float(f[k].square().sum(0).mean() + g[k].square().sum(0).mean())
+                   for w, f, g in zip(sequence_weights(len(fw_l), gamma), fw_l, bw_l))
+        assert float(out["L_z"]) == pytest.approx(want, rel=1e-4) and want > 0
+    model.zero_grad()
+    out["loss"].backward()
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.flow.parameters())
+    assert all(p.grad is None or float(p.grad.abs().sum()) == 0 for p in model.depth.parameters())
 
 
 def test_teacher_occluded_weight_is_validated():

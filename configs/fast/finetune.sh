@@ -14,6 +14,9 @@
 #   configs/fast/stage1_flat.toml   three times the textureless still pairs (15 % of the samples):
 #                                   runs/fast_flat, 1,000 steps (62 min here beside other runs):
 #                                   INIT=runs/fast_192_avg.ckpt (models/fast_flow.pt copied)
+#   configs/fast/stage1_still.toml  stage1_flat.toml plus L_z, the squared flow of the still pairs
+#                                   (loss.lambda_z): runs/fast_still, 1,000 steps,
+#                                   INIT=runs/fast_flat_avg.ckpt
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 [ $# -ge 2 ] || { echo "usage: $0 CONFIG RUN [STEPS]" >&2; exit 2; }

@@ -5,7 +5,7 @@ the mean over valid pixels and return scalars (plus masks where useful).
 """
 
 from effiscene.losses.depth import depth_losses, disp_flow, stereo_warp
-from effiscene.losses.distill import distillation_loss, pose_distillation_loss, teacher_masks
+from effiscene.losses.distill import distillation_loss, pose_distillation_loss, still_loss, teacher_masks
 from effiscene.losses.energy import STAGE_WEIGHTS, TERMS, Energy, LossWeights
 from effiscene.losses.flow import flow_losses, flow_photometric_loss, noc_mask, occlusion_masks, sequence_weights
 from effiscene.losses.photometric import (
@@ -23,6 +23,7 @@ from effiscene.losses.smoothness import edge_aware_smoothness
 __all__ = [
     "distillation_loss",
     "pose_distillation_loss",
+    "still_loss",
     "teacher_masks",
     "LAMBDA_RHO_PAPER",
     "LAMBDA_RHO_PEERS",

@@ -1,4 +1,4 @@
-"""L_t and L_p: distillation of a frozen teacher's flow into FlowCNN, of the PnP pose into PoseNet.
+"""L_t and L_p: distillation of a frozen teacher's flow into FlowCNN, of the PnP pose into PoseNet; L_z on still pairs.
 
 No ground truth is involved in either: the teachers were trained, or computed, without it.
 
@@ -23,6 +23,18 @@ occluded pixels; a student trained by L_t alone (the FastFlowCNN) has nothing
 there under the mask, and on the street scenes a fifth of the pixels are
 occluded (the image borders of a forward-moving camera): the teacher's guess
 there is the better label (models/README.md, FastFlowCNN).
+
+L_z is the squared flow on the still pairs (:func:`effiscene.train.dataset.make_still`:
+a frame and its own copy, or a textureless field twice), whose motion is zero by
+construction:
+
+    L_z = Σ_i w_i · ½ (mean_p ‖F_i^fw(p)‖² + mean_p ‖F_i^bw(p)‖²)   over the still samples
+
+L_t already asks for zero there (the teacher's flows are zeroed), but its robust
+distance costs a 2 px error in an image corner little more than a 0.5 px one, and
+a corner is a few hundred of the frame's pixels: a student trained by L_t keeps
+inventing 2 px of motion near the borders of a textureless pair. The square
+makes the largest errors cost most.
 """
 
 from __future__ import annotations
@@ -35,7 +47,8 @@ from effiscene.geometry.torch_ops import fb_consistency
 from effiscene.losses.flow import sequence_weights
 from effiscene.losses.photometric import masked_mean
 
-__all__ = ["DISTILL_EPS", "DISTILL_Q", "POSE_ROT_WEIGHT", "teacher_masks", "distillation_loss", "pose_distillation_loss"]
+__all__ = ["DISTILL_EPS", "DISTILL_Q", "POSE_ROT_WEIGHT", "teacher_masks", "distillation_loss", "pose_distillation_loss",
+           "still_loss"]
 
 #: ε and q of the robust distance (‖d‖₁ + ε)^q (SMURF's self-supervision loss).
 DISTILL_EPS = 0.01
@@ -77,6 +90,28 @@ def distillation_loss(
         d_fw = ((fw - t_fw).abs().sum(1, keepdim=True) + DISTILL_EPS) ** DISTILL_Q
         d_bw = ((bw - t_bw).abs().sum(1, keepdim=True) + DISTILL_EPS) ** DISTILL_Q
         total = total + w * 0.5 * (masked_mean(d_fw, m_fw) + masked_mean(d_bw, m_bw))
+    return total
+
+
+def still_loss(
+    flows_fw: Sequence[torch.Tensor], flows_bw: Sequence[torch.Tensor], still: torch.Tensor, gamma: float = 0.8
+) -> torch.Tensor:
+    """L_z of the sequences ``flows_fw`` / ``flows_bw`` (each ``(B, 2, H, W)``, pixels) on the samples flagged ``still``.
+
+    ``still``: ``(B,)``, 1 for a still pair and 0 otherwise (the batch key ``"still"``).
+    Returns a scalar: 0, with a gradient, when the batch holds no still pair.
+    """
+    if len(flows_fw) != len(flows_bw) or not flows_fw:
+        raise ValueError(f"need equally many forward and backward flows, got {len(flows_fw)} and {len(flows_bw)}")
+    b = flows_fw[-1].shape[0]
+    if still.shape != (b,):
+        raise ValueError(f"still must be (B,) = ({b},), got {tuple(still.shape)}")
+    m = still.to(flows_fw[-1].dtype)
+    n = m.sum().clamp(min=1.0)
+    total = flows_fw[-1].new_zeros(())
+    for w, fw, bw in zip(sequence_weights(len(flows_fw), gamma), flows_fw, flows_bw):
+        per = 0.5 * (fw.square().sum(1).mean(dim=(1, 2)) + bw.square().sum(1).mean(dim=(1, 2)))  # (B,)
+        total = total + w * (per * m).sum() / n
     return total
 
 

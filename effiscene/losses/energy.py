@@ -1,11 +1,11 @@
 """The energy E = Σ λ·L of paper eq. (8), with each stage's default weights.
 
-Six terms, named as in the logs: ``L_f`` (flow photometric), ``L_s`` (flow
+Six terms of the paper, named as in the logs: ``L_f`` (flow photometric), ``L_s`` (flow
 smoothness), ``L_d`` (stereo depth), ``L_r`` (rigid / fused photometric),
 ``L_bnd`` (boundary), ``L_unc`` (uncover); and one of ours beside the paper's,
-``L_t`` (distillation of a frozen teacher FlowCNN) and ``L_p`` (PoseNet regressing
-the pipeline's PnP pose), both :mod:`effiscene.losses.distill` and 0 in every stage
-by default. Paper §4.1 defaults:
+``L_t`` (distillation of a frozen teacher FlowCNN), ``L_p`` (PoseNet regressing
+the pipeline's PnP pose) and ``L_z`` (zero motion on the still pairs), all
+:mod:`effiscene.losses.distill` and 0 in every stage by default. Paper §4.1 defaults:
 
 =====  =========================================  ======================
 stage  trains                                     non-zero λ
@@ -25,7 +25,7 @@ import torch
 
 __all__ = ["TERMS", "LossWeights", "STAGE_WEIGHTS", "Energy"]
 
-TERMS = ("L_f", "L_s", "L_d", "L_r", "L_bnd", "L_unc", "L_t", "L_p")
+TERMS = ("L_f", "L_s", "L_d", "L_r", "L_bnd", "L_unc", "L_t", "L_p", "L_z")
 
 
 @dataclass(frozen=True)
@@ -40,6 +40,7 @@ class LossWeights:
     lambda_unc: float = 0.0
     lambda_t: float = 0.0
     lambda_p: float = 0.0
+    lambda_z: float = 0.0
 
     def weight(self, term: str) -> float:
         """λ of term ``"L_x"``."""

@@ -260,6 +260,8 @@ class LossConfig:
     forward-backward check (0 = SMURF's mask: they teach nothing).
     ``lambda_p`` / ``pose_teacher``: weight of L_p (PoseNet against the PnP poses of the
     models folder ``pose_teacher``, computed once into ``data.pose_targets``).
+    ``lambda_z``: weight of L_z, the squared flow on the still pairs (``data.still_pairs``;
+    :func:`effiscene.losses.distill.still_loss`); stage 1, FlowCNN only.
     """
 
     lambda_f: float = 0.0
@@ -273,6 +275,7 @@ class LossConfig:
     teacher_occluded: float = 0.0
     lambda_p: float = 0.0
     pose_teacher: str = ""
+    lambda_z: float = 0.0
     lambda_rho: float = 0.003
     census: bool = False
     gamma: float = 0.8
@@ -427,7 +430,13 @@ class TrainConfig:
             bad("loss.pose_teacher", "loss.lambda_p > 0 needs loss.pose_teacher (a models folder) and data.pose_targets")
         if self.loss.lambda_p > 0 and self.model.pose != "posenet":
             bad("loss.lambda_p", "L_p trains PoseNet: set model.pose = \"posenet\"")
-        others = ("lambda_f", "lambda_s", "lambda_d", "lambda_r", "lambda_t")
+        if self.loss.lambda_z < 0:
+            bad("loss.lambda_z", f"must be >= 0, got {self.loss.lambda_z}")
+        if self.loss.lambda_z > 0 and self.stage != 1:
+            bad("loss.lambda_z", f"L_z is a stage-1 FlowCNN term, got stage {self.stage}")
+        if self.loss.lambda_z > 0 and not self.data.still_pairs:
+            bad("loss.lambda_z", "L_z weighs the still pairs: set data.still_pairs > 0")
+        others = ("lambda_f", "lambda_s", "lambda_d", "lambda_r", "lambda_t", "lambda_z")
         if self.loss.lambda_p > 0 and any(getattr(self.loss, k) for k in others):
             bad("loss.lambda_p", f"L_p trains PoseNet alone: set {', '.join('loss.' + k for k in others)} to 0")
         if self.loss.teacher and not Path(self.loss.teacher).is_file():

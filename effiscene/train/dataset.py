@@ -8,7 +8,8 @@
 - :class:`PairDataset` yields dicts of tensors at the working size
   ``(H, W)``: ``img1`` (left t), ``img2`` (left t+1), ``right`` (right t),
   each ``(3, H, W)`` float32 RGB in [0, 1]; ``K`` ``(3, 3)`` float32 at
-  ``(H, W)``; ``baseline`` float32 scalar (metres); ``index`` int64.
+  ``(H, W)``; ``baseline`` float32 scalar (metres); ``index`` int64; ``still``
+  float32 scalar, 1 for a still pair (``data.still_pairs``, :func:`make_still`), else 0.
 - Augmentation (training only), drawn from a generator seeded by
   ``(seed, epoch, index)`` — the same pair in the same epoch is augmented the
   same way whatever the worker, rank or resume point:
@@ -225,6 +226,7 @@ class PairDataset(Dataset):
         if still:
             imgs = make_still(imgs, rng, self.cfg.still_textureless)
         out = sample_tensors(imgs, K, sample.baseline, self.indices[i])
+        out["still"] = torch.tensor(float(still))
         if self.teacher is not None and aug is not None:
             other = tuple(aug["resize"]) != self.teacher.canvas
             if other and getattr(self.cfg, "teacher_size", None) is None:

@@ -17,6 +17,7 @@ Stages (paper §4.1; weights from the config, defaults in
    trained here too with the rigid photometric term (M_R ≡ 1). With
    ``loss.lambda_t > 0`` the flow net also learns from a frozen teacher
    FlowCNN's flows on the same batch (``L_t``, :mod:`effiscene.losses.distill`);
+   with ``loss.lambda_z > 0`` the still pairs' flows are pulled to zero (``L_z``);
    with ``loss.lambda_p > 0`` and every other λ 0, PoseNet alone learns the
    pipeline's PnP poses (``L_p``).
 2. **RfM only**: F^o (both ways, final iteration) and the disparity come
@@ -54,6 +55,7 @@ from effiscene.losses import (
     distillation_loss,
     flow_losses,
     pose_distillation_loss,
+    still_loss,
     noc_mask,
     rigid_photometric_loss,
     uncover_loss,
@@ -321,7 +323,7 @@ class StageModel(nn.Module):
         lc = self.loss_cfg
         if lc.lambda_p:  # PoseNet alone, against the pipeline's PnP poses (validate: every other λ is 0)
             return {"L_p": pose_distillation_loss(self.pose(b["img1"], b["img2"]), b["teacher_pose"], b["teacher_pose_valid"])}
-        if not (lc.lambda_f or lc.lambda_s or lc.lambda_t) and self.pose is None:  # DepthCNN alone: skip the flow net
+        if not (lc.lambda_f or lc.lambda_s or lc.lambda_t or lc.lambda_z) and self.pose is None:  # DepthCNN alone: skip the flow net
             disp_l, disp_r = self._disp_both(b["img1"], b["right"])
             return depth_losses(
                 b["img1"], b["right"], disp_l, disp_r, lambda_rho=lc.lambda_rho,
@@ -343,6 +345,8 @@ class StageModel(nn.Module):
         elif self._teacher is not None:
             out["L_t"] = distillation_loss(fw_l, bw_l, *self.teacher_flows(b["img1"], b["img2"]), gamma=gamma,
                                            occluded_weight=lc.teacher_occluded)
+        if lc.lambda_z:  # the still pairs: zero motion by construction
+            out["L_z"] = still_loss(fw_l, bw_l, b["still"], gamma=gamma)
         if not lc.lambda_d and self.pose is None:  # FlowCNN alone: skip the depth net
             return out
         disp_l, disp_r = self._disp_both(b["img1"], b["right"])
