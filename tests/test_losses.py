@@ -447,6 +447,6 @@ def test_still_loss_is_the_weighted_squared_flow_of_the_still_samples_only():
     x = fw.clone().requires_grad_(True)
     z = still_loss([x], [bw], torch.zeros(B))
     z.backward()
-    assert float(z) == 0.0 and float(x.grad.abs().sum()) == 0.0
+    assert float(z.detach()) == 0.0 and float(x.grad.abs().sum()) == 0.0
     with pytest.raises(ValueError, match="still must be"):
         still_loss([fw], [bw], torch.ones(2))

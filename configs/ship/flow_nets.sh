@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The two FlowCNNs of models/, from their checkpoints (the last step of configs/ship/train.sh):
-#   models/flow.onnx         the default: the FastFlowCNN, runs/fast_flat_avg.ckpt (configs/fast/train.sh)
+#   models/flow.onnx         the default: the FastFlowCNN, runs/fast_still_avg.ckpt (configs/fast/train.sh)
 #                            kept as models/fast_flow.pt, exported with 6 refinements and its
 #                            declared working size 192x624 (no int8 twin: its error is above the
 #                            exporter's bar)
@@ -15,7 +15,7 @@
 # configs and the source of DepthCNN, RfM and PoseNet. Both exports touch only their own files.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
-FAST=${FAST:-runs/fast_flat_avg.ckpt}
+FAST=${FAST:-runs/fast_still_avg.ckpt}
 [ -f "$FAST" ] || { echo "error: $FAST: no such file (bash configs/fast/train.sh)" >&2; exit 2; }
 [ "$(realpath "$FAST")" = "$(realpath models/fast_flow.pt)" ] || cp "$FAST" models/fast_flow.pt
 name=$(python -c "from effiscene.export.metadata import read_metadata; print(read_metadata('models/flow.onnx')['effiscene.name'])")

@@ -14,7 +14,7 @@
 #            checkpoint; export again (the other networks come out equal to float rounding:
 #            flow.onnx 1.5e-5 px from the round-4 file, depth and RfM byte-identical).
 #   Round 6 on: the CPU-shaped FastFlowCNN distilled from that export's RAFT-small FlowCNN
-#            (configs/fast/train.sh: rounds 6-9 and three fine-tunes); configs/ship/flow_nets.sh makes
+#            (configs/fast/train.sh: rounds 6-9 and four fine-tunes); configs/ship/flow_nets.sh makes
 #            it models/flow.onnx, the default, and RAFT-small models/flow_raft.onnx (--flow-net raft).
 #   Then: DepthCNN fine-tuned on street and layered scenes (configs/depth/train.sh, 3 street
 #            scenes to 1 layered), exported into models/depth.onnx and models/weights.pt (no int8
