@@ -280,7 +280,7 @@ def test_still_loss_term_is_validated_and_reaches_only_the_flow_net(scenes):
         out = model(batch)
         assert set(out) == {"L_z", "loss"}
         if not any(flags):
-            assert float(out["L_z"]) == 0.0
+            assert float(out["L_z"].detach()) == 0.0
             continue
         k = flags.index(1.0)
         with torch.no_grad():
@@ -290,7 +290,7 @@ def test_still_loss_term_is_validated_and_reaches_only_the_flow_net(scenes):
 
         want = sum(w * 0.5 * float(f[k].square().sum(0).mean() + g[k].square().sum(0).mean())
                    for w, f, g in zip(sequence_weights(len(fw_l), gamma), fw_l, bw_l))
-        assert float(out["L_z"]) == pytest.approx(want, rel=1e-4) and want > 0
+        assert float(out["L_z"].detach()) == pytest.approx(want, rel=1e-4) and want > 0
     model.zero_grad()
     out["loss"].backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.flow.parameters())
