@@ -17,6 +17,8 @@
 #   configs/fast/stage1_still.toml  stage1_flat.toml plus L_z, the squared flow of the still pairs
 #                                   (loss.lambda_z): runs/fast_still, 1,000 steps,
 #                                   INIT=runs/fast_flat_avg.ckpt
+#   configs/fast/stage1_still_z10.toml  the same with lambda_z = 10: runs/fast_z10, 500 steps,
+#                                   INIT=runs/fast_still_avg.ckpt (measured, not kept)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 [ $# -ge 2 ] || { echo "usage: $0 CONFIG RUN [STEPS]" >&2; exit 2; }
