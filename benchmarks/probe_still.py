@@ -40,13 +40,13 @@ def main() -> None:
         net = load_nets(c, require=("flow",))["flow"].eval()
         for H, W in sizes:
             means, maxes, inner = [], [], []
+            blank = [np.zeros((H, W, 3), np.float32)] * 3  # make_still reads only the frames' size
+            m = a.margin
             for seed in SEEDS:
-                blank = [np.zeros((H, W, 3), np.float32)] * 3
                 im1, im2, _ = make_still(blank, np.random.default_rng(seed), 1.0)
                 t = [torch.from_numpy(np.ascontiguousarray(im.transpose(2, 0, 1), dtype=np.float32))[None] for im in (im1, im2)]
                 with torch.inference_mode():
                     mag = net(*t)[0].norm(dim=0).numpy()
-                m = a.margin
                 means.append(mag.mean())
                 maxes.append(mag.max())
                 inner.append(mag[m:H - m, m:W - m].max())

@@ -295,6 +295,11 @@ def test_still_loss_term_is_validated_and_reaches_only_the_flow_net(scenes):
     out["loss"].backward()
     assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in model.flow.parameters())
     assert all(p.grad is None or float(p.grad.abs().sum()) == 0 for p in model.depth.parameters())
+    # validation builds its batches by sample_tensors too: they carry the flag (0), so L_z is 0 there
+    from effiscene.train.validate import validate
+
+    res = validate(model, open_dataset(scenes), [0], cfg.data.size)
+    assert res["loss"]["L_z"] == 0.0 and res["n"] == 1
 
 
 def test_teacher_occluded_weight_is_validated():

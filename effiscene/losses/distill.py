@@ -55,6 +55,12 @@ DISTILL_EPS = 0.01
 DISTILL_Q = 0.4
 
 
+def _check_sequences(flows_fw: Sequence[torch.Tensor], flows_bw: Sequence[torch.Tensor]) -> None:
+    """Raise ``ValueError`` unless the forward and backward sequences are equally long and not empty."""
+    if len(flows_fw) != len(flows_bw) or not flows_fw:
+        raise ValueError(f"need equally many forward and backward flows, got {len(flows_fw)} and {len(flows_bw)}")
+
+
 def teacher_masks(t_fw: torch.Tensor, t_bw: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``(mask_t, mask_t1)`` ``(B, 1, H, W)`` 0/1: where the teacher's forward / backward flow passes its own check."""
     return fb_consistency(t_fw, t_bw), fb_consistency(t_bw, t_fw)
@@ -76,8 +82,7 @@ def distillation_loss(
     """
     if not 0.0 <= occluded_weight <= 1.0:
         raise ValueError(f"occluded_weight must lie in [0, 1], got {occluded_weight}")
-    if len(flows_fw) != len(flows_bw) or not flows_fw:
-        raise ValueError(f"need equally many forward and backward flows, got {len(flows_fw)} and {len(flows_bw)}")
+    _check_sequences(flows_fw, flows_bw)
     if t_fw.shape != flows_fw[-1].shape or t_bw.shape != t_fw.shape:
         raise ValueError(f"teacher flows {tuple(t_fw.shape)} / {tuple(t_bw.shape)} do not match the student's {tuple(flows_fw[-1].shape)}")
     t_fw, t_bw = t_fw.detach(), t_bw.detach()
@@ -101,8 +106,7 @@ def still_loss(
     ``still``: ``(B,)``, 1 for a still pair and 0 otherwise (the batch key ``"still"``).
     Returns a scalar: 0, with a gradient, when the batch holds no still pair.
     """
-    if len(flows_fw) != len(flows_bw) or not flows_fw:
-        raise ValueError(f"need equally many forward and backward flows, got {len(flows_fw)} and {len(flows_bw)}")
+    _check_sequences(flows_fw, flows_bw)
     b = flows_fw[-1].shape[0]
     if still.shape != (b,):
         raise ValueError(f"still must be (B,) = ({b},), got {tuple(still.shape)}")

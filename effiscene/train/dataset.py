@@ -169,8 +169,13 @@ def make_still(imgs: list[np.ndarray], rng: np.random.Generator, textureless: fl
     return [np.clip(im + rng.normal(0.0, sigma, im.shape).astype(np.float32), 0.0, 1.0) for im in base]
 
 
-def sample_tensors(imgs: list[np.ndarray], K: np.ndarray, baseline: float, index: int) -> dict[str, torch.Tensor]:
-    """Batch-less tensors of one prepared sample (see the module docstring for keys)."""
+def sample_tensors(imgs: list[np.ndarray], K: np.ndarray, baseline: float, index: int,
+                   still: bool = False) -> dict[str, torch.Tensor]:
+    """Batch-less tensors of one prepared sample (see the module docstring for keys).
+
+    ``still``: the sample is a still pair (:func:`make_still`); every batch carries the
+    flag, so that L_z finds it in validation as in training.
+    """
     t = [torch.from_numpy(np.ascontiguousarray(im.transpose(2, 0, 1), dtype=np.float32)) for im in imgs]
     return {
         "img1": t[0],
@@ -179,6 +184,7 @@ def sample_tensors(imgs: list[np.ndarray], K: np.ndarray, baseline: float, index
         "K": torch.from_numpy(K.astype(np.float32)),
         "baseline": torch.tensor(float(baseline), dtype=torch.float32),
         "index": torch.tensor(int(index), dtype=torch.int64),
+        "still": torch.tensor(float(still)),
     }
 
 
@@ -225,8 +231,7 @@ class PairDataset(Dataset):
         still = aug is not None and self.cfg.still_pairs > 0 and rng.uniform() < self.cfg.still_pairs
         if still:
             imgs = make_still(imgs, rng, self.cfg.still_textureless)
-        out = sample_tensors(imgs, K, sample.baseline, self.indices[i])
-        out["still"] = torch.tensor(float(still))
+        out = sample_tensors(imgs, K, sample.baseline, self.indices[i], still=still)
         if self.teacher is not None and aug is not None:
             other = tuple(aug["resize"]) != self.teacher.canvas
             if other and getattr(self.cfg, "teacher_size", None) is None:
