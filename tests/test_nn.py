@@ -30,6 +30,7 @@ from effiscene.nn.common import (
     linear_sample_x,
     local_correlation,
 )
+from effiscene.nn.flow_fast import FastFlowCNN, FastFlowConfig
 from effiscene.nn.flow_raft import CorrBlock
 
 torch.manual_seed(0)
@@ -85,6 +86,21 @@ def test_bilinear_sample_matches_grid_sample_align_corners():
     # exact at an integer position, on an asymmetric image: pins the x/y order
     out = bilinear_sample(img[:1], torch.full((1, 1, 1, 1), 9.0), torch.full((1, 1, 1, 1), 2.0))
     torch.testing.assert_close(out[0, :, 0, 0], img[0, :, 2, 9])
+
+
+def test_bilinear_sample_border_matches_grid_sample_border():
+    """border=True: positions clamped to the image, grid_sample's padding_mode="border"."""
+    torch.manual_seed(4)
+    img = torch.randn(2, 3, 7, 11)
+    x = torch.rand(2, 1, 5, 6) * 18 - 4  # many samples outside, on both sides
+    y = torch.rand(2, 1, 5, 6) * 14 - 4
+    grid = torch.stack([2 * x[:, 0] / 10 - 1, 2 * y[:, 0] / 6 - 1], -1)
+    ref = F.grid_sample(img, grid, align_corners=True, padding_mode="border")
+    torch.testing.assert_close(bilinear_sample(img, x, y, border=True), ref, atol=1e-5, rtol=0)
+    assert not torch.allclose(bilinear_sample(img, x, y), ref, atol=1e-3)  # the zeros default differs
+    # exactly on the last column and row (x0 + 1 is outside there, with weight 0)
+    out = bilinear_sample(img[:1], torch.full((1, 1, 1, 1), 10.0), torch.full((1, 1, 1, 1), 6.0), border=True)
+    torch.testing.assert_close(out[0, :, 0, 0], img[0, :, 6, 10])
 
 
 def test_linear_sample_x_is_1d_interpolation():
@@ -393,6 +409,55 @@ def test_local_correlation_band_equals_stacked_views():
         torch.testing.assert_close(
             local_correlation_band(f1, f2, r, channels_last=True), ref.permute(0, 2, 3, 1), atol=1e-5, rtol=0
         )
+
+
+def test_local_correlation_band_replicate_is_the_edge_padded_volume():
+    """replicate=True: each candidate outside the image scores as the nearest one inside."""
+    from effiscene.nn.common import local_correlation_band
+
+    torch.manual_seed(2)
+    for r, (h, w) in ((1, (5, 7)), (2, (6, 9)), (3, (4, 5))):
+        f1, f2 = torch.randn(1, 4, h, w), torch.randn(1, 4, h, w)
+        f2p = F.pad(f2, (r, r, r, r), mode="replicate")
+        ref = torch.stack([
+            (f1 * f2p[:, :, dy : dy + h, dx : dx + w]).mean(dim=1)
+            for dy in range(2 * r + 1) for dx in range(2 * r + 1)
+        ], dim=1)
+        torch.testing.assert_close(local_correlation_band(f1, f2, r, replicate=True), ref, atol=1e-5, rtol=0)
+        assert not torch.allclose(local_correlation_band(f1, f2, r), ref, atol=1e-3)
+
+
+@pytest.mark.parametrize("hw", [(64, 96), (48, 160)])
+def test_fast_flow_replicate_pad_gives_one_vector_on_a_uniform_pair(hw):
+    """pad="replicate": a flat pair yields the same flow at every pixel (what L_z can then make zero);
+    the same weights with zero padding do not (the border shows through), nor does a textured pair."""
+    from dataclasses import replace
+
+    torch.manual_seed(5)
+    cfg = FastFlowConfig.small(match_prior=0.3, iters=3, pad="replicate")
+    net = FastFlowCNN(cfg).eval()
+    with torch.no_grad():  # a refiner that moves the flow visibly (its head starts at 0.1 scale)
+        net.update.flow_head.weight.mul_(30.0)
+        net.update.flow_head.bias.normal_()
+    zeros = FastFlowCNN(replace(cfg, pad="zeros")).eval()
+    zeros.load_state_dict(net.state_dict())  # the same weights: the padding is not a parameter
+    flat = torch.full((1, 3, *hw), 0.4)
+    with torch.no_grad():
+        rep = net(flat, flat.clone())
+        zer = zeros(flat, flat.clone())
+        tex = net(*_pair_textured(hw))
+    spread = lambda f: float((f - f.mean(dim=(2, 3), keepdim=True)).abs().max())
+    assert spread(rep) < 1e-4 and spread(zer) > 1e-2 and spread(tex) > 1e-2
+    assert [m.padding_mode for m in net.modules() if isinstance(m, torch.nn.Conv2d) and max(m.padding) > 0] \
+        == ["replicate"] * sum(1 for m in zeros.modules() if isinstance(m, torch.nn.Conv2d) and max(m.padding) > 0)
+    with pytest.raises(ValueError, match="pad"):
+        FastFlowCNN(FastFlowConfig.small(pad="reflect"))
+
+
+def _pair_textured(hw):
+    g = torch.Generator().manual_seed(8)
+    a = torch.rand(1, 3, *hw, generator=g)
+    return a, torch.roll(a, shifts=(1, 2), dims=(2, 3))
 
 
 @pytest.mark.parametrize("mode", ["local", "global"])

@@ -214,14 +214,15 @@ def coords_grid(x: Tensor) -> Tensor:
 # --------------------------------------------------------------------------- sampling
 
 
-def bilinear_sample(img: Tensor, x: Tensor, y: Tensor) -> Tensor:
+def bilinear_sample(img: Tensor, x: Tensor, y: Tensor, border: bool = False) -> Tensor:
     """Sample ``img (B, C, H, W)`` at pixel positions ``x, y (B, 1, H', W')``.
 
     Bilinear, zeros outside (``grid_sample(..., align_corners=True,
     padding_mode="zeros")`` with ``2·x/(W−1) − 1``), implemented as one
     ``gather`` of the four corners on the flattened image — exact to float
     rounding and much faster than onnxruntime's ``GridSample``.
-    Returns ``(B, C, H', W')``.
+    ``border=True``: positions are first clamped to the image (``padding_mode="border"``:
+    the edge pixel outside). Returns ``(B, C, H', W')``.
     """
     if img.dim() != 4 or x.dim() != 4 or x.shape[1] != 1 or x.shape != y.shape or x.shape[0] != img.shape[0]:
         raise ValueError(
@@ -231,6 +232,9 @@ def bilinear_sample(img: Tensor, x: Tensor, y: Tensor) -> Tensor:
     b, c = img.shape[0], img.shape[1]
     hf = coords_y(img).amax(dim=-2, keepdim=True) + 1.0  # (1,1,1,1) = H
     wf = coords_x(img).amax(dim=-1, keepdim=True) + 1.0  # (1,1,1,1) = W
+    if border:
+        x = torch.minimum(torch.clamp(x, min=0.0), wf - 1.0)
+        y = torch.minimum(torch.clamp(y, min=0.0), hf - 1.0)
     x0 = torch.floor(x)
     y0 = torch.floor(y)
     fx = x - x0
@@ -322,7 +326,9 @@ def local_correlation(f1: Tensor, f2: Tensor, radius: int) -> Tensor:
     return torch.cat(out, dim=1)
 
 
-def local_correlation_band(f1: Tensor, f2: Tensor, radius: int, channels_last: bool = False) -> Tensor:
+def local_correlation_band(
+    f1: Tensor, f2: Tensor, radius: int, channels_last: bool = False, replicate: bool = False
+) -> Tensor:
     """:func:`local_correlation` (same numbers up to float rounding) by one MatMul per row offset.
 
     ``f1, f2 (B, C, H, W)`` → ``(B, (2r+1)², H, W)`` (``channels_last``:
@@ -338,7 +344,9 @@ def local_correlation_band(f1: Tensor, f2: Tensor, radius: int, channels_last: b
     no gather and no copy of a ``W × W`` product. It multiplies about W/(2r+1)
     times more pairs than stacked shifted views, yet runs faster in onnxruntime,
     where the stacked views' broadcast Mul and ReduceSum over a non-innermost
-    axis are slow (figures in docs/HISTORY.md).
+    axis are slow (figures in docs/HISTORY.md). ``replicate=True`` pads ``f2`` with
+    its edge values instead of zeros (a candidate outside the image scores as the
+    nearest one inside), so that a uniform ``f2`` gives the same scores everywhere.
     """
     if f1.dim() != 4 or f1.shape != f2.shape:
         raise ValueError(f"local_correlation_band: expected two equal (B, C, H, W), got {tuple(f1.shape)}, {tuple(f2.shape)}")
@@ -347,7 +355,7 @@ def local_correlation_band(f1: Tensor, f2: Tensor, radius: int, channels_last: b
     k = 2 * r + 1
     L = W + 2 * r
     a = F.pad(f1.permute(0, 2, 3, 1) * (1.0 / C), (0, 0, 0, k))  # (B, H, L + 1, C), zero rows after W
-    fp = F.pad(f2, (r, r, r, r)).permute(0, 2, 1, 3)  # (B, H + 2r, C, L)
+    fp = F.pad(f2, (r, r, r, r), mode="replicate" if replicate else "constant").permute(0, 2, 1, 3)  # (B, H + 2r, C, L)
     out = []
     for dy in range(k):
         A = torch.matmul(a, fp[:, dy : dy + H])  # (B, H, L + 1, L)

@@ -43,12 +43,18 @@ and static int8):
   ``refine_blocks`` :class:`SepBlock` s, the new state ``h = relu(conv(x))``
   (the state is carried as channels) and ``Δflow = conv(h)``. The context
   term ``c_ctx`` is constant over the iterations and computed once.
+- **Beyond the border** (``pad``): zeros (the first rounds') or the edge values for
+  every convolution, both correlations and the warp (``"replicate"``). With zeros a
+  flat frame's features differ within a receptive field of the border, and the match
+  and the refinements read the difference as motion (up to 2 px in the corners of a
+  uniform pair after L_z); with the edge values a uniform pair gives one flow vector
+  at every pixel. It costs a Pad (mode edge) per padded convolution in the graph.
 - **Upsampling ×8**: bilinear (default) or RAFT's convex combination with a
   mask predicted from the last state (``upsample="convex"``; the same
   :class:`~effiscene.nn.flow_raft.ConvexUpsampler`, initialised to bilinear).
 
 Operators of the exported graph: Conv, Relu, Add, Mul, Concat, MatMul,
-Softmax, Resize, Pad / Slice / Reshape / small Transposes (the band
+Softmax, Resize, Pad (edge too, with ``pad="replicate"``) / Slice / Reshape / small Transposes (the band
 correlations) and the warp's GatherElements with its Floor / Cast index
 arithmetic. No GridSample, no GRU gates, no elementwise op on a big tensor whose
 last dimension is 1. Static QDQ int8 covers every convolution (encoder,
@@ -81,7 +87,7 @@ from .common import (
 )
 from .flow_raft import MASK_SCALE, BilinearUpsampler, ConvexUpsampler, bilinear_mask_logits
 
-__all__ = ["FastFlowConfig", "PRESETS", "SepBlock", "FastEncoder", "Matcher", "Refiner", "FastFlowCNN", "widen_state_dict"]
+__all__ = ["FastFlowConfig", "PRESETS", "PADS", "SepBlock", "FastEncoder", "Matcher", "Refiner", "FastFlowCNN", "widen_state_dict"]
 
 
 @dataclass(frozen=True)
@@ -102,7 +108,11 @@ class FastFlowConfig:
     context channels; ``refine_dim`` / ``refine_blocks``: the refinement's
     width and :class:`SepBlock` count; ``upsample``: ``"bilinear"`` or
     ``"convex"``; ``mask_dim``: hidden width of the convex mask head;
-    ``iters``: refinements at 1/8 run by ``forward``.
+    ``iters``: refinements at 1/8 run by ``forward``; ``pad``: what every
+    convolution, correlation and warp sees beyond the image border, ``"zeros"``
+    (the first rounds') or ``"replicate"`` (the edge values; the warp clamps to the
+    image): with it a uniform pair gives the same flow at every pixel, so a net
+    trained to answer zero on flat frames answers it in the corners too.
     """
 
     # encoder
@@ -125,6 +135,7 @@ class FastFlowConfig:
     upsample: str = "bilinear"
     mask_dim: int = 64
     iters: int = 3
+    pad: str = "zeros"
     preset: str = field(default="small", compare=False)
 
     def to_dict(self) -> dict:
@@ -163,6 +174,9 @@ _FULL = dict(
     enc_channels=(24, 48, 96, 128), enc_blocks=(2, 2), feat_dim=64, match_dim=128, hidden_dim=96, context_dim=96,
     refine_dim=128, refine_blocks=3, upsample="convex", iters=4, preset="full",
 )
+
+#: The values of :attr:`FastFlowConfig.pad`.
+PADS = ("zeros", "replicate")
 
 PRESETS = {"small": FastFlowConfig.small, "wide": FastFlowConfig.wide, "full": FastFlowConfig.full}
 
@@ -229,6 +243,9 @@ class Matcher(nn.Module):
     probabilities. ``"global"``: all pairs by one MatMul (queries as rows), expectation of the
     target grid by a second MatMul, minus the query's own position.
 
+    ``replicate``: candidates outside the image score as the edge's (see
+    :attr:`FastFlowConfig.pad`), not 0.
+
     ``prior`` λ > 0 (local only) subtracts λ·|d|² from the logit of candidate d:
     a zero-motion prior. With a dot-product correlation a uniform region does not
     score its own position highest (the candidate with the larger feature norm
@@ -238,8 +255,9 @@ class Matcher(nn.Module):
     match little where it is peaked (figures: docs/HISTORY.md).
     """
 
-    def __init__(self, mode: str = "local", radius: int = 4, prior: float = 0.0) -> None:
+    def __init__(self, mode: str = "local", radius: int = 4, prior: float = 0.0, replicate: bool = False) -> None:
         super().__init__()
+        self.replicate = bool(replicate)
         if mode not in ("local", "global"):
             raise ValueError(f"unknown match {mode!r}; expected 'local' or 'global'")
         if not prior >= 0.0 or (prior > 0.0 and mode != "local"):
@@ -258,7 +276,9 @@ class Matcher(nn.Module):
         if self.mode == "local":
             # the band correlation averages over channels: ×√C makes it f1·f2/√C. Softmax and
             # expectation in its own (B, h, w, K²) layout: over the innermost axis, no transpose
-            corr = local_correlation_band(f1 * float(c) ** 0.5, f2, self.radius, channels_last=True)
+            corr = local_correlation_band(
+                f1 * float(c) ** 0.5, f2, self.radius, channels_last=True, replicate=self.replicate
+            )
             if self.prior > 0.0:
                 corr = corr + self.prior_bias
             disp = torch.matmul(torch.softmax(corr, dim=-1), self.offsets)  # (B, h, w, 2)
@@ -325,11 +345,14 @@ class FastFlowCNN(FlowNetBase):
     def __init__(self, config: FastFlowConfig | None = None) -> None:
         super().__init__()
         cfg = config or FastFlowConfig.small()
+        if cfg.pad not in PADS:
+            raise ValueError(f"unknown pad {cfg.pad!r}; expected one of {', '.join(PADS)}")
         self.config = cfg
         self.iters = int(cfg.iters)
         self.encoder = FastEncoder(cfg)
         self.context_head = conv(self.encoder.trunk_dim, cfg.hidden_dim + cfg.context_dim, 1)
-        self.matcher = Matcher(cfg.match, cfg.match_radius, cfg.match_prior)
+        self.replicate = cfg.pad == "replicate"
+        self.matcher = Matcher(cfg.match, cfg.match_radius, cfg.match_prior, replicate=self.replicate)
         if cfg.upsample == "bilinear":
             self.upsampler: nn.Module = BilinearUpsampler()
         elif cfg.upsample == "convex":
@@ -339,6 +362,10 @@ class FastFlowCNN(FlowNetBase):
         self.corr_radius = int(cfg.corr_radius)
         self.update = Refiner(cfg, (2 * self.corr_radius + 1) ** 2, with_mask=self.upsampler.needs_mask)
         self.hidden_dim = cfg.hidden_dim
+        if self.replicate:  # the weights are the same either way: a zeros-padded net fine-tunes into this one
+            for m in self.modules():
+                if isinstance(m, nn.Conv2d) and any(p > 0 for p in m.padding):
+                    m.padding_mode = "replicate"
 
     def _prepare(self, image1: Tensor, image2: Tensor):
         check_pair("FastFlowCNN", image1, image2)
@@ -357,8 +384,8 @@ class FastFlowCNN(FlowNetBase):
 
     def _step(self, f1: Tensor, f2: Tensor, c_ctx: Tensor, flow: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
         gx, gy = coords_x(f1), coords_y(f1)
-        warped = bilinear_sample(f2, gx + flow[:, :1], gy + flow[:, 1:])
-        corr = local_correlation_band(f1, warped, self.corr_radius)
+        warped = bilinear_sample(f2, gx + flow[:, :1], gy + flow[:, 1:], border=self.replicate)
+        corr = local_correlation_band(f1, warped, self.corr_radius, replicate=self.replicate)
         h, delta = self.update(h, c_ctx, corr, flow)
         return flow + delta, h
 

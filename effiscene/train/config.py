@@ -105,6 +105,11 @@ class ModelConfig:
         None, "flow", "zero-motion prior of the fast FlowCNN's 1/16 match: lambda |d|^2 off each logit (preset 0)",
         arg="match_prior", minimum=0, only=("flow_kind", "fast"),
     )
+    flow_pad: str | None = _knob(
+        None, "flow", "what the fast FlowCNN's convolutions, correlations and warp see beyond the border "
+        "(preset: zeros; replicate: the edge values)", arg="pad", choices=("zeros", "replicate"),
+        only=("flow_kind", "fast"),
+    )
     flow_upsample: str | None = _knob(
         None, "flow", "x8 upsampling (RAFT small, fast small: bilinear; full presets: convex)", arg="upsample",
         choices=("bilinear", "convex"), only=("flow_kind", ("raft", "fast")),
