@@ -30,7 +30,7 @@ from effiscene.nn.common import (
     linear_sample_x,
     local_correlation,
 )
-from effiscene.nn.flow_fast import FastFlowCNN, FastFlowConfig
+from effiscene.nn.flow_fast import FastFlowCNN, FastFlowConfig, SepBlock
 from effiscene.nn.flow_raft import CorrBlock
 
 torch.manual_seed(0)
@@ -448,10 +448,33 @@ def test_fast_flow_replicate_pad_gives_one_vector_on_a_uniform_pair(hw):
         tex = net(*_pair_textured(hw))
     spread = lambda f: float((f - f.mean(dim=(2, 3), keepdim=True)).abs().max())
     assert spread(rep) < 1e-4 and spread(zer) > 1e-2 and spread(tex) > 1e-2
-    assert [m.padding_mode for m in net.modules() if isinstance(m, torch.nn.Conv2d) and max(m.padding) > 0] \
-        == ["replicate"] * sum(1 for m in zeros.modules() if isinstance(m, torch.nn.Conv2d) and max(m.padding) > 0)
+    padded = [m.padding_mode for m in net.modules() if isinstance(m, torch.nn.Conv2d) and max(m.padding) > 0]
+    assert padded and set(padded) == {"replicate"}  # the stem's and the strided convolutions
+    blocks = [(m, z) for m, z in zip(net.modules(), zeros.modules(), strict=True) if isinstance(m, SepBlock)]
+    assert blocks and all(m.edge_pad == 3 and z.edge_pad == 0 for m, z in blocks)
     with pytest.raises(ValueError, match="pad"):
         FastFlowCNN(FastFlowConfig.small(pad="reflect"))
+
+
+def test_sep_block_edge_pad_equals_edge_padding_each_depthwise_conv():
+    """pad_edges(): one Pad of both axes before the 1×k and k×1 convolutions gives what
+    edge-padding each of them does (the rows the first adds are copies of its border rows)."""
+    import copy
+
+    torch.manual_seed(6)
+    block = SepBlock(8, 5, norm="batch").eval()
+    with torch.no_grad():
+        block.pw[1].running_mean.normal_()
+    each = copy.deepcopy(block)
+    for m in each.dw:
+        m.padding_mode = "replicate"
+    once = copy.deepcopy(block)
+    once.pad_edges()
+    x = torch.randn(2, 8, 7, 12)
+    with torch.no_grad():
+        ref, out, zero = each(x), once(x), block(x)
+    torch.testing.assert_close(out, ref, atol=1e-5, rtol=0)
+    assert out.shape == x.shape and not torch.allclose(zero, ref, atol=1e-3)
 
 
 def _pair_textured(hw):

@@ -71,6 +71,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .common import (
@@ -197,9 +198,20 @@ class SepBlock(nn.Module):
         )
         self.pw = conv(c, c, 1, act=None, norm=norm)
         self.act = nn.ReLU(inplace=True)
+        self.edge_pad = 0
+
+    def pad_edges(self) -> None:
+        """Edge values beyond the border instead of zeros, by one Pad of both axes before the
+        two depthwise convolutions (which then pad nothing): the rows the first adds are copies
+        of its border rows, so this equals edge-padding each in turn, with one copy fewer."""
+        self.edge_pad = self.dw[0].padding[1]
+        self.dw[0].padding = (0, 0)
+        self.dw[1].padding = (0, 0)
 
     def forward(self, x: Tensor) -> Tensor:
-        return self.act(x + self.pw(self.dw(x)))
+        p = self.edge_pad
+        y = self.dw(F.pad(x, (p, p, p, p), mode="replicate") if p else x)
+        return self.act(x + self.pw(y))
 
 
 class FastEncoder(nn.Module):
@@ -363,6 +375,9 @@ class FastFlowCNN(FlowNetBase):
         self.update = Refiner(cfg, (2 * self.corr_radius + 1) ** 2, with_mask=self.upsampler.needs_mask)
         self.hidden_dim = cfg.hidden_dim
         if self.replicate:  # the weights are the same either way: a zeros-padded net fine-tunes into this one
+            for m in self.modules():
+                if isinstance(m, SepBlock):
+                    m.pad_edges()
             for m in self.modules():
                 if isinstance(m, nn.Conv2d) and any(p > 0 for p in m.padding):
                     m.padding_mode = "replicate"
