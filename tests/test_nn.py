@@ -88,21 +88,6 @@ def test_bilinear_sample_matches_grid_sample_align_corners():
     torch.testing.assert_close(out[0, :, 0, 0], img[0, :, 2, 9])
 
 
-def test_bilinear_sample_border_matches_grid_sample_border():
-    """border=True: positions clamped to the image, grid_sample's padding_mode="border"."""
-    torch.manual_seed(4)
-    img = torch.randn(2, 3, 7, 11)
-    x = torch.rand(2, 1, 5, 6) * 18 - 4  # many samples outside, on both sides
-    y = torch.rand(2, 1, 5, 6) * 14 - 4
-    grid = torch.stack([2 * x[:, 0] / 10 - 1, 2 * y[:, 0] / 6 - 1], -1)
-    ref = F.grid_sample(img, grid, align_corners=True, padding_mode="border")
-    torch.testing.assert_close(bilinear_sample(img, x, y, border=True), ref, atol=1e-5, rtol=0)
-    assert not torch.allclose(bilinear_sample(img, x, y), ref, atol=1e-3)  # the zeros default differs
-    # exactly on the last column and row (x0 + 1 is outside there, with weight 0)
-    out = bilinear_sample(img[:1], torch.full((1, 1, 1, 1), 10.0), torch.full((1, 1, 1, 1), 6.0), border=True)
-    torch.testing.assert_close(out[0, :, 0, 0], img[0, :, 6, 10])
-
-
 def test_linear_sample_x_is_1d_interpolation():
     img = torch.randn(1, 2, 4, 9)
     x = torch.full((1, 1, 4, 9), 2.25)
@@ -411,34 +396,44 @@ def test_local_correlation_band_equals_stacked_views():
         )
 
 
-def test_local_correlation_band_replicate_is_the_edge_padded_volume():
-    """replicate=True: each candidate outside the image scores as the nearest one inside."""
+def test_local_correlation_band_outside_mean_scores_no_evidence():
+    """outside="mean": a candidate outside the image scores the mean of the pixel's inside ones
+    (by hand, pixel by pixel), the inside scores are unchanged, and a uniform pair scores the
+    same everywhere, corners included (with zeros it does not)."""
     from effiscene.nn.common import local_correlation_band
 
     torch.manual_seed(2)
     for r, (h, w) in ((1, (5, 7)), (2, (6, 9)), (3, (4, 5))):
+        k = 2 * r + 1
         f1, f2 = torch.randn(1, 4, h, w), torch.randn(1, 4, h, w)
-        f2p = F.pad(f2, (r, r, r, r), mode="replicate")
-        ref = torch.stack([
-            (f1 * f2p[:, :, dy : dy + h, dx : dx + w]).mean(dim=1)
-            for dy in range(2 * r + 1) for dx in range(2 * r + 1)
-        ], dim=1)
-        torch.testing.assert_close(local_correlation_band(f1, f2, r, replicate=True), ref, atol=1e-5, rtol=0)
-        assert not torch.allclose(local_correlation_band(f1, f2, r), ref, atol=1e-3)
+        zeros = local_correlation_band(f1, f2, r, channels_last=True)
+        out = local_correlation_band(f1, f2, r, channels_last=True, outside="mean")
+        ref = zeros.clone()
+        for y in range(h):
+            for x in range(w):
+                inside = [(dy + r) * k + dx + r for dy in range(-r, r + 1) for dx in range(-r, r + 1)
+                          if 0 <= y + dy < h and 0 <= x + dx < w]
+                outside = [j for j in range(k * k) if j not in inside]
+                ref[0, y, x, outside] = zeros[0, y, x, inside].mean()
+        torch.testing.assert_close(out, ref, atol=1e-5, rtol=0)
+        torch.testing.assert_close(local_correlation_band(f1, f2, r, outside="mean"), ref.permute(0, 3, 1, 2))
+        flat = torch.full((1, 4, h, w), 0.7)
+        assert float(local_correlation_band(flat, flat, r, outside="mean").std()) < 1e-6
+        assert float(local_correlation_band(flat, flat, r).std()) > 0.1
+    with pytest.raises(ValueError, match="outside"):
+        local_correlation_band(f1, f2, 1, outside="edge")
 
 
 @pytest.mark.parametrize("hw", [(64, 96), (48, 160)])
-def test_fast_flow_replicate_pad_gives_one_vector_on_a_uniform_pair(hw):
-    """pad="replicate": a flat pair yields the same flow at every pixel (what L_z can then make zero);
+def test_fast_flow_edge_pad_gives_one_vector_on_a_uniform_pair(hw):
+    """pad="edge": a flat pair yields the same flow at every pixel (what L_z can then make zero);
     the same weights with zero padding do not (the border shows through), nor does a textured pair."""
     from dataclasses import replace
 
     torch.manual_seed(5)
-    cfg = FastFlowConfig.small(match_prior=0.3, iters=3, pad="replicate")
-    net = FastFlowCNN(cfg).eval()
-    with torch.no_grad():  # a refiner that moves the flow visibly (its head starts at 0.1 scale)
-        net.update.flow_head.weight.mul_(30.0)
-        net.update.flow_head.bias.normal_()
+    cfg = FastFlowConfig.small(match_prior=0.3, iters=3, pad="edge")
+    net = FastFlowCNN(cfg).eval()  # untrained: a uniform flow of about 0.2 px on the flat pair
+    # (the warp reads zeros outside, so a uniform flow of pixels would show at the border: by design)
     zeros = FastFlowCNN(replace(cfg, pad="zeros")).eval()
     zeros.load_state_dict(net.state_dict())  # the same weights: the padding is not a parameter
     flat = torch.full((1, 3, *hw), 0.4)
@@ -447,7 +442,7 @@ def test_fast_flow_replicate_pad_gives_one_vector_on_a_uniform_pair(hw):
         zer = zeros(flat, flat.clone())
         tex = net(*_pair_textured(hw))
     spread = lambda f: float((f - f.mean(dim=(2, 3), keepdim=True)).abs().max())
-    assert spread(rep) < 1e-4 and spread(zer) > 1e-2 and spread(tex) > 1e-2
+    assert spread(rep) < 1e-4 and spread(zer) > 1e-2 and spread(tex) > 1e-3
     padded = [m.padding_mode for m in net.modules() if isinstance(m, torch.nn.Conv2d) and max(m.padding) > 0]
     assert padded and set(padded) == {"replicate"}  # the stem's and the strided convolutions
     blocks = [(m, z) for m, z in zip(net.modules(), zeros.modules(), strict=True) if isinstance(m, SepBlock)]

@@ -88,10 +88,10 @@ def _pair(b, hw, seed):
         lambda: build_flow_net("pwc", "small", pyramid=(8, 16, 16, 24, 24, 32), estimator=(32, 16), context=(16, 16), context_dilations=(1, 4)),
         lambda: build_flow_net("fast", "small"),
         lambda: build_flow_net("fast", "small", match_prior=0.3),
-        lambda: build_flow_net("fast", "small", match_prior=0.3, pad="replicate"),
+        lambda: build_flow_net("fast", "small", match_prior=0.3, pad="edge"),
         _fast_global_convex,
     ],
-    ids=["raft_small_12iters", "pwc_small", "fast_small", "fast_small_match_prior", "fast_small_replicate",
+    ids=["raft_small_12iters", "pwc_small", "fast_small", "fast_small_match_prior", "fast_small_edge",
          "fast_global_convex"],
 )
 def test_flow_onnx_parity_at_second_size(make, tmp_path):

@@ -137,15 +137,15 @@ def test_model_config_declarations_give_build_args_merge_keys_and_checks():
     fast = ModelConfig(flow_kind="fast", flow_iters=2, flow_upsample="convex", flow_mask_dim=16)
     assert fast.builder_args("flow") == ({"kind": "fast", "preset": "small"}, {"iters": 2, "upsample": "convex", "mask_dim": 16})
     assert ModelConfig(depth_pyramid=[8, 16]).builder_args("depth")[1] == {"pyramid": (8, 16)}
-    assert ModelConfig(flow_kind="fast", flow_pad="replicate").builder_args("flow")[1] == {"pad": "replicate"}
+    assert ModelConfig(flow_kind="fast", flow_pad="edge").builder_args("flow")[1] == {"pad": "edge"}
     for bad, match in (
         (dict(depth_max_disp=16), "depth_max_disp.*depth_kind = 'pwc'"),
         (dict(depth_kind="volume", depth_corr="cosine"), "depth_corr"),
         (dict(flow_kind="pwc", flow_mask_dim=8), "flow_mask_dim"),
         (dict(flow_kind="pwc", flow_upsample="convex"), "flow_kind = 'raft' or 'fast'"),
         (dict(flow_kind="gru"), "flow_kind: must be one of raft, pwc, fast"),
-        (dict(flow_kind="fast", flow_pad="reflect"), "flow_pad: must be one of zeros, replicate"),
-        (dict(flow_pad="replicate"), "flow_pad.*flow_kind = 'fast'"),
+        (dict(flow_kind="fast", flow_pad="reflect"), "flow_pad: must be one of zeros, edge"),
+        (dict(flow_pad="edge"), "flow_pad.*flow_kind = 'fast'"),
         (dict(pose="dnn"), "model.pose: must be one of pnp, posenet"),
         (dict(flow_iters=0), "flow_iters: must be a number >= 1"),
         (dict(rfm_evidence_tau=-0.1), "rfm_evidence_tau"),

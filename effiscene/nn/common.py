@@ -214,15 +214,14 @@ def coords_grid(x: Tensor) -> Tensor:
 # --------------------------------------------------------------------------- sampling
 
 
-def bilinear_sample(img: Tensor, x: Tensor, y: Tensor, border: bool = False) -> Tensor:
+def bilinear_sample(img: Tensor, x: Tensor, y: Tensor) -> Tensor:
     """Sample ``img (B, C, H, W)`` at pixel positions ``x, y (B, 1, H', W')``.
 
     Bilinear, zeros outside (``grid_sample(..., align_corners=True,
     padding_mode="zeros")`` with ``2·x/(W−1) − 1``), implemented as one
     ``gather`` of the four corners on the flattened image — exact to float
     rounding and much faster than onnxruntime's ``GridSample``.
-    ``border=True``: positions are first clamped to the image (``padding_mode="border"``:
-    the edge pixel outside). Returns ``(B, C, H', W')``.
+    Returns ``(B, C, H', W')``.
     """
     if img.dim() != 4 or x.dim() != 4 or x.shape[1] != 1 or x.shape != y.shape or x.shape[0] != img.shape[0]:
         raise ValueError(
@@ -232,9 +231,6 @@ def bilinear_sample(img: Tensor, x: Tensor, y: Tensor, border: bool = False) -> 
     b, c = img.shape[0], img.shape[1]
     hf = coords_y(img).amax(dim=-2, keepdim=True) + 1.0  # (1,1,1,1) = H
     wf = coords_x(img).amax(dim=-1, keepdim=True) + 1.0  # (1,1,1,1) = W
-    if border:
-        x = torch.minimum(torch.clamp(x, min=0.0), wf - 1.0)
-        y = torch.minimum(torch.clamp(y, min=0.0), hf - 1.0)
     x0 = torch.floor(x)
     y0 = torch.floor(y)
     fx = x - x0
@@ -326,8 +322,12 @@ def local_correlation(f1: Tensor, f2: Tensor, radius: int) -> Tensor:
     return torch.cat(out, dim=1)
 
 
+#: What :func:`local_correlation_band` scores a candidate outside the image with.
+OUTSIDE = ("zeros", "mean")
+
+
 def local_correlation_band(
-    f1: Tensor, f2: Tensor, radius: int, channels_last: bool = False, replicate: bool = False
+    f1: Tensor, f2: Tensor, radius: int, channels_last: bool = False, outside: str = "zeros"
 ) -> Tensor:
     """:func:`local_correlation` (same numbers up to float rounding) by one MatMul per row offset.
 
@@ -344,9 +344,14 @@ def local_correlation_band(
     no gather and no copy of a ``W × W`` product. It multiplies about W/(2r+1)
     times more pairs than stacked shifted views, yet runs faster in onnxruntime,
     where the stacked views' broadcast Mul and ReduceSum over a non-innermost
-    axis are slow (figures in docs/HISTORY.md). ``replicate=True`` pads ``f2`` with
-    its edge values instead of zeros (a candidate outside the image scores as the
-    nearest one inside), so that a uniform ``f2`` gives the same scores everywhere.
+    axis are slow (figures in docs/HISTORY.md).
+
+    ``outside="mean"`` scores each candidate outside the image with the mean score
+    of the pixel's candidates inside it, instead of 0: "no evidence" rather than a
+    score, so that a uniform pair gives the same scores at the border as anywhere
+    (with zeros, the inside candidates outscore the outside ones there, and an
+    expectation over the window leans inwards). Edge-padding ``f2`` would do that
+    too, but scores a pixel that leaves the image as matching the border.
     """
     if f1.dim() != 4 or f1.shape != f2.shape:
         raise ValueError(f"local_correlation_band: expected two equal (B, C, H, W), got {tuple(f1.shape)}, {tuple(f2.shape)}")
@@ -355,13 +360,33 @@ def local_correlation_band(
     k = 2 * r + 1
     L = W + 2 * r
     a = F.pad(f1.permute(0, 2, 3, 1) * (1.0 / C), (0, 0, 0, k))  # (B, H, L + 1, C), zero rows after W
-    fp = F.pad(f2, (r, r, r, r), mode="replicate" if replicate else "constant").permute(0, 2, 1, 3)  # (B, H + 2r, C, L)
+    if outside not in OUTSIDE:
+        raise ValueError(f"local_correlation_band: outside must be one of {', '.join(OUTSIDE)}, got {outside!r}")
+    fp = F.pad(f2, (r, r, r, r)).permute(0, 2, 1, 3)  # (B, H + 2r, C, L)
     out = []
     for dy in range(k):
         A = torch.matmul(a, fp[:, dy : dy + H])  # (B, H, L + 1, L)
         out.append(A.reshape(B, H, L, L + 1)[:, :, :W, :k])  # (B, H, W, 2r+1), dx = −r..r
     out = torch.cat(out, dim=3)
+    if outside == "mean":
+        inside = _window_inside(f1, r)  # (1, H, W, k²)
+        mean = out.sum(dim=3, keepdim=True) / inside.sum(dim=3, keepdim=True)
+        out = out + (1.0 - inside) * mean
     return out if channels_last else out.permute(0, 3, 1, 2)
+
+
+def _window_inside(x: Tensor, r: int) -> Tensor:
+    """1 where candidate (dy, dx) ∈ [−r, r]² of pixel (y, x) lies inside ``x``'s image, else 0:
+    ``(1, H, W, (2r+1)²)``, channel order (dy, dx), built from the coordinates (symbolic in ONNX)."""
+    k = 2 * r + 1
+    d = torch.arange(-r, r + 1, dtype=x.dtype, device=x.device)
+    ys = coords_y(x)[0, 0]  # (H, 1)
+    xs = coords_x(x)[0, 0, 0].unsqueeze(-1)  # (W, 1)
+    hi_y, hi_x = ys.amax(), xs.amax()
+    iny = ((ys + d >= 0) & (ys + d <= hi_y)).to(x.dtype)  # (H, k)
+    inx = ((xs + d >= 0) & (xs + d <= hi_x)).to(x.dtype)  # (W, k)
+    inside = iny[:, None, :, None] * inx[None, :, None, :]  # (H, W, k, k)
+    return inside.reshape(1, inside.shape[0], inside.shape[1], k * k)
 
 
 def correlation_1d(fl: Tensor, fr: Tensor, disparities: list[int]) -> Tensor:

@@ -43,18 +43,20 @@ and static int8):
   ``refine_blocks`` :class:`SepBlock` s, the new state ``h = relu(conv(x))``
   (the state is carried as channels) and ``Δflow = conv(h)``. The context
   term ``c_ctx`` is constant over the iterations and computed once.
-- **Beyond the border** (``pad``): zeros (the first rounds') or the edge values for
-  every convolution, both correlations and the warp (``"replicate"``). With zeros a
-  flat frame's features differ within a receptive field of the border, and the match
-  and the refinements read the difference as motion (up to 2 px in the corners of a
-  uniform pair after L_z); with the edge values a uniform pair gives one flow vector
-  at every pixel. It costs a Pad (mode edge) per padded convolution in the graph.
+- **Beyond the border** (``pad``): zeros (the first rounds'), or edge values for the
+  convolutions and "no evidence" (the mean score of the candidates inside) for the
+  correlations' candidates outside the image (``"edge"``). With zeros a flat
+  frame's features differ within a receptive field of the border and the window's
+  inside candidates outscore the outside ones, and the match and the refinements
+  read both as motion (up to 2 px in the corners of a uniform pair after L_z); with
+  ``"edge"`` a uniform pair gives one flow vector at every pixel. It costs an
+  edge Pad per padded convolution (one per :class:`SepBlock`).
 - **Upsampling ×8**: bilinear (default) or RAFT's convex combination with a
   mask predicted from the last state (``upsample="convex"``; the same
   :class:`~effiscene.nn.flow_raft.ConvexUpsampler`, initialised to bilinear).
 
 Operators of the exported graph: Conv, Relu, Add, Mul, Concat, MatMul,
-Softmax, Resize, Pad (edge too, with ``pad="replicate"``) / Slice / Reshape / small Transposes (the band
+Softmax, Resize, Pad (mode edge too, with ``pad="edge"``) / Slice / Reshape / small Transposes (the band
 correlations) and the warp's GatherElements with its Floor / Cast index
 arithmetic. No GridSample, no GRU gates, no elementwise op on a big tensor whose
 last dimension is 1. Static QDQ int8 covers every convolution (encoder,
@@ -109,11 +111,14 @@ class FastFlowConfig:
     context channels; ``refine_dim`` / ``refine_blocks``: the refinement's
     width and :class:`SepBlock` count; ``upsample``: ``"bilinear"`` or
     ``"convex"``; ``mask_dim``: hidden width of the convex mask head;
-    ``iters``: refinements at 1/8 run by ``forward``; ``pad``: what every
-    convolution, correlation and warp sees beyond the image border, ``"zeros"``
-    (the first rounds') or ``"replicate"`` (the edge values; the warp clamps to the
-    image): with it a uniform pair gives the same flow at every pixel, so a net
-    trained to answer zero on flat frames answers it in the corners too.
+    ``iters``: refinements at 1/8 run by ``forward``; ``pad``: the border,
+    ``"zeros"`` (the first rounds': zero-padded convolutions, candidates outside
+    the image scored 0) or ``"edge"`` (edge-padded convolutions, candidates
+    outside scored with the mean of those inside,
+    :func:`~effiscene.nn.common.local_correlation_band`'s ``outside="mean"``): with it
+    a uniform pair gives the same flow at every pixel, so a net trained to answer
+    zero on flat frames answers it in the corners too. The warp reads zeros outside
+    in both.
     """
 
     # encoder
@@ -177,7 +182,7 @@ _FULL = dict(
 )
 
 #: The values of :attr:`FastFlowConfig.pad`.
-PADS = ("zeros", "replicate")
+PADS = ("zeros", "edge")
 
 PRESETS = {"small": FastFlowConfig.small, "wide": FastFlowConfig.wide, "full": FastFlowConfig.full}
 
@@ -255,8 +260,8 @@ class Matcher(nn.Module):
     probabilities. ``"global"``: all pairs by one MatMul (queries as rows), expectation of the
     target grid by a second MatMul, minus the query's own position.
 
-    ``replicate``: candidates outside the image score as the edge's (see
-    :attr:`FastFlowConfig.pad`), not 0.
+    ``outside``: the local window's score for a candidate outside the image, ``"zeros"``
+    or ``"mean"`` (of the candidates inside; see :attr:`FastFlowConfig.pad`).
 
     ``prior`` λ > 0 (local only) subtracts λ·|d|² from the logit of candidate d:
     a zero-motion prior. With a dot-product correlation a uniform region does not
@@ -267,9 +272,9 @@ class Matcher(nn.Module):
     match little where it is peaked (figures: docs/HISTORY.md).
     """
 
-    def __init__(self, mode: str = "local", radius: int = 4, prior: float = 0.0, replicate: bool = False) -> None:
+    def __init__(self, mode: str = "local", radius: int = 4, prior: float = 0.0, outside: str = "zeros") -> None:
         super().__init__()
-        self.replicate = bool(replicate)
+        self.outside = outside
         if mode not in ("local", "global"):
             raise ValueError(f"unknown match {mode!r}; expected 'local' or 'global'")
         if not prior >= 0.0 or (prior > 0.0 and mode != "local"):
@@ -289,7 +294,7 @@ class Matcher(nn.Module):
             # the band correlation averages over channels: ×√C makes it f1·f2/√C. Softmax and
             # expectation in its own (B, h, w, K²) layout: over the innermost axis, no transpose
             corr = local_correlation_band(
-                f1 * float(c) ** 0.5, f2, self.radius, channels_last=True, replicate=self.replicate
+                f1 * float(c) ** 0.5, f2, self.radius, channels_last=True, outside=self.outside
             )
             if self.prior > 0.0:
                 corr = corr + self.prior_bias
@@ -363,8 +368,9 @@ class FastFlowCNN(FlowNetBase):
         self.iters = int(cfg.iters)
         self.encoder = FastEncoder(cfg)
         self.context_head = conv(self.encoder.trunk_dim, cfg.hidden_dim + cfg.context_dim, 1)
-        self.replicate = cfg.pad == "replicate"
-        self.matcher = Matcher(cfg.match, cfg.match_radius, cfg.match_prior, replicate=self.replicate)
+        edge = cfg.pad == "edge"
+        self.outside = "mean" if edge else "zeros"
+        self.matcher = Matcher(cfg.match, cfg.match_radius, cfg.match_prior, outside=self.outside)
         if cfg.upsample == "bilinear":
             self.upsampler: nn.Module = BilinearUpsampler()
         elif cfg.upsample == "convex":
@@ -374,7 +380,7 @@ class FastFlowCNN(FlowNetBase):
         self.corr_radius = int(cfg.corr_radius)
         self.update = Refiner(cfg, (2 * self.corr_radius + 1) ** 2, with_mask=self.upsampler.needs_mask)
         self.hidden_dim = cfg.hidden_dim
-        if self.replicate:  # the weights are the same either way: a zeros-padded net fine-tunes into this one
+        if edge:  # the weights are the same either way: a zeros-padded net fine-tunes into this one
             for m in self.modules():
                 if isinstance(m, SepBlock):
                     m.pad_edges()
@@ -399,8 +405,8 @@ class FastFlowCNN(FlowNetBase):
 
     def _step(self, f1: Tensor, f2: Tensor, c_ctx: Tensor, flow: Tensor, h: Tensor) -> tuple[Tensor, Tensor]:
         gx, gy = coords_x(f1), coords_y(f1)
-        warped = bilinear_sample(f2, gx + flow[:, :1], gy + flow[:, 1:], border=self.replicate)
-        corr = local_correlation_band(f1, warped, self.corr_radius, replicate=self.replicate)
+        warped = bilinear_sample(f2, gx + flow[:, :1], gy + flow[:, 1:])
+        corr = local_correlation_band(f1, warped, self.corr_radius, outside=self.outside)
         h, delta = self.update(h, c_ctx, corr, flow)
         return flow + delta, h
 

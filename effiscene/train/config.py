@@ -106,8 +106,8 @@ class ModelConfig:
         arg="match_prior", minimum=0, only=("flow_kind", "fast"),
     )
     flow_pad: str | None = _knob(
-        None, "flow", "what the fast FlowCNN's convolutions, correlations and warp see beyond the border "
-        "(preset: zeros; replicate: the edge values)", arg="pad", choices=("zeros", "replicate"),
+        None, "flow", "the fast FlowCNN's border (preset: zeros; edge: edge-padded convolutions, candidates "
+        "outside the image scored with the mean of those inside)", arg="pad", choices=("zeros", "edge"),
         only=("flow_kind", "fast"),
     )
     flow_upsample: str | None = _knob(
