@@ -20,7 +20,10 @@
 #   configs/fast/stage1_still_z10.toml  the same with lambda_z = 10: runs/fast_z10, 500 steps,
 #                                   INIT=runs/fast_still_avg.ckpt (measured, not kept)
 #   configs/fast/stage1_pad.toml    stage1_still.toml with the edge border (model.flow_pad = "edge"):
-#                                   runs/fast_pad, 1,000 steps, INIT=runs/fast_still_avg.ckpt
+#                                   runs/fast_pad, 1,000 steps, INIT=runs/fast_still_avg.ckpt (stopped at 330:
+#                                   too slow a recovery)
+#   configs/fast/stage1_pad416.toml the same relearnt at 128x416 with round 7's lr schedule:
+#                                   runs/fast_pad416, 2,000 steps, INIT=runs/fast_still_avg.ckpt
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 [ $# -ge 2 ] || { echo "usage: $0 CONFIG RUN [STEPS]" >&2; exit 2; }
