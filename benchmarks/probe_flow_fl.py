@@ -141,7 +141,7 @@ def main() -> None:
 
             if not hasattr(net, "matcher"):
                 ap.error(f"{c}: --match-prior is for the fast FlowCNN")
-            net.matcher = Matcher(net.matcher.mode, net.matcher.radius, a.match_prior)
+            net.matcher = Matcher(net.matcher.mode, net.matcher.radius, a.match_prior, outside=net.matcher.outside)
         nets.append(net)
         own = getattr(net, "iters", None)
         if a.iters and own is None:

@@ -52,6 +52,7 @@ __all__ = [
     "quantization_exclude",
     "correlation_1d_band",
     "local_correlation_band",
+    "OUTSIDE",
     "stereo_both",
 ]
 
@@ -359,9 +360,9 @@ def local_correlation_band(
     r = int(radius)
     k = 2 * r + 1
     L = W + 2 * r
-    a = F.pad(f1.permute(0, 2, 3, 1) * (1.0 / C), (0, 0, 0, k))  # (B, H, L + 1, C), zero rows after W
     if outside not in OUTSIDE:
         raise ValueError(f"local_correlation_band: outside must be one of {', '.join(OUTSIDE)}, got {outside!r}")
+    a = F.pad(f1.permute(0, 2, 3, 1) * (1.0 / C), (0, 0, 0, k))  # (B, H, L + 1, C), zero rows after W
     fp = F.pad(f2, (r, r, r, r)).permute(0, 2, 1, 3)  # (B, H + 2r, C, L)
     out = []
     for dy in range(k):

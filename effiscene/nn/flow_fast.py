@@ -77,6 +77,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .common import (
+    OUTSIDE,
     FlowNetBase,
     bilinear_sample,
     check_divisible,
@@ -274,9 +275,11 @@ class Matcher(nn.Module):
 
     def __init__(self, mode: str = "local", radius: int = 4, prior: float = 0.0, outside: str = "zeros") -> None:
         super().__init__()
-        self.outside = outside
         if mode not in ("local", "global"):
             raise ValueError(f"unknown match {mode!r}; expected 'local' or 'global'")
+        if outside not in OUTSIDE:
+            raise ValueError(f"unknown outside {outside!r}; expected one of {', '.join(OUTSIDE)}")
+        self.outside = outside
         if not prior >= 0.0 or (prior > 0.0 and mode != "local"):
             raise ValueError(f"match prior must be >= 0 and only with the local match, got {prior!r} ({mode})")
         self.mode = mode
