@@ -120,8 +120,9 @@ PnpMaskOpt = Annotated[
     str, typer.Option("--pnp-mask", help="PnP point filter: photometric, fb (2nd flow pass) or none.")
 ]
 PnpRefineOpt = Annotated[
-    Optional[str], typer.Option("--pnp-refine", help="PnP points: lk (Lucas-Kanade refinement of the flow at "
-                                "them) or none. Default: lk for the networks, none for --classical.")
+    Optional[str], typer.Option("--pnp-refine", help="PnP points: stereo (Lucas-Kanade refinement of the flow "
+                                "and the disparity at them), lk (the flow alone) or none. Default: stereo for the "
+                                "networks, none for --classical.")
 ]
 RfmEvidenceOpt = Annotated[
     Optional[bool],

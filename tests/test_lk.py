@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from effiscene.geometry import pose_error
-from effiscene.geometry.lk import LK_MAX_SHIFT_PX, refine_flow_lk
+from effiscene.geometry.lk import (
+    LK_MAX_SHIFT_PX, LK_STEREO_MAX_DY_PX, refine_disp_lk, refine_flow_lk, refine_pnp_inputs,
+)
 
 H, W = 96, 160  # H != W
 SHIFT = (1.3, -0.7)  # (u, v) px, sub-pixel and different in x and y
@@ -104,6 +106,69 @@ def test_bad_arguments():
         refine_flow_lk(a, a, init, 0)
 
 
+DISP = 5.4  # px: the right view is the left moved by -DISP
+
+
+def test_stereo_refines_a_biased_disparity_on_the_grid_only():
+    left = texture(3)
+    right = shifted(left, -DISP, 0.0)
+    init = np.full((H, W), DISP + 0.8, np.float32)
+    init[::7, ::5] = np.nan  # non-finite starts stay as given, never kept
+    refined, ok = refine_disp_lk(left, right, init, 5)
+    grid, inner = grid_mask(5), grid_mask(5, margin=12)
+    np.testing.assert_array_equal(refined[~grid], init[~grid])
+    assert not ok[~grid].any() and not ok[np.isnan(init)].any()
+    sel = inner & ok
+    assert sel.sum() > 0.9 * (inner & np.isfinite(init)).sum()
+    err = np.abs(refined[sel] - DISP)
+    assert np.median(err) < 0.1 and np.percentile(err, 90) < 0.15, (np.median(err), np.percentile(err, 90))
+
+
+def test_stereo_drops_tracks_off_the_row_too_far_or_behind():
+    left = texture(4)
+    init = np.full((H, W), DISP, np.float32)
+    inner = grid_mask(4, margin=12)
+    # a pair that is not rectified: the right view is also 1.5 px lower
+    _, ok = refine_disp_lk(left, shifted(left, -DISP, 1.5), init, 4)
+    assert LK_STEREO_MAX_DY_PX < 1.5 and ok[inner].mean() < 0.05
+    # the true disparity 2.8 px from the start: farther than LK_MAX_SHIFT_PX
+    _, ok = refine_disp_lk(left, shifted(left, -(DISP + 2.8), 0.0), init, 4)
+    assert LK_MAX_SHIFT_PX < 2.8 and ok[inner].mean() < 0.05
+    # a negative disparity (the point would lie behind the rig) is never kept
+    neg = shifted(left, 0.6, 0.0)
+    refined, ok = refine_disp_lk(left, neg, np.full((H, W), 0.2, np.float32), 4)
+    assert not ok.any()
+    with pytest.raises(ValueError, match="img_r"):
+        refine_disp_lk(left, left[:, :-1], init, 4)
+    with pytest.raises(ValueError, match="disp"):
+        refine_disp_lk(left, left, init[..., None], 4)
+
+
+def test_pipeline_pose_from_a_biased_disparity_is_recovered_by_stereo(scene):
+    """A smooth 8 % bias on the true disparity scales the PnP points and costs the pose's
+    translation; ``pnp_refine="stereo"`` takes most of it back, ``"lk"`` does not touch it.
+    (On the exact disparity of this small scene the refinement's own error, about 0.1 px
+    of disparities of a few pixels, costs more than it gains: 0.25 % → 0.83 %.)"""
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+
+    p = scene
+    h, w = p.left_t.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    biased = (p.disp * (1.0 + 0.08 * np.cos(xx / w * 3.0 + yy / h))).astype(np.float32)
+    errs = {}
+    for refine in ("lk", "stereo"):
+        pl = Pipeline(GroundTruthBackend(p.flow, biased), working_size=(h, w), pnp_refine=refine)
+        r = pl(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+        assert r.pose_valid
+        np.testing.assert_array_equal(r.disp, biased)  # the dense disparity is left as it is
+        errs[refine] = pose_error(r.T_t1_t, p.T_t1_t)
+    assert errs["stereo"][1] < 0.4 * errs["lk"][1] and errs["stereo"][0] < 0.5 * errs["lk"][0], errs
+    with pytest.raises(ValueError, match="right view"):
+        refine_pnp_inputs("stereo", p.left_t, p.left_t1, None, p.flow, p.depth_t, 1.0, 1.0, 4)
+    with pytest.raises(ValueError, match="pnp refine"):
+        refine_pnp_inputs("sift", p.left_t, p.left_t1, p.right_t, p.flow, p.depth_t, 1.0, 1.0, 4)
+
+
 def test_pipeline_pose_from_a_biased_flow_is_recovered_by_the_refinement(scene):
     """A smooth 0.7 px bias on the true flow (a learned flow's kind of error) costs PnP; the
     Lucas–Kanade refinement before PnP takes most of it back, and ``"none"`` reads F^o as given."""
@@ -155,7 +220,40 @@ def test_training_pnp_poses_refine_as_the_runtime_does(scene):
     with pytest.raises(ValueError, match="images"):
         pnp_poses(*args, ModelConfig(pnp_refine="lk"))
     # the same refinement as the runtime's: a pipeline on the same inputs lands on the same pose
-    pl = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w), pnp_mask="none")
+    pl = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w), pnp_mask="none", pnp_refine="lk")
     r = pl(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
     rot, trans, _ = pose_error(r.T_t1_t, p.T_t1_t)
     assert abs(rot - errs["lk"][0]) < 0.02 and abs(trans - errs["lk"][1]) < 0.01, ((rot, trans), errs["lk"])
+
+
+def test_training_pnp_poses_stereo_is_the_runtime_s(scene):
+    """``pnp_poses`` with ``model.pnp_refine = "stereo"`` refines a biased disparity as the
+    pipeline's default does (the same pose), and is refused without the right view."""
+    import torch
+
+    from effiscene.geometry.camera import disp_to_depth
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+    from effiscene.train.config import ModelConfig
+    from effiscene.train.stages import pnp_poses
+
+    p = scene
+    h, w = p.left_t.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    biased = (p.disp * (1.0 + 0.08 * np.cos(xx / w * 3.0 + yy / h))).astype(np.float32)
+    depth = disp_to_depth(biased, p.K[0, 0], p.baseline).astype(np.float32)
+    t = lambda x: torch.from_numpy(np.ascontiguousarray(x))[None]  # noqa: E731
+    args = (t(p.flow.transpose(2, 0, 1)), t(depth[None]), t(p.K.astype(np.float32)), None)
+    imgs = [t(x.transpose(2, 0, 1)) for x in (p.left_t, p.left_t1, p.right_t)]
+    bl = torch.tensor([p.baseline], dtype=torch.float32)
+    errs = {}
+    for refine in ("lk", "stereo"):
+        T, ok = pnp_poses(*args, ModelConfig(pnp_refine=refine), *imgs, bl)
+        assert bool(ok[0])
+        errs[refine] = pose_error(T[0].double().numpy(), p.T_t1_t)
+    assert errs["stereo"][1] < 0.4 * errs["lk"][1], errs
+    with pytest.raises(ValueError, match="right view"):
+        pnp_poses(*args, ModelConfig(pnp_refine="stereo"), *imgs[:2])
+    pl = Pipeline(GroundTruthBackend(p.flow, biased), working_size=(h, w), pnp_mask="none")
+    r = pl(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    rot, trans, _ = pose_error(r.T_t1_t, p.T_t1_t)
+    assert abs(rot - errs["stereo"][0]) < 0.02 and abs(trans - errs["stereo"][1]) < 0.002, ((rot, trans), errs)

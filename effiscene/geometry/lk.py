@@ -22,12 +22,51 @@ import numpy as np
 
 from effiscene.io.images import gray_u8
 
-__all__ = ["LK_WINDOW", "LK_LEVELS", "LK_MAX_SHIFT_PX", "LK_ITERATIONS", "refine_flow_lk"]
+__all__ = [
+    "LK_WINDOW", "LK_LEVELS", "LK_MAX_SHIFT_PX", "LK_ITERATIONS", "LK_STEREO_MAX_DY_PX", "refine_flow_lk",
+    "refine_disp_lk", "PNP_REFINES", "refine_pnp_inputs",
+]
+
+#: How the PnP correspondences are taken from F^o and the depth (:func:`refine_pnp_inputs`):
+#: ``"stereo"``, F^o and the disparity both refined by Lucas–Kanade at the PnP grid;
+#: ``"lk"``, F^o alone; ``"none"``, both read as they are.
+PNP_REFINES = ("stereo", "lk", "none")
 
 #: LK window side (pixels at the working size), pyramid levels above the image
 #: (0: the image alone), largest accepted move from the dense flow's end point (pixels),
 #: and iteration cap per level.
 LK_WINDOW, LK_LEVELS, LK_MAX_SHIFT_PX, LK_ITERATIONS = 9, 1, 2.0, 30
+
+#: Stereo refinement (:func:`refine_disp_lk`): a rectified pair has no vertical disparity,
+#: so a track that ends farther than this from its row (pixels) has locked onto another
+#: structure and is dropped.
+LK_STEREO_MAX_DY_PX = 0.5
+
+
+def _track(g0: np.ndarray, g1: np.ndarray, p0: np.ndarray, p1: np.ndarray, window: int, levels: int):
+    """OpenCV's pyramidal LK from ``p0`` in ``g0``, started at ``p1`` in ``g1`` (``(N, 2)`` float32):
+    ``(end points (N, 2), status (N,) bool)``."""
+    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, LK_ITERATIONS, 0.01)
+    p1r, status, _ = cv2.calcOpticalFlowPyrLK(
+        g0, g1, p0.reshape(-1, 1, 2), p1.reshape(-1, 1, 2).copy(), winSize=(int(window), int(window)),
+        maxLevel=int(levels), criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+    )
+    p1r = p1r.reshape(-1, 2)
+    return p1r, status.reshape(-1).astype(bool) & np.isfinite(p1r).all(axis=1)
+
+
+def _grid(H: int, W: int, step: int) -> np.ndarray:
+    """``(N, 2)`` float32 (x, y) of the grid ``[step//2::step, step//2::step]``, row by row."""
+    o = step // 2
+    ii, jj = np.mgrid[o:H:step, o:W:step]
+    return np.stack([jj.ravel(), ii.ravel()], axis=1).astype(np.float32)
+
+
+def _check_step(step: int) -> int:
+    step = int(step)
+    if step < 1:
+        raise ValueError(f"step must be >= 1, got {step}")
+    return step
 
 
 def refine_flow_lk(
@@ -65,9 +104,7 @@ def refine_flow_lk(
     for name, g in (("img_t", g0), ("img_t1", g1)):
         if g.shape != (H, W):
             raise ValueError(f"{name} must be {H}x{W} (HxW) like flow, got {g.shape[:2]}")
-    step = int(step)
-    if step < 1:
-        raise ValueError(f"step must be >= 1, got {step}")
+    step = _check_step(step)
     o = step // 2
     refined = flow.copy()
     ok = np.zeros((H, W), dtype=bool)
@@ -75,22 +112,157 @@ def refine_flow_lk(
     gh, gw = grid.shape[:2]
     if gh == 0 or gw == 0:
         return refined, ok
-    ii, jj = np.mgrid[o:H:step, o:W:step]
-    p0 = np.stack([jj.ravel(), ii.ravel()], axis=1).astype(np.float32)
+    p0 = _grid(H, W, step)
     f0 = grid.reshape(-1, 2)
     finite = np.isfinite(f0).all(axis=1)
     p1 = p0 + np.where(finite[:, None], f0, 0.0).astype(np.float32)
-    criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, LK_ITERATIONS, 0.01)
-    p1r, status, _ = cv2.calcOpticalFlowPyrLK(
-        g0, g1, p0.reshape(-1, 1, 2), p1.reshape(-1, 1, 2).copy(), winSize=(int(window), int(window)),
-        maxLevel=int(levels), criteria=criteria, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
-    )
-    p1r = p1r.reshape(-1, 2)
+    p1r, tracked = _track(g0, g1, p0, p1, window, levels)
     with np.errstate(invalid="ignore"):
-        good = finite & status.reshape(-1).astype(bool) & np.isfinite(p1r).all(axis=1)
+        good = finite & tracked
         good &= np.linalg.norm(p1r - p1, axis=1) <= float(max_shift)
     f = f0.copy()
     f[good] = (p1r - p0)[good]
     grid[...] = f.reshape(gh, gw, 2)
     ok[o::step, o::step] = good.reshape(gh, gw)
     return refined, ok
+
+
+def refine_disp_lk(
+    img_l: np.ndarray,
+    img_r: np.ndarray,
+    disp: np.ndarray,
+    step: int,
+    *,
+    window: int = LK_WINDOW,
+    levels: int = LK_LEVELS,
+    max_shift: float = LK_MAX_SHIFT_PX,
+    max_dy: float = LK_STEREO_MAX_DY_PX,
+    only: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Refine a left-view disparity by Lucas–Kanade on the grid ``[step//2::step, step//2::step]``.
+
+    The stereo twin of :func:`refine_flow_lk`: the pixel ``(x, y)`` of the left image is
+    tracked into the right image from ``(x − disp, y)``. The depth of a PnP point scales its
+    3-D position, so a disparity right to a pixel costs the pose's translation what a flow
+    right to a pixel costs its rotation; the refinement brings the points PnP reads to LK's
+    precision where the image has texture. A track is kept when it succeeds, ends within
+    ``max_shift`` of its start, within ``max_dy`` of its row (the pair is rectified) and at a
+    positive disparity.
+
+    Args:
+        img_l, img_r: ``(H, W, 3)`` RGB (float in [0, 1] or uint8) or ``(H, W)`` grey, rectified.
+        disp: ``(H, W)`` disparity of the left image in pixels (positive: the point lies at
+            ``x − disp`` in the right image).
+        step: grid step (>= 1), the one :func:`effiscene.geometry.pnp.pnp_from_flow` reads.
+        window, levels, max_shift: as :func:`refine_flow_lk`; max_dy: see :data:`LK_STEREO_MAX_DY_PX`.
+        only: optional ``(H, W)`` bool: track only the grid pixels where it is True (the
+            others keep their disparity and are not ``ok``), e.g. those PnP may read anyway.
+
+    Returns:
+        ``(refined, ok)``: ``refined`` is a float32 copy of ``disp`` whose grid pixels hold the
+        refined disparity where the track was kept; ``ok`` ``(H, W)`` bool is True on those
+        grid pixels and False everywhere else.
+
+    Raises:
+        ValueError: shapes that do not agree, or ``step`` < 1.
+    """
+    disp = np.asarray(disp, dtype=np.float32)
+    if only is not None and np.shape(only) != disp.shape[:2]:
+        raise ValueError(f"only must have shape {disp.shape[:2]} (H, W) like disp, got {np.shape(only)}")
+    if disp.ndim != 2:
+        raise ValueError(f"disp must have shape (H, W), got {disp.shape}")
+    H, W = disp.shape
+    g0, g1 = gray_u8(img_l), gray_u8(img_r)
+    for name, g in (("img_l", g0), ("img_r", g1)):
+        if g.shape != (H, W):
+            raise ValueError(f"{name} must be {H}x{W} (HxW) like disp, got {g.shape[:2]}")
+    step = _check_step(step)
+    o = step // 2
+    refined = disp.copy()
+    ok = np.zeros((H, W), dtype=bool)
+    grid = refined[o::step, o::step]  # a view: written in place below
+    gh, gw = grid.shape
+    if gh == 0 or gw == 0:
+        return refined, ok
+    d0 = grid.reshape(-1)
+    sel = np.isfinite(d0)
+    if only is not None:
+        sel &= np.asarray(only, dtype=bool)[o::step, o::step].reshape(-1)
+    idx = np.flatnonzero(sel)
+    if idx.size == 0:
+        return refined, ok
+    p0 = _grid(H, W, step)[idx]
+    p1 = p0.copy()
+    p1[:, 0] -= d0[idx]
+    p1r, tracked = _track(g0, g1, p0, p1, window, levels)
+    d = p0[:, 0] - p1r[:, 0]
+    with np.errstate(invalid="ignore"):
+        good = tracked & (d > 0)
+        good &= (np.abs(p1r[:, 0] - p1[:, 0]) <= float(max_shift)) & (np.abs(p1r[:, 1] - p0[:, 1]) <= float(max_dy))
+    keep = idx[good]
+    out = d0.copy()
+    out[keep] = d[good]
+    grid[...] = out.reshape(gh, gw)
+    ok_g = np.zeros(gh * gw, dtype=bool)
+    ok_g[keep] = True
+    ok[o::step, o::step] = ok_g.reshape(gh, gw)
+    return refined, ok
+
+
+def refine_pnp_inputs(
+    refine: str,
+    img_t: np.ndarray,
+    img_t1: np.ndarray,
+    img_r: np.ndarray | None,
+    flow: np.ndarray,
+    depth: np.ndarray,
+    fx: float,
+    baseline: float,
+    step: int,
+    mask: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """The flow, depth and mask PnP reads, refined as ``refine`` says (:data:`PNP_REFINES`);
+    the one definition the runtime's pose stage and training's PnP share.
+
+    ``"lk"`` refines the flow (:func:`refine_flow_lk`); ``"stereo"`` also the disparity
+    ``fx·B / depth`` (:func:`refine_disp_lk`), and the depth is recomputed from it on the
+    grid (off the grid it is returned as given: PnP reads the grid alone). The tracks that
+    fail are dropped from ``mask``.
+
+    Args:
+        refine: one of :data:`PNP_REFINES`.
+        img_t, img_t1: the frames of the flow; img_r: the right view of ``img_t`` (``"stereo"`` only).
+        flow: ``(H, W, 2)`` F^o; depth: ``(H, W)`` metres of frame t (0 where unknown).
+        fx, baseline: focal length (pixels, at this size) and stereo baseline (metres).
+        step: the PnP grid step; mask: ``(H, W)`` bool of the pixels PnP may read, or None.
+
+    Returns:
+        ``(flow, depth, mask)`` for :func:`effiscene.geometry.pnp.pnp_from_flow` (the inputs
+        themselves where ``refine`` is ``"none"``).
+
+    Raises:
+        ValueError: an unknown ``refine``, or ``"stereo"`` without ``img_r``.
+    """
+    if refine not in PNP_REFINES:
+        raise ValueError(f"pnp refine must be one of {PNP_REFINES}, got {refine!r}")
+    if refine == "none":
+        return flow, depth, mask
+    if refine == "stereo" and img_r is None:
+        raise ValueError("pnp refine 'stereo' needs the right view img_r")
+    g_t = gray_u8(img_t)  # once for both refinements
+    flow, tracked = refine_flow_lk(g_t, img_t1, flow, step)
+    mask = tracked if mask is None else mask & tracked
+    if refine == "stereo":
+        from .camera import disp_to_depth
+
+        depth = np.asarray(depth, dtype=np.float32)
+        g = np.s_[step // 2::step, step // 2::step]
+        disp = np.zeros(depth.shape, np.float32)
+        with np.errstate(divide="ignore"):
+            disp[g] = np.where(depth[g] > 0, float(fx) * float(baseline) / depth[g], 0.0)
+        # only the points PnP may still read are tracked: the others are dropped anyway
+        disp, matched = refine_disp_lk(g_t, img_r, disp, step, only=mask)
+        depth = depth.copy()
+        depth[g] = disp_to_depth(disp[g], float(fx), float(baseline))
+        mask &= matched
+    return flow, depth, mask

@@ -37,12 +37,16 @@ Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
      backward flow, a second pass of the most costly stage, so it is opt-in;
    - ``"none"``: every pixel with valid depth (RANSAC alone rejects outliers).
 
-   With ``pnp_refine="lk"`` (default) the flow at those grid pixels is first refined by
-   Lucas–Kanade started from F^o (:func:`effiscene.geometry.lk.refine_flow_lk`), and the
-   tracks that fail or move more than 2 px are dropped; F^o itself is left as it is. A
-   learned flow is right to about a pixel, PnP wants a tenth: on the synthetic tuning
-   split the refinement takes the FastFlowCNN pipeline's pose error from 0.055° / 1.90 %
-   to 0.011° / 0.49 % (docs/HISTORY.md). ``"none"`` reads F^o as it is;
+   With ``pnp_refine="stereo"`` (default) the flow and the disparity at those grid pixels
+   are first refined by Lucas–Kanade started from F^o and from the network's disparity
+   (:func:`effiscene.geometry.lk.refine_pnp_inputs`), and the tracks that fail, move more
+   than 2 px, or (stereo) leave their row by more than 0.5 px are dropped; F^o and the dense
+   disparity themselves are left as they are. A learned flow or disparity is right to about
+   a pixel, PnP wants a tenth: on the synthetic tuning split the flow's refinement took the
+   FastFlowCNN pipeline's pose error from 0.055° / 1.90 % to 0.011° / 0.49 %, and the
+   disparity's then from 0.0115° / 0.53 % to 0.0078° / 0.35 % (layered tuning scenes:
+   0.0325° / 3.72 % to 0.0130° / 2.28 %; docs/HISTORY.md). ``"lk"`` refines the flow
+   alone, ``"none"`` reads both as they are;
 6. ``rigid``: F^r from depth, pose and K (eq. 2);
 7. ``evidence``: where the backend declares a motion-evidence rule (the boundary
    model's ``evidence_tau`` / ``evidence_delta``; always for the OpenCV peer),
@@ -71,6 +75,7 @@ from typing import Any
 import numpy as np
 
 from effiscene.errors import InputError
+from effiscene.geometry.lk import PNP_REFINES as _LK_PNP_REFINES
 from effiscene.runtime.backends import (
     Backend,
     OnnxBackend,
@@ -88,9 +93,8 @@ __all__ = ["Pipeline", "DEFAULT_WORKING_SIZE", "VARIANTS", "PNP_MASKS", "PNP_REF
 DEFAULT_WORKING_SIZE = (256, 832)
 VARIANTS = ("pnp", "dnn")
 PNP_MASKS = ("photometric", "fb", "none")
-#: How the PnP correspondences are taken from F^o: refined by Lucas–Kanade at the PnP grid
-#: (:func:`effiscene.geometry.lk.refine_flow_lk`), or read from F^o as it is.
-PNP_REFINES = ("lk", "none")
+#: How the PnP correspondences are taken from F^o and the depth: its single definition.
+PNP_REFINES = _LK_PNP_REFINES
 
 
 def as_rgb_float(img: np.ndarray, name: str) -> np.ndarray:
@@ -190,7 +194,8 @@ class Pipeline:
         variant: ``"pnp"`` (pose by PnP from flow and depth) or ``"dnn"`` (the backend's PoseNet).
         working_size: ``(H, W)`` the working size aims at (aspect ratio kept); default 256×832.
         pnp_mask: which pixels feed PnP: ``"photometric"``, ``"fb"`` or ``"none"`` (module docstring).
-        pnp_refine: ``"lk"`` (Lucas–Kanade refinement of F^o at the PnP points) or ``"none"``.
+        pnp_refine: ``"stereo"`` (Lucas–Kanade refinement of F^o and the disparity at the PnP
+            points), ``"lk"`` (of F^o alone) or ``"none"``.
         photo_thresh: mean absolute RGB difference accepted by the photometric mask.
         pnp_kwargs: extra keyword arguments of ``effiscene.geometry.pnp.pnp_from_flow``
             (``step``, ``reproj_px``, ``iterations``, ``min_inliers``, ``max_depth``, ``seed``).
@@ -214,7 +219,7 @@ class Pipeline:
         evidence: bool | None = None,
         depth_working_size: tuple[int, int] | None = None,
         pose_working_size: tuple[int, int] | None = None,
-        pnp_refine: str = "lk",
+        pnp_refine: str = "stereo",
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
@@ -359,7 +364,7 @@ class Pipeline:
         """
         from effiscene.geometry.camera import check_K, disp_to_depth, resize_intrinsics
         from effiscene.geometry.flow import fb_consistency, rigid_flow
-        from effiscene.geometry.lk import refine_flow_lk
+        from effiscene.geometry.lk import refine_pnp_inputs
         from effiscene.geometry.pnp import pnp_from_flow
         from effiscene.rfm.evidence import motion_evidence
         from effiscene.rfm.numpy_ops import rfm_fuse
@@ -447,11 +452,10 @@ class Pipeline:
                 mask = _photometric_mask(I_t, I_t1, flow_o, self.photo_thresh, kw["step"])
             else:
                 mask = None
-            flow_p = flow_o
-            if self.pnp_refine == "lk":
-                flow_p, tracked = refine_flow_lk(I_t, I_t1, flow_o, kw["step"])
-                mask = tracked if mask is None else mask & tracked
-            res = pnp_from_flow(flow_p, depth_w, Kw, mask=mask, **kw)
+            flow_p, depth_p, mask = refine_pnp_inputs(
+                self.pnp_refine, I_t, I_t1, I_r, flow_o, depth_w, Kw[0, 0], baseline, kw["step"], mask
+            )
+            res = pnp_from_flow(flow_p, depth_p, Kw, mask=mask, **kw)
             T = np.asarray(res.T_t1_t, dtype=np.float64)
             pose_valid, inliers = bool(res.valid), int(res.inliers)
         t0 = lap("pose", t0)

@@ -163,8 +163,9 @@ class ModelConfig:
     pnp_reproj_px: float = _knob(1.0, "pose", "PnP inlier threshold (px)", minimum=0.0)
     pnp_iterations: int = _knob(100, "pose", "RANSAC iterations", minimum=1)
     pnp_refine: str = _knob(
-        "lk", "pose", "PnP points: lk (Lucas-Kanade refinement of F^o at them, as the runtime) or none",
-        choices=("lk", "none"),
+        "lk", "pose", "PnP points: lk (Lucas-Kanade refinement of F^o at them), stereo (of the disparity "
+        "too: the runtime's default since 2026-12-24; lk stays the default here, the stage-2 runs of the "
+        "shipped weights used it) or none", choices=("lk", "stereo", "none"),
     )
 
     def check(self) -> "ModelConfig":

@@ -114,15 +114,17 @@ def build_nets(model_cfg: Any) -> dict[str, nn.Module]:
 def pnp_poses(
     flow: Tensor, depth: Tensor, K: Tensor, mask: Tensor | None, model_cfg: Any,
     img1: Tensor | None = None, img2: Tensor | None = None,
+    right: Tensor | None = None, baseline: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Per-sample PnP-RANSAC + LM (numpy/OpenCV) on detached tensors, as the runtime's pose stage.
 
     Args:
         flow: ``(B, 2, H, W)`` F^o t→t+1; depth: ``(B, 1, H, W)`` metres;
         K: ``(B, 3, 3)``; mask: ``(B, 1, H, W)`` usable pixels (fb-consistent) or None.
-        model_cfg: its ``pnp_*`` keys; with ``pnp_refine = "lk"`` the PnP points are first
-            refined by Lucas–Kanade on ``img1`` / ``img2`` ``(B, 3, H, W)`` in [0, 1]
-            (:func:`effiscene.geometry.lk.refine_flow_lk`), as the runtime does; the grid
+        model_cfg: its ``pnp_*`` keys; with ``pnp_refine`` ``"lk"`` or ``"stereo"`` the PnP points
+            are first refined by Lucas–Kanade on ``img1`` / ``img2`` (and ``right``, with the
+            ``baseline (B,)`` metres, for ``"stereo"``) ``(B, 3, H, W)`` in [0, 1]
+            (:func:`effiscene.geometry.lk.refine_pnp_inputs`, the runtime's own); the grid
             (:func:`effiscene.runtime.pipeline.pnp_grid_step`) and its point cap
             (``PNP_MAX_POINTS``) are the runtime's either way.
 
@@ -131,33 +133,37 @@ def pnp_poses(
         identity where PnP failed.
 
     Raises:
-        ValueError: ``pnp_refine = "lk"`` without the images.
+        ValueError: a refinement without the images it reads.
     """
-    from effiscene.geometry.lk import refine_flow_lk
+    from effiscene.geometry.lk import refine_pnp_inputs
     from effiscene.geometry.pnp import pnp_from_flow
     from effiscene.runtime.pipeline import PNP_MAX_POINTS, pnp_grid_step
 
-    refine = model_cfg.pnp_refine == "lk"
-    if refine and (img1 is None or img2 is None):
-        raise ValueError("pnp_refine 'lk' needs the images of the pair (img1, img2)")
+    refine = model_cfg.pnp_refine
+    if refine != "none" and (img1 is None or img2 is None):
+        raise ValueError(f"pnp_refine {refine!r} needs the images of the pair (img1, img2)")
+    if refine == "stereo" and (right is None or baseline is None):
+        raise ValueError("pnp_refine 'stereo' needs the right view and the baseline")
+    np_img = lambda x: None if x is None else x.detach().float().cpu().numpy().transpose(0, 2, 3, 1)  # noqa: E731
     f = flow.detach().float().cpu().numpy()
     d = depth.detach().float().cpu().numpy()
     k = K.detach().double().cpu().numpy()
     m = None if mask is None else (mask.detach().cpu().numpy() > 0.5)
-    if refine:
-        a = img1.detach().float().cpu().numpy().transpose(0, 2, 3, 1)
-        b2 = img2.detach().float().cpu().numpy().transpose(0, 2, 3, 1)
+    a, b2, r = np_img(img1), np_img(img2), np_img(right)
+    bl = None if baseline is None else baseline.detach().double().cpu().numpy().reshape(-1)
     step = pnp_grid_step(f.shape[2:], int(model_cfg.pnp_step), PNP_MAX_POINTS)
     Ts, ok = [], []
     for b in range(f.shape[0]):
-        fb = f[b].transpose(1, 2, 0)
+        fb, db = f[b].transpose(1, 2, 0), d[b, 0]
         mb = None if m is None else m[b, 0]
-        if refine:
-            fb, tracked = refine_flow_lk(a[b], b2[b], fb, step)
-            mb = tracked if mb is None else mb & tracked
+        if refine != "none":
+            fb, db, mb = refine_pnp_inputs(
+                refine, a[b], b2[b], None if r is None else r[b], fb, db, k[b][0, 0],
+                1.0 if bl is None else bl[b], step, mb,
+            )
         res = pnp_from_flow(
             fb,
-            d[b, 0],
+            db,
             k[b],
             mask=mb,
             step=step,
@@ -301,7 +307,10 @@ class StageModel(nn.Module):
         if self.pose is not None:
             T = self.pose.forward_matrix(batch["img1"], batch["img2"])
             return T, torch.ones(T.shape[0], dtype=torch.bool, device=T.device)
-        return pnp_poses(flow_o, depth, batch["K"], noc, self.model_cfg, batch["img1"], batch["img2"])
+        return pnp_poses(
+            flow_o, depth, batch["K"], noc, self.model_cfg, batch["img1"], batch["img2"], batch["right"],
+            batch["baseline"],
+        )
 
     # ------------------------------------------------------------ stages
 
