@@ -148,7 +148,7 @@ def test_pipeline_pose_from_a_biased_disparity_is_recovered_by_stereo(scene):
     """A smooth 8 % bias on the true disparity scales the PnP points and costs the pose's
     translation; ``pnp_refine="stereo"`` takes most of it back, ``"lk"`` does not touch it.
     (On the exact disparity of this small scene the refinement's own error, about 0.1 px
-    of disparities of a few pixels, costs more than it gains: 0.25 % → 0.83 %.)"""
+    of disparities of a few pixels, costs more than it gains: translation 0.39 % → 1.31 %.)"""
     from effiscene.runtime import GroundTruthBackend, Pipeline
 
     p = scene
