@@ -224,6 +224,25 @@ def test_resize_flow_scales_values_per_axis():
         resize_flow(np.zeros((10, 20)), (5, 5))
 
 
+def test_scale_flow_gives_numpy_s_bytes():
+    """``scale_flow`` (cv2.multiply) is numpy's ``flow * float32([sx, sy])`` bit for bit, with
+    non-finite values, signed zeros and factors that float32 rounds; it refuses other shapes."""
+    from effiscene.runtime.backends import scale_flow
+
+    rng = np.random.default_rng(11)
+    for (h, w), (sx, sy) in (((192, 624), (832 / 624, 256 / 192)), ((375, 1242), (1242 / 416, 375 / 128)),
+                             ((7, 5), (0.1, -3.7))):
+        f = (rng.normal(size=(h, w, 2)) * 40).astype(np.float32)
+        f[0, 0, 0], f[0, 1, 1], f[1, 0, 0], f[1, 1, 1] = np.nan, np.inf, -0.0, -np.inf
+        ref = f * np.array([sx, sy], dtype=np.float32)
+        got = scale_flow(f, sx, sy)
+        assert got.dtype == np.float32 and got.shape == f.shape
+        assert np.array_equal(got.view(np.uint32), ref.view(np.uint32))
+        assert np.array_equal(scale_flow(f[:, ::-1], sx, sy), ref[:, ::-1], equal_nan=True)  # a strided view
+    with pytest.raises(ValueError, match="H, W, 2"):
+        scale_flow(np.zeros((4, 4, 3), np.float32), 1.0, 1.0)
+
+
 def test_fast_resizing_gives_the_bytes_of_the_plain_numpy_formulas():
     """resize_disp / zero_invalid_flow are faster forms of numpy expressions (same bits); resize_flow
     equals scale-after-resize up to float32 rounding."""
