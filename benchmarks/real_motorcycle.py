@@ -23,7 +23,7 @@ domain-transfer check, not a benchmark.
 
 Usage::
 
-    python benchmarks/real_motorcycle.py [--models models/] [--flow-net NAME] [--json FILE]
+    python benchmarks/real_motorcycle.py [--models models/] [--flow-net NAME] [--flow-refine variational] [--json FILE]
 """
 
 from __future__ import annotations
@@ -48,6 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--models", type=Path, default=Path(__file__).resolve().parent.parent / "models")
     ap.add_argument("--flow-net", default=None, help="the models folder's flow_NAME.onnx instead of flow.onnx")
+    ap.add_argument("--flow-refine", default="none", choices=("none", "variational"),
+                    help="EffiScene's F^o as Pipeline(flow_refine=...) makes it (the OpenCV row is unchanged)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -55,6 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     from skimage import data as skdata
 
     from effiscene.data.transforms import fit_size
+    from effiscene.geometry.variational import refine_flow_variational
     from effiscene.runtime.backends import OnnxBackend, resize_disp, resize_flow, resize_image
     from effiscene.runtime.classical import ClassicalBackend
 
@@ -81,7 +84,11 @@ def main(argv: list[str] | None = None) -> int:
     for name, be in backends.items():
         hw, dhw = size_of(be, "flow_model"), size_of(be, "depth_model")
         disp = resize_disp(be.disparity(resize_image(left, dhw), resize_image(right, dhw)), (H, W))
-        flow = resize_flow(be.flow(resize_image(left, hw), resize_image(right, hw)), (H, W))
+        l_w, r_w = resize_image(left, hw), resize_image(right, hw)
+        f_w = be.flow(l_w, r_w)
+        if name == "effiscene" and args.flow_refine == "variational":
+            f_w = refine_flow_variational(l_w, r_w, f_w)
+        flow = resize_flow(f_w, (H, W))
         rows[name] = {
             "working_size": list(hw),
             "depth_working_size": list(dhw),

@@ -124,6 +124,11 @@ PnpRefineOpt = Annotated[
                                 "and the disparity at them), lk (the flow alone) or none. Default: stereo for the "
                                 "networks, none for --classical.")
 ]
+FlowRefineOpt = Annotated[
+    str, typer.Option("--flow-refine", help="F^o: none (the FlowCNN's flow as it is) or variational (refined "
+                      "densely by OpenCV's variational energy; sharper, and small where nothing matches; "
+                      "10-20 ms a frame more).")
+]
 RfmEvidenceOpt = Annotated[
     Optional[bool],
     typer.Option("--rfm-evidence/--no-rfm-evidence", help="RfM motion-evidence rule on / off (paper's layer); "
@@ -185,22 +190,24 @@ class PipelineOptions:
     depth_size: Any = "model"
     flow_net: Optional[str] = None
     pnp_refine: Optional[str] = None
+    flow_refine: str = "none"
 
     @classmethod
     def from_cli(cls, models: Optional[Path] = None, threads: Optional[int] = None, variant: str = "pnp",
                  classical: bool = False, int8: bool = False, size: Optional[str] = None,
                  pnp_mask: str = "photometric", rfm_evidence: Optional[bool] = None,
                  depth_size: str = "model", flow_net: Optional[str] = None,
-                 pnp_refine: Optional[str] = None) -> "PipelineOptions":
+                 pnp_refine: Optional[str] = None, flow_refine: str = "none") -> "PipelineOptions":
         """Check the raw option values.
 
         Raises:
-            InputError: a bad ``--variant``, ``--pnp-mask``, ``--pnp-refine``, ``--size`` or ``--flow-net``, or
+            InputError: a bad ``--variant``, ``--pnp-mask``, ``--pnp-refine``, ``--flow-refine``, ``--size`` or
+                ``--flow-net``, or
                 ``--classical`` with ``--variant dnn`` or ``--flow-net``.
         """
         from effiscene.runtime.checks import MIN_SIDE
         from effiscene.runtime.models import FLOW_NET_RE
-        from effiscene.runtime.pipeline import PNP_MASKS, PNP_REFINES, VARIANTS
+        from effiscene.runtime.pipeline import FLOW_REFINES, PNP_MASKS, PNP_REFINES, VARIANTS
 
         if variant not in VARIANTS:
             raise InputError(None, f"--variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
@@ -222,7 +229,10 @@ class PipelineOptions:
         dsize: Any = depth_size if depth_size in ("model", "same") else parse_size_option(depth_size, "--depth-size")
         if isinstance(dsize, tuple) and min(dsize) < MIN_SIDE:
             raise InputError(None, f"--depth-size sides must be at least {MIN_SIDE} px, got {depth_size!r}")
-        return cls(models, threads, variant, classical, int8, hw, pnp_mask, rfm_evidence, dsize, flow_net, pnp_refine)
+        if flow_refine not in FLOW_REFINES:
+            raise InputError(None, f"--flow-refine must be one of {', '.join(FLOW_REFINES)}, got {flow_refine!r}")
+        return cls(models, threads, variant, classical, int8, hw, pnp_mask, rfm_evidence, dsize, flow_net, pnp_refine,
+                   flow_refine)
 
     def build(self, hint: str = "") -> Any:
         """The ONNX pipeline from the models folder, or the OpenCV classical one with ``--classical``.
@@ -234,6 +244,7 @@ class PipelineOptions:
             ModelError: no models folder, or a model in it is missing or invalid.
         """
         refine = {} if self.pnp_refine is None else {"pnp_refine": self.pnp_refine}
+        refine["flow_refine"] = self.flow_refine
         if self.classical:
             from effiscene.runtime import ClassicalPipeline
 
@@ -260,6 +271,7 @@ _PIPELINE_PARAMS = (
     ("size", SizeOpt, None),
     ("pnp_mask", PnpMaskOpt, "photometric"),
     ("pnp_refine", PnpRefineOpt, None),
+    ("flow_refine", FlowRefineOpt, "none"),
     ("rfm_evidence", RfmEvidenceOpt, None),
     ("depth_size", DepthSizeOpt, "model"),
     ("flow_net", FlowNetOpt, None),
@@ -271,7 +283,7 @@ def pipeline_options(fn: F) -> F:
 
     The decorated command declares ``pipe: PipelineOptions``; its command line
     shows ``--models --threads --variant --classical --int8 --size --pnp-mask
-    --rfm-evidence --depth-size --flow-net`` there instead, and the command receives them checked
+    --pnp-refine --flow-refine --rfm-evidence --depth-size --flow-net`` there instead, and the command receives them checked
     (:meth:`PipelineOptions.from_cli`) as ``pipe``. Put :func:`guarded` above it
     so that a bad value is a one-line error.
     """

@@ -336,6 +336,10 @@ def test_eval_classical_size_and_rfm_options_reach_the_pipeline(dataset, tmp_pat
     # the default: the classical peer applies the motion-evidence rule
     _run("eval", "kitti2015", dataset, "--classical", "--size", "32x64")
     assert seen["pipeline"].evidence_rule is not None and seen["pipeline"].pnp_mask == "photometric"
+    assert seen["pipeline"].flow_refine == "none" and seen["pipeline"].pnp_refine == "none"
+    _run("eval", "kitti2015", dataset, "--classical", "--size", "32x64", "--flow-refine", "variational",
+         "--pnp-refine", "stereo")
+    assert seen["pipeline"].flow_refine == "variational" and seen["pipeline"].pnp_refine == "stereo"
 
 
 def test_eval_odometry_classical(tmp_path, monkeypatch):
@@ -386,6 +390,8 @@ def test_eval_classical_end_to_end(tmp_path):
         (["--size", "big"], "--size"),
         (["--size", "0x64"], "--size"),
         (["--pnp-mask", "bogus"], "--pnp-mask"),
+        (["--pnp-refine", "bogus"], "--pnp-refine"),
+        (["--flow-refine", "bogus"], "--flow-refine"),
         (["--variant", "bogus"], "--variant"),
         (["--classical", "--variant", "dnn"], "--classical"),
     ],
@@ -405,7 +411,7 @@ def test_pipeline_commands_share_the_pipeline_options():
 
     root = typer.main.get_command(app)
     wanted = {"--models", "--threads", "--variant", "--classical", "--int8", "--size", "--pnp-mask",
-              "--rfm-evidence", "--no-rfm-evidence"}
+              "--pnp-refine", "--flow-refine", "--rfm-evidence", "--no-rfm-evidence"}
     commands = {"infer": root.commands["infer"], "odometry": root.commands["odometry"],
                 "eval kitti2015": root.commands["eval"].commands["kitti2015"],
                 "eval odometry": root.commands["eval"].commands["odometry"]}

@@ -257,3 +257,65 @@ def test_training_pnp_poses_stereo_is_the_runtime_s(scene):
     r = pl(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
     rot, trans, _ = pose_error(r.T_t1_t, p.T_t1_t)
     assert abs(rot - errs["stereo"][0]) < 0.02 and abs(trans - errs["stereo"][1]) < 0.002, ((rot, trans), errs)
+
+
+# ----------------------------------------------------------------------------- variational refinement of F^o
+
+
+def test_variational_refinement_sharpens_a_biased_flow_and_flattens_a_textureless_one():
+    """On a textured pair moved by a known sub-pixel shift, a flow with a local error of about 0.6 px
+    (noise blurred over a few pixels, a learned flow's kind of error) comes out at a third of it;
+    on a flat pair a bumpy flow comes out smaller (no data term: smoothness only). (A constant
+    offset of the whole field shrinks slowly: 0.78 → 0.74 px in the default iterations.)"""
+    from effiscene.geometry.variational import refine_flow_variational
+
+    a = texture(5)
+    b = shifted(a, *SHIFT)
+    noise = cv2.GaussianBlur(np.random.default_rng(0).normal(size=(H, W, 2)).astype(np.float32), (0, 0), 2.0)
+    init = (np.array(SHIFT, np.float32) + 0.5 * noise / noise.std()).astype(np.float32)
+    out = refine_flow_variational(a, b, init)
+    assert out.shape == init.shape and out.dtype == np.float32
+    inner = np.s_[12:-12, 12:-12]
+    before = np.linalg.norm(init[inner] - np.array(SHIFT), axis=-1)
+    after = np.linalg.norm(out[inner] - np.array(SHIFT), axis=-1)
+    assert np.median(after) < 0.5 * np.median(before), (np.median(before), np.median(after))
+    flat = np.full((H, W, 3), 0.5, np.float32)
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float32)
+    bump = np.stack([np.exp(-((xx - 20) ** 2 + (yy - 20) ** 2) / 50.0)] * 2, axis=-1).astype(np.float32) * 2.0
+    bump[0, 0, 0] = np.nan  # a non-finite start becomes 0, never NaN out
+    out = refine_flow_variational(flat, flat.copy(), bump)
+    assert np.isfinite(out).all()
+    assert np.abs(out).max() < 0.8 * np.nanmax(np.abs(bump))
+    with pytest.raises(ValueError, match="img_t1"):
+        refine_flow_variational(a, b[:, :-1], init)
+    with pytest.raises(ValueError, match="flow"):
+        refine_flow_variational(a, b, init[..., 0])
+    with pytest.raises(ValueError, match=">= 1"):
+        refine_flow_variational(a, b, init, fixed_point=0)
+
+
+def test_pipeline_flow_refine_is_its_f_o_and_the_real_checks_score_it(scene):
+    """``flow_refine="variational"``: F^o is the backend's flow refined at the working size (the
+    other stages read it); ``"none"`` leaves it as the backend gives it; the real checks'
+    ``runtime_flow`` is the pipeline's F^o either way; the run fingerprint names it only when on."""
+    from effiscene.geometry.variational import refine_flow_variational
+    from effiscene.metrics.realcheck import runtime_flow
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+    from effiscene.runtime.runner import pipeline_fingerprint
+
+    p = scene
+    h, w = p.left_t.shape[:2]
+    biased = (p.flow + 0.5).astype(np.float32)
+    plain = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w))
+    ref = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w), flow_refine="variational")
+    r0 = plain(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    r1 = ref(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    np.testing.assert_array_equal(r0.flow_optical, biased)
+    np.testing.assert_array_equal(r1.flow_optical, refine_flow_variational(p.left_t, p.left_t1, biased))
+    assert np.array_equal(runtime_flow(ref, p.left_t, p.left_t1), r1.flow_optical)
+    err = lambda f: float(np.nanmean(np.linalg.norm(f - p.flow, axis=-1)))  # noqa: E731
+    assert err(r1.flow_optical) < err(r0.flow_optical)
+    assert "flow_refine" not in pipeline_fingerprint(plain)
+    assert pipeline_fingerprint(ref)["flow_refine"] == "variational"
+    with pytest.raises(ValueError, match="flow_refine"):
+        Pipeline(GroundTruthBackend(biased, p.disp), flow_refine="dis")

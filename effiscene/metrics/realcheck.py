@@ -402,7 +402,7 @@ def runtime_flow(pipe: Any, img1: np.ndarray, img2: np.ndarray) -> np.ndarray:
     computed as the pipeline does (equal to ``pipe(...).flow_optical``) without its other stages."""
     from effiscene.runtime.backends import resize_flow
 
-    f, hw = _at_working_size(pipe, img1, img2, pipe.backend.flow)
+    f, hw = _at_working_size(pipe, img1, img2, pipe.optical_flow)
     return resize_flow(f, hw)
 
 

@@ -144,7 +144,9 @@ class ClassicalPipeline(Pipeline):
         pnp_refine: ``"none"`` (default): PnP reads DIS's flow as it is, the OpenCV peer
             as defined. DIS is itself a patch-wise inverse-compositional (LK-like) search,
             and on the synthetic tuning split a Lucas–Kanade pass on it was mixed (rotation
-            0.0115 → 0.0107°, translation 0.495 → 0.547 %; docs/HISTORY.md).
+            0.0115 → 0.0107°, translation 0.495 → 0.547 %; docs/HISTORY.md); with the disparity's
+            pass as well (``"stereo"``) the street scenes gained and the layered validation
+            scenes lost (5.9 → 7.4 %; models/README.md).
         **kwargs: passed to :class:`Pipeline` (``pnp_mask``, ``pnp_kwargs``, …).
     """
 

@@ -87,7 +87,7 @@ from effiscene.runtime.backends import (
 )
 from effiscene.runtime.result import TIMING_KEYS, SceneResult
 
-__all__ = ["Pipeline", "DEFAULT_WORKING_SIZE", "VARIANTS", "PNP_MASKS", "PNP_REFINES", "as_rgb_float"]
+__all__ = ["Pipeline", "DEFAULT_WORKING_SIZE", "VARIANTS", "PNP_MASKS", "PNP_REFINES", "FLOW_REFINES", "as_rgb_float"]
 
 #: The working resolution (H, W) the networks were trained at (docs/DESIGN.md §2).
 DEFAULT_WORKING_SIZE = (256, 832)
@@ -95,6 +95,9 @@ VARIANTS = ("pnp", "dnn")
 PNP_MASKS = ("photometric", "fb", "none")
 #: How the PnP correspondences are taken from F^o and the depth: its single definition.
 PNP_REFINES = _LK_PNP_REFINES
+#: What is done to the FlowCNN's output before it is F^o: nothing, or the dense variational
+#: refinement of :mod:`effiscene.geometry.variational` (opt-in: 10-20 ms a frame).
+FLOW_REFINES = ("none", "variational")
 
 
 def as_rgb_float(img: np.ndarray, name: str) -> np.ndarray:
@@ -196,6 +199,9 @@ class Pipeline:
         pnp_mask: which pixels feed PnP: ``"photometric"``, ``"fb"`` or ``"none"`` (module docstring).
         pnp_refine: ``"stereo"`` (Lucas–Kanade refinement of F^o and the disparity at the PnP
             points), ``"lk"`` (of F^o alone) or ``"none"``.
+        flow_refine: ``"none"`` or ``"variational"``: the FlowCNN's flow refined densely by
+            :func:`effiscene.geometry.variational.refine_flow_variational` before it is F^o
+            (and the backward flow of ``pnp_mask="fb"`` likewise).
         photo_thresh: mean absolute RGB difference accepted by the photometric mask.
         pnp_kwargs: extra keyword arguments of ``effiscene.geometry.pnp.pnp_from_flow``
             (``step``, ``reproj_px``, ``iterations``, ``min_inliers``, ``max_depth``, ``seed``).
@@ -220,6 +226,7 @@ class Pipeline:
         depth_working_size: tuple[int, int] | None = None,
         pose_working_size: tuple[int, int] | None = None,
         pnp_refine: str = "stereo",
+        flow_refine: str = "none",
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
@@ -229,6 +236,8 @@ class Pipeline:
             raise ValueError(f"pnp_mask must be one of {PNP_MASKS}, got {pnp_mask!r}")
         if pnp_refine not in PNP_REFINES:
             raise ValueError(f"pnp_refine must be one of {PNP_REFINES}, got {pnp_refine!r}")
+        if flow_refine not in FLOW_REFINES:
+            raise ValueError(f"flow_refine must be one of {FLOW_REFINES}, got {flow_refine!r}")
         ws = DEFAULT_WORKING_SIZE if working_size is None else tuple(int(v) for v in working_size)
         if len(ws) != 2 or min(ws) < 1:
             raise ValueError(f"working_size must be (H, W) with positive sides, got {working_size!r}")
@@ -237,6 +246,7 @@ class Pipeline:
         self.working_size = ws
         self.pnp_mask = pnp_mask
         self.pnp_refine = pnp_refine
+        self.flow_refine = flow_refine
         self.photo_thresh = float(photo_thresh)
         self.pnp_kwargs = dict(pnp_kwargs or {})
         self.evidence = evidence
@@ -320,6 +330,26 @@ class Pipeline:
     def models(self) -> dict[str, dict[str, Any]]:
         """Metadata of each loaded model, by kind."""
         return dict(self.backend.models)
+
+    def optical_flow(self, img_t: np.ndarray, img_t1: np.ndarray) -> np.ndarray:
+        """F^o of two frames already at the working size: the backend's flow, refined as
+        ``flow_refine`` says; ``(H, W, 2)`` float32. The pipeline's flow stage, callable alone
+        (the real-photograph checks score it)."""
+        f = np.asarray(self.backend.flow(img_t, img_t1), dtype=np.float32)
+        return self._refine_flow(img_t, img_t1, f)
+
+    def optical_flow_fb(self, img_t: np.ndarray, img_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The forward and backward flows of :meth:`optical_flow` (for ``pnp_mask="fb"``)."""
+        fw, bw = self.backend.flow_fb(img_t, img_t1)
+        fw = self._refine_flow(img_t, img_t1, np.asarray(fw, dtype=np.float32))
+        return fw, self._refine_flow(img_t1, img_t, np.asarray(bw, dtype=np.float32))
+
+    def _refine_flow(self, img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray) -> np.ndarray:
+        if self.flow_refine == "variational":
+            from effiscene.geometry.variational import refine_flow_variational
+
+            return refine_flow_variational(img_t, img_t1, flow)
+        return flow
 
     def working_size_for(self, h: int, w: int) -> tuple[int, int]:
         """Working size for an ``h × w`` input: aspect kept, sides multiples of the backend's divisor."""
@@ -411,10 +441,9 @@ class Pipeline:
         # 3. flow
         flow_bw = None
         if self.variant == "pnp" and self.pnp_mask == "fb":
-            flow_o, flow_bw = self.backend.flow_fb(I_t, I_t1)
+            flow_o, flow_bw = self.optical_flow_fb(I_t, I_t1)
         else:
-            flow_o = self.backend.flow(I_t, I_t1)
-        flow_o = np.asarray(flow_o, dtype=np.float32)
+            flow_o = self.optical_flow(I_t, I_t1)
         t0 = lap("flow", t0)
 
         # 4. depth, at DepthCNN's own working size where it has one
