@@ -40,7 +40,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _pipelines(models: Path, threads: int, size: str, flow_net: str | None = None, flow_refine: str = "none") -> dict:
+def _pipelines(models: Path, threads: int, size: str, flow_net: str | None = None, flow_refine: str | None = None) -> dict:
     """``{method: pipeline or None}`` for one ``--size`` (None: zero flow)."""
     from effiscene.runtime.classical import ClassicalPipeline
     from effiscene.runtime.pipeline import Pipeline
@@ -118,8 +118,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--models", type=Path, default=ROOT / "models")
     ap.add_argument("--flow-net", default=None, help="the models folder's flow_NAME.onnx instead of flow.onnx")
-    ap.add_argument("--flow-refine", default="none", choices=("none", "variational"),
-                    help="the learned pipeline's flow_refine (the OpenCV peer is unchanged)")
+    ap.add_argument("--flow-refine", default=None, choices=("none", "variational"),
+                    help="the learned pipeline's flow_refine (default: the pipeline's own; the OpenCV peer is unchanged)")
     ap.add_argument("--split", action="append", choices=("val", "tune"), help="repeatable; default val")
     ap.add_argument("--size", action="append", help="working size HxW or 'default'; repeatable")
     ap.add_argument("-n", type=int, default=8, help="pairs per photograph family (default 8)")

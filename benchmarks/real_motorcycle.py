@@ -48,8 +48,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--models", type=Path, default=Path(__file__).resolve().parent.parent / "models")
     ap.add_argument("--flow-net", default=None, help="the models folder's flow_NAME.onnx instead of flow.onnx")
-    ap.add_argument("--flow-refine", default="none", choices=("none", "variational"),
-                    help="EffiScene's F^o as Pipeline(flow_refine=...) makes it (the OpenCV row is unchanged)")
+    ap.add_argument("--flow-refine", default=None, choices=("none", "variational"),
+                    help="EffiScene's F^o as Pipeline(flow_refine=...) makes it (default: the pipeline's own; "
+                    "the OpenCV row is unchanged)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -86,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         disp = resize_disp(be.disparity(resize_image(left, dhw), resize_image(right, dhw)), (H, W))
         l_w, r_w = resize_image(left, hw), resize_image(right, hw)
         f_w = be.flow(l_w, r_w)
-        if name == "effiscene" and args.flow_refine == "variational":
+        if name == "effiscene" and (args.flow_refine or be.flow_refine) == "variational":  # the pipeline's rule
             f_w = refine_flow_variational(l_w, r_w, f_w)
         flow = resize_flow(f_w, (H, W))
         rows[name] = {

@@ -125,9 +125,9 @@ PnpRefineOpt = Annotated[
                                 "networks, none for --classical.")
 ]
 FlowRefineOpt = Annotated[
-    str, typer.Option("--flow-refine", help="F^o: none (the FlowCNN's flow as it is) or variational (refined "
-                      "densely by OpenCV's variational energy; sharper, and small where nothing matches; "
-                      "10-20 ms a frame more).")
+    Optional[str], typer.Option("--flow-refine", help="F^o: variational (the FlowCNN's flow refined densely by "
+                                "OpenCV's variational energy, coarse to fine) or none (as the network gives it). "
+                                "Default: variational for the networks, none for --classical.")
 ]
 RfmEvidenceOpt = Annotated[
     Optional[bool],
@@ -190,14 +190,14 @@ class PipelineOptions:
     depth_size: Any = "model"
     flow_net: Optional[str] = None
     pnp_refine: Optional[str] = None
-    flow_refine: str = "none"
+    flow_refine: Optional[str] = None
 
     @classmethod
     def from_cli(cls, models: Optional[Path] = None, threads: Optional[int] = None, variant: str = "pnp",
                  classical: bool = False, int8: bool = False, size: Optional[str] = None,
                  pnp_mask: str = "photometric", rfm_evidence: Optional[bool] = None,
                  depth_size: str = "model", flow_net: Optional[str] = None,
-                 pnp_refine: Optional[str] = None, flow_refine: str = "none") -> "PipelineOptions":
+                 pnp_refine: Optional[str] = None, flow_refine: Optional[str] = None) -> "PipelineOptions":
         """Check the raw option values.
 
         Raises:
@@ -229,7 +229,7 @@ class PipelineOptions:
         dsize: Any = depth_size if depth_size in ("model", "same") else parse_size_option(depth_size, "--depth-size")
         if isinstance(dsize, tuple) and min(dsize) < MIN_SIDE:
             raise InputError(None, f"--depth-size sides must be at least {MIN_SIDE} px, got {depth_size!r}")
-        if flow_refine not in FLOW_REFINES:
+        if flow_refine is not None and flow_refine not in FLOW_REFINES:
             raise InputError(None, f"--flow-refine must be one of {', '.join(FLOW_REFINES)}, got {flow_refine!r}")
         return cls(models, threads, variant, classical, int8, hw, pnp_mask, rfm_evidence, dsize, flow_net, pnp_refine,
                    flow_refine)
@@ -244,7 +244,8 @@ class PipelineOptions:
             ModelError: no models folder, or a model in it is missing or invalid.
         """
         refine = {} if self.pnp_refine is None else {"pnp_refine": self.pnp_refine}
-        refine["flow_refine"] = self.flow_refine
+        if self.flow_refine is not None:
+            refine["flow_refine"] = self.flow_refine
         if self.classical:
             from effiscene.runtime import ClassicalPipeline
 
@@ -271,7 +272,7 @@ _PIPELINE_PARAMS = (
     ("size", SizeOpt, None),
     ("pnp_mask", PnpMaskOpt, "photometric"),
     ("pnp_refine", PnpRefineOpt, None),
-    ("flow_refine", FlowRefineOpt, "none"),
+    ("flow_refine", FlowRefineOpt, None),
     ("rfm_evidence", RfmEvidenceOpt, None),
     ("depth_size", DepthSizeOpt, "model"),
     ("flow_net", FlowNetOpt, None),

@@ -6,7 +6,9 @@ FastFlowCNN became the default FlowCNN (2026-12-22; the ``raft`` cases, the pape
 network, were recorded then and matched the earlier file's default), and again when the PnP
 points' disparity refinement (``pnp_refine="stereo"``) became the default (2026-12-24: F^o and
 the disparity unchanged, the classical case identical, the pose and what follows from it moved;
-the example pair's pose error 0.0073° / 0.67 % → 0.0024° / 0.14 %). Any change to the runtime's
+the example pair's pose error 0.0073° / 0.67 % → 0.0024° / 0.14 %), and again the same day when
+``flow.onnx`` became the 4-refinement export and the networks' F^o the variational refinement of it
+(the disparity unchanged, the classical case identical). Any change to the runtime's
 numbers shows here: flows and disparities must stay within 1e-4 px, the motion
 masks must be identical, and the pose within 1e-6.
 """

@@ -305,15 +305,16 @@ def test_pipeline_flow_refine_is_its_f_o_and_the_real_checks_score_it(scene):
 
     p = scene
     h, w = p.left_t.shape[:2]
-    biased = (p.flow + 0.5).astype(np.float32)
-    plain = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w))
+    noise = cv2.GaussianBlur(np.random.default_rng(1).normal(size=(h, w, 2)).astype(np.float32), (0, 0), 2.0)
+    biased = (p.flow + 0.5 * noise / noise.std()).astype(np.float32)
+    plain = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w))  # a given flow: "none" by default
     ref = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w), flow_refine="variational")
     r0 = plain(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
     r1 = ref(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
     np.testing.assert_array_equal(r0.flow_optical, biased)
     np.testing.assert_array_equal(r1.flow_optical, refine_flow_variational(p.left_t, p.left_t1, biased))
     assert np.array_equal(runtime_flow(ref, p.left_t, p.left_t1), r1.flow_optical)
-    err = lambda f: float(np.nanmean(np.linalg.norm(f - p.flow, axis=-1)))  # noqa: E731
+    err = lambda f: float(np.median(np.linalg.norm(f - p.flow, axis=-1)))  # noqa: E731
     assert err(r1.flow_optical) < err(r0.flow_optical)
     assert "flow_refine" not in pipeline_fingerprint(plain)
     assert pipeline_fingerprint(ref)["flow_refine"] == "variational"

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # The two FlowCNNs of models/, from their checkpoints (the last step of configs/ship/train.sh):
 #   models/flow.onnx         the default: the FastFlowCNN, runs/fast_still_avg.ckpt (configs/fast/train.sh)
-#                            kept as models/fast_flow.pt, exported with 6 refinements and its
-#                            declared working size 192x624 (no int8 twin: its error is above the
-#                            exporter's bar)
+#                            kept as models/fast_flow.pt, exported with 4 refinements (6 until
+#                            2026-12-24, when the pipeline's variational refinement of F^o took the
+#                            time of the two it dropped; models/README.md) and its declared
+#                            working size 192x624 (no int8 twin: its error is above the exporter's bar)
 #   models/flow_raft.onnx    the paper's RAFT-small FlowCNN of models/weights.pt (--flow-net raft)
 #   models/flow_raft.int8.onnx   and its int8 twin: the flow.onnx and flow.int8.onnx that the round-5
 #                            export of configs/ship/train.sh has just written, renamed; without them
@@ -25,4 +26,4 @@ if [[ $name == FlowCNN* ]]; then  # the RAFT-small export of configs/ship/train.
 elif [ ! -f models/flow_raft.onnx ]; then
   effiscene export --ckpt models/weights.pt -o models --flow-net raft --size 128x416 --int8 --calib-data data/synth_train
 fi
-effiscene export --ckpt models/fast_flow.pt -o models --flow-only --flow-iters 6 --working-size 192x624
+effiscene export --ckpt models/fast_flow.pt -o models --flow-only --flow-iters 4 --working-size 192x624

@@ -8,9 +8,9 @@ plus a smoothness term, minimised by fixed-point iterations with successive
 over-relaxation, started from the given flow) sharpen it where the frames have texture and,
 where they have none, leave only the smoothness term, which flattens the flow towards its
 surroundings. ``Pipeline(flow_refine="variational")`` (``--flow-refine variational``)
-applies it to F^o at the working size; it is opt-in because it costs 10-20 ms a frame at
-192×624 on 2 cores (docs/HISTORY.md). The settings are OpenCV's DIS defaults except the
-fixed-point iterations, picked on the tuning split (models/README.md).
+applies it to F^o at the working size, coarse to fine at 1/4 and 1/2 of it (:data:`VR_LEVELS`).
+The energy's weights are OpenCV's DIS defaults; the levels and iterations were picked on the
+tuning split (models/README.md).
 """
 
 from __future__ import annotations
@@ -19,12 +19,32 @@ import numpy as np
 
 from effiscene.io.images import gray_u8
 
-__all__ = ["VR_FIXED_POINT", "VR_SOR", "VR_ALPHA", "VR_DELTA", "VR_GAMMA", "refine_flow_variational"]
+__all__ = ["VR_LEVELS", "VR_FIXED_POINT", "VR_SOR", "VR_ALPHA", "VR_DELTA", "VR_GAMMA", "refine_flow_variational"]
 
-#: Fixed-point iterations (outer), SOR iterations (inner), and the weights of the energy:
-#: smoothness α, colour constancy δ, gradient constancy γ (OpenCV's defaults).
+#: The pyramid: the refinement runs at 1/4 and then at 1/2 of the flow's size, coarse to fine,
+#: each time on the correction only (the flow is brought down, refined, and what the
+#: refinement changed is brought back up and added), never at the full size: at a coarser
+#: level an error of a pixel or two is a fraction of a pixel, within the linearised data
+#: term's reach, and a level costs a quarter of the next. Picked on the tuning split against
+#: the full size alone (models/README.md).
+VR_LEVELS = (4, 2)
+#: Fixed-point iterations (outer) and SOR iterations (inner) per level, and the weights of the
+#: energy: smoothness α, colour constancy δ, gradient constancy γ (OpenCV's defaults).
 VR_FIXED_POINT, VR_SOR = 5, 5
 VR_ALPHA, VR_DELTA, VR_GAMMA = 20.0, 5.0, 10.0
+
+
+def _refine_once(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray, fixed_point: int, sor: int) -> np.ndarray:
+    import cv2
+
+    vr = cv2.VariationalRefinement_create()
+    vr.setFixedPointIterations(int(fixed_point))
+    vr.setSorIterations(int(sor))
+    vr.setAlpha(VR_ALPHA)
+    vr.setDelta(VR_DELTA)
+    vr.setGamma(VR_GAMMA)
+    # calc writes into the flow it is given: a copy, so the caller's start is kept
+    return vr.calc(g0, g1, np.array(flow, dtype=np.float32, order="C", copy=True))
 
 
 def refine_flow_variational(
@@ -32,23 +52,26 @@ def refine_flow_variational(
     img_t1: np.ndarray,
     flow: np.ndarray,
     *,
+    levels: tuple[int, ...] = VR_LEVELS,
     fixed_point: int = VR_FIXED_POINT,
     sor: int = VR_SOR,
 ) -> np.ndarray:
-    """Refine ``flow`` (t → t+1) by the variational energy on the two frames.
+    """Refine ``flow`` (t → t+1) by the variational energy on the two frames, coarse to fine.
 
     Args:
         img_t, img_t1: ``(H, W, 3)`` RGB (float in [0, 1] or uint8) or ``(H, W)`` grey frames.
         flow: ``(H, W, 2)`` flow in pixels, the starting point (non-finite values start at 0).
-        fixed_point, sor: iteration counts (see :data:`VR_FIXED_POINT`, :data:`VR_SOR`).
+        levels: the pyramid's downscale factors, coarse to fine (1 = the full size); see
+            :data:`VR_LEVELS`.
+        fixed_point, sor: iteration counts per level (see :data:`VR_FIXED_POINT`, :data:`VR_SOR`).
 
     Returns:
         the refined ``(H, W, 2)`` float32 flow (a new array).
 
     Raises:
-        ValueError: shapes that do not agree, or an iteration count below 1.
+        ValueError: shapes that do not agree, a level below 1, or an iteration count below 1.
     """
-    import cv2
+    from effiscene.runtime.backends import resize_flow, resize_image
 
     f = np.array(flow, dtype=np.float32, copy=True)
     if f.ndim != 3 or f.shape[2] != 2:
@@ -60,12 +83,17 @@ def refine_flow_variational(
             raise ValueError(f"{name} must be {H}x{W} (HxW) like flow, got {g.shape[:2]}")
     if int(fixed_point) < 1 or int(sor) < 1:
         raise ValueError(f"fixed_point and sor must be >= 1, got {fixed_point} and {sor}")
+    if not levels or any(int(k) < 1 for k in levels):
+        raise ValueError(f"levels must be factors >= 1, got {levels!r}")
     f[~np.isfinite(f)] = 0.0
-    vr = cv2.VariationalRefinement_create()
-    vr.setFixedPointIterations(int(fixed_point))
-    vr.setSorIterations(int(sor))
-    vr.setAlpha(VR_ALPHA)
-    vr.setDelta(VR_DELTA)
-    vr.setGamma(VR_GAMMA)
-    out = vr.calc(g0, g1, f)
-    return np.ascontiguousarray(out, dtype=np.float32)
+    for k in levels:
+        hw = (max(1, H // int(k)), max(1, W // int(k)))
+        if hw == (H, W):
+            f = _refine_once(g0, g1, f, fixed_point, sor)
+            continue
+        # grey images of the level from the grey frames: the refinement reads grey only
+        a = np.rint(resize_image(g0, hw)).astype(np.uint8)
+        b = np.rint(resize_image(g1, hw)).astype(np.uint8)
+        small = resize_flow(f, hw)
+        f = f + resize_flow(_refine_once(a, b, small, fixed_point, sor) - small, (H, W))
+    return f.astype(np.float32, copy=False)

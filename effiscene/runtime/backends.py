@@ -235,6 +235,9 @@ class Backend:
     name = "backend"
     size_divisor = 1
     has_pose = False
+    #: What the pipeline does to this backend's flow by default (``Pipeline(flow_refine=None)``):
+    #: a learned flow is refined by the variational energy, a classical or given one is not.
+    flow_refine = "none"
 
     def __init__(self) -> None:
         self.providers: list[str] = []
@@ -298,6 +301,7 @@ class OnnxBackend(Backend):
     """
 
     name = "onnxruntime"
+    flow_refine = "variational"
 
     def __init__(
         self,

@@ -96,7 +96,7 @@ PNP_MASKS = ("photometric", "fb", "none")
 #: How the PnP correspondences are taken from F^o and the depth: its single definition.
 PNP_REFINES = _LK_PNP_REFINES
 #: What is done to the FlowCNN's output before it is F^o: nothing, or the dense variational
-#: refinement of :mod:`effiscene.geometry.variational` (opt-in: 10-20 ms a frame).
+#: refinement of :mod:`effiscene.geometry.variational` (the networks' default).
 FLOW_REFINES = ("none", "variational")
 
 
@@ -201,7 +201,9 @@ class Pipeline:
             points), ``"lk"`` (of F^o alone) or ``"none"``.
         flow_refine: ``"none"`` or ``"variational"``: the FlowCNN's flow refined densely by
             :func:`effiscene.geometry.variational.refine_flow_variational` before it is F^o
-            (and the backward flow of ``pnp_mask="fb"`` likewise).
+            (and the backward flow of ``pnp_mask="fb"`` likewise); None (default): as the
+            backend declares (``Backend.flow_refine``: ``"variational"`` for the networks,
+            ``"none"`` for the OpenCV peer and a given flow).
         photo_thresh: mean absolute RGB difference accepted by the photometric mask.
         pnp_kwargs: extra keyword arguments of ``effiscene.geometry.pnp.pnp_from_flow``
             (``step``, ``reproj_px``, ``iterations``, ``min_inliers``, ``max_depth``, ``seed``).
@@ -226,7 +228,7 @@ class Pipeline:
         depth_working_size: tuple[int, int] | None = None,
         pose_working_size: tuple[int, int] | None = None,
         pnp_refine: str = "stereo",
-        flow_refine: str = "none",
+        flow_refine: str | None = None,
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
@@ -236,6 +238,8 @@ class Pipeline:
             raise ValueError(f"pnp_mask must be one of {PNP_MASKS}, got {pnp_mask!r}")
         if pnp_refine not in PNP_REFINES:
             raise ValueError(f"pnp_refine must be one of {PNP_REFINES}, got {pnp_refine!r}")
+        if flow_refine is None:
+            flow_refine = getattr(backend, "flow_refine", "none")
         if flow_refine not in FLOW_REFINES:
             raise ValueError(f"flow_refine must be one of {FLOW_REFINES}, got {flow_refine!r}")
         ws = DEFAULT_WORKING_SIZE if working_size is None else tuple(int(v) for v in working_size)

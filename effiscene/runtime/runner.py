@@ -169,7 +169,7 @@ def pipeline_fingerprint(pipeline: Any) -> dict[str, Any]:
         "rfm_evidence": None if rule is None else [float(v) for v in rule],
         "models": models,
     }
-    if getattr(pipeline, "flow_refine", "none") != "none":  # absent when off: older runs' fingerprints stay valid
+    if getattr(pipeline, "flow_refine", "none") != "none":  # absent when off: the peer's older runs stay valid
         fp["flow_refine"] = pipeline.flow_refine
     if not files and hasattr(b, "dis_preset"):
         fp["dis_preset"] = b.dis_preset
