@@ -13,7 +13,9 @@ Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
    else 256×832; sides multiples of
    the lcm of the models' ``size_divisor``), resize the images with cv2 and K
    with ``resize_intrinsics`` (cv2's half-pixel alignment);
-3. ``flow``: F^o = FlowCNN(I_t, I_t+1);
+3. ``flow``: F^o = FlowCNN(I_t, I_t+1), refined by the variational energy where the backend
+   declares it (``flow_refine``; :meth:`Pipeline.optical_flow`,
+   :mod:`effiscene.geometry.variational`: the networks' default, not the OpenCV peer's);
 4. ``depth``: disparity = DepthCNN(I_t, I^R_t); depth = fx_work·B / disp. DepthCNN
    may run at its own working size (``depth_working_size``; by default, from
    ``from_dir``, the size it was trained at): the pair is resized to it from the input
