@@ -40,7 +40,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _pipelines(models: Path, threads: int, size: str, flow_net: str | None = None, flow_refine: str | None = None) -> dict:
+def _pipelines(models: Path, threads: int, size: str, flow_net: str | None = None, flow_refine: str | None = None,
+               depth_refine: str | None = None) -> dict:
     """``{method: pipeline or None}`` for one ``--size`` (None: zero flow)."""
     from effiscene.runtime.classical import ClassicalPipeline
     from effiscene.runtime.pipeline import Pipeline
@@ -51,7 +52,8 @@ def _pipelines(models: Path, threads: int, size: str, flow_net: str | None = Non
     try:
         # both networks at --size (DepthCNN too, not at its training size): the columns are per size
         out["learned"] = Pipeline.from_dir(models, threads=threads, working_size=ws, depth_working_size="same",
-                                          flow_net=flow_net, flow_refine=flow_refine)
+                                          flow_net=flow_net, flow_refine=flow_refine,
+                                          depth_refine=depth_refine)
     except Exception as exc:  # noqa: BLE001 - report and go on with the peers
         print(f"note: no learned models ({exc}); only the OpenCV and zero rows", file=sys.stderr)
     out["dis"] = ClassicalPipeline(threads=threads, working_size=ws)
@@ -120,6 +122,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--flow-net", default=None, help="the models folder's flow_NAME.onnx instead of flow.onnx")
     ap.add_argument("--flow-refine", default=None, choices=("none", "variational"),
                     help="the learned pipeline's flow_refine (default: the pipeline's own; the OpenCV peer is unchanged)")
+    ap.add_argument("--depth-refine", default=None, choices=("none", "variational"),
+                    help="the learned pipeline's depth_refine (default: the pipeline's own)")
     ap.add_argument("--split", action="append", choices=("val", "tune"), help="repeatable; default val")
     ap.add_argument("--size", action="append", help="working size HxW or 'default'; repeatable")
     ap.add_argument("-n", type=int, default=8, help="pairs per photograph family (default 8)")
@@ -146,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         flow_rows, stereo_rows = [], []
         for size in sizes:
-            pipes = _pipelines(args.models, args.threads, size, args.flow_net, args.flow_refine)
+            pipes = _pipelines(args.models, args.threads, size, args.flow_net, args.flow_refine, args.depth_refine)
             flow_rows += _flow_rows(pairs, pipes, size)
             if stereo:
                 stereo_rows += _stereo_rows(stereo, pipes, size)

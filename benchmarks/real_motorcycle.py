@@ -23,7 +23,7 @@ domain-transfer check, not a benchmark.
 
 Usage::
 
-    python benchmarks/real_motorcycle.py [--models models/] [--flow-net NAME] [--flow-refine variational] [--json FILE]
+    python benchmarks/real_motorcycle.py [--models models/] [--flow-net NAME] [--flow-refine none] [--depth-refine variational] [--json FILE]
 """
 
 from __future__ import annotations
@@ -51,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--flow-refine", default=None, choices=("none", "variational"),
                     help="EffiScene's F^o as Pipeline(flow_refine=...) makes it (default: the pipeline's own; "
                     "the OpenCV row is unchanged)")
+    ap.add_argument("--depth-refine", default=None, choices=("none", "variational"),
+                    help="EffiScene's disparity as Pipeline(depth_refine=...) makes it (default: none, the pipeline's)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -58,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     from skimage import data as skdata
 
     from effiscene.data.transforms import fit_size
-    from effiscene.geometry.variational import refine_flow_variational
+    from effiscene.geometry.variational import refine_disp_variational, refine_flow_variational
     from effiscene.runtime.backends import OnnxBackend, resize_disp, resize_flow, resize_image
     from effiscene.runtime.classical import ClassicalBackend
 
@@ -84,7 +86,11 @@ def main(argv: list[str] | None = None) -> int:
 
     for name, be in backends.items():
         hw, dhw = size_of(be, "flow_model"), size_of(be, "depth_model")
-        disp = resize_disp(be.disparity(resize_image(left, dhw), resize_image(right, dhw)), (H, W))
+        l_d, r_d = resize_image(left, dhw), resize_image(right, dhw)
+        d_w = be.disparity(l_d, r_d)
+        if name == "effiscene" and args.depth_refine == "variational":
+            d_w = refine_disp_variational(l_d, r_d, d_w)
+        disp = resize_disp(d_w, (H, W))
         l_w, r_w = resize_image(left, hw), resize_image(right, hw)
         f_w = be.flow(l_w, r_w)
         if name == "effiscene" and (args.flow_refine or be.flow_refine) == "variational":  # the pipeline's rule

@@ -129,6 +129,11 @@ FlowRefineOpt = Annotated[
                                 "OpenCV's variational energy, coarse to fine) or none (as the network gives it). "
                                 "Default: variational for the networks, none for --classical.")
 ]
+DepthRefineOpt = Annotated[
+    Optional[str], typer.Option("--depth-refine", help="disparity: none (default) or variational (DepthCNN's refined "
+                                "densely by the same energy on the stereo pair; more accurate depth, about 10 ms a "
+                                "frame more).")
+]
 RfmEvidenceOpt = Annotated[
     Optional[bool],
     typer.Option("--rfm-evidence/--no-rfm-evidence", help="RfM motion-evidence rule on / off (paper's layer); "
@@ -191,23 +196,25 @@ class PipelineOptions:
     flow_net: Optional[str] = None
     pnp_refine: Optional[str] = None
     flow_refine: Optional[str] = None
+    depth_refine: Optional[str] = None
 
     @classmethod
     def from_cli(cls, models: Optional[Path] = None, threads: Optional[int] = None, variant: str = "pnp",
                  classical: bool = False, int8: bool = False, size: Optional[str] = None,
                  pnp_mask: str = "photometric", rfm_evidence: Optional[bool] = None,
                  depth_size: str = "model", flow_net: Optional[str] = None,
-                 pnp_refine: Optional[str] = None, flow_refine: Optional[str] = None) -> "PipelineOptions":
+                 pnp_refine: Optional[str] = None, flow_refine: Optional[str] = None,
+                 depth_refine: Optional[str] = None) -> "PipelineOptions":
         """Check the raw option values.
 
         Raises:
-            InputError: a bad ``--variant``, ``--pnp-mask``, ``--pnp-refine``, ``--flow-refine``, ``--size`` or
-                ``--flow-net``, or
+            InputError: a bad ``--variant``, ``--pnp-mask``, ``--pnp-refine``, ``--flow-refine``,
+                ``--depth-refine``, ``--size`` or ``--flow-net``, or
                 ``--classical`` with ``--variant dnn`` or ``--flow-net``.
         """
         from effiscene.runtime.checks import MIN_SIDE
         from effiscene.runtime.models import FLOW_NET_RE
-        from effiscene.runtime.pipeline import FLOW_REFINES, PNP_MASKS, PNP_REFINES, VARIANTS
+        from effiscene.runtime.pipeline import DEPTH_REFINES, FLOW_REFINES, PNP_MASKS, PNP_REFINES, VARIANTS
 
         if variant not in VARIANTS:
             raise InputError(None, f"--variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
@@ -231,8 +238,10 @@ class PipelineOptions:
             raise InputError(None, f"--depth-size sides must be at least {MIN_SIDE} px, got {depth_size!r}")
         if flow_refine is not None and flow_refine not in FLOW_REFINES:
             raise InputError(None, f"--flow-refine must be one of {', '.join(FLOW_REFINES)}, got {flow_refine!r}")
+        if depth_refine is not None and depth_refine not in DEPTH_REFINES:
+            raise InputError(None, f"--depth-refine must be one of {', '.join(DEPTH_REFINES)}, got {depth_refine!r}")
         return cls(models, threads, variant, classical, int8, hw, pnp_mask, rfm_evidence, dsize, flow_net, pnp_refine,
-                   flow_refine)
+                   flow_refine, depth_refine)
 
     def build(self, hint: str = "") -> Any:
         """The ONNX pipeline from the models folder, or the OpenCV classical one with ``--classical``.
@@ -244,8 +253,9 @@ class PipelineOptions:
             ModelError: no models folder, or a model in it is missing or invalid.
         """
         refine = {} if self.pnp_refine is None else {"pnp_refine": self.pnp_refine}
-        if self.flow_refine is not None:
-            refine["flow_refine"] = self.flow_refine
+        for key in ("flow_refine", "depth_refine"):
+            if getattr(self, key) is not None:
+                refine[key] = getattr(self, key)
         if self.classical:
             from effiscene.runtime import ClassicalPipeline
 
@@ -273,6 +283,7 @@ _PIPELINE_PARAMS = (
     ("pnp_mask", PnpMaskOpt, "photometric"),
     ("pnp_refine", PnpRefineOpt, None),
     ("flow_refine", FlowRefineOpt, None),
+    ("depth_refine", DepthRefineOpt, None),
     ("rfm_evidence", RfmEvidenceOpt, None),
     ("depth_size", DepthSizeOpt, "model"),
     ("flow_net", FlowNetOpt, None),
@@ -284,7 +295,7 @@ def pipeline_options(fn: F) -> F:
 
     The decorated command declares ``pipe: PipelineOptions``; its command line
     shows ``--models --threads --variant --classical --int8 --size --pnp-mask
-    --pnp-refine --flow-refine --rfm-evidence --depth-size --flow-net`` there instead, and the command receives them checked
+    --pnp-refine --flow-refine --depth-refine --rfm-evidence --depth-size --flow-net`` there instead, and the command receives them checked
     (:meth:`PipelineOptions.from_cli`) as ``pipe``. Put :func:`guarded` above it
     so that a bad value is a one-line error.
     """

@@ -337,9 +337,11 @@ def test_eval_classical_size_and_rfm_options_reach_the_pipeline(dataset, tmp_pat
     _run("eval", "kitti2015", dataset, "--classical", "--size", "32x64")
     assert seen["pipeline"].evidence_rule is not None and seen["pipeline"].pnp_mask == "photometric"
     assert seen["pipeline"].flow_refine == "none" and seen["pipeline"].pnp_refine == "none"
+    assert seen["pipeline"].depth_refine == "none"
     _run("eval", "kitti2015", dataset, "--classical", "--size", "32x64", "--flow-refine", "variational",
-         "--pnp-refine", "stereo")
+         "--pnp-refine", "stereo", "--depth-refine", "variational")
     assert seen["pipeline"].flow_refine == "variational" and seen["pipeline"].pnp_refine == "stereo"
+    assert seen["pipeline"].depth_refine == "variational"
 
 
 def test_eval_odometry_classical(tmp_path, monkeypatch):
@@ -392,6 +394,7 @@ def test_eval_classical_end_to_end(tmp_path):
         (["--pnp-mask", "bogus"], "--pnp-mask"),
         (["--pnp-refine", "bogus"], "--pnp-refine"),
         (["--flow-refine", "bogus"], "--flow-refine"),
+        (["--depth-refine", "bogus"], "--depth-refine"),
         (["--variant", "bogus"], "--variant"),
         (["--classical", "--variant", "dnn"], "--classical"),
     ],
@@ -411,7 +414,7 @@ def test_pipeline_commands_share_the_pipeline_options():
 
     root = typer.main.get_command(app)
     wanted = {"--models", "--threads", "--variant", "--classical", "--int8", "--size", "--pnp-mask",
-              "--pnp-refine", "--flow-refine", "--rfm-evidence", "--no-rfm-evidence"}
+              "--pnp-refine", "--flow-refine", "--depth-refine", "--rfm-evidence", "--no-rfm-evidence"}
     commands = {"infer": root.commands["infer"], "odometry": root.commands["odometry"],
                 "eval kitti2015": root.commands["eval"].commands["kitti2015"],
                 "eval odometry": root.commands["eval"].commands["odometry"]}

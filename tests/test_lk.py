@@ -320,3 +320,44 @@ def test_pipeline_flow_refine_is_its_f_o_and_the_real_checks_score_it(scene):
     assert pipeline_fingerprint(ref)["flow_refine"] == "variational"
     with pytest.raises(ValueError, match="flow_refine"):
         Pipeline(GroundTruthBackend(biased, p.disp), flow_refine="dis")
+
+
+def test_disparity_refinement_sharpens_a_noisy_disparity_keeps_holes_and_pnp_reads_the_network_s():
+    """``refine_disp_variational`` brings a locally noisy disparity of a rectified pair closer to
+    the truth and keeps its holes; ``Pipeline(depth_refine="variational")`` reports the refined
+    disparity (and depth from it) while PnP reads the backend's own: the pose is the one of
+    ``"none"``, which stays the default."""
+    from effiscene.geometry.variational import refine_disp_variational
+    from effiscene.metrics.realcheck import runtime_disparity
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+
+    left = texture(6)
+    right = shifted(left, -DISP, 0.0)
+    noise = cv2.GaussianBlur(np.random.default_rng(2).normal(size=(H, W)).astype(np.float32), (0, 0), 2.0)
+    d = (DISP + 0.5 * noise / noise.std()).astype(np.float32)
+    d[:8, :8] = 0.0  # a hole
+    out = refine_disp_variational(left, right, d)
+    assert out.shape == d.shape and out.dtype == np.float32
+    assert (out[:8, :8] == 0).all()
+    inner = np.s_[12:-12, 12:-12]
+    assert np.median(np.abs(out[inner] - DISP)) < 0.5 * np.median(np.abs(d[inner] - DISP))
+    with pytest.raises(ValueError, match="disp"):
+        refine_disp_variational(left, right, d[..., None])
+
+    from conftest import synth_scene
+
+    p = synth_scene(1)
+    h, w = p.left_t.shape[:2]
+    noisy = (p.disp * (1.0 + 0.03 * cv2.GaussianBlur(
+        np.random.default_rng(3).normal(size=(h, w)).astype(np.float32), (0, 0), 2.0))).astype(np.float32)
+    base = Pipeline(GroundTruthBackend(p.flow, noisy), working_size=(h, w))
+    assert base.depth_refine == "none"
+    ref = Pipeline(GroundTruthBackend(p.flow, noisy), working_size=(h, w), depth_refine="variational")
+    r0 = base(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    r1 = ref(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    np.testing.assert_array_equal(r0.disp, noisy)
+    np.testing.assert_array_equal(r1.disp, refine_disp_variational(p.left_t, p.right_t, noisy))
+    assert np.array_equal(runtime_disparity(ref, p.left_t, p.right_t), r1.disp)
+    np.testing.assert_array_equal(r1.T_t1_t, r0.T_t1_t)  # PnP read the network's disparity either way
+    with pytest.raises(ValueError, match="depth_refine"):
+        Pipeline(GroundTruthBackend(p.flow, noisy), depth_refine="sgbm")

@@ -19,7 +19,10 @@ import numpy as np
 
 from effiscene.io.images import gray_u8
 
-__all__ = ["VR_LEVELS", "VR_FIXED_POINT", "VR_SOR", "VR_ALPHA", "VR_DELTA", "VR_GAMMA", "refine_flow_variational"]
+__all__ = [
+    "VR_LEVELS", "VR_DISP_LEVELS", "VR_FIXED_POINT", "VR_SOR", "VR_ALPHA", "VR_DELTA", "VR_GAMMA",
+    "refine_flow_variational", "refine_disp_variational",
+]
 
 #: The pyramid: the refinement runs at 1/4 and then at 1/2 of the flow's size, coarse to fine,
 #: each time on the correction only (the flow is brought down, refined, and what the
@@ -28,6 +31,9 @@ __all__ = ["VR_LEVELS", "VR_FIXED_POINT", "VR_SOR", "VR_ALPHA", "VR_DELTA", "VR_
 #: term's reach, and a level costs a quarter of the next. Picked on the tuning split against
 #: the full size alone (models/README.md).
 VR_LEVELS = (4, 2)
+#: The disparity's pyramid (:func:`refine_disp_variational`): 1/2, then the full size of
+#: DepthCNN's working size, which is already small (128×416); picked on the tuning split.
+VR_DISP_LEVELS = (2, 1)
 #: Fixed-point iterations (outer) and SOR iterations (inner) per level, and the weights of the
 #: energy: smoothness α, colour constancy δ, gradient constancy γ (OpenCV's defaults).
 VR_FIXED_POINT, VR_SOR = 5, 5
@@ -97,3 +103,31 @@ def refine_flow_variational(
         small = resize_flow(f, hw)
         f = f + resize_flow(_refine_once(a, b, small, fixed_point, sor) - small, (H, W))
     return f.astype(np.float32, copy=False)
+
+
+def refine_disp_variational(
+    img_l: np.ndarray, img_r: np.ndarray, disp: np.ndarray, *, levels: tuple[int, ...] = VR_DISP_LEVELS
+) -> np.ndarray:
+    """Refine a left-view disparity by the same energy, as the flow ``(−disp, 0)`` from the left
+    image to the right one of a rectified pair; the disparity is minus its horizontal component
+    (its vertical one is dropped). Pixels without a disparity (``<= 0`` or non-finite) stay 0,
+    and a refined disparity below 0 becomes 0 (no depth).
+
+    Args:
+        img_l, img_r: ``(H, W, 3)`` RGB (float in [0, 1] or uint8) or ``(H, W)`` grey, rectified.
+        disp: ``(H, W)`` disparity of the left image in pixels.
+        levels: as :func:`refine_flow_variational` (default :data:`VR_DISP_LEVELS`).
+
+    Returns:
+        the refined ``(H, W)`` float32 disparity (a new array).
+
+    Raises:
+        ValueError: shapes that do not agree.
+    """
+    d = np.asarray(disp, dtype=np.float32)
+    if d.ndim != 2:
+        raise ValueError(f"disp must have shape (H, W), got {d.shape}")
+    known = np.isfinite(d) & (d > 0)
+    start = np.stack([-np.where(known, d, 0.0), np.zeros_like(d)], axis=-1).astype(np.float32)
+    out = -refine_flow_variational(img_l, img_r, start, levels=levels)[..., 0]
+    return np.where(known & (out > 0), out, 0.0).astype(np.float32)

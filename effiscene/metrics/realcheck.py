@@ -410,7 +410,7 @@ def runtime_disparity(pipe: Any, left: np.ndarray, right: np.ndarray) -> np.ndar
     """The pipeline's disparity of ``left`` at the input size (0 = none), as the pipeline computes it."""
     from effiscene.runtime.backends import resize_disp
 
-    d, hw = _at_working_size(pipe, left, right, pipe.backend.disparity, pipe.depth_size_for)
+    d, hw = _at_working_size(pipe, left, right, pipe.disparity, pipe.depth_size_for)
     return resize_disp(d, hw)
 
 

@@ -16,7 +16,8 @@ Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
 3. ``flow``: F^o = FlowCNN(I_t, I_t+1), refined by the variational energy where the backend
    declares it (``flow_refine``; :meth:`Pipeline.optical_flow`,
    :mod:`effiscene.geometry.variational`: the networks' default, not the OpenCV peer's);
-4. ``depth``: disparity = DepthCNN(I_t, I^R_t); depth = fx_work·B / disp. DepthCNN
+4. ``depth``: disparity = DepthCNN(I_t, I^R_t) (refined by the variational energy with the
+   opt-in ``depth_refine="variational"``; PnP reads the network's own); depth = fx_work·B / disp. DepthCNN
    may run at its own working size (``depth_working_size``; by default, from
    ``from_dir``, the size it was trained at): the pair is resized to it from the input
    and the disparity brought to the working size with ``resize_disp`` (the resizes
@@ -89,7 +90,8 @@ from effiscene.runtime.backends import (
 )
 from effiscene.runtime.result import TIMING_KEYS, SceneResult
 
-__all__ = ["Pipeline", "DEFAULT_WORKING_SIZE", "VARIANTS", "PNP_MASKS", "PNP_REFINES", "FLOW_REFINES", "as_rgb_float"]
+__all__ = ["Pipeline", "DEFAULT_WORKING_SIZE", "VARIANTS", "PNP_MASKS", "PNP_REFINES", "FLOW_REFINES", "DEPTH_REFINES",
+           "as_rgb_float"]
 
 #: The working resolution (H, W) the networks were trained at (docs/DESIGN.md §2).
 DEFAULT_WORKING_SIZE = (256, 832)
@@ -100,6 +102,9 @@ PNP_REFINES = _LK_PNP_REFINES
 #: What is done to the FlowCNN's output before it is F^o: nothing, or the dense variational
 #: refinement of :mod:`effiscene.geometry.variational` (the networks' default).
 FLOW_REFINES = ("none", "variational")
+#: The same for DepthCNN's disparity (:func:`effiscene.geometry.variational.refine_disp_variational`;
+#: opt-in: about 10 ms a frame).
+DEPTH_REFINES = ("none", "variational")
 
 
 def as_rgb_float(img: np.ndarray, name: str) -> np.ndarray:
@@ -206,6 +211,10 @@ class Pipeline:
             (and the backward flow of ``pnp_mask="fb"`` likewise); None (default): as the
             backend declares (``Backend.flow_refine``: ``"variational"`` for the networks,
             ``"none"`` for the OpenCV peer and a given flow).
+        depth_refine: ``"none"`` (default) or ``"variational"``: DepthCNN's disparity refined the
+            same way, at its working size (:func:`effiscene.geometry.variational.refine_disp_variational`),
+            for the depth, F^r and RfM; PnP reads the network's own. Opt-in: on the tuning splits
+            it took the street AbsRel from 0.0375 to 0.0274 at about 10 ms a frame (models/README.md).
         photo_thresh: mean absolute RGB difference accepted by the photometric mask.
         pnp_kwargs: extra keyword arguments of ``effiscene.geometry.pnp.pnp_from_flow``
             (``step``, ``reproj_px``, ``iterations``, ``min_inliers``, ``max_depth``, ``seed``).
@@ -231,6 +240,7 @@ class Pipeline:
         pose_working_size: tuple[int, int] | None = None,
         pnp_refine: str = "stereo",
         flow_refine: str | None = None,
+        depth_refine: str = "none",
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
@@ -244,6 +254,8 @@ class Pipeline:
             flow_refine = getattr(backend, "flow_refine", "none")
         if flow_refine not in FLOW_REFINES:
             raise ValueError(f"flow_refine must be one of {FLOW_REFINES}, got {flow_refine!r}")
+        if depth_refine not in DEPTH_REFINES:
+            raise ValueError(f"depth_refine must be one of {DEPTH_REFINES}, got {depth_refine!r}")
         ws = DEFAULT_WORKING_SIZE if working_size is None else tuple(int(v) for v in working_size)
         if len(ws) != 2 or min(ws) < 1:
             raise ValueError(f"working_size must be (H, W) with positive sides, got {working_size!r}")
@@ -253,6 +265,7 @@ class Pipeline:
         self.pnp_mask = pnp_mask
         self.pnp_refine = pnp_refine
         self.flow_refine = flow_refine
+        self.depth_refine = depth_refine
         self.photo_thresh = float(photo_thresh)
         self.pnp_kwargs = dict(pnp_kwargs or {})
         self.evidence = evidence
@@ -349,6 +362,23 @@ class Pipeline:
         fw, bw = self.backend.flow_fb(img_t, img_t1)
         fw = self._refine_flow(img_t, img_t1, np.asarray(fw, dtype=np.float32))
         return fw, self._refine_flow(img_t1, img_t, np.asarray(bw, dtype=np.float32))
+
+    def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """The left view's disparity of a pair already at DepthCNN's working size: the backend's,
+        refined as ``depth_refine`` says; ``(H, W)`` float32. The pipeline's depth stage before
+        the depth is computed, callable alone (the real stereo checks score it)."""
+        return self._disparities(left, right)[1]
+
+    def _disparities(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(the backend's disparity, the dense one)``: the same array unless ``depth_refine`` is on.
+        PnP reads the first (its own Lucas–Kanade pass refines it at its points; started from the
+        refined one the pose was worse on the tuning splits, models/README.md), the rest the second."""
+        d = np.asarray(self.backend.disparity(left, right), dtype=np.float32)
+        if self.depth_refine == "variational":
+            from effiscene.geometry.variational import refine_disp_variational
+
+            return d, refine_disp_variational(left, right, d)
+        return d, d
 
     def _refine_flow(self, img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray) -> np.ndarray:
         if self.flow_refine == "variational":
@@ -455,15 +485,18 @@ class Pipeline:
         # 4. depth, at DepthCNN's own working size where it has one
         dh, dw = self.depth_size_for(H, W)
         if (dh, dw) == (wh, ww):
-            disp_w = np.asarray(self.backend.disparity(I_t, I_r), dtype=np.float32)
+            disp_net, disp_w = self._disparities(I_t, I_r)
         else:  # the resizes around DepthCNN count as resize, the network as depth
             I_td, I_rd = run(*(lambda name=name: resize_image(imgs[name], (dh, dw)) for name in ("left_t", "right_t")))
             t0 = lap("resize", t0)
-            disp_d = np.asarray(self.backend.disparity(I_td, I_rd), dtype=np.float32)
+            disp_net, disp_d = self._disparities(I_td, I_rd)
             t0 = lap("depth", t0)
             disp_w = resize_disp(disp_d, (wh, ww))
+            disp_net = disp_w if disp_net is disp_d else resize_disp(disp_net, (wh, ww))
             t0 = lap("resize", t0)
         depth_w = disp_to_depth(disp_w, Kw[0, 0], baseline).astype(np.float32)
+        # PnP's depth: the network's own (the same array unless depth_refine is on)
+        depth_pnp = depth_w if disp_net is disp_w else disp_to_depth(disp_net, Kw[0, 0], baseline).astype(np.float32)
         t0 = lap("depth", t0)
 
         # 5. pose
@@ -488,7 +521,7 @@ class Pipeline:
             else:
                 mask = None
             flow_p, depth_p, mask = refine_pnp_inputs(
-                self.pnp_refine, I_t, I_t1, I_r, flow_o, depth_w, Kw[0, 0], baseline, kw["step"], mask
+                self.pnp_refine, I_t, I_t1, I_r, flow_o, depth_pnp, Kw[0, 0], baseline, kw["step"], mask
             )
             res = pnp_from_flow(flow_p, depth_p, Kw, mask=mask, **kw)
             T = np.asarray(res.T_t1_t, dtype=np.float64)

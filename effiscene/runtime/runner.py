@@ -169,8 +169,9 @@ def pipeline_fingerprint(pipeline: Any) -> dict[str, Any]:
         "rfm_evidence": None if rule is None else [float(v) for v in rule],
         "models": models,
     }
-    if getattr(pipeline, "flow_refine", "none") != "none":  # absent when off: the peer's older runs stay valid
-        fp["flow_refine"] = pipeline.flow_refine
+    for key in ("flow_refine", "depth_refine"):  # absent when off: the peer's older runs stay valid
+        if getattr(pipeline, key, "none") != "none":
+            fp[key] = getattr(pipeline, key)
     if not files and hasattr(b, "dis_preset"):
         fp["dis_preset"] = b.dis_preset
     return _jsonable(fp)
