@@ -24,7 +24,7 @@ from effiscene.io.images import gray_u8
 
 __all__ = [
     "LK_WINDOW", "LK_LEVELS", "LK_MAX_SHIFT_PX", "LK_ITERATIONS", "LK_STEREO_MAX_DY_PX", "refine_flow_lk",
-    "refine_disp_lk", "PNP_REFINES", "refine_pnp_inputs",
+    "refine_disp_lk", "PNP_REFINES", "refine_pnp_inputs", "gray_pair",
 ]
 
 #: How the PnP correspondences are taken from F^o and the depth (:func:`refine_pnp_inputs`):
@@ -69,6 +69,24 @@ def _check_step(step: int) -> int:
     return step
 
 
+def gray_pair(a: np.ndarray, b: np.ndarray, hw: tuple[int, int], names: tuple[str, str], like: str):
+    """The uint8 grey images of two frames (:func:`effiscene.io.images.gray_u8`), each checked to
+    be ``hw`` like the array named ``like``; ``ValueError`` naming the frame otherwise."""
+    H, W = hw
+    out = (gray_u8(a), gray_u8(b))
+    for name, g in zip(names, out):
+        if g.shape != (H, W):
+            raise ValueError(f"{name} must be {H}x{W} (HxW) like {like}, got {g.shape[:2]}")
+    return out
+
+
+def _on_grid(a: np.ndarray, step: int):
+    """``(copy of a, ok mask all False, the copy's grid view [step//2::step, step//2::step])``."""
+    refined = a.copy()
+    ok = np.zeros(a.shape[:2], dtype=bool)
+    return refined, ok, refined[step // 2::step, step // 2::step]
+
+
 def refine_flow_lk(
     img_t: np.ndarray,
     img_t1: np.ndarray,
@@ -100,15 +118,10 @@ def refine_flow_lk(
     if flow.ndim != 3 or flow.shape[2] != 2:
         raise ValueError(f"flow must have shape (H, W, 2), got {flow.shape}")
     H, W = flow.shape[:2]
-    g0, g1 = gray_u8(img_t), gray_u8(img_t1)
-    for name, g in (("img_t", g0), ("img_t1", g1)):
-        if g.shape != (H, W):
-            raise ValueError(f"{name} must be {H}x{W} (HxW) like flow, got {g.shape[:2]}")
+    g0, g1 = gray_pair(img_t, img_t1, (H, W), ("img_t", "img_t1"), "flow")
     step = _check_step(step)
     o = step // 2
-    refined = flow.copy()
-    ok = np.zeros((H, W), dtype=bool)
-    grid = refined[o::step, o::step]  # a view: written in place below
+    refined, ok, grid = _on_grid(flow, step)  # grid: a view, written in place below
     gh, gw = grid.shape[:2]
     if gh == 0 or gw == 0:
         return refined, ok
@@ -172,15 +185,10 @@ def refine_disp_lk(
     if disp.ndim != 2:
         raise ValueError(f"disp must have shape (H, W), got {disp.shape}")
     H, W = disp.shape
-    g0, g1 = gray_u8(img_l), gray_u8(img_r)
-    for name, g in (("img_l", g0), ("img_r", g1)):
-        if g.shape != (H, W):
-            raise ValueError(f"{name} must be {H}x{W} (HxW) like disp, got {g.shape[:2]}")
+    g0, g1 = gray_pair(img_l, img_r, (H, W), ("img_l", "img_r"), "disp")
     step = _check_step(step)
     o = step // 2
-    refined = disp.copy()
-    ok = np.zeros((H, W), dtype=bool)
-    grid = refined[o::step, o::step]  # a view: written in place below
+    refined, ok, grid = _on_grid(disp, step)  # grid: a view, written in place below
     gh, gw = grid.shape
     if gh == 0 or gw == 0:
         return refined, ok

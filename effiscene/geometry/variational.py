@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from effiscene.io.images import gray_u8
+from .lk import gray_pair
 
 __all__ = [
     "VR_LEVELS", "VR_DISP_LEVELS", "VR_FIXED_POINT", "VR_SOR", "VR_ALPHA", "VR_DELTA", "VR_GAMMA",
@@ -83,10 +83,7 @@ def refine_flow_variational(
     if f.ndim != 3 or f.shape[2] != 2:
         raise ValueError(f"flow must have shape (H, W, 2), got {f.shape}")
     H, W = f.shape[:2]
-    g0, g1 = gray_u8(img_t), gray_u8(img_t1)
-    for name, g in (("img_t", g0), ("img_t1", g1)):
-        if g.shape != (H, W):
-            raise ValueError(f"{name} must be {H}x{W} (HxW) like flow, got {g.shape[:2]}")
+    g0, g1 = gray_pair(img_t, img_t1, (H, W), ("img_t", "img_t1"), "flow")
     if int(fixed_point) < 1 or int(sor) < 1:
         raise ValueError(f"fixed_point and sor must be >= 1, got {fixed_point} and {sor}")
     if not levels or any(int(k) < 1 for k in levels):
