@@ -24,7 +24,9 @@
 #   OUT/real_checks_it6.json, real_checks_it6.txt, motorcycle_it6.json
 #                      the real checks (at its declared working size 192x624 and at 256x832) and the
 #                      motorcycle pair of that export (DepthCNN at its own 128x416): what the
-#                      runtime runs as the default flow.onnx
+#                      runtime ran as the default flow.onnx until 2026-12-24 (now the 4-refinement
+#                      export; the real checks apply the pipeline's variational refinement of F^o
+#                      to every export here, as the runtime does)
 #   OUT/models_it3/, OUT/real_checks_it3.*, OUT/eval_it3_256x832.json
 #                      the candidate with 3 refinements, declared at 256x832 (the paper's size)
 # No timing here: run `effiscene bench --fps --flow-models OUT/models ...` on an idle machine.
