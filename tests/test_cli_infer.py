@@ -93,6 +93,8 @@ def test_classical_without_models(pair, scene, tmp_path):
     assert rot < 0.5 and trans < 0.05
     rep = json.loads((out / "report.json").read_text())
     assert rep["backend"] == "opencv-classical" and rep["inputs"]["left_t"].endswith("left_t.png")
+    assert rep["options"] == {"pnp_mask": "photometric", "pnp_refine": "none", "flow_refine": "none",
+                              "depth_refine": "none"}
 
 
 def test_onnx_models_with_flag_calibration(pair, scene, models, tmp_path):
@@ -106,6 +108,9 @@ def test_onnx_models_with_flag_calibration(pair, scene, models, tmp_path):
     _check_outputs(out, *scene.left_t.shape[:2])
     rep = json.loads((out / "report.json").read_text())
     assert rep["providers"] == ["CPUExecutionProvider"]
+    # the networks' defaults, recorded with the outputs they shaped
+    assert rep["options"] == {"pnp_mask": "photometric", "pnp_refine": "stereo", "flow_refine": "variational",
+                              "depth_refine": "none"}
     assert rep["models"]["flow"]["name"] == "tiny-flow" and rep["models"]["flow"]["version"] == "0.1.0"
     assert rep["working_size"][0] % 16 == 0 and rep["input_size"] == list(scene.left_t.shape[:2])
     np.testing.assert_allclose(rep["K"], K)

@@ -597,5 +597,7 @@ class Pipeline:
             baseline=baseline,
             variant=self.variant,
             backend=b.name,
+            options={"pnp_mask": self.pnp_mask, "pnp_refine": self.pnp_refine, "flow_refine": self.flow_refine,
+                     "depth_refine": self.depth_refine},
             threads=int(getattr(b, "threads", 0) or 0),
         )

@@ -45,6 +45,9 @@ class SceneResult:
         K: ``(3, 3)`` intrinsics at the input resolution; ``K_work`` at the working one.
         baseline: stereo baseline, metres.
         variant: ``"pnp"`` or ``"dnn"``; backend: the backend's name; threads: its CPU threads.
+        options: what else shaped the outputs: the PnP mask and refinement, and the flow's and
+            the disparity's refinements (``pnp_mask``, ``pnp_refine``, ``flow_refine``,
+            ``depth_refine``).
     """
 
     flow: np.ndarray
@@ -73,6 +76,7 @@ class SceneResult:
     variant: str = "pnp"
     backend: str = ""
     threads: int = 0
+    options: dict[str, str] = field(default_factory=dict)
 
     @property
     def moving(self) -> np.ndarray:
@@ -100,6 +104,7 @@ class SceneResult:
             "variant": self.variant,
             "backend": self.backend,
             "threads": int(self.threads),
+            "options": dict(self.options),
             "input_size": [int(v) for v in self.input_size],
             "working_size": [int(v) for v in self.working_size],
             "depth_working_size": [int(v) for v in (self.depth_working_size if any(self.depth_working_size) else self.working_size)],
