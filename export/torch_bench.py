@@ -50,6 +50,8 @@ class TorchBackend(Backend):
     """
 
     name = "torch"
+    #: the same pipeline as the ONNX backend's: a learned flow is refined (effiscene.geometry.variational)
+    flow_refine = "variational"
 
     def __init__(self, nets: Mapping[str, Any], threads: int | None = 2) -> None:
         import torch
