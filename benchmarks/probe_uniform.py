@@ -4,9 +4,10 @@ Issue 12's featureless bar asks for |F^o| < 1 px on a textureless pair. The real
 textureless pairs (``effiscene.metrics.realcheck.textureless_pairs``) are mid-grey; a camera
 also sees black frames (a covered lens, night) and white ones (over-exposure), where a
 network's border prior can differ. This prints, for each grey level, the largest |F^o| at
-the input size (375×1242 by default) of the learned pipeline (its default options, with
-``--flow-refine none``, and any ``--models`` folder given again with ``--also``) beside the
-OpenCV peer, as the runtime computes F^o (``runtime_flow``).
+the input size (375×1242 by default) of the learned pipeline (its default options, without
+the brightness guard, without the variational refinement, without either; and any other
+models folder given with ``--also``, without either) beside the OpenCV peer, as the runtime
+computes F^o (``runtime_flow``).
 
     python benchmarks/probe_uniform.py [--models models] [--also DIR ...] [--size 375x1242]
 """
@@ -31,15 +32,20 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--models", type=Path, default=ROOT / "models")
-    ap.add_argument("--also", type=Path, action="append", default=[], help="another models folder (flow_refine none)")
+    ap.add_argument("--also", type=Path, action="append", default=[],
+                    help="another models folder (without the refinement and the guard)")
     ap.add_argument("--size", type=parse_hw, default=(375, 1242), help="input HxW")
     ap.add_argument("--threads", type=int, default=2)
     a = ap.parse_args()
     name = lambda d: os.path.relpath(d)  # noqa: E731
     rows = {
         f"{name(a.models)} (default)": Pipeline.from_dir(a.models, threads=a.threads),
+        f"{name(a.models)}, no brightness guard": Pipeline.from_dir(a.models, threads=a.threads, brightness_guard=False),
         f"{name(a.models)}, --flow-refine none": Pipeline.from_dir(a.models, threads=a.threads, flow_refine="none"),
-        **{f"{name(d)}, --flow-refine none": Pipeline.from_dir(d, threads=a.threads, flow_refine="none") for d in a.also},
+        f"{name(a.models)}, neither": Pipeline.from_dir(a.models, threads=a.threads, flow_refine="none",
+                                                        brightness_guard=False),
+        **{f"{name(d)}, neither": Pipeline.from_dir(d, threads=a.threads, flow_refine="none", brightness_guard=False)
+           for d in a.also},
         "OpenCV (DIS)": ClassicalPipeline(threads=a.threads),
     }
     h, w = a.size

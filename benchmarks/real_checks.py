@@ -52,8 +52,9 @@ def _pipelines(models: Path, threads: int, size: str, flow_net: str | None = Non
     try:
         # both networks at --size (DepthCNN too, not at its training size): the columns are per size
         out["learned"] = Pipeline.from_dir(models, threads=threads, working_size=ws, depth_working_size="same",
-                                          flow_net=flow_net, flow_refine=flow_refine,
-                                          depth_refine=depth_refine)
+                                          flow_net=flow_net,
+                                          **{k: v for k, v in (("flow_refine", flow_refine), ("depth_refine", depth_refine))
+                                             if v is not None})
     except Exception as exc:  # noqa: BLE001 - report and go on with the peers
         print(f"note: no learned models ({exc}); only the OpenCV and zero rows", file=sys.stderr)
     out["dis"] = ClassicalPipeline(threads=threads, working_size=ws)

@@ -52,6 +52,7 @@ class TorchBackend(Backend):
     name = "torch"
     #: the same pipeline as the ONNX backend's: a learned flow is refined (effiscene.geometry.variational)
     flow_refine = "variational"
+    brightness_guard = True
 
     def __init__(self, nets: Mapping[str, Any], threads: int | None = 2) -> None:
         import torch

@@ -361,3 +361,39 @@ def test_disparity_refinement_sharpens_a_noisy_disparity_keeps_holes_and_pnp_rea
     np.testing.assert_array_equal(r1.T_t1_t, r0.T_t1_t)  # PnP read the network's disparity either way
     with pytest.raises(ValueError, match="depth_refine"):
         Pipeline(GroundTruthBackend(p.flow, noisy), depth_refine="sgbm")
+
+
+def test_brightness_guard_shifts_only_pairs_outside_the_range_and_only_for_the_network(scene, models_dir):
+    """A black or white pair reaches the flow network shifted to the range's edge by one offset of
+    both frames; a pair inside the range reaches it untouched; off for a given flow, on for the
+    networks; the report names it."""
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+    from effiscene.runtime.pipeline import FLOW_BRIGHTNESS_RANGE
+
+    seen = []
+
+    class Recording(GroundTruthBackend):
+        def flow(self, a, b):
+            seen.append((a, b))
+            return super().flow(a, b)
+
+    p = scene
+    h, w = p.left_t.shape[:2]
+    be = Recording(p.flow, p.disp)
+    assert not Pipeline(be, working_size=(h, w)).brightness_guard
+    pl = Pipeline(be, working_size=(h, w), flow_refine="none", brightness_guard=True)
+    lo, hi = FLOW_BRIGHTNESS_RANGE
+    for v, want in ((0.0, lo), (1.0, hi)):
+        g = np.full((h, w, 3), v, np.float32)
+        seen.clear()
+        pl.optical_flow(g, g * 0.99 if v else g)
+        a, b = seen[0]
+        assert abs(0.5 * (a.mean() + b.mean()) - want) < 1e-6
+        assert np.allclose(a - g, a.flat[0] - g.flat[0])  # one offset for every pixel
+    seen.clear()
+    pl.optical_flow(p.left_t, p.left_t1)  # a street pair: inside the range, untouched
+    assert lo < 0.5 * (p.left_t.mean() + p.left_t1.mean()) < hi
+    assert seen[0][0] is p.left_t and seen[0][1] is p.left_t1
+    r = pl(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    assert r.options["brightness_guard"] is True
+    assert Pipeline.from_dir(models_dir, threads=1).brightness_guard  # the networks' default

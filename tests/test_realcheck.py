@@ -3,6 +3,8 @@ scoring gives known numbers, and the runtime's F^o is reproduced."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -168,3 +170,20 @@ def test_make_pairs_deterministic_and_from_their_split():
     assert names and all(P.split_of(n) == "tune" for n in names)
     st = R.make_stereo_pairs("val", n=1, hw=hw)
     assert len(st) == 1 and st[0][1].shape == hw
+
+
+def test_real_checks_script_builds_the_learned_pipeline_with_its_defaults(models_dir):
+    """benchmarks/real_checks.py's pipelines: the learned one from a models folder with the
+    pipeline's own defaults unless an option is given (a None option must not reach Pipeline)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("real_checks", Path(__file__).resolve().parents[1] / "benchmarks" /
+                                                  "real_checks.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    pipes = mod._pipelines(models_dir, 1, "default")
+    assert set(pipes) == {"learned", "dis", "zero"}
+    assert pipes["learned"].flow_refine == "variational" and pipes["learned"].depth_refine == "none"
+    pipes = mod._pipelines(models_dir, 1, "64x208", None, "none", "variational")
+    assert pipes["learned"].flow_refine == "none" and pipes["learned"].depth_refine == "variational"
+    assert pipes["learned"].working_size == (64, 208)

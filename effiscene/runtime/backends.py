@@ -238,6 +238,9 @@ class Backend:
     #: What the pipeline does to this backend's flow by default (``Pipeline(flow_refine=None)``):
     #: a learned flow is refined by the variational energy, a classical or given one is not.
     flow_refine = "none"
+    #: Whether the pipeline brings a very dark or bright pair's brightness into the range a
+    #: learned flow was measured to hold in before the flow (``Pipeline.optical_flow``).
+    brightness_guard = False
 
     def __init__(self) -> None:
         self.providers: list[str] = []
@@ -302,6 +305,7 @@ class OnnxBackend(Backend):
 
     name = "onnxruntime"
     flow_refine = "variational"
+    brightness_guard = True
 
     def __init__(
         self,

@@ -102,6 +102,11 @@ PNP_REFINES = _LK_PNP_REFINES
 #: What is done to the FlowCNN's output before it is F^o: nothing, or the dense variational
 #: refinement of :mod:`effiscene.geometry.variational` (the networks' default).
 FLOW_REFINES = ("none", "variational")
+#: The joint mean brightness (RGB in [0, 1]) a pair is brought into, by one offset added to both
+#: frames, before a learned FlowCNN sees it (``Backend.brightness_guard``); pairs already inside are
+#: untouched. On identical uniform frames the FastFlowCNN invents under 1 px from 0.25 to 0.75 grey
+#: and up to 10 px at white (``benchmarks/probe_uniform.py``); every tuning image lies inside.
+FLOW_BRIGHTNESS_RANGE = (0.25, 0.75)
 #: The same for DepthCNN's disparity (:func:`effiscene.geometry.variational.refine_disp_variational`;
 #: opt-in: about 10 ms a frame).
 DEPTH_REFINES = ("none", "variational")
@@ -215,6 +220,9 @@ class Pipeline:
             same way, at its working size (:func:`effiscene.geometry.variational.refine_disp_variational`),
             for the depth, F^r and RfM; PnP reads the network's own. Opt-in: on the tuning splits
             it took the street AbsRel from 0.0375 to 0.0274 at about 10 ms a frame (models/README.md).
+        brightness_guard: shift a very dark or bright pair into :data:`FLOW_BRIGHTNESS_RANGE` before
+            the flow network (:meth:`optical_flow`); None (default): as the backend declares
+            (``Backend.brightness_guard``: on for the networks, off for the OpenCV peer and a given flow).
         photo_thresh: mean absolute RGB difference accepted by the photometric mask.
         pnp_kwargs: extra keyword arguments of ``effiscene.geometry.pnp.pnp_from_flow``
             (``step``, ``reproj_px``, ``iterations``, ``min_inliers``, ``max_depth``, ``seed``).
@@ -241,6 +249,7 @@ class Pipeline:
         pnp_refine: str = "stereo",
         flow_refine: str | None = None,
         depth_refine: str = "none",
+        brightness_guard: bool | None = None,
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
@@ -266,6 +275,8 @@ class Pipeline:
         self.pnp_refine = pnp_refine
         self.flow_refine = flow_refine
         self.depth_refine = depth_refine
+        self.brightness_guard = bool(getattr(backend, "brightness_guard", False) if brightness_guard is None
+                                     else brightness_guard)
         self.photo_thresh = float(photo_thresh)
         self.pnp_kwargs = dict(pnp_kwargs or {})
         self.evidence = evidence
@@ -354,12 +365,13 @@ class Pipeline:
         """F^o of two frames already at the working size: the backend's flow, refined as
         ``flow_refine`` says; ``(H, W, 2)`` float32. The pipeline's flow stage, callable alone
         (the real-photograph checks score it)."""
-        f = np.asarray(self.backend.flow(img_t, img_t1), dtype=np.float32)
+        a, b = self._guard_brightness(img_t, img_t1)
+        f = np.asarray(self.backend.flow(a, b), dtype=np.float32)
         return self._refine_flow(img_t, img_t1, f)
 
     def optical_flow_fb(self, img_t: np.ndarray, img_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The forward and backward flows of :meth:`optical_flow` (for ``pnp_mask="fb"``)."""
-        fw, bw = self.backend.flow_fb(img_t, img_t1)
+        fw, bw = self.backend.flow_fb(*self._guard_brightness(img_t, img_t1))
         fw = self._refine_flow(img_t, img_t1, np.asarray(fw, dtype=np.float32))
         return fw, self._refine_flow(img_t1, img_t, np.asarray(bw, dtype=np.float32))
 
@@ -379,6 +391,20 @@ class Pipeline:
 
             return d, refine_disp_variational(left, right, d)
         return d, d
+
+    def _guard_brightness(self, img_t: np.ndarray, img_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pair the flow network sees: shifted by one offset so that its joint mean lies in
+        :data:`FLOW_BRIGHTNESS_RANGE` where the backend asks for it (a global offset of both
+        frames changes no motion), else as given. The refinement and every other stage read
+        the frames as given."""
+        if not self.brightness_guard:
+            return img_t, img_t1
+        m = 0.5 * (float(np.mean(img_t)) + float(np.mean(img_t1)))
+        lo, hi = FLOW_BRIGHTNESS_RANGE
+        shift = np.float32(min(max(m, lo), hi) - m)
+        if shift == 0:
+            return img_t, img_t1
+        return img_t + shift, img_t1 + shift
 
     def _refine_flow(self, img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray) -> np.ndarray:
         if self.flow_refine == "variational":
@@ -598,6 +624,6 @@ class Pipeline:
             variant=self.variant,
             backend=b.name,
             options={"pnp_mask": self.pnp_mask, "pnp_refine": self.pnp_refine, "flow_refine": self.flow_refine,
-                     "depth_refine": self.depth_refine},
+                     "depth_refine": self.depth_refine, "brightness_guard": self.brightness_guard},
             threads=int(getattr(b, "threads", 0) or 0),
         )

@@ -45,9 +45,9 @@ class SceneResult:
         K: ``(3, 3)`` intrinsics at the input resolution; ``K_work`` at the working one.
         baseline: stereo baseline, metres.
         variant: ``"pnp"`` or ``"dnn"``; backend: the backend's name; threads: its CPU threads.
-        options: what else shaped the outputs: the PnP mask and refinement, and the flow's and
-            the disparity's refinements (``pnp_mask``, ``pnp_refine``, ``flow_refine``,
-            ``depth_refine``).
+        options: what else shaped the outputs: the PnP mask and refinement, the flow's and the
+            disparity's refinements, and the brightness guard (``pnp_mask``, ``pnp_refine``,
+            ``flow_refine``, ``depth_refine``, ``brightness_guard``).
     """
 
     flow: np.ndarray
@@ -76,7 +76,7 @@ class SceneResult:
     variant: str = "pnp"
     backend: str = ""
     threads: int = 0
-    options: dict[str, str] = field(default_factory=dict)
+    options: dict[str, Any] = field(default_factory=dict)
 
     @property
     def moving(self) -> np.ndarray:
