@@ -5,7 +5,7 @@ example frames once per row, round-robin so that a change in the machine's load 
 every row alike, and prints the median (and min / max) of the ``flow`` and ``pose`` stages
 and of the whole call in milliseconds, with the load average. Rows: the defaults, then one
 per ``--row KEY=VALUE[,KEY=VALUE...]`` (keyword arguments of ``Pipeline.from_dir``; values are
-strings; ``models=DIR`` takes another models folder for that row). Without ``--row``: every PnP refinement (``pnp_refine``) and the variational
+strings, ``true`` / ``false`` booleans; ``models=DIR`` takes another models folder for that row). Without ``--row``: every PnP refinement (``pnp_refine``) and the variational
 refinement of F^o (``flow_refine=variational``).
 
     python benchmarks/bench_options.py [--runs 30] [--threads 2] [--models models] [--row pnp_refine=lk ...]
@@ -29,7 +29,8 @@ def _row(spec: str) -> dict[str, str]:
         key, sep, value = part.partition("=")
         if not sep or not key:
             raise argparse.ArgumentTypeError(f"--row takes KEY=VALUE[,KEY=VALUE...], got {spec!r}")
-        out[key.strip()] = value.strip()
+        v = value.strip()
+        out[key.strip()] = {"true": True, "false": False}.get(v.lower(), v)  # booleans as such
     return out
 
 
