@@ -396,4 +396,8 @@ def test_brightness_guard_shifts_only_pairs_outside_the_range_and_only_for_the_n
     assert seen[0][0] is p.left_t and seen[0][1] is p.left_t1
     r = pl(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
     assert r.options["brightness_guard"] is True
+    from effiscene.runtime.runner import pipeline_fingerprint
+
+    assert pipeline_fingerprint(pl)["brightness_guard"] is True  # a resumed run with it off is not mixed in
+    assert "brightness_guard" not in pipeline_fingerprint(Pipeline(be, working_size=(h, w)))
     assert Pipeline.from_dir(models_dir, threads=1).brightness_guard  # the networks' default

@@ -180,10 +180,10 @@ def refine_disp_lk(
         ValueError: shapes that do not agree, or ``step`` < 1.
     """
     disp = np.asarray(disp, dtype=np.float32)
-    if only is not None and np.shape(only) != disp.shape[:2]:
-        raise ValueError(f"only must have shape {disp.shape[:2]} (H, W) like disp, got {np.shape(only)}")
     if disp.ndim != 2:
         raise ValueError(f"disp must have shape (H, W), got {disp.shape}")
+    if only is not None and np.shape(only) != disp.shape:
+        raise ValueError(f"only must have shape {disp.shape} (H, W) like disp, got {np.shape(only)}")
     H, W = disp.shape
     g0, g1 = gray_pair(img_l, img_r, (H, W), ("img_l", "img_r"), "disp")
     step = _check_step(step)

@@ -133,8 +133,8 @@ def scale_flow(flow: np.ndarray, sx: float, sy: float) -> np.ndarray:
     ``flow * np.float32([sx, sy])``, through ``cv2.multiply``, which is about 30× faster on
     these shapes (numpy broadcasts a trailing axis of 2 one element at a time: 3.7 against
     0.1 ms at 375×1242, 1.1 against 0.04 ms at 192×624, measured 2026-12-24; the pipeline's
-    resize stage spent most of its time there). The factors are rounded to float32 first, so
-    the product is numpy's.
+    resize stage went from 8.9 to 6.8 ms at 256×832 with it). The factors are rounded to
+    float32 first, so the product is numpy's.
     """
     import cv2
 

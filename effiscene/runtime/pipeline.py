@@ -105,11 +105,12 @@ FLOW_REFINES = ("none", "variational")
 #: The joint mean brightness (RGB in [0, 1]) a pair is brought into, by one offset added to both
 #: frames, before a learned FlowCNN sees it (``Backend.brightness_guard``); pairs already inside are
 #: untouched. On identical uniform frames the FastFlowCNN invents under 1 px from 0.25 to 0.75 grey
-#: and up to 10 px at white (``benchmarks/probe_uniform.py``); every tuning image lies inside.
+#: and up to 10 px at white (``benchmarks/probe_uniform.py``); every street and real-photograph
+#: tuning image lies inside (one layered tuning scene, at 0.246, does not).
 FLOW_BRIGHTNESS_RANGE = (0.25, 0.75)
-#: The same for DepthCNN's disparity (:func:`effiscene.geometry.variational.refine_disp_variational`;
+#: The same choices for DepthCNN's disparity (:func:`effiscene.geometry.variational.refine_disp_variational`;
 #: opt-in: about 10 ms a frame).
-DEPTH_REFINES = ("none", "variational")
+DEPTH_REFINES = FLOW_REFINES
 
 
 def as_rgb_float(img: np.ndarray, name: str) -> np.ndarray:

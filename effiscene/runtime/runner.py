@@ -172,6 +172,8 @@ def pipeline_fingerprint(pipeline: Any) -> dict[str, Any]:
     for key in ("flow_refine", "depth_refine"):  # absent when off: the peer's older runs stay valid
         if getattr(pipeline, key, "none") != "none":
             fp[key] = getattr(pipeline, key)
+    if getattr(pipeline, "brightness_guard", False):
+        fp["brightness_guard"] = True
     if not files and hasattr(b, "dis_preset"):
         fp["dis_preset"] = b.dis_preset
     return _jsonable(fp)

@@ -149,8 +149,10 @@ def pnp_poses(
     d = depth.detach().float().cpu().numpy()
     k = K.detach().double().cpu().numpy()
     m = None if mask is None else (mask.detach().cpu().numpy() > 0.5)
-    a, b2, r = np_img(img1), np_img(img2), np_img(right)
-    bl = None if baseline is None else baseline.detach().double().cpu().numpy().reshape(-1)
+    # the images leave the device only for the refinement that reads them
+    a, b2 = (np_img(img1), np_img(img2)) if refine != "none" else (None, None)
+    r = np_img(right) if refine == "stereo" else None
+    bl = baseline.detach().double().cpu().numpy().reshape(-1) if refine == "stereo" else None
     step = pnp_grid_step(f.shape[2:], int(model_cfg.pnp_step), PNP_MAX_POINTS)
     Ts, ok = [], []
     for b in range(f.shape[0]):
