@@ -2,7 +2,7 @@
 
 Runs ``Pipeline.from_dir(models)`` (its default working size, torch-free) on the bundled
 example frames once per row, round-robin so that a change in the machine's load falls on
-every row alike, and prints the median (and min / max) of the ``flow`` and ``pose`` stages
+every row alike, and prints the median (and min / max) of the ``flow``, ``depth`` and ``pose`` stages
 and of the whole call in milliseconds, with the load average. Rows: the defaults, then one
 per ``--row KEY=VALUE[,KEY=VALUE...]`` (keyword arguments of ``Pipeline.from_dir``; values are
 strings, ``true`` / ``false`` booleans; ``models=DIR`` takes another models folder for that row). Without ``--row``: every PnP refinement (``pnp_refine``) and the variational
@@ -56,7 +56,7 @@ def main() -> None:
     names = ["defaults"] + [",".join(f"{k}={v}" for k, v in r.items()) for r in rows[1:]]
     pipes = [Pipeline.from_dir(Path(r.get("models", args.models)), threads=args.threads,
                                **{k: v for k, v in r.items() if k != "models"}) for r in rows]
-    times = [{"flow": [], "pose": [], "total": []} for _ in rows]
+    times = [{"flow": [], "depth": [], "pose": [], "total": []} for _ in rows]
     for i in range(args.warmup + args.runs):
         for t, pl in zip(times, pipes):
             t0 = time.perf_counter()
@@ -64,16 +64,18 @@ def main() -> None:
             total = (time.perf_counter() - t0) * 1000.0
             if i >= args.warmup:
                 t["flow"].append(res.timings_ms["flow"])
+                t["depth"].append(res.timings_ms["depth"])
                 t["pose"].append(res.timings_ms["pose"])
                 t["total"].append(total)
     h, w = imgs[0].shape[:2]
     print(f"example frames {w}x{h}, working size {res.working_size[1]}x{res.working_size[0]}, "
           f"{args.threads} threads, {args.runs} runs, load average {os.getloadavg()[0]:.2f}")
-    print("| options | flow stage ms, median (min-max) | pose stage ms | pipeline ms |")
-    print("|---|---|---|---|")
+    print("| options | flow stage ms, median (min-max) | depth stage ms | pose stage ms | pipeline ms |")
+    print("|---|---|---|---|---|")
     for name, t in zip(names, times):
-        f, p, a = (np.asarray(t[k]) for k in ("flow", "pose", "total"))
-        print(f"| {name} | {np.median(f):.1f} ({f.min():.1f}-{f.max():.1f}) | {np.median(p):.2f} ({p.min():.2f}-{p.max():.2f}) "
+        f, d, p, a = (np.asarray(t[k]) for k in ("flow", "depth", "pose", "total"))
+        print(f"| {name} | {np.median(f):.1f} ({f.min():.1f}-{f.max():.1f}) | {np.median(d):.1f} ({d.min():.1f}-{d.max():.1f}) "
+              f"| {np.median(p):.2f} ({p.min():.2f}-{p.max():.2f}) "
               f"| {np.median(a):.1f} ({a.min():.1f}-{a.max():.1f}) |")
 
 

@@ -121,9 +121,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--models", type=Path, default=ROOT / "models")
     ap.add_argument("--flow-net", default=None, help="the models folder's flow_NAME.onnx instead of flow.onnx")
-    ap.add_argument("--flow-refine", default=None, choices=("none", "variational"),
+    from effiscene.runtime.pipeline import DEPTH_REFINES, FLOW_REFINES
+
+    ap.add_argument("--flow-refine", default=None, choices=FLOW_REFINES,
                     help="the learned pipeline's flow_refine (default: the pipeline's own; the OpenCV peer is unchanged)")
-    ap.add_argument("--depth-refine", default=None, choices=("none", "variational"),
+    ap.add_argument("--depth-refine", default=None, choices=DEPTH_REFINES,
                     help="the learned pipeline's depth_refine (default: the pipeline's own)")
     ap.add_argument("--split", action="append", choices=("val", "tune"), help="repeatable; default val")
     ap.add_argument("--size", action="append", help="working size HxW or 'default'; repeatable")

@@ -23,7 +23,7 @@ domain-transfer check, not a benchmark.
 
 Usage::
 
-    python benchmarks/real_motorcycle.py [--models models/] [--flow-net NAME] [--flow-refine none] [--depth-refine variational] [--json FILE]
+    python benchmarks/real_motorcycle.py [--models models/] [--flow-net NAME] [--flow-refine none] [--depth-refine R] [--json FILE]
 """
 
 from __future__ import annotations
@@ -48,11 +48,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--models", type=Path, default=Path(__file__).resolve().parent.parent / "models")
     ap.add_argument("--flow-net", default=None, help="the models folder's flow_NAME.onnx instead of flow.onnx")
-    ap.add_argument("--flow-refine", default=None, choices=("none", "variational"),
+    from effiscene.runtime.pipeline import DEPTH_REFINES, FLOW_REFINES
+
+    ap.add_argument("--flow-refine", default=None, choices=FLOW_REFINES,
                     help="EffiScene's F^o as Pipeline(flow_refine=...) makes it (default: the pipeline's own; "
                     "the OpenCV row is unchanged)")
-    ap.add_argument("--depth-refine", default=None, choices=("none", "variational"),
-                    help="EffiScene's disparity as Pipeline(depth_refine=...) makes it (default: none, the pipeline's)")
+    ap.add_argument("--depth-refine", default=None, choices=DEPTH_REFINES,
+                    help="EffiScene's disparity as Pipeline(depth_refine=...) makes it (default: the pipeline's own; "
+                    "the OpenCV row is unchanged)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -60,9 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     from skimage import data as skdata
 
     from effiscene.data.transforms import fit_size
-    from effiscene.geometry.variational import refine_disp_variational, refine_flow_variational
     from effiscene.runtime.backends import OnnxBackend, resize_disp, resize_flow, resize_image
     from effiscene.runtime.classical import ClassicalBackend
+    from effiscene.runtime.pipeline import Pipeline
 
     left_u8, right_u8, disp_gt = skdata.stereo_motorcycle()
     left = left_u8.astype(np.float32) / 255.0
@@ -87,15 +90,13 @@ def main(argv: list[str] | None = None) -> int:
     for name, be in backends.items():
         hw, dhw = size_of(be, "flow_model"), size_of(be, "depth_model")
         l_d, r_d = resize_image(left, dhw), resize_image(right, dhw)
-        d_w = be.disparity(l_d, r_d)
-        if name == "effiscene" and args.depth_refine == "variational":
-            d_w = refine_disp_variational(l_d, r_d, d_w)
-        disp = resize_disp(d_w, (H, W))
+        # the pipeline's own depth and flow stages, with the backend's defaults unless an option is given
+        opts = {k: v for k, v in (("flow_refine", args.flow_refine), ("depth_refine", args.depth_refine))
+                if v is not None and name == "effiscene"}
+        pl = Pipeline(be, **opts)
+        disp = resize_disp(pl.disparity(l_d, r_d), (H, W))
         l_w, r_w = resize_image(left, hw), resize_image(right, hw)
-        f_w = be.flow(l_w, r_w)
-        if name == "effiscene" and (args.flow_refine or be.flow_refine) == "variational":  # the pipeline's rule
-            f_w = refine_flow_variational(l_w, r_w, f_w)
-        flow = resize_flow(f_w, (H, W))
+        flow = resize_flow(pl.optical_flow(l_w, r_w), (H, W))
         rows[name] = {
             "working_size": list(hw),
             "depth_working_size": list(dhw),

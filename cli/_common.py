@@ -130,9 +130,10 @@ FlowRefineOpt = Annotated[
                                 "Default: variational for the networks, none for --classical.")
 ]
 DepthRefineOpt = Annotated[
-    Optional[str], typer.Option("--depth-refine", help="disparity: none (default) or variational (DepthCNN's refined "
-                                "densely by the same energy on the stereo pair; more accurate depth, about 10 ms a "
-                                "frame more).")
+    Optional[str], typer.Option("--depth-refine", help="disparity: select (each pixel takes the better-matching "
+                                "disparity of a neighbour one output cell away: sharper depth edges), variational "
+                                "(refined densely by the same energy on the stereo pair; about 10 ms a frame more), "
+                                "select+variational, or none. Default: select for the networks, none for --classical.")
 ]
 RfmEvidenceOpt = Annotated[
     Optional[bool],

@@ -50,8 +50,10 @@ class TorchBackend(Backend):
     """
 
     name = "torch"
-    #: the same pipeline as the ONNX backend's: a learned flow is refined (effiscene.geometry.variational)
+    #: the same pipeline as the ONNX backend's: a learned flow is refined (effiscene.geometry.variational),
+    #: a learned disparity sharpened (effiscene.geometry.select)
     flow_refine = "variational"
+    depth_refine = "select"
     brightness_guard = True
 
     def __init__(self, nets: Mapping[str, Any], threads: int | None = 2) -> None:

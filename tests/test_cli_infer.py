@@ -110,7 +110,7 @@ def test_onnx_models_with_flag_calibration(pair, scene, models, tmp_path):
     assert rep["providers"] == ["CPUExecutionProvider"]
     # the networks' defaults, recorded with the outputs they shaped
     assert rep["options"] == {"pnp_mask": "photometric", "pnp_refine": "stereo", "flow_refine": "variational",
-                              "depth_refine": "none", "brightness_guard": True}
+                              "depth_refine": "select", "brightness_guard": True}
     assert rep["models"]["flow"]["name"] == "tiny-flow" and rep["models"]["flow"]["version"] == "0.1.0"
     assert rep["working_size"][0] % 16 == 0 and rep["input_size"] == list(scene.left_t.shape[:2])
     np.testing.assert_allclose(rep["K"], K)

@@ -343,7 +343,8 @@ def test_chain_poses_hand_computed():
 
 def test_depthcnn_runs_at_its_own_working_size(models_dir):
     """depth_working_size="model" (from_dir's default) runs DepthCNN at the size its model declares
-    (tiny models: 64x208) while the flow runs at --size; the disparity is that net's, resized."""
+    (tiny models: 64x208) while the flow runs at --size; the disparity is that net's, through the
+    pipeline's depth stage (its default selection) at that size, resized."""
     from effiscene.runtime.backends import resize_image
 
     rng = np.random.default_rng(4)
@@ -356,7 +357,8 @@ def test_depthcnn_runs_at_its_own_working_size(models_dir):
     ws, ds = r.working_size, r.depth_working_size
     assert ws == r_same.working_size == r_same.depth_working_size and ds == own.depth_size_for(H, W)
     assert ds[0] < ws[0] and ds[1] < ws[1] and ds[0] % 16 == 0 and ds[1] % 16 == 0
-    d = own.backend.disparity(resize_image(a, ds), resize_image(c, ds))
+    d = own.disparity(resize_image(a, ds), resize_image(c, ds))
+    assert own.depth_refine == "select"
     np.testing.assert_allclose(r.disp, resize_disp(resize_disp(d, ws), (H, W)), rtol=1e-6, atol=1e-6)
     assert not np.allclose(r.disp, r_same.disp)
     np.testing.assert_array_equal(r.flow_optical, r_same.flow_optical)  # the flow is untouched

@@ -53,22 +53,29 @@ def rigid_flow(
         raise ValueError(f"depth must have shape (H, W), got {depth.shape}")
     T = check_T(T_t1_t, "T_t1_t")
     K = check_K(K)
-    d = depth.astype(np.float64, copy=False)
+    # float32 throughout, like every runtime array: a flow's rounding at x = 1242 is about 1e-4 px,
+    # and it is twice as fast as float64 at the working size (4.6 against 8.8 ms at 192×624)
+    f32 = np.float32
+    d = depth.astype(f32, copy=False)
     finite = np.isfinite(d)
-    d = np.where(finite, d, 0.0)
+    if not finite.all():
+        d = np.where(finite, d, f32(0))
     H, W = d.shape
     # K·(R·d·K⁻¹·p + t) = d·(K R K⁻¹)·p + K t: one 3x3 product, then broadcasts
     # of a row vector x (1, W) and a column vector y (H, 1); no (H, W, 3) arrays.
-    M = K @ T[:3, :3] @ np.linalg.inv(K)
-    k = K @ T[:3, 3]
-    xs = np.arange(W, dtype=np.float64)[None, :]
-    ys = np.arange(H, dtype=np.float64)[:, None]
-    qz = d * (M[2, 0] * xs + M[2, 1] * ys + M[2, 2]) + k[2]
+    M = (K @ T[:3, :3] @ np.linalg.inv(K)).astype(f32)
+    k = (K @ T[:3, 3]).astype(f32)
+    xs = np.arange(W, dtype=f32)[None, :]
+    ys = np.arange(H, dtype=f32)[:, None]
+    qz = d * (M[2, 0] * xs + (M[2, 1] * ys + M[2, 2])) + k[2]
     valid = finite & (d > 0) & (qz > eps)
-    zs = np.where(valid, qz, 1.0)
-    flow = np.empty((H, W, 2), dtype=np.float32)
-    flow[..., 0] = np.where(valid, (d * (M[0, 0] * xs + M[0, 1] * ys + M[0, 2]) + k[0]) / zs - xs, 0.0)
-    flow[..., 1] = np.where(valid, (d * (M[1, 0] * xs + M[1, 1] * ys + M[1, 2]) + k[1]) / zs - ys, 0.0)
+    inv_z = np.divide(f32(1), qz, out=np.zeros_like(qz), where=valid)
+    flow = np.empty((H, W, 2), dtype=f32)
+    for c, (base, row) in enumerate(((xs, 0), (ys, 1))):
+        q = d * (M[row, 0] * xs + (M[row, 1] * ys + M[row, 2])) + k[row]
+        np.multiply(q, inv_z, out=flow[..., c])
+        flow[..., c] -= base
+        flow[..., c][~valid] = 0.0
     return flow, valid
 
 

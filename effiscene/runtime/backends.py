@@ -238,6 +238,10 @@ class Backend:
     #: What the pipeline does to this backend's flow by default (``Pipeline(flow_refine=None)``):
     #: a learned flow is refined by the variational energy, a classical or given one is not.
     flow_refine = "none"
+    #: The same for the disparity (``Pipeline(depth_refine=None)``): a learned one's depth edges
+    #: are sharpened by candidate selection (:mod:`effiscene.geometry.select`), SGBM's or a given
+    #: one is left alone.
+    depth_refine = "none"
     #: Whether the pipeline brings a very dark or bright pair's brightness into the range a
     #: learned flow was measured to hold in before the flow (``Pipeline.optical_flow``).
     brightness_guard = False
@@ -305,6 +309,7 @@ class OnnxBackend(Backend):
 
     name = "onnxruntime"
     flow_refine = "variational"
+    depth_refine = "select"
     brightness_guard = True
 
     def __init__(

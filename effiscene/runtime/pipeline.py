@@ -108,9 +108,11 @@ FLOW_REFINES = ("none", "variational")
 #: and up to 10 px at white (``benchmarks/probe_uniform.py``); every street and real-photograph
 #: tuning image lies inside (one layered tuning scene, at 0.246, does not).
 FLOW_BRIGHTNESS_RANGE = (0.25, 0.75)
-#: The same choices for DepthCNN's disparity (:func:`effiscene.geometry.variational.refine_disp_variational`;
-#: opt-in: about 10 ms a frame).
-DEPTH_REFINES = FLOW_REFINES
+#: What is done to DepthCNN's disparity before the depth, F^r and RfM read it: nothing, the
+#: candidate selection of :mod:`effiscene.geometry.select` (sharper edges; the networks' default),
+#: the variational energy (:func:`effiscene.geometry.variational.refine_disp_variational`; about
+#: 10 ms a frame), or the selection and then the energy. PnP reads the network's own.
+DEPTH_REFINES = ("none", "select", "variational", "select+variational")
 
 
 def as_rgb_float(img: np.ndarray, name: str) -> np.ndarray:
@@ -217,10 +219,13 @@ class Pipeline:
             (and the backward flow of ``pnp_mask="fb"`` likewise); None (default): as the
             backend declares (``Backend.flow_refine``: ``"variational"`` for the networks,
             ``"none"`` for the OpenCV peer and a given flow).
-        depth_refine: ``"none"`` (default) or ``"variational"``: DepthCNN's disparity refined the
-            same way, at its working size (:func:`effiscene.geometry.variational.refine_disp_variational`),
-            for the depth, F^r and RfM; PnP reads the network's own. Opt-in: on the tuning splits
-            it took the street AbsRel from 0.0375 to 0.0274 at about 10 ms a frame (models/README.md).
+        depth_refine: one of :data:`DEPTH_REFINES`: DepthCNN's disparity at its working size
+            sharpened at depth edges (``"select"``, :func:`effiscene.geometry.select.select_disparity`),
+            refined by the variational energy (``"variational"``,
+            :func:`effiscene.geometry.variational.refine_disp_variational`), both in that order, or
+            left alone, for the depth, F^r and RfM; PnP reads the network's own. None (default): as
+            the backend declares (``Backend.depth_refine``: ``"select"`` for the networks, ``"none"``
+            for SGBM and a given disparity); models/README.md has the tuning figures of each.
         brightness_guard: shift a very dark or bright pair into :data:`FLOW_BRIGHTNESS_RANGE` before
             the flow network (:meth:`optical_flow`); None (default): as the backend declares
             (``Backend.brightness_guard``: on for the networks, off for the OpenCV peer and a given flow).
@@ -249,7 +254,7 @@ class Pipeline:
         pose_working_size: tuple[int, int] | None = None,
         pnp_refine: str = "stereo",
         flow_refine: str | None = None,
-        depth_refine: str = "none",
+        depth_refine: str | None = None,
         brightness_guard: bool | None = None,
     ) -> None:
         if variant not in VARIANTS:
@@ -264,6 +269,8 @@ class Pipeline:
             flow_refine = getattr(backend, "flow_refine", "none")
         if flow_refine not in FLOW_REFINES:
             raise ValueError(f"flow_refine must be one of {FLOW_REFINES}, got {flow_refine!r}")
+        if depth_refine is None:
+            depth_refine = getattr(backend, "depth_refine", "none")
         if depth_refine not in DEPTH_REFINES:
             raise ValueError(f"depth_refine must be one of {DEPTH_REFINES}, got {depth_refine!r}")
         ws = DEFAULT_WORKING_SIZE if working_size is None else tuple(int(v) for v in working_size)
@@ -387,11 +394,17 @@ class Pipeline:
         PnP reads the first (its own Lucas–Kanade pass refines it at its points; started from the
         refined one the pose was worse on the tuning splits, models/README.md), the rest the second."""
         d = np.asarray(self.backend.disparity(left, right), dtype=np.float32)
-        if self.depth_refine == "variational":
+        out = d
+        steps = self.depth_refine.split("+")
+        if "select" in steps:
+            from effiscene.geometry.select import select_disparity
+
+            out = select_disparity(left, right, out)
+        if "variational" in steps:
             from effiscene.geometry.variational import refine_disp_variational
 
-            return d, refine_disp_variational(left, right, d)
-        return d, d
+            out = refine_disp_variational(left, right, out)
+        return d, out
 
     def _guard_brightness(self, img_t: np.ndarray, img_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The pair the flow network sees: shifted by one offset so that its joint mean lies in

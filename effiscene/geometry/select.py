@@ -1,0 +1,105 @@
+"""Sharper depth edges: each pixel takes the disparity of a nearby pixel that matches better.
+
+DepthCNN predicts at 1/4 of its working size and upsamples bilinearly, so at a depth edge the
+disparity is blended across about one 1/4 cell on each side: a halo of in-between values around
+every near object. On the Middlebury motorcycle that blend is most of the error (5.1 px within a
+few pixels of a depth edge, 1.7 px away from one; models/README.md). The pass here undoes it
+without a network: for each pixel, the candidates are the disparity there and at the four
+pixels one cell (:data:`SELECT_STEP` px) above, below, left and right; each is scored by the
+windowed absolute difference of the left image and the right image sampled at ``x − d``
+(:data:`SELECT_WINDOW` px box) and the cheapest is kept. A pixel on the far side of an edge finds
+its own surface's disparity one cell further out, where the blend has ended. A second pass
+(:data:`SELECT_PASSES`) reaches two cells. Values are only moved, never made: every output
+disparity is one of the input's, so the pass cannot invent depth where nothing matches.
+
+``Pipeline(depth_refine="select")`` applies it to DepthCNN's disparity at its working size, the
+networks' default (``Backend.depth_refine``); the step, window and passes were picked on the
+tuning splits (models/README.md). Costs about 3.5 ms at 128×416 on two threads.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_PASSES", "select_disparity"]
+
+#: How far the candidates lie, in pixels of the disparity's own size: one cell of DepthCNN's
+#: 1/4 output, where the bilinear blend of an edge ends.
+SELECT_STEP = 4
+#: Side of the box (px) the absolute differences are summed over for each candidate.
+SELECT_WINDOW = 5
+#: Passes of the five candidates; each reaches one more cell.
+SELECT_PASSES = 2
+
+#: (dy, dx) of the candidates in cells; the centre first, so that ties keep a pixel's own value.
+_OFFSETS = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))
+
+
+def _gray(img: np.ndarray, name: str, hw: tuple[int, int] | None = None) -> np.ndarray:
+    import cv2
+
+    a = np.asarray(img)
+    if a.ndim == 3 and a.shape[2] == 3:
+        a = cv2.cvtColor(a if a.dtype == np.uint8 else a.astype(np.float32, copy=False), cv2.COLOR_RGB2GRAY)
+    elif a.ndim != 2:
+        raise ValueError(f"{name} must have shape (H, W, 3) or (H, W), got {a.shape}")
+    if hw is not None and a.shape != hw:
+        raise ValueError(f"{name} must be {hw[0]}x{hw[1]} like the disparity, got {a.shape[0]}x{a.shape[1]}")
+    return (a.astype(np.float32) * np.float32(1 / 255.0)) if a.dtype == np.uint8 else a.astype(np.float32, copy=False)
+
+
+def select_disparity(
+    img_l: np.ndarray,
+    img_r: np.ndarray,
+    disp: np.ndarray,
+    *,
+    step: int = SELECT_STEP,
+    window: int = SELECT_WINDOW,
+    passes: int = SELECT_PASSES,
+) -> np.ndarray:
+    """The disparity after ``passes`` rounds of candidate selection (module docstring).
+
+    Args:
+        img_l, img_r: ``(H, W, 3)`` RGB (float in [0, 1] or uint8) or ``(H, W)`` grey, rectified,
+            at the disparity's size.
+        disp: ``(H, W)`` disparity of the left image in pixels (``x_right = x_left − d``).
+        step: candidate distance in pixels (≥ 1).
+        window: odd box side in pixels (≥ 1).
+        passes: rounds of selection (≥ 1).
+
+    Returns:
+        a new ``(H, W)`` float32 array whose every value is one of ``disp``'s (non-finite
+        values are read as 0).
+
+    Raises:
+        ValueError: shapes that do not agree, or a step, window or pass count out of range.
+    """
+    import cv2
+
+    d = np.asarray(disp, dtype=np.float32)
+    if d.ndim != 2:
+        raise ValueError(f"disp must have shape (H, W), got {d.shape}")
+    if int(step) < 1 or int(passes) < 1 or int(window) < 1 or int(window) % 2 == 0:
+        raise ValueError(f"step and passes must be >= 1 and window odd and >= 1, got {step}, {passes}, {window}")
+    H, W = d.shape
+    L = _gray(img_l, "img_l", (H, W))
+    R = _gray(img_r, "img_r", (H, W))
+    d = np.where(np.isfinite(d), d, np.float32(0)).astype(np.float32)
+    xs = np.ascontiguousarray(np.broadcast_to(np.arange(W, dtype=np.float32), (H, W)))
+    ys = np.ascontiguousarray(np.broadcast_to(np.arange(H, dtype=np.float32)[:, None], (H, W)))
+    s, box = int(step), (int(window), int(window))
+    for _ in range(int(passes)):
+        pad = cv2.copyMakeBorder(d, s, s, s, s, cv2.BORDER_REPLICATE)
+        best = cost_best = None
+        for oy, ox in _OFFSETS:
+            c = pad[s + oy * s:s + oy * s + H, s + ox * s:s + ox * s + W]
+            warped = cv2.remap(R, cv2.subtract(xs, c), ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            cost = cv2.boxFilter(cv2.absdiff(L, warped), -1, box)
+            if best is None:
+                best, cost_best = c.copy(), cost
+                continue
+            cheaper = cv2.compare(cost, cost_best, cv2.CMP_LT)
+            cv2.copyTo(c, cheaper, best)
+            cv2.min(cost, cost_best, cost_best)
+        d = best
+    return d

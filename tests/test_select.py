@@ -1,0 +1,162 @@
+"""Candidate selection of a disparity at depth edges (effiscene.geometry.select) and the
+pipeline's ``depth_refine`` steps around it."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from effiscene.geometry.select import SELECT_STEP, select_disparity
+
+H, W = 80, 176  # H != W
+D_FAR, D_NEAR = 3, 14  # integer disparities: the right image is exact
+BOX = np.s_[24:60, 60:120]  # the near layer
+
+
+def _texture(seed: int, h: int, w: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur(rng.random((h, w, 3)).astype(np.float32), (0, 0), 1.0)
+
+
+def layered_stereo() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A rectified pair of a far textured plane and a near textured box, its true left disparity
+    (``right(x − d(x)) = left(x)`` for every visible pixel, the near layer in front) and the left
+    pixels the near layer hides in the right view (nothing there can be matched)."""
+    far, near = _texture(0, H, W + 2 * D_NEAR), _texture(1, H, W + 2 * D_NEAR)
+    inside = np.zeros((H, W), bool)
+    inside[BOX] = True
+    gt = np.where(inside, D_NEAR, D_FAR).astype(np.float32)
+    xs = np.arange(W)
+    left = np.where(inside[..., None], near[:, xs + D_NEAR], far[:, xs + D_NEAR])
+    # right pixel x' sees the near layer where x' + D_NEAR lies inside the box, else the far one
+    in_r = np.zeros((H, W), bool)
+    ys, xb = np.nonzero(inside)
+    in_r[ys, xb - D_NEAR] = True
+    right = np.where(in_r[..., None], near[:, xs + 2 * D_NEAR], far[:, xs + D_FAR + D_NEAR])
+    occluded = ~inside & np.pad(in_r, ((0, 0), (D_FAR, 0)))[:, :W]  # far pixel x lands on x − D_FAR
+    return left.astype(np.float32), right.astype(np.float32), gt, occluded
+
+
+def blurred(gt: np.ndarray, cell: int = SELECT_STEP) -> np.ndarray:
+    """``gt`` as a network at 1/``cell`` with bilinear upsampling returns it: blended at edges."""
+    small = cv2.resize(gt, (W // cell, H // cell), interpolation=cv2.INTER_AREA)
+    return cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+
+
+def test_selection_restores_blended_edges_and_only_moves_values():
+    left, right, gt, occluded = layered_stereo()
+    d = blurred(gt)
+    out = select_disparity(left, right, d)
+    assert out.shape == (H, W) and out.dtype == np.float32
+    err_in, err_out = np.abs(d - gt), np.abs(out - gt)
+    edge = cv2.dilate((np.abs(cv2.Laplacian(gt, cv2.CV_32F)) > 0).astype(np.uint8), np.ones((9, 9))) > 0
+    edge &= ~occluded  # where the right view sees the near layer instead, either value is a guess
+    assert err_out[edge].mean() < 0.5 * err_in[edge].mean()
+    wrong_in, wrong_out = (err_in > 0.5) & ~occluded, (err_out > 0.5) & ~occluded
+    assert wrong_out.sum() < 0.25 * wrong_in.sum()  # what is left: the box's corners, a window's reach
+    assert np.isin(out, d).all()  # every output value is one of the input's
+    # the right layer's disparity wins on both sides of the box's left and right edges
+    row = (BOX[0].start + BOX[0].stop) // 2
+    assert out[row, BOX[1].start + 2] == pytest.approx(D_NEAR, abs=0.75)
+    assert out[row, BOX[1].start - 12] == pytest.approx(D_FAR, abs=0.75)
+    assert out[row, BOX[1].stop + 2] == pytest.approx(D_FAR, abs=0.75)
+    assert out[row, BOX[1].stop - 3] == pytest.approx(D_NEAR, abs=0.75)
+    assert occluded[row, BOX[1].start - D_NEAR + D_FAR:BOX[1].start].all()
+
+
+def test_selection_matches_a_direct_reading_of_the_rule():
+    """One pass against a loop over the five candidates written out in numpy: the cheapest of the
+    centre and the pixels one step above, below, left and right (border replicated), the cost the
+    box sum of |left − right sampled at x − d|, ties to the first in that order."""
+    left, right, gt, occluded = layered_stereo()
+    d = blurred(gt) + np.float32(0.25)
+    out = select_disparity(left, right, d, passes=1, step=3, window=3)
+    L = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
+    R = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+    pad = np.pad(d, 3, mode="edge")
+    xs = np.arange(W, dtype=np.float64)
+    best, cost_best = None, None
+    for oy, ox in ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1)):
+        c = pad[3 + 3 * oy:3 + 3 * oy + H, 3 + 3 * ox:3 + 3 * ox + W].astype(np.float64)
+        xr = np.clip(xs[None, :] - c, 0, W - 1)
+        x0 = np.floor(xr).astype(int)
+        x1 = np.minimum(x0 + 1, W - 1)
+        a = xr - x0
+        rows = np.arange(H)[:, None]
+        warped = (1 - a) * R[rows, x0] + a * R[rows, x1]
+        e = np.pad(np.abs(L - warped), 1, mode="reflect")  # cv2.boxFilter's default border
+        cost = sum(e[i:i + H, j:j + W] for i in range(3) for j in range(3)) / 9.0
+        if best is None:
+            best, cost_best = c, cost
+        else:
+            take = cost < cost_best - 1e-6
+            best = np.where(take, c, best)
+            cost_best = np.minimum(cost, cost_best)
+    agree = np.isclose(out, best)
+    assert agree.mean() > 0.995  # float32 against float64 may flip a near tie
+
+
+def test_selection_keeps_a_right_disparity_and_checks_its_arguments():
+    left, right, gt, occluded = layered_stereo()
+    inner = ~occluded
+    out = select_disparity(left, right, gt)
+    np.testing.assert_array_equal(out[inner], gt[inner])  # the truth matches best wherever it is seen
+    grey = select_disparity(cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY), gt)
+    np.testing.assert_array_equal(grey, out)
+    u8 = select_disparity((left * 255).round().astype(np.uint8), (right * 255).round().astype(np.uint8), gt)
+    assert np.mean(u8[inner] == gt[inner]) > 0.99
+    nan = gt.copy()
+    nan[0, 0] = np.nan
+    assert np.isfinite(select_disparity(left, right, nan)).all()
+    with pytest.raises(ValueError, match="disp"):
+        select_disparity(left, right, gt[..., None])
+    with pytest.raises(ValueError, match="img_r"):
+        select_disparity(left, right[:, :-1], gt)
+    with pytest.raises(ValueError, match="window"):
+        select_disparity(left, right, gt, window=4)
+    with pytest.raises(ValueError, match="step"):
+        select_disparity(left, right, gt, step=0)
+
+
+def test_pipeline_depth_refine_steps_and_their_defaults():
+    """``depth_refine="select"`` reports the selected disparity (and the depth from it) while PnP
+    reads the backend's own; ``"select+variational"`` runs the energy on the selection; a given
+    disparity is left alone by default; the fingerprint names a step that is on."""
+    from effiscene.geometry.variational import refine_disp_variational
+    from effiscene.metrics.realcheck import runtime_disparity
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+    from effiscene.runtime.runner import pipeline_fingerprint
+
+    from conftest import synth_scene
+
+    p = synth_scene(1)
+    h, w = p.left_t.shape[:2]
+    d = blurred_like(p.disp)
+    base = Pipeline(GroundTruthBackend(p.flow, d), working_size=(h, w))
+    assert base.depth_refine == "none" and "depth_refine" not in pipeline_fingerprint(base)
+    sel = Pipeline(GroundTruthBackend(p.flow, d), working_size=(h, w), depth_refine="select")
+    both = Pipeline(GroundTruthBackend(p.flow, d), working_size=(h, w), depth_refine="select+variational")
+    r0, r1, r2 = (pl(p.left_t, p.left_t1, p.right_t, p.K, p.baseline) for pl in (base, sel, both))
+    np.testing.assert_array_equal(r0.disp, d)
+    s = select_disparity(p.left_t, p.right_t, d)
+    np.testing.assert_array_equal(r1.disp, s)
+    np.testing.assert_array_equal(r2.disp, refine_disp_variational(p.left_t, p.right_t, s))
+    assert np.array_equal(runtime_disparity(sel, p.left_t, p.right_t), r1.disp)
+    np.testing.assert_array_equal(r1.T_t1_t, r0.T_t1_t)  # PnP read the backend's disparity
+    assert pipeline_fingerprint(sel)["depth_refine"] == "select"
+    assert r1.report()["options"]["depth_refine"] == "select"
+
+
+def blurred_like(disp: np.ndarray) -> np.ndarray:
+    h, w = disp.shape
+    small = cv2.resize(disp, (w // 4, h // 4), interpolation=cv2.INTER_AREA)
+    return cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR).astype(np.float32)
+
+
+def test_the_networks_declare_selection_and_the_classical_peer_does_not(models_dir):
+    from effiscene.runtime import ClassicalPipeline, Pipeline
+
+    assert Pipeline.from_dir(models_dir, threads=1).depth_refine == "select"
+    assert Pipeline.from_dir(models_dir, threads=1, depth_refine="none").depth_refine == "none"
+    assert ClassicalPipeline(threads=1).depth_refine == "none"
