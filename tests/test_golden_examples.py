@@ -9,7 +9,8 @@ the disparity unchanged, the classical case identical, the pose and what follows
 the example pair's pose error 0.0073° / 0.67 % → 0.0024° / 0.14 %), and again the same day when
 ``flow.onnx`` became the 4-refinement export and the networks' F^o the variational refinement of it
 (the disparity unchanged, the classical case identical), and again on 2026-12-24 (evening) when
-the networks' disparity became DepthCNN's sharpened by candidate selection (``depth_refine="select"``;
+the networks' disparity became DepthCNN's sharpened by candidate selection on locally normalised
+grey images (``depth_refine="select"``;
 F^o and the pose unchanged) and ``rigid_flow`` went to float32 (the classical case's fused flow moved
 by 2.7e-4 px, the default's, with the selection off, by 1.9e-4 px). Any change to the runtime's
 numbers shows here: flows and disparities must stay within 1e-4 px, the motion

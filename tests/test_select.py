@@ -68,12 +68,25 @@ def test_selection_restores_blended_edges_and_only_moves_values():
 def test_selection_matches_a_direct_reading_of_the_rule():
     """One pass against a loop over the five candidates written out in numpy: the cheapest of the
     centre and the pixels one step above, below, left and right (border replicated), the cost the
-    box sum of |left − right sampled at x − d|, ties to the first in that order."""
+    box sum of |left − right sampled at x − d| of the locally normalised grey images, ties to the
+    first in that order."""
+    from effiscene.geometry.select import SELECT_NORM_EPS, SELECT_NORM_WINDOW
+
     left, right, gt, occluded = layered_stereo()
     d = blurred(gt) + np.float32(0.25)
     out = select_disparity(left, right, d, passes=1, step=3, window=3)
-    L = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY)
-    R = cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+    def box(a, k):  # mean over a k × k window, cv2.boxFilter's default border (reflect-101)
+        r = k // 2
+        p = np.pad(a, r, mode="reflect")
+        return sum(p[i:i + H, j:j + W] for i in range(k) for j in range(k)) / float(k * k)
+
+    def normalised(img):
+        g = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY).astype(np.float64)
+        m = box(g, SELECT_NORM_WINDOW)
+        sd = np.sqrt(np.maximum(box(g * g, SELECT_NORM_WINDOW) - m * m, 0.0))
+        return (g - m) / (sd + SELECT_NORM_EPS)
+
+    L, R = normalised(left), normalised(right)
     pad = np.pad(d, 3, mode="edge")
     xs = np.arange(W, dtype=np.float64)
     best, cost_best = None, None
@@ -85,8 +98,7 @@ def test_selection_matches_a_direct_reading_of_the_rule():
         a = xr - x0
         rows = np.arange(H)[:, None]
         warped = (1 - a) * R[rows, x0] + a * R[rows, x1]
-        e = np.pad(np.abs(L - warped), 1, mode="reflect")  # cv2.boxFilter's default border
-        cost = sum(e[i:i + H, j:j + W] for i in range(3) for j in range(3)) / 9.0
+        cost = box(np.abs(L - warped), 3)
         if best is None:
             best, cost_best = c, cost
         else:
@@ -95,6 +107,18 @@ def test_selection_matches_a_direct_reading_of_the_rule():
             cost_best = np.minimum(cost, cost_best)
     agree = np.isclose(out, best)
     assert agree.mean() > 0.995  # float32 against float64 may flip a near tie
+
+
+def test_selection_holds_under_a_gain_and_offset_between_the_cameras():
+    """A real rig's two cameras differ in gain, offset and gamma: the local normalisation keeps the
+    choice of each candidate, so the blended edges are restored all the same."""
+    left, right, gt, occluded = layered_stereo()
+    d = blurred(gt)
+    base = select_disparity(left, right, d)
+    for other in (0.7 * right + 0.05, np.clip(1.25 * right - 0.1, 0, 1), right ** 0.8):
+        out = select_disparity(left, other.astype(np.float32), d)
+        assert np.mean(out[~occluded] == base[~occluded]) > 0.98
+        assert np.abs(out - gt)[~occluded].mean() < 0.6 * np.abs(d - gt)[~occluded].mean()
 
 
 def test_selection_keeps_a_right_disparity_and_checks_its_arguments():

@@ -7,7 +7,10 @@ few pixels of a depth edge, 1.7 px away from one; models/README.md). The pass he
 without a network: for each pixel, the candidates are the disparity there and at the four
 pixels one cell (:data:`SELECT_STEP` px) above, below, left and right; each is scored by the
 windowed absolute difference of the left image and the right image sampled at ``x − d``
-(:data:`SELECT_WINDOW` px box) and the cheapest is kept. A pixel on the far side of an edge finds
+(:data:`SELECT_WINDOW` px box) and the cheapest is kept. Both images are first normalised
+locally (each grey value minus its :data:`SELECT_NORM_WINDOW`-px mean, over that window's standard
+deviation), so that a gain, offset or gamma between the two cameras, which a real rig has and a
+rendered pair does not, does not decide the match. A pixel on the far side of an edge finds
 its own surface's disparity one cell further out, where the blend has ended. A second pass
 (:data:`SELECT_PASSES`) reaches two cells. Values are only moved, never made: every output
 disparity is one of the input's, so the pass cannot invent depth where nothing matches.
@@ -15,13 +18,15 @@ disparity is one of the input's, so the pass cannot invent depth where nothing m
 ``Pipeline(depth_refine="select")`` applies it to DepthCNN's disparity at its working size, the
 networks' default (``Backend.depth_refine``); the step, window and passes were picked on the
 tuning splits (models/README.md). Costs about 3.5 ms at 128×416 on two threads.
+
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_PASSES", "select_disparity"]
+__all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_PASSES", "SELECT_NORM_WINDOW", "SELECT_NORM_EPS",
+           "select_disparity"]
 
 #: How far the candidates lie, in pixels of the disparity's own size: one cell of DepthCNN's
 #: 1/4 output, where the bilinear blend of an edge ends.
@@ -30,6 +35,12 @@ SELECT_STEP = 4
 SELECT_WINDOW = 5
 #: Passes of the five candidates; each reaches one more cell.
 SELECT_PASSES = 2
+
+#: The local normalisation of both images before they are compared: the box (px) of the mean and
+#: standard deviation, and the standard deviation's floor (grey in [0, 1]), which keeps flat
+#: regions from being amplified into noise.
+SELECT_NORM_WINDOW = 5
+SELECT_NORM_EPS = 0.02
 
 #: (dy, dx) of the candidates in cells; the centre first, so that ties keep a pixel's own value.
 _OFFSETS = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))
@@ -46,6 +57,16 @@ def _gray(img: np.ndarray, name: str, hw: tuple[int, int] | None = None) -> np.n
     if hw is not None and a.shape != hw:
         raise ValueError(f"{name} must be {hw[0]}x{hw[1]} like the disparity, got {a.shape[0]}x{a.shape[1]}")
     return (a.astype(np.float32) * np.float32(1 / 255.0)) if a.dtype == np.uint8 else a.astype(np.float32, copy=False)
+
+
+def _normalised(g: np.ndarray) -> np.ndarray:
+    """``(g − local mean) / (local standard deviation + eps)`` over :data:`SELECT_NORM_WINDOW`."""
+    import cv2
+
+    box = (SELECT_NORM_WINDOW, SELECT_NORM_WINDOW)
+    mean = cv2.boxFilter(g, -1, box)
+    var = cv2.boxFilter(g * g, -1, box) - mean * mean
+    return ((g - mean) / (np.sqrt(np.maximum(var, 0.0)) + np.float32(SELECT_NORM_EPS))).astype(np.float32)
 
 
 def select_disparity(
@@ -82,8 +103,8 @@ def select_disparity(
     if int(step) < 1 or int(passes) < 1 or int(window) < 1 or int(window) % 2 == 0:
         raise ValueError(f"step and passes must be >= 1 and window odd and >= 1, got {step}, {passes}, {window}")
     H, W = d.shape
-    L = _gray(img_l, "img_l", (H, W))
-    R = _gray(img_r, "img_r", (H, W))
+    L = _normalised(_gray(img_l, "img_l", (H, W)))
+    R = _normalised(_gray(img_r, "img_r", (H, W)))
     d = np.where(np.isfinite(d), d, np.float32(0)).astype(np.float32)
     xs = np.ascontiguousarray(np.broadcast_to(np.arange(W, dtype=np.float32), (H, W)))
     ys = np.ascontiguousarray(np.broadcast_to(np.arange(H, dtype=np.float32)[:, None], (H, W)))
