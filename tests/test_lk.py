@@ -144,6 +144,41 @@ def test_stereo_drops_tracks_off_the_row_too_far_or_behind():
         refine_disp_lk(left, left, init[..., None], 4)
 
 
+def test_right_camera_gain_is_fitted_through_the_disparity_and_undone_beyond_tolerance():
+    from effiscene.geometry.lk import LK_STEREO_GAIN_TOL, LK_STEREO_OFFSET_TOL, match_right_to_left
+    from effiscene.io.images import gray_u8
+
+    left = gray_u8(texture(5))
+    right = gray_u8(shifted(texture(5), -DISP, 0.0))
+    disp = np.full((H, W), DISP, np.float32)
+    same, gain, offset = match_right_to_left(left, right, disp)
+    assert same is right and abs(gain - 1) <= LK_STEREO_GAIN_TOL and abs(offset) <= LK_STEREO_OFFSET_TOL
+    dim = np.clip(np.rint(0.7 * right.astype(np.float32) + 12.0), 0, 255).astype(np.uint8)
+    fixed, gain, offset = match_right_to_left(left, dim, disp)
+    assert gain == pytest.approx(0.7, abs=0.03) and offset == pytest.approx(12.0, abs=4.0)
+    inner = np.s_[8:-8, 8:-8]
+    assert np.abs(fixed[inner].astype(int) - right[inner].astype(int)).mean() < 2.0
+    # nothing to fit through: the image is returned as it is
+    none, gain, _ = match_right_to_left(left, dim, np.zeros((H, W), np.float32))
+    assert none is dim and gain == 1.0
+
+
+def test_stereo_pass_holds_when_the_right_camera_is_dimmer(scene):
+    """``refine_pnp_inputs("stereo")`` with the right image at 0.7× the gain refines the
+    disparity as it does with matched cameras (the gain is undone first)."""
+    p = scene
+    h, w = p.left_t.shape[:2]
+    fx = float(p.K[0, 0])
+    dim = (0.7 * p.right_t).astype(np.float32)
+    _, d_same, m_same = refine_pnp_inputs("stereo", p.left_t, p.left_t1, p.right_t, p.flow, p.depth_t, fx,
+                                          p.baseline, 4)
+    _, d_dim, m_dim = refine_pnp_inputs("stereo", p.left_t, p.left_t1, dim, p.flow, p.depth_t, fx, p.baseline, 4)
+    both = m_same & m_dim
+    assert both.sum() > 0.9 * m_same.sum()
+    disp = lambda d: fx * p.baseline / d[both]  # noqa: E731
+    assert np.median(np.abs(disp(d_dim) - disp(d_same))) < 0.05
+
+
 def test_pipeline_pose_from_a_biased_disparity_is_recovered_by_stereo(scene):
     """A smooth 8 % bias on the true disparity scales the PnP points and costs the pose's
     translation; ``pnp_refine="stereo"`` takes most of it back, ``"lk"`` does not touch it.

@@ -13,6 +13,10 @@ moves them more than :data:`LK_MAX_SHIFT_PX` (there LK has locked onto another
 structure, or the window straddles a motion boundary). The network's dense flow
 itself is left as it is. The constants were picked on the tuning split
 (figures: docs/HISTORY.md).
+
+The stereo twin (:func:`refine_disp_lk`) tracks the left image into the right one, whose camera
+may differ in gain and offset on a real rig; :func:`match_right_to_left` undoes that difference
+first, fitted through the network's disparity.
 """
 
 from __future__ import annotations
@@ -24,7 +28,8 @@ from effiscene.io.images import gray_u8
 
 __all__ = [
     "LK_WINDOW", "LK_LEVELS", "LK_MAX_SHIFT_PX", "LK_ITERATIONS", "LK_STEREO_MAX_DY_PX", "refine_flow_lk",
-    "refine_disp_lk", "PNP_REFINES", "refine_pnp_inputs", "gray_pair",
+    "refine_disp_lk", "PNP_REFINES", "refine_pnp_inputs", "gray_pair", "LK_STEREO_GAIN_TOL",
+    "LK_STEREO_OFFSET_TOL", "match_right_to_left",
 ]
 
 #: How the PnP correspondences are taken from F^o and the depth (:func:`refine_pnp_inputs`):
@@ -41,6 +46,17 @@ LK_WINDOW, LK_LEVELS, LK_MAX_SHIFT_PX, LK_ITERATIONS = 9, 1, 2.0, 30
 #: so a track that ends farther than this from its row (pixels) has locked onto another
 #: structure and is dropped.
 LK_STEREO_MAX_DY_PX = 0.5
+
+#: Two cameras of a real rig differ in gain and offset; Lucas–Kanade assumes the same brightness
+#: in both, and with the right camera at 0.7× the left's gain the stereo pass took the street
+#: tuning translation error from 0.32 to 14 % (models/README.md). Before the pass, the right grey
+#: image's gain and offset against the left one are fitted through the disparity
+#: (:func:`match_right_to_left`); when the gain is off 1 by more than this, or the offset off 0 by
+#: more than the other (grey levels of 255), the right image is corrected by the fit. The
+#: tolerances lie just outside the fits on rendered tuning pairs, whose cameras are matched by
+#: construction (gain 0.92–1.15, offset −10.7 to 8.6: close layers fill the two views differently).
+LK_STEREO_GAIN_TOL = 0.15
+LK_STEREO_OFFSET_TOL = 12.0
 
 
 def _track(g0: np.ndarray, g1: np.ndarray, p0: np.ndarray, p1: np.ndarray, window: int, levels: int):
@@ -217,6 +233,40 @@ def refine_disp_lk(
     return refined, ok
 
 
+def match_right_to_left(g_l: np.ndarray, g_r: np.ndarray, disp: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """The right grey image with its gain and offset against the left one undone, where they are
+    off (:data:`LK_STEREO_GAIN_TOL`, :data:`LK_STEREO_OFFSET_TOL`).
+
+    The right image is sampled at ``x − disp`` (the left pixels' matches) and fitted to the left
+    one as ``right ≈ gain · left + offset`` by the means and standard deviations of the pixels
+    whose match lies inside the image and whose disparity is positive.
+
+    Args:
+        g_l, g_r: ``(H, W)`` uint8 grey images of a rectified pair.
+        disp: ``(H, W)`` left disparity in pixels (``<= 0`` or non-finite: unknown).
+
+    Returns:
+        ``(right image, gain, offset)``: ``g_r`` itself when the fit is within tolerance (or fewer
+        than 100 pixels have a match), else ``(g_r − offset) / gain`` rounded to uint8.
+    """
+    H, W = g_l.shape
+    d = np.asarray(disp, dtype=np.float32)
+    xs = np.arange(W, dtype=np.float32)[None, :] - d
+    ok = np.isfinite(d) & (d > 0) & (xs >= 0) & (xs <= W - 1)
+    if np.count_nonzero(ok) < 100:
+        return g_r, 1.0, 0.0
+    ys = np.broadcast_to(np.arange(H, dtype=np.float32)[:, None], (H, W))
+    warped = cv2.remap(g_r.astype(np.float32), np.where(ok, xs, 0).astype(np.float32), np.ascontiguousarray(ys),
+                       cv2.INTER_LINEAR)
+    a, b = g_l[ok].astype(np.float64), warped[ok].astype(np.float64)
+    gain = float(b.std() / max(a.std(), 1e-6))
+    offset = float(b.mean() - gain * a.mean())
+    if abs(gain - 1.0) <= LK_STEREO_GAIN_TOL and abs(offset) <= LK_STEREO_OFFSET_TOL or gain <= 0.0:
+        return g_r, gain, offset
+    out = (g_r.astype(np.float32) - np.float32(offset)) * np.float32(1.0 / gain)
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8), gain, offset
+
+
 def refine_pnp_inputs(
     refine: str,
     img_t: np.ndarray,
@@ -233,9 +283,10 @@ def refine_pnp_inputs(
     the one definition the runtime's pose stage and training's PnP share.
 
     ``"lk"`` refines the flow (:func:`refine_flow_lk`); ``"stereo"`` also the disparity
-    ``fx·B / depth`` (:func:`refine_disp_lk`), and the depth is recomputed from it on the
-    grid (off the grid it is returned as given: PnP reads the grid alone). The tracks that
-    fail are dropped from ``mask``.
+    ``fx·B / depth`` (:func:`refine_disp_lk`), on a right image whose gain and offset against
+    the left one are first undone where they are off (:func:`match_right_to_left`), and the
+    depth is recomputed from it on the grid (off the grid it is returned as given: PnP reads
+    the grid alone). The tracks that fail are dropped from ``mask``.
 
     Args:
         refine: one of :data:`PNP_REFINES`.
@@ -265,11 +316,13 @@ def refine_pnp_inputs(
 
         depth = np.asarray(depth, dtype=np.float32)
         g = np.s_[step // 2::step, step // 2::step]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dense = np.where(depth > 0, np.float32(float(fx) * float(baseline)) / depth, np.float32(0))
+        g_r, _, _ = match_right_to_left(g_t, gray_u8(img_r), dense)
         disp = np.zeros(depth.shape, np.float32)
-        with np.errstate(divide="ignore"):
-            disp[g] = np.where(depth[g] > 0, float(fx) * float(baseline) / depth[g], 0.0)
+        disp[g] = dense[g]
         # only the points PnP may still read are tracked: the others are dropped anyway
-        disp, matched = refine_disp_lk(g_t, img_r, disp, step, only=mask)
+        disp, matched = refine_disp_lk(g_t, g_r, disp, step, only=mask)
         depth = depth.copy()
         depth[g] = disp_to_depth(disp[g], float(fx), float(baseline))
         mask &= matched

@@ -1,0 +1,78 @@
+"""Pose when the two cameras of the rig differ in brightness, beside the OpenCV peer.
+
+Rendered scenes have two views of the same exposure; a real rig's cameras differ in gain, offset
+and gamma. This runs the learned pipeline (``models/``, its defaults) and the OpenCV peer
+(``--classical``'s pipeline) on a KITTI-layout folder with the right image changed as
+``clip(gain · right^gamma + offset, 0, 1)`` for each ``--change GAIN,OFFSET,GAMMA``, and prints the
+mean rotation (°) and relative translation (%) errors of the pose (``effiscene eval`` scores the
+depth by the KITTI protocol; this script does not).
+
+    python benchmarks/pose_camera_gain.py data/tune_streets [--change 0.7,0,1 ...] [--stop 40] [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CHANGES = ((1.0, 0.0, 1.0), (0.8, 0.05, 1.0), (0.7, 0.0, 1.0), (1.0, 0.0, 0.8))
+
+
+def _change(spec: str) -> tuple[float, float, float]:
+    try:
+        g, o, gm = (float(v) for v in spec.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--change takes GAIN,OFFSET,GAMMA, got {spec!r}") from None
+    if g <= 0 or gm <= 0:
+        raise argparse.ArgumentTypeError(f"--change: gain and gamma must be > 0, got {spec!r}")
+    return g, o, gm
+
+
+def main() -> None:
+    from effiscene.data import Kitti2015
+    from effiscene.geometry import pose_error
+    from effiscene.runtime.classical import ClassicalPipeline
+    from effiscene.runtime.pipeline import Pipeline
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("data", type=Path)
+    ap.add_argument("--change", type=_change, action="append", default=None)
+    ap.add_argument("--stop", type=int, default=None)
+    ap.add_argument("--models", type=Path, default=ROOT / "models")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--json", type=Path, default=None)
+    a = ap.parse_args()
+    ds = Kitti2015(a.data)
+    stop = len(ds) if a.stop is None else min(a.stop, len(ds))
+    pipes = {"effiscene": Pipeline.from_dir(a.models, threads=a.threads), "opencv": ClassicalPipeline(threads=a.threads)}
+    rows = []
+    for g, o, gm in a.change or DEFAULT_CHANGES:
+        for name, pl in pipes.items():
+            rot, tr = [], []
+            for i in range(stop):
+                s = ds[i]
+                if s.T_t1_t is None:
+                    raise SystemExit(f"error: {a.data}: scene {i} has no pose file (pose/{i:06d}.txt)")
+                right = np.clip(g * np.power(s.right_t, gm) + o, 0.0, 1.0).astype(np.float32)
+                r = pl(s.left_t, s.left_t1, right, s.K, s.baseline)
+                e_rot, _, rel = pose_error(r.T_t1_t, s.T_t1_t)
+                rot.append(float(e_rot))
+                tr.append(100.0 * float(rel))
+            rows.append({"gain": g, "offset": o, "gamma": gm, "pipeline": name, "rot_deg": float(np.mean(rot)),
+                         "trans_pct": float(np.mean(tr))})
+    print(f"{a.data}, scenes 0-{stop - 1}: right image = gain · right^gamma + offset")
+    print("| gain, offset, gamma | pipeline | pose ° / % |")
+    print("|---|---|---|")
+    for r in rows:
+        print(f"| {r['gain']:g}, {r['offset']:g}, {r['gamma']:g} | {r['pipeline']} | "
+              f"{r['rot_deg']:.4f} / {r['trans_pct']:.2f} |")
+    if a.json:
+        a.json.write_text(json.dumps({"data": str(a.data), "rows": rows}, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()
