@@ -55,6 +55,7 @@ class TorchBackend(Backend):
     flow_refine = "variational"
     depth_refine = "select"
     brightness_guard = True
+    exposure_match = True
 
     def __init__(self, nets: Mapping[str, Any], threads: int | None = 2) -> None:
         import torch

@@ -94,7 +94,7 @@ def test_classical_without_models(pair, scene, tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert rep["backend"] == "opencv-classical" and rep["inputs"]["left_t"].endswith("left_t.png")
     assert rep["options"] == {"pnp_mask": "photometric", "pnp_refine": "none", "flow_refine": "none",
-                              "depth_refine": "none", "brightness_guard": False}
+                              "depth_refine": "none", "brightness_guard": False, "exposure_match": False}
 
 
 def test_onnx_models_with_flag_calibration(pair, scene, models, tmp_path):
@@ -110,7 +110,7 @@ def test_onnx_models_with_flag_calibration(pair, scene, models, tmp_path):
     assert rep["providers"] == ["CPUExecutionProvider"]
     # the networks' defaults, recorded with the outputs they shaped
     assert rep["options"] == {"pnp_mask": "photometric", "pnp_refine": "stereo", "flow_refine": "variational",
-                              "depth_refine": "select", "brightness_guard": True}
+                              "depth_refine": "select", "brightness_guard": True, "exposure_match": True}
     assert rep["models"]["flow"]["name"] == "tiny-flow" and rep["models"]["flow"]["version"] == "0.1.0"
     assert rep["working_size"][0] % 16 == 0 and rep["input_size"] == list(scene.left_t.shape[:2])
     np.testing.assert_allclose(rep["K"], K)

@@ -436,3 +436,46 @@ def test_brightness_guard_shifts_only_pairs_outside_the_range_and_only_for_the_n
     assert pipeline_fingerprint(pl)["brightness_guard"] is True  # a resumed run with it off is not mixed in
     assert "brightness_guard" not in pipeline_fingerprint(Pipeline(be, working_size=(h, w)))
     assert Pipeline.from_dir(models_dir, threads=1).brightness_guard  # the networks' default
+
+
+def test_exposure_gain_is_read_through_the_flow():
+    from effiscene.geometry.lk import exposure_gain
+
+    a = texture(7)
+    b = shifted(a, *SHIFT)
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[..., 0], flow[..., 1] = SHIFT
+    assert exposure_gain(a, b, flow) == pytest.approx(1.0, abs=0.01)
+    assert exposure_gain(a, 0.7 * b, flow) == pytest.approx(0.7, abs=0.01)
+    # a flow that sends every pixel out of the image: nothing to read, no change
+    assert exposure_gain(a, 0.7 * b, flow + np.float32(10 * W)) == 1.0
+    with pytest.raises(ValueError, match="agree"):
+        exposure_gain(a, b[:, :-1], flow)
+
+
+def test_pipeline_undoes_an_exposure_change_before_the_photometric_stages(scene):
+    """Frame t+1 at 0.7× the exposure: with ``exposure_match`` the pipeline measures the ratio
+    through the flow, divides frame t+1 by it, and its pose (read through Lucas–Kanade on the
+    frames) comes back to the matched-exposure one; without it the pose is worse. A ratio inside
+    the tolerance is left alone; the report carries the ratio applied."""
+    from effiscene.geometry.lk import EXPOSURE_TOL
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+
+    p = scene
+    h, w = p.left_t.shape[:2]
+    dim = (0.7 * p.left_t1).astype(np.float32)
+    kw = dict(working_size=(h, w), pnp_refine="lk")
+    assert not Pipeline(GroundTruthBackend(p.flow, p.disp), **kw).exposure_match  # a given flow: off
+    on = Pipeline(GroundTruthBackend(p.flow, p.disp), exposure_match=True, **kw)
+    off = Pipeline(GroundTruthBackend(p.flow, p.disp), exposure_match=False, **kw)
+    ref = on(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    assert ref.exposure_gain == 1.0
+    r_on = on(p.left_t, dim, p.right_t, p.K, p.baseline)
+    r_off = off(p.left_t, dim, p.right_t, p.K, p.baseline)
+    assert r_on.exposure_gain == pytest.approx(0.7, abs=0.02) and r_off.exposure_gain == 1.0
+    assert r_on.report()["exposure_gain"] == pytest.approx(0.7, abs=0.02)
+    assert r_on.report()["options"]["exposure_match"] is True
+    e_ref, e_on, e_off = (pose_error(r.T_t1_t, p.T_t1_t)[2] for r in (ref, r_on, r_off))
+    assert e_on < 3 * e_ref and e_off > 3 * e_on, (e_ref, e_on, e_off)  # the ratio is read to about 1 %
+    slight = np.float32(1.0 - 0.5 * EXPOSURE_TOL)
+    assert on(p.left_t, slight * p.left_t1, p.right_t, p.K, p.baseline).exposure_gain == 1.0

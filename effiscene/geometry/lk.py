@@ -29,7 +29,7 @@ from effiscene.io.images import gray_u8
 __all__ = [
     "LK_WINDOW", "LK_LEVELS", "LK_MAX_SHIFT_PX", "LK_ITERATIONS", "LK_STEREO_MAX_DY_PX", "refine_flow_lk",
     "refine_disp_lk", "PNP_REFINES", "refine_pnp_inputs", "gray_pair", "LK_STEREO_GAIN_TOL",
-    "LK_STEREO_OFFSET_TOL", "match_right_to_left",
+    "LK_STEREO_OFFSET_TOL", "match_right_to_left", "EXPOSURE_TOL", "exposure_gain",
 ]
 
 #: How the PnP correspondences are taken from F^o and the depth (:func:`refine_pnp_inputs`):
@@ -265,6 +265,49 @@ def match_right_to_left(g_l: np.ndarray, g_r: np.ndarray, disp: np.ndarray) -> t
         return g_r, gain, offset
     out = (g_r.astype(np.float32) - np.float32(offset)) * np.float32(1.0 / gain)
     return np.clip(np.rint(out), 0, 255).astype(np.uint8), gain, offset
+
+
+#: A camera's exposure can change between two frames (auto-exposure). Every photometric stage
+#: after the flow network assumes it does not: at 0.8× the exposure of frame t, F^o went 4.89 →
+#: 6.38 px and the pose's translation 0.29 → 2.07 % on the street tuning scenes, 1.63 → 131 % on
+#: the layered ones (models/README.md). The pipeline measures the exposure ratio through the
+#: network's flow (:func:`exposure_gain`) and, when it is off 1 by more than this, divides frame
+#: t+1 by it and runs the flow again. On rendered tuning pairs, whose exposure does not change,
+#: the ratio lies in 0.985–1.035.
+EXPOSURE_TOL = 0.04
+
+
+def exposure_gain(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, step: int = 4) -> float:
+    """The brightness of frame t+1 over frame t along ``flow``: the mean of ``img_t1`` sampled at
+    ``x + flow(x)`` over the mean of ``img_t`` at ``x``, over the pixels of the ``step`` grid whose
+    match lies inside the image (a ratio of means: an exposure change is a gain, and a mean,
+    unlike a standard deviation, is not lowered by the bilinear sampling).
+
+    Args:
+        img_t, img_t1: ``(H, W, 3)`` or ``(H, W)`` float32 frames.
+        flow: ``(H, W, 2)`` flow t → t+1 in pixels (non-finite values are read as 0).
+        step: grid step of the pixels read.
+
+    Returns:
+        the ratio, or 1.0 where fewer than 100 pixels match or frame t is black there.
+    """
+    from .flow import remap_backward
+
+    f = np.asarray(flow, dtype=np.float32)
+    a = np.asarray(img_t, dtype=np.float32)
+    b = np.asarray(img_t1, dtype=np.float32)
+    if a.shape != b.shape or f.ndim != 3 or a.shape[:2] != f.shape[:2]:
+        raise ValueError(f"img_t {a.shape}, img_t1 {b.shape} and flow {f.shape} must agree in (H, W)")
+    if not np.isfinite(f).all():
+        f = np.nan_to_num(f, nan=0.0, posinf=0.0, neginf=0.0)
+    warped, inside = remap_backward(b, f, step=step)
+    o = int(step) // 2
+    mask = inside.astype(np.uint8)
+    if cv2.countNonZero(mask) < 100:
+        return 1.0
+    num = float(np.sum(cv2.mean(warped, mask=mask)[:1 if warped.ndim == 2 else warped.shape[2]]))
+    den = float(np.sum(cv2.mean(np.ascontiguousarray(a[o::step, o::step]), mask=mask)[:1 if a.ndim == 2 else a.shape[2]]))
+    return num / den if den > 1e-6 else 1.0
 
 
 def refine_pnp_inputs(

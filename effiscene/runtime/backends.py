@@ -242,6 +242,9 @@ class Backend:
     #: are sharpened by candidate selection (:mod:`effiscene.geometry.select`), SGBM's or a given
     #: one is left alone.
     depth_refine = "none"
+    #: Whether the pipeline undoes an exposure change between the two frames before the flow's
+    #: photometric stages (``Pipeline(exposure_match=None)``): on for a learned flow.
+    exposure_match = False
     #: Whether the pipeline brings a very dark or bright pair's brightness into the range a
     #: learned flow was measured to hold in before the flow (``Pipeline.optical_flow``).
     brightness_guard = False
@@ -311,6 +314,7 @@ class OnnxBackend(Backend):
     flow_refine = "variational"
     depth_refine = "select"
     brightness_guard = True
+    exposure_match = True
 
     def __init__(
         self,

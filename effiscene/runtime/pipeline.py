@@ -229,6 +229,13 @@ class Pipeline:
         brightness_guard: shift a very dark or bright pair into :data:`FLOW_BRIGHTNESS_RANGE` before
             the flow network (:meth:`optical_flow`); None (default): as the backend declares
             (``Backend.brightness_guard``: on for the networks, off for the OpenCV peer and a given flow).
+        exposure_match: measure frame t+1's exposure against frame t's through the flow
+            (:func:`effiscene.geometry.lk.exposure_gain`) and, beyond
+            :data:`~effiscene.geometry.lk.EXPOSURE_TOL`, divide frame t+1 by it and run the flow
+            again, so that every later stage reads frames of one exposure; None (default): as the
+            backend declares (``Backend.exposure_match``: on for the networks, off for the OpenCV
+            peer, whose DIS is robust to it, and a given flow). The ratio applied is the result's
+            ``exposure_gain`` (1.0 when none was).
         photo_thresh: mean absolute RGB difference accepted by the photometric mask.
         pnp_kwargs: extra keyword arguments of ``effiscene.geometry.pnp.pnp_from_flow``
             (``step``, ``reproj_px``, ``iterations``, ``min_inliers``, ``max_depth``, ``seed``).
@@ -256,6 +263,7 @@ class Pipeline:
         flow_refine: str | None = None,
         depth_refine: str | None = None,
         brightness_guard: bool | None = None,
+        exposure_match: bool | None = None,
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
@@ -285,6 +293,8 @@ class Pipeline:
         self.depth_refine = depth_refine
         self.brightness_guard = bool(getattr(backend, "brightness_guard", False) if brightness_guard is None
                                      else brightness_guard)
+        self.exposure_match = bool(getattr(backend, "exposure_match", False) if exposure_match is None
+                                   else exposure_match)
         self.photo_thresh = float(photo_thresh)
         self.pnp_kwargs = dict(pnp_kwargs or {})
         self.evidence = evidence
@@ -514,12 +524,23 @@ class Pipeline:
         )
         t0 = lap("resize", t0)
 
-        # 3. flow
-        flow_bw = None
-        if self.variant == "pnp" and self.pnp_mask == "fb":
-            flow_o, flow_bw = self.optical_flow_fb(I_t, I_t1)
-        else:
-            flow_o = self.optical_flow(I_t, I_t1)
+        # 3. flow (again on frame t+1 brought to frame t's exposure where it changed)
+        def flows(img_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+            if self.variant == "pnp" and self.pnp_mask == "fb":
+                return self.optical_flow_fb(I_t, img_t1)
+            return self.optical_flow(I_t, img_t1), None
+
+        flow_o, flow_bw = flows(I_t1)
+        I_t1_given = I_t1  # PoseNet reads the frames as given, at any size
+        exposure = 1.0
+        if self.exposure_match:
+            from effiscene.geometry.lk import EXPOSURE_TOL, exposure_gain
+
+            gain = exposure_gain(I_t, I_t1, flow_o)
+            if abs(gain - 1.0) > EXPOSURE_TOL and gain > 0.0:
+                exposure = gain
+                I_t1 = np.clip(I_t1 * np.float32(1.0 / gain), 0.0, 1.0).astype(np.float32)
+                flow_o, flow_bw = flows(I_t1)
         t0 = lap("flow", t0)
 
         # 4. depth, at DepthCNN's own working size where it has one
@@ -542,7 +563,7 @@ class Pipeline:
         # 5. pose
         if self.variant == "dnn":
             ph, pw = self.pose_size_for(H, W)
-            P_t, P_t1 = I_t, I_t1
+            P_t, P_t1 = I_t, I_t1_given
             if (ph, pw) != (wh, ww):
                 P_t, P_t1 = run(*(lambda name=name: resize_image(imgs[name], (ph, pw)) for name in ("left_t", "left_t1")))
                 t0 = lap("resize", t0)
@@ -638,6 +659,8 @@ class Pipeline:
             variant=self.variant,
             backend=b.name,
             options={"pnp_mask": self.pnp_mask, "pnp_refine": self.pnp_refine, "flow_refine": self.flow_refine,
-                     "depth_refine": self.depth_refine, "brightness_guard": self.brightness_guard},
+                     "depth_refine": self.depth_refine, "brightness_guard": self.brightness_guard,
+                     "exposure_match": self.exposure_match},
+            exposure_gain=float(exposure),
             threads=int(getattr(b, "threads", 0) or 0),
         )

@@ -38,6 +38,8 @@ class SceneResult:
             evidence of motion (1.0 without the rule).
         timings_ms: milliseconds per stage, keys :data:`TIMING_KEYS`.
         providers: onnxruntime execution providers actually used (empty for non-ONNX backends).
+        exposure_gain: frame t+1's exposure over frame t's that the pipeline undid before the
+            flow's second run (``Pipeline(exposure_match=...)``), 1.0 when it undid none.
         models: per model kind, its metadata (name, version, …) for the report.
         input_size: ``(H, W)`` of the input images.
         working_size: ``(H, W)`` the networks ran at; depth_working_size: DepthCNN's, where it differs
@@ -77,6 +79,7 @@ class SceneResult:
     backend: str = ""
     threads: int = 0
     options: dict[str, Any] = field(default_factory=dict)
+    exposure_gain: float = 1.0
 
     @property
     def moving(self) -> np.ndarray:
@@ -105,6 +108,7 @@ class SceneResult:
             "backend": self.backend,
             "threads": int(self.threads),
             "options": dict(self.options),
+            "exposure_gain": round(float(self.exposure_gain), 4),
             "input_size": [int(v) for v in self.input_size],
             "working_size": [int(v) for v in self.working_size],
             "depth_working_size": [int(v) for v in (self.depth_working_size if any(self.depth_working_size) else self.working_size)],

@@ -174,6 +174,8 @@ def pipeline_fingerprint(pipeline: Any) -> dict[str, Any]:
             fp[key] = getattr(pipeline, key)
     if getattr(pipeline, "brightness_guard", False):
         fp["brightness_guard"] = True
+    if getattr(pipeline, "exposure_match", False):
+        fp["exposure_match"] = True
     if not files and hasattr(b, "dis_preset"):
         fp["dis_preset"] = b.dis_preset
     return _jsonable(fp)
