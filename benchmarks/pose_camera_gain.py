@@ -1,13 +1,16 @@
-"""Pose when the two cameras of the rig differ in brightness, beside the OpenCV peer.
+"""Pose when the two cameras of the rig, or the two frames, differ in brightness, beside the OpenCV peer.
 
-Rendered scenes have two views of the same exposure; a real rig's cameras differ in gain, offset
-and gamma. This runs the learned pipeline (``models/``, its defaults) and the OpenCV peer
-(``--classical``'s pipeline) on a KITTI-layout folder with the right image changed as
-``clip(gain · right^gamma + offset, 0, 1)`` for each ``--change GAIN,OFFSET,GAMMA``, and prints the
+Rendered scenes have two views and two frames of the same exposure; a real rig's cameras differ in
+gain, offset and gamma, and auto-exposure changes a camera's brightness between frames. This runs
+the learned pipeline (``models/``, its defaults) and the OpenCV peer (``--classical``'s pipeline)
+on a KITTI-layout folder with one image (``--image right``, the default, or ``--image t1``, frame
+t+1 of the left camera) changed as ``clip(gain · image^gamma + offset, 0, 1)`` for each
+``--change GAIN,OFFSET,GAMMA``, and prints the
 mean rotation (°) and relative translation (%) errors of the pose (``effiscene eval`` scores the
 depth by the KITTI protocol; this script does not).
 
-    python benchmarks/pose_camera_gain.py data/tune_streets [--change 0.7,0,1 ...] [--stop 40] [--json out.json]
+    python benchmarks/pose_camera_gain.py data/tune_streets [--image right|t1] [--change 0.7,0,1 ...] [--stop 40]
+        [--json out.json]
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("data", type=Path)
+    ap.add_argument("--image", choices=("right", "t1"), default="right", help="the image changed (default right)")
     ap.add_argument("--change", type=_change, action="append", default=None)
     ap.add_argument("--stop", type=int, default=None)
     ap.add_argument("--models", type=Path, default=ROOT / "models")
@@ -57,21 +61,26 @@ def main() -> None:
                 s = ds[i]
                 if s.T_t1_t is None:
                     raise SystemExit(f"error: {a.data}: scene {i} has no pose file (pose/{i:06d}.txt)")
-                right = np.clip(g * np.power(s.right_t, gm) + o, 0.0, 1.0).astype(np.float32)
-                r = pl(s.left_t, s.left_t1, right, s.K, s.baseline)
+                src = s.right_t if a.image == "right" else s.left_t1
+                changed = np.clip(g * np.power(src, gm) + o, 0.0, 1.0).astype(np.float32)
+                if a.image == "right":
+                    r = pl(s.left_t, s.left_t1, changed, s.K, s.baseline)
+                else:
+                    r = pl(s.left_t, changed, s.right_t, s.K, s.baseline)
                 e_rot, _, rel = pose_error(r.T_t1_t, s.T_t1_t)
                 rot.append(float(e_rot))
                 tr.append(100.0 * float(rel))
             rows.append({"gain": g, "offset": o, "gamma": gm, "pipeline": name, "rot_deg": float(np.mean(rot)),
                          "trans_pct": float(np.mean(tr))})
-    print(f"{a.data}, scenes 0-{stop - 1}: right image = gain · right^gamma + offset")
+    name = "right image" if a.image == "right" else "frame t+1"
+    print(f"{a.data}, scenes 0-{stop - 1}: {name} = gain · {name}^gamma + offset")
     print("| gain, offset, gamma | pipeline | pose ° / % |")
     print("|---|---|---|")
     for r in rows:
         print(f"| {r['gain']:g}, {r['offset']:g}, {r['gamma']:g} | {r['pipeline']} | "
               f"{r['rot_deg']:.4f} / {r['trans_pct']:.2f} |")
     if a.json:
-        a.json.write_text(json.dumps({"data": str(a.data), "rows": rows}, indent=2) + "\n")
+        a.json.write_text(json.dumps({"data": str(a.data), "image": a.image, "rows": rows}, indent=2) + "\n")
 
 
 if __name__ == "__main__":
