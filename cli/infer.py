@@ -123,6 +123,10 @@ def _summary(report: dict[str, Any]) -> None:
         f"{report['working_size'][0]}x{report['working_size'][1]}  providers: {', '.join(report['providers']) or '-'}",
         highlight=False,
     )
+    gain = float(report.get("exposure_gain", 1.0))
+    if gain != 1.0:
+        console.print(f"frame t+1 was {gain:.3f}× as bright as frame t: brought back before the flow ran again",
+                      highlight=False)
 
 
 @guarded

@@ -97,6 +97,27 @@ def test_classical_without_models(pair, scene, tmp_path):
                               "depth_refine": "none", "brightness_guard": False, "exposure_match": False}
 
 
+def test_a_darker_frame_t1_is_brought_back_and_reported(pair, scene, models, tmp_path):
+    """Frame t+1 written at 0.7× the exposure: the networks' pipeline reads the ratio through the
+    flow, says so on the console, and records it in report.json; --classical does not."""
+    d = tmp_path / "dark"
+    d.mkdir()
+    for name in ("left_t.png", "right_t.png", "calib.txt"):
+        (d / name).write_bytes((pair / name).read_bytes())
+    write_image(d / "left_t1.png", 0.7 * scene.left_t1)
+    res = runner.invoke(app, _args(d, tmp_path / "out", "--calib", str(d / "calib.txt"), "--models", str(models),
+                                   "--threads", "1", "--size", "64x208"))
+    assert res.exit_code == 0, res.output
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["exposure_gain"] == pytest.approx(0.7, abs=0.05)
+    assert "as bright as frame t" in res.output
+    res = runner.invoke(app, _args(d, tmp_path / "cl", "--calib", str(d / "calib.txt"), "--classical", "--threads", "1",
+                                   "--size", "64x208"))
+    assert res.exit_code == 0, res.output
+    assert json.loads((tmp_path / "cl" / "report.json").read_text())["exposure_gain"] == 1.0
+    assert "as bright as frame t" not in res.output
+
+
 def test_onnx_models_with_flag_calibration(pair, scene, models, tmp_path):
     out, js = tmp_path / "out", tmp_path / "r.json"
     K = scene.K
