@@ -1,16 +1,18 @@
-"""Pose when the two cameras of the rig, or the two frames, differ in brightness, beside the OpenCV peer.
+"""Pose when the two cameras of the rig, or the two frames, differ in brightness, or the rig's
+rectification is off by a row offset, beside the OpenCV peer.
 
 Rendered scenes have two views and two frames of the same exposure; a real rig's cameras differ in
 gain, offset and gamma, and auto-exposure changes a camera's brightness between frames. This runs
 the learned pipeline (``models/``, its defaults) and the OpenCV peer (``--classical``'s pipeline)
 on a KITTI-layout folder with one image (``--image right``, the default, or ``--image t1``, frame
 t+1 of the left camera) changed as ``clip(gain · image^gamma + offset, 0, 1)`` for each
-``--change GAIN,OFFSET,GAMMA``, and prints the
-mean rotation (°) and relative translation (%) errors of the pose (``effiscene eval`` scores the
-depth by the KITTI protocol; this script does not).
+``--change GAIN,OFFSET,GAMMA``, or with the right image shifted down by ``--dy`` pixels
+(bilinear, borders replicated: a rectification error), and prints the mean rotation (°) and
+relative translation (%) errors of the pose (``effiscene eval`` scores the depth by the KITTI
+protocol; this script does not).
 
-    python benchmarks/pose_camera_gain.py data/tune_streets [--image right|t1] [--change 0.7,0,1 ...] [--stop 40]
-        [--json out.json]
+    python benchmarks/pose_camera_gain.py data/tune_streets [--image right|t1] [--change 0.7,0,1 ...]
+        [--dy 1.0 ...] [--stop 40] [--json out.json]
 """
 
 from __future__ import annotations
@@ -35,6 +37,15 @@ def _change(spec: str) -> tuple[float, float, float]:
     return g, o, gm
 
 
+def _shift_down(img: np.ndarray, dy: float) -> np.ndarray:
+    """``img`` moved down by ``dy`` pixels (bilinear; the top rows repeat the first row)."""
+    import cv2
+
+    h, w = img.shape[:2]
+    m = np.float32([[1.0, 0.0, 0.0], [0.0, 1.0, dy]])
+    return cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
 def main() -> None:
     from effiscene.data import Kitti2015
     from effiscene.geometry import pose_error
@@ -45,6 +56,8 @@ def main() -> None:
     ap.add_argument("data", type=Path)
     ap.add_argument("--image", choices=("right", "t1"), default="right", help="the image changed (default right)")
     ap.add_argument("--change", type=_change, action="append", default=None)
+    ap.add_argument("--dy", type=float, action="append", default=None,
+                    help="shift the right image down by DY px instead of changing its brightness (repeatable)")
     ap.add_argument("--stop", type=int, default=None)
     ap.add_argument("--models", type=Path, default=ROOT / "models")
     ap.add_argument("--threads", type=int, default=2)
@@ -53,35 +66,37 @@ def main() -> None:
     ds = Kitti2015(a.data)
     stop = len(ds) if a.stop is None else min(a.stop, len(ds))
     pipes = {"effiscene": Pipeline.from_dir(a.models, threads=a.threads), "opencv": ClassicalPipeline(threads=a.threads)}
+    if a.dy and a.image != "right":
+        raise SystemExit("error: --dy shifts the right image; it does not go with --image t1")
+    conditions = [(f"gain {g:g}, offset {o:g}, gamma {gm:g}", {"gain": g, "offset": o, "gamma": gm},
+                   lambda img, g=g, o=o, gm=gm: np.clip(g * np.power(img, gm) + o, 0.0, 1.0).astype(np.float32))
+                  for g, o, gm in (a.change or (() if a.dy else DEFAULT_CHANGES))]
+    conditions += [(f"{dy:g} px lower", {"dy": dy}, lambda img, dy=dy: _shift_down(img, dy)) for dy in a.dy or ()]
     rows = []
-    for g, o, gm in a.change or DEFAULT_CHANGES:
+    for label, params, change in conditions:
         for name, pl in pipes.items():
             rot, tr = [], []
             for i in range(stop):
                 s = ds[i]
                 if s.T_t1_t is None:
                     raise SystemExit(f"error: {a.data}: scene {i} has no pose file (pose/{i:06d}.txt)")
-                src = s.right_t if a.image == "right" else s.left_t1
-                changed = np.clip(g * np.power(src, gm) + o, 0.0, 1.0).astype(np.float32)
                 if a.image == "right":
-                    r = pl(s.left_t, s.left_t1, changed, s.K, s.baseline)
+                    r = pl(s.left_t, s.left_t1, change(s.right_t), s.K, s.baseline)
                 else:
-                    r = pl(s.left_t, changed, s.right_t, s.K, s.baseline)
+                    r = pl(s.left_t, change(s.left_t1), s.right_t, s.K, s.baseline)
                 e_rot, _, rel = pose_error(r.T_t1_t, s.T_t1_t)
                 rot.append(float(e_rot))
                 tr.append(100.0 * float(rel))
-            rows.append({"gain": g, "offset": o, "gamma": gm, "pipeline": name, "rot_deg": float(np.mean(rot)),
+            rows.append({**params, "change": label, "pipeline": name, "rot_deg": float(np.mean(rot)),
                          "trans_pct": float(np.mean(tr))})
     name = "right image" if a.image == "right" else "frame t+1"
-    print(f"{a.data}, scenes 0-{stop - 1}: {name} = gain · {name}^gamma + offset")
-    print("| gain, offset, gamma | pipeline | pose ° / % |")
+    print(f"{a.data}, scenes 0-{stop - 1}: {name} changed (gain · {name}^gamma + offset, or shifted down)")
+    print(f"| {name} | pipeline | pose ° / % |")
     print("|---|---|---|")
     for r in rows:
-        print(f"| {r['gain']:g}, {r['offset']:g}, {r['gamma']:g} | {r['pipeline']} | "
-              f"{r['rot_deg']:.4f} / {r['trans_pct']:.2f} |")
+        print(f"| {r['change']} | {r['pipeline']} | {r['rot_deg']:.4f} / {r['trans_pct']:.2f} |")
     if a.json:
         a.json.write_text(json.dumps({"data": str(a.data), "image": a.image, "rows": rows}, indent=2) + "\n")
-
 
 if __name__ == "__main__":
     main()

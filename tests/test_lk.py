@@ -124,13 +124,23 @@ def test_stereo_refines_a_biased_disparity_on_the_grid_only():
     assert np.median(err) < 0.1 and np.percentile(err, 90) < 0.15, (np.median(err), np.percentile(err, 90))
 
 
-def test_stereo_drops_tracks_off_the_row_too_far_or_behind():
+def test_stereo_drops_tracks_off_the_common_row_too_far_or_behind():
     left = texture(4)
     init = np.full((H, W), DISP, np.float32)
     inner = grid_mask(4, margin=12)
-    # a pair that is not rectified: the right view is also 1.5 px lower
-    _, ok = refine_disp_lk(left, shifted(left, -DISP, 1.5), init, 4)
-    assert LK_STEREO_MAX_DY_PX < 1.5 and ok[inner].mean() < 0.05
+    # a rig whose rectification is 1.5 px off: the whole right view lower by it. The offset is
+    # common to every track, so the tracks are kept and the disparity is still measured
+    refined, ok = refine_disp_lk(left, shifted(left, -DISP, 1.5), init + np.float32(0.6), 4)
+    assert LK_STEREO_MAX_DY_PX < 1.5 and ok[inner].mean() > 0.9
+    assert np.median(np.abs(refined[inner & ok] - DISP)) < 0.1
+    # the left half 1.5 px lower than the right half: the tracks of the half off the median row go
+    half = shifted(left, -DISP, 0.0)
+    half[:, : W // 2] = shifted(left, -DISP, 1.5)[:, : W // 2]
+    _, ok = refine_disp_lk(left, half, init, 4)
+    left_side, right_side = inner.copy(), inner.copy()
+    left_side[:, W // 2 - 12:] = False
+    right_side[:, : W // 2 + 12] = False
+    assert min(ok[left_side].mean(), ok[right_side].mean()) < 0.05 < max(ok[left_side].mean(), ok[right_side].mean())
     # the true disparity 2.8 px from the start: farther than LK_MAX_SHIFT_PX
     _, ok = refine_disp_lk(left, shifted(left, -(DISP + 2.8), 0.0), init, 4)
     assert LK_MAX_SHIFT_PX < 2.8 and ok[inner].mean() < 0.05

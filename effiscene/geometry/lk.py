@@ -42,8 +42,9 @@ PNP_REFINES = ("stereo", "lk", "none")
 #: and iteration cap per level.
 LK_WINDOW, LK_LEVELS, LK_MAX_SHIFT_PX, LK_ITERATIONS = 9, 1, 2.0, 30
 
-#: Stereo refinement (:func:`refine_disp_lk`): a rectified pair has no vertical disparity,
-#: so a track that ends farther than this from its row (pixels) has locked onto another
+#: Stereo refinement (:func:`refine_disp_lk`): a rectified pair has no vertical disparity, and a
+#: real rig's rectification error is an offset common to the whole image, so a track that ends
+#: farther than this (pixels) from the tracks' median vertical offset has locked onto another
 #: structure and is dropped.
 LK_STEREO_MAX_DY_PX = 0.5
 
@@ -175,8 +176,9 @@ def refine_disp_lk(
     3-D position, so a disparity right to a pixel costs the pose's translation what a flow
     right to a pixel costs its rotation; the refinement brings the points PnP reads to LK's
     precision where the image has texture. A track is kept when it succeeds, ends within
-    ``max_shift`` of its start, within ``max_dy`` of its row (the pair is rectified) and at a
-    positive disparity.
+    ``max_shift`` of its start, at a positive disparity, and within ``max_dy`` of the row the
+    tracks share: their median vertical offset (a rig whose rectification is a pixel off shifts
+    every track alike), taken as 0 when it is within half of ``max_dy``.
 
     Args:
         img_l, img_r: ``(H, W, 3)`` RGB (float in [0, 1] or uint8) or ``(H, W)`` grey, rectified.
@@ -220,9 +222,17 @@ def refine_disp_lk(
     p1[:, 0] -= d0[idx]
     p1r, tracked = _track(g0, g1, p0, p1, window, levels)
     d = p0[:, 0] - p1r[:, 0]
+    dy = p1r[:, 1] - p0[:, 1]
     with np.errstate(invalid="ignore"):
-        good = tracked & (d > 0)
-        good &= (np.abs(p1r[:, 0] - p1[:, 0]) <= float(max_shift)) & (np.abs(p1r[:, 1] - p0[:, 1]) <= float(max_dy))
+        good = tracked & (d > 0) & (np.abs(p1r[:, 0] - p1[:, 0]) <= float(max_shift))
+        # a rig's rectification error is a common vertical offset: the row check is taken about
+        # the tracks' median offset, so that a pair a pixel off keeps its tracks while a track off
+        # its neighbours' row is still dropped; a median within half of max_dy is LK's own noise
+        # about the true row 0 of a rectified pair, and the check stays about row 0
+        row = float(np.median(dy[good])) if np.any(good) else 0.0
+        if abs(row) <= 0.5 * float(max_dy):
+            row = 0.0
+        good &= np.abs(dy - row) <= float(max_dy)
     keep = idx[good]
     out = d0.copy()
     out[keep] = d[good]
