@@ -5,7 +5,8 @@ example frames once per row, round-robin so that a change in the machine's load 
 every row alike, and prints the median (and min / max) of the ``flow``, ``depth`` and ``pose`` stages
 and of the whole call in milliseconds, with the load average. Rows: the defaults, then one
 per ``--row KEY=VALUE[,KEY=VALUE...]`` (keyword arguments of ``Pipeline.from_dir``; values are
-strings, ``true`` / ``false`` booleans; ``models=DIR`` takes another models folder for that row). Without ``--row``: every PnP refinement (``pnp_refine``) and the variational
+strings, ``true`` / ``false`` booleans; ``models=DIR`` takes another models folder for that row;
+``classical=true`` is the OpenCV peer as ``--classical`` runs it, at its own default working size). Without ``--row``: every PnP refinement (``pnp_refine``) and the variational
 refinement of F^o (``flow_refine=variational``).
 
     python benchmarks/bench_options.py [--runs 30] [--threads 2] [--models models] [--row pnp_refine=lk ...]
@@ -54,8 +55,16 @@ def main() -> None:
     calib = read_calib(ex / "calib.txt")
     imgs = [read_image(ex / f"{n}.png") for n in ("left_t", "left_t1", "right_t")]
     names = ["defaults"] + [",".join(f"{k}={v}" for k, v in r.items()) for r in rows[1:]]
-    pipes = [Pipeline.from_dir(Path(r.get("models", args.models)), threads=args.threads,
-                               **{k: v for k, v in r.items() if k != "models"}) for r in rows]
+    def build(r: dict) -> Pipeline:
+        if r.get("classical") is True:
+            from effiscene.runtime.classical import ClassicalPipeline
+
+            return ClassicalPipeline(threads=args.threads, models_dir=Path(r.get("models", args.models)),
+                                     **{k: v for k, v in r.items() if k not in ("models", "classical")})
+        return Pipeline.from_dir(Path(r.get("models", args.models)), threads=args.threads,
+                                 **{k: v for k, v in r.items() if k not in ("models", "classical")})
+
+    pipes = [build(r) for r in rows]
     times = [{"flow": [], "depth": [], "pose": [], "total": []} for _ in rows]
     for i in range(args.warmup + args.runs):
         for t, pl in zip(times, pipes):
@@ -68,7 +77,7 @@ def main() -> None:
                 t["pose"].append(res.timings_ms["pose"])
                 t["total"].append(total)
     h, w = imgs[0].shape[:2]
-    print(f"example frames {w}x{h}, working size {res.working_size[1]}x{res.working_size[0]}, "
+    print(f"example frames {w}x{h}, working size {pipes[0].working_size_for(h, w)[1]}x{pipes[0].working_size_for(h, w)[0]}, "
           f"{args.threads} threads, {args.runs} runs, load average {os.getloadavg()[0]:.2f}")
     print("| options | flow stage ms, median (min-max) | depth stage ms | pose stage ms | pipeline ms |")
     print("|---|---|---|---|---|")

@@ -126,7 +126,8 @@ PnpRefineOpt = Annotated[
 ]
 FlowRefineOpt = Annotated[
     Optional[str], typer.Option("--flow-refine", help="F^o: variational (the FlowCNN's flow refined densely by "
-                                "OpenCV's variational energy, coarse to fine) or none (as the network gives it). "
+                                "OpenCV's variational energy, coarse to fine), dis (refined by OpenCV DIS's patch "
+                                "search started from it, where the frame has texture) or none (as the network gives it). "
                                 "Default: variational for the networks, none for --classical.")
 ]
 DepthRefineOpt = Annotated[

@@ -364,7 +364,7 @@ def test_pipeline_flow_refine_is_its_f_o_and_the_real_checks_score_it(scene):
     assert "flow_refine" not in pipeline_fingerprint(plain)
     assert pipeline_fingerprint(ref)["flow_refine"] == "variational"
     with pytest.raises(ValueError, match="flow_refine"):
-        Pipeline(GroundTruthBackend(biased, p.disp), flow_refine="dis")
+        Pipeline(GroundTruthBackend(biased, p.disp), flow_refine="bogus")
 
 
 def test_disparity_refinement_sharpens_a_noisy_disparity_keeps_holes_and_pnp_reads_the_network_s():

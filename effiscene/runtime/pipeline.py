@@ -99,9 +99,10 @@ VARIANTS = ("pnp", "dnn")
 PNP_MASKS = ("photometric", "fb", "none")
 #: How the PnP correspondences are taken from F^o and the depth: its single definition.
 PNP_REFINES = _LK_PNP_REFINES
-#: What is done to the FlowCNN's output before it is F^o: nothing, or the dense variational
-#: refinement of :mod:`effiscene.geometry.variational` (the networks' default).
-FLOW_REFINES = ("none", "variational")
+#: What is done to the FlowCNN's output before it is F^o: nothing, the dense variational
+#: refinement of :mod:`effiscene.geometry.variational`, or DIS's patch inverse search started
+#: from it where the frame has texture (:mod:`effiscene.geometry.inverse_search`).
+FLOW_REFINES = ("none", "variational", "dis")
 #: The joint mean brightness (RGB in [0, 1]) a pair is brought into, by one offset added to both
 #: frames, before a learned FlowCNN sees it (``Backend.brightness_guard``); pairs already inside are
 #: untouched. On identical uniform frames the FastFlowCNN invents under 1 px from 0.25 to 0.75 grey
@@ -214,8 +215,9 @@ class Pipeline:
         pnp_mask: which pixels feed PnP: ``"photometric"``, ``"fb"`` or ``"none"`` (module docstring).
         pnp_refine: ``"stereo"`` (Lucas–Kanade refinement of F^o and the disparity at the PnP
             points), ``"lk"`` (of F^o alone) or ``"none"``.
-        flow_refine: ``"none"`` or ``"variational"``: the FlowCNN's flow refined densely by
-            :func:`effiscene.geometry.variational.refine_flow_variational` before it is F^o
+        flow_refine: one of :data:`FLOW_REFINES`: the FlowCNN's flow refined densely by
+            :func:`effiscene.geometry.variational.refine_flow_variational` (``"variational"``)
+            or :func:`effiscene.geometry.inverse_search.refine_flow_dis` (``"dis"``) before it is F^o
             (and the backward flow of ``pnp_mask="fb"`` likewise); None (default): as the
             backend declares (``Backend.flow_refine``: ``"variational"`` for the networks,
             ``"none"`` for the OpenCV peer and a given flow).
@@ -383,15 +385,25 @@ class Pipeline:
         """F^o of two frames already at the working size: the backend's flow, refined as
         ``flow_refine`` says; ``(H, W, 2)`` float32. The pipeline's flow stage, callable alone
         (the real-photograph checks score it)."""
-        a, b = self._guard_brightness(img_t, img_t1)
-        f = np.asarray(self.backend.flow(a, b), dtype=np.float32)
-        return self._refine_flow(img_t, img_t1, f)
+        return self._flows(img_t, img_t1)[0]
 
     def optical_flow_fb(self, img_t: np.ndarray, img_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The forward and backward flows of :meth:`optical_flow` (for ``pnp_mask="fb"``)."""
-        fw, bw = self.backend.flow_fb(*self._guard_brightness(img_t, img_t1))
-        fw = self._refine_flow(img_t, img_t1, np.asarray(fw, dtype=np.float32))
-        return fw, self._refine_flow(img_t1, img_t, np.asarray(bw, dtype=np.float32))
+        fw, _, bw, _ = self._flows(img_t, img_t1, backward=True)
+        return fw, bw
+
+    def _flows(self, img_t: np.ndarray, img_t1: np.ndarray, backward: bool = False) -> tuple:
+        """``(F^o, PnP's flow)`` of two working-size frames, and with ``backward`` the same two of
+        the backward flow after them. PnP's flow is F^o except with ``flow_refine="dis"``: there it
+        is the variational refinement the search is blended with (PnP, its mask and the exposure
+        match read it; started from the search's flow the pose was worse on both tuning splits,
+        models/README.md)."""
+        a, b = self._guard_brightness(img_t, img_t1)
+        if backward:
+            fw, bw = self.backend.flow_fb(a, b)
+            return (*self._refine_flow(img_t, img_t1, np.asarray(fw, dtype=np.float32)),
+                    *self._refine_flow(img_t1, img_t, np.asarray(bw, dtype=np.float32)))
+        return self._refine_flow(img_t, img_t1, np.asarray(self.backend.flow(a, b), dtype=np.float32))
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """The left view's disparity of a pair already at DepthCNN's working size: the backend's,
@@ -430,12 +442,21 @@ class Pipeline:
             return img_t, img_t1
         return img_t + shift, img_t1 + shift
 
-    def _refine_flow(self, img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray) -> np.ndarray:
-        if self.flow_refine == "variational":
-            from effiscene.geometry.variational import refine_flow_variational
+    def _refine_flow(self, img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(F^o, PnP's flow)`` from the backend's flow (:meth:`_flows`)."""
+        if self.flow_refine == "none":
+            return flow, flow
+        from effiscene.geometry.variational import refine_flow_variational
 
-            return refine_flow_variational(img_t, img_t1, flow)
-        return flow
+        if self.flow_refine == "variational":
+            smooth = refine_flow_variational(img_t, img_t1, flow)
+            return smooth, smooth
+        from effiscene.geometry.inverse_search import refine_flow_dis
+        from effiscene.io.images import gray_u8
+
+        g0, g1 = gray_u8(img_t), gray_u8(img_t1)  # both refinements read grey: converted once
+        smooth = refine_flow_variational(g0, g1, flow)
+        return refine_flow_dis(g0, g1, flow, smooth=smooth), smooth
 
     def working_size_for(self, h: int, w: int) -> tuple[int, int]:
         """Working size for an ``h × w`` input: aspect kept, sides multiples of the backend's divisor."""
@@ -525,22 +546,24 @@ class Pipeline:
         t0 = lap("resize", t0)
 
         # 3. flow (again on frame t+1 brought to frame t's exposure where it changed)
-        def flows(img_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        def flows(img_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+            """(F^o, PnP's flow, PnP's backward flow or None)"""
             if self.variant == "pnp" and self.pnp_mask == "fb":
-                return self.optical_flow_fb(I_t, img_t1)
-            return self.optical_flow(I_t, img_t1), None
+                fw, fw_pnp, _, bw_pnp = self._flows(I_t, img_t1, backward=True)
+                return fw, fw_pnp, bw_pnp
+            return (*self._flows(I_t, img_t1), None)
 
-        flow_o, flow_bw = flows(I_t1)
+        flow_o, flow_pnp, flow_bw = flows(I_t1)
         I_t1_given = I_t1  # PoseNet reads the frames as given, at any size
         exposure = 1.0
         if self.exposure_match:
             from effiscene.geometry.lk import EXPOSURE_TOL, exposure_gain
 
-            gain = exposure_gain(I_t, I_t1, flow_o)
+            gain = exposure_gain(I_t, I_t1, flow_pnp)
             if abs(gain - 1.0) > EXPOSURE_TOL and gain > 0.0:
                 exposure = gain
                 I_t1 = np.clip(I_t1 * np.float32(1.0 / gain), 0.0, 1.0).astype(np.float32)
-                flow_o, flow_bw = flows(I_t1)
+                flow_o, flow_pnp, flow_bw = flows(I_t1)
         t0 = lap("flow", t0)
 
         # 4. depth, at DepthCNN's own working size where it has one
@@ -576,13 +599,13 @@ class Pipeline:
             kw.setdefault("max_points", PNP_MAX_POINTS)
             kw["step"] = pnp_grid_step((wh, ww), kw.get("step", 4), kw["max_points"])
             if self.pnp_mask == "fb":
-                mask = fb_consistency(flow_o, flow_bw)
+                mask = fb_consistency(flow_pnp, flow_bw)
             elif self.pnp_mask == "photometric":
-                mask = _photometric_mask(I_t, I_t1, flow_o, self.photo_thresh, kw["step"])
+                mask = _photometric_mask(I_t, I_t1, flow_pnp, self.photo_thresh, kw["step"])
             else:
                 mask = None
             flow_p, depth_p, mask = refine_pnp_inputs(
-                self.pnp_refine, I_t, I_t1, I_r, flow_o, depth_pnp, Kw[0, 0], baseline, kw["step"], mask
+                self.pnp_refine, I_t, I_t1, I_r, flow_pnp, depth_pnp, Kw[0, 0], baseline, kw["step"], mask
             )
             res = pnp_from_flow(flow_p, depth_p, Kw, mask=mask, **kw)
             T = np.asarray(res.T_t1_t, dtype=np.float64)

@@ -1,0 +1,179 @@
+"""F^o refined by a patch inverse search started from the network's flow (OpenCV's DIS).
+
+The FastFlowCNN's flow is right to about a pixel on real photographs and keeps its learned
+prior where it cannot match; DIS (dense inverse search) is right to a fraction of a pixel
+where there is texture, but it starts from zero at a coarse level, so large motions and
+textureless regions defeat it, and on a pair of flat noisy frames it matches the noise
+(models/README.md: up to 31.5 px of invented motion). Started from the network's flow
+(``calc`` with an initial flow) at 1/4 and 1/2 of the working size (:data:`DIS_SCALES`), it
+keeps the network's reach and gains its precision; its spatial propagation carries good
+vectors a few patches into the weakly textured regions around them.
+
+Where the frame has no texture within reach (:func:`texture_weight`: no pixel within
+:data:`DIS_TEXTURE_REACH` px whose local gradient energy exceeds :data:`DIS_TEXTURE_MIN`), the
+search has nothing to match but noise: there F^o is the network's flow refined by the
+variational energy alone (:func:`effiscene.geometry.variational.refine_flow_variational`, the
+previous default), blended linearly over one more reach. A frame textured everywhere skips that
+second refinement. ``Pipeline(flow_refine="dis")`` (``--flow-refine dis``) applies it at the
+working size. The scales, the gate and the iteration counts were picked on the tuning split
+(models/README.md, "F^o refined by a patch inverse search").
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .lk import gray_pair
+
+__all__ = [
+    "DIS_SCALES", "DIS_TEXTURE_WINDOW", "DIS_TEXTURE_MIN", "DIS_TEXTURE_REACH",
+    "DIS_NOISE_FACTOR", "DIS_INSIDE_MARGIN",
+    "texture_energy", "noise_energy", "texture_weight", "inside_weight", "refine_flow_dis",
+]
+
+#: DIS's finest and coarsest pyramid levels (0 = the working size itself): 1/2 and 1/4, the
+#: variational refinement's levels. The full size measured better on the real tuning pairs and
+#: cost 2.5× (models/README.md).
+DIS_SCALES = (1, 2)
+#: Per level: gradient-descent iterations of each patch's search, and the variational
+#: refinement's iterations inside DIS (OpenCV's medium preset: 25 and 5; None keeps the preset's);
+#: the stride between patches (medium: 3).
+DIS_SEARCH_ITERATIONS: int | None = None
+DIS_VR_ITERATIONS: int | None = None
+DIS_PATCH_STRIDE: int | None = None
+#: The texture gate: the mean over a ``DIS_TEXTURE_WINDOW`` square of the squared central-
+#: difference gradient ``((I(x+1) − I(x−1)) / 2)² + (…y…)²`` of the 8-bit grey frame t. The real
+#: checks' flat frames with 2/255 noise (made at 375×1242, then resized) measure at most 0.53
+#: here, the same noise made at the working size up to 3.2, the white background of a real
+#: photograph 0.5–1.5 with texture a few patches away, texture tens to thousands.
+DIS_TEXTURE_WINDOW = 9
+#: grey levels²: above it a pixel is textured.
+DIS_TEXTURE_MIN = 2.0
+#: pixels of the working size: the search is trusted up to this far from a textured pixel, and
+#: given way to the variational refinement linearly over as far again.
+DIS_TEXTURE_REACH = 24.0
+#: The gate also asks the energy to exceed ``DIS_NOISE_FACTOR`` × the local noise energy
+#: (:func:`noise_energy`). White noise matches it (ratio about 1; at most 3.3 inside and 4.2 at the
+#: border of 80 flat 96×240 frames with 2–10/255 noise), texture does not (a mean of 75–160 over
+#: the textured pixels of the real tuning photographs at the working size; 5 keeps 98.6–99.6 %
+#: of them). Without it, flat frames with 2/255 noise made at the working size itself passed the
+#: fixed threshold and the search invented 8.5 px of motion there (models/README.md).
+DIS_NOISE_FACTOR = 5.0
+#: pixels: the search is trusted only where the starting flow ends at least this far inside frame
+#: t+1, and given way to the variational refinement over as far again outside it. A pixel that
+#: leaves the frame has nothing to match there (the image borders of a forward-moving camera).
+DIS_INSIDE_MARGIN = 4.0
+
+
+def texture_energy(gray: np.ndarray, window: int = DIS_TEXTURE_WINDOW) -> np.ndarray:
+    """The local gradient energy of an 8-bit grey ``(H, W)`` frame (see :data:`DIS_TEXTURE_WINDOW`), float32."""
+    import cv2
+
+    g = np.asarray(gray, dtype=np.float32)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=1, scale=0.5)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=1, scale=0.5)
+    return cv2.boxFilter(gx * gx + gy * gy, -1, (int(window), int(window)))
+
+
+def noise_energy(gray: np.ndarray, window: int = DIS_TEXTURE_WINDOW) -> np.ndarray:
+    """What white noise alone would give :func:`texture_energy` at each pixel of an 8-bit grey frame:
+    the mean over the same window of the squared response to ``[[1, −2, 1], [−2, 4, −2], [1, −2, 1]]``,
+    over 36. That mask is the product of two second differences: it cancels smooth shading and
+    straight edges, and scales white noise of variance σ² to 36σ², whose gradient energy here is σ²
+    (Immerkær's noise estimator, taken locally); float32 ``(H, W)``."""
+    import cv2
+
+    mask = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+    r = cv2.filter2D(np.asarray(gray, dtype=np.float32), -1, mask)
+    return cv2.boxFilter(r * r, -1, (int(window), int(window))) * np.float32(1.0 / 36.0)
+
+
+def texture_weight(gray: np.ndarray, *, min_energy: float = DIS_TEXTURE_MIN,
+                   reach: float = DIS_TEXTURE_REACH, noise_factor: float = DIS_NOISE_FACTOR) -> np.ndarray:
+    """How far the search is trusted at each pixel of an 8-bit grey frame: 1 within ``reach`` px of a
+    textured pixel, falling linearly to 0 at ``2 × reach`` (and 0 everywhere on a frame with none);
+    ``(H, W)`` float32. Textured: :func:`texture_energy` above ``min_energy`` and above
+    ``noise_factor`` × :func:`noise_energy`."""
+    import cv2
+
+    energy = texture_energy(gray)
+    textured = (energy > float(min_energy)) & (energy > float(noise_factor) * noise_energy(gray))
+    if not textured.any():
+        return np.zeros(textured.shape, np.float32)
+    dist = cv2.distanceTransform((~textured).astype(np.uint8), cv2.DIST_L2, 3)
+    return np.clip(2.0 - dist / float(reach), 0.0, 1.0).astype(np.float32)
+
+
+def inside_weight(flow: np.ndarray, margin: float = DIS_INSIDE_MARGIN) -> np.ndarray:
+    """1 where ``flow`` (H, W, 2) ends at least ``margin`` px inside the frame, falling linearly to 0
+    at ``margin`` px outside it (and beyond); ``(H, W)`` float32."""
+    H, W = flow.shape[:2]
+    x = np.arange(W, dtype=np.float32)[None, :] + flow[..., 0]
+    y = np.arange(H, dtype=np.float32)[:, None] + flow[..., 1]
+    depth = np.minimum(x, np.float32(W - 1) - x)  # px inside the frame
+    np.minimum(depth, y, out=depth)
+    np.minimum(depth, np.float32(H - 1) - y, out=depth)
+    m = np.float32(margin)
+    depth += m
+    depth *= np.float32(0.5) / m
+    return np.clip(depth, 0.0, 1.0, out=depth)
+
+
+def _search(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray) -> np.ndarray:
+    import cv2
+
+    dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    finest, coarsest = DIS_SCALES
+    dis.setFinestScale(int(finest))
+    if hasattr(dis, "setCoarsestScale"):  # OpenCV >= 4.13; older ones pick the coarsest level by size
+        dis.setCoarsestScale(int(coarsest))
+    if DIS_SEARCH_ITERATIONS is not None:
+        dis.setGradientDescentIterations(int(DIS_SEARCH_ITERATIONS))
+    if DIS_VR_ITERATIONS is not None:
+        dis.setVariationalRefinementIterations(int(DIS_VR_ITERATIONS))
+    if DIS_PATCH_STRIDE is not None:
+        dis.setPatchStride(int(DIS_PATCH_STRIDE))
+    # calc starts from the flow it is given (of the frames' size, float32) and writes into it
+    return dis.calc(g0, g1, np.array(flow, dtype=np.float32, order="C", copy=True))
+
+
+def refine_flow_dis(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, *,
+                    smooth: np.ndarray | None = None) -> np.ndarray:
+    """Refine ``flow`` (t → t+1) by DIS's patch inverse search started from it, where frame t has texture.
+
+    Args:
+        img_t, img_t1: ``(H, W, 3)`` RGB (float in [0, 1] or uint8) or ``(H, W)`` grey frames.
+        flow: ``(H, W, 2)`` flow in pixels, the starting point (non-finite values start at 0).
+        smooth: the variational refinement of ``flow`` on the same frames, where the caller
+            already has it (the pipeline does: PnP reads it); computed here when needed and absent.
+
+    Returns:
+        the refined ``(H, W, 2)`` float32 flow (a new array): the search's where the product of
+        :func:`texture_weight` and :func:`inside_weight` is 1, the variational refinement's where
+        it is 0, blended between.
+
+    Raises:
+        ValueError: shapes that do not agree.
+    """
+    from .variational import refine_flow_variational
+
+    f = np.array(flow, dtype=np.float32, copy=True)
+    if f.ndim != 3 or f.shape[2] != 2:
+        raise ValueError(f"flow must have shape (H, W, 2), got {f.shape}")
+    g0, g1 = gray_pair(img_t, img_t1, f.shape[:2], ("img_t", "img_t1"), "flow")
+    f[~np.isfinite(f)] = 0.0
+    w = texture_weight(g0) * inside_weight(f)
+    if w.min() >= 1.0:
+        return _search(g0, g1, f)
+    if smooth is None:
+        smooth = refine_flow_variational(g0, g1, f)
+    elif np.shape(smooth) != f.shape:
+        raise ValueError(f"smooth must have the flow's shape {f.shape}, got {np.shape(smooth)}")
+    smooth = np.asarray(smooth, dtype=np.float32)
+    if w.max() <= 0.0:
+        return smooth.copy()
+    out = _search(g0, g1, f)
+    out -= smooth
+    out *= w[..., None]
+    out += smooth
+    return out

@@ -1,0 +1,127 @@
+"""F^o refined by DIS's patch inverse search started from the network's flow (effiscene.geometry.inverse_search)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from effiscene.geometry.inverse_search import (
+    DIS_TEXTURE_MIN,
+    DIS_TEXTURE_REACH,
+    DIS_TEXTURE_WINDOW,
+    refine_flow_dis,
+    texture_energy,
+    texture_weight,
+)
+from effiscene.geometry.variational import refine_flow_variational
+
+H, W = 96, 240  # H != W
+MOTION = (17.3, -6.6)  # px: beyond what DIS reaches from zero at 1/4 and 1/2 of this size
+
+
+def texture(seed: int, h: int = H, w: int = W) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return cv2.GaussianBlur(rng.random((h, w, 3)).astype(np.float32), (0, 0), 1.5)
+
+
+def moved(img: np.ndarray, u: float, v: float) -> np.ndarray:
+    """``img`` moved by (u, v): out(x + u, y + v) = img(x, y)."""
+    M = np.array([[1.0, 0.0, u], [0.0, 1.0, v]])
+    return cv2.warpAffine(img, M, (img.shape[1], img.shape[0]), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+
+
+def flat_noisy(seed: int, sigma: float = 2 / 255) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return np.clip(0.5 + sigma * rng.normal(size=(H, W, 3)), 0, 1).astype(np.float32)
+
+
+def gray(img: np.ndarray) -> np.ndarray:
+    return np.rint(cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) * 255).astype(np.uint8)
+
+
+def test_a_large_motion_started_a_pixel_off_comes_out_to_a_fraction_of_a_pixel():
+    """Started from the true motion plus a smooth error of about 1.5 px (a learned flow's kind), the
+    search ends within a fifth of a pixel of it in the interior, far better than the variational
+    refinement alone from the same start."""
+    a = texture(3)
+    b = moved(a, *MOTION)
+    noise = cv2.GaussianBlur(np.random.default_rng(0).normal(size=(H, W, 2)).astype(np.float32), (0, 0), 4.0)
+    start = (np.array(MOTION, np.float32) + 1.5 * noise / noise.std()).astype(np.float32)
+    out = refine_flow_dis(a, b, start)
+    assert out.shape == start.shape and out.dtype == np.float32
+    inner = np.s_[16:-16, 24:-24]
+    err = lambda f: float(np.median(np.linalg.norm(f[inner] - np.array(MOTION), axis=-1)))  # noqa: E731
+    assert err(start) > 1.0
+    assert err(out) < 0.2, err(out)
+    assert err(out) < 0.5 * err(refine_flow_variational(a, b, start))
+    assert np.array_equal(start, (np.array(MOTION, np.float32) + 1.5 * noise / noise.std()))  # the start is kept
+
+
+def test_flat_noisy_frames_get_the_variational_refinement_and_no_invented_motion():
+    """Two flat frames with independent noise (2/255, and 6/255): their gradient energy passes the
+    fixed threshold, but it is what the noise gives, so no pixel is textured; the output is the
+    variational refinement of the start exactly, and a zero start stays under a pixel."""
+    for sigma in (2 / 255, 6 / 255):
+        g = gray(flat_noisy(3, sigma))
+        assert texture_energy(g).max() > DIS_TEXTURE_MIN
+        assert not texture_weight(g).any()
+    a, b = flat_noisy(1), flat_noisy(2)
+    start = np.zeros((H, W, 2), np.float32)
+    out = refine_flow_dis(a, b, start)
+    np.testing.assert_array_equal(out, refine_flow_variational(a, b, start))
+    assert np.abs(out).max() < 1.0
+
+
+def test_the_search_is_trusted_near_texture_and_gives_way_beyond_twice_its_reach():
+    """Texture in the left 40 columns of a flat noisy frame (textured as far as the energy's window
+    reaches, 4 px more): the weight is 1 within the reach of it, 0 beyond twice the reach; the
+    refined flow is the search's there and the variational one far away."""
+    a = flat_noisy(4)
+    a[:, :40] = texture(5)[:, :40]
+    b = moved(a, 2.4, 0.8)
+    wgt = texture_weight(gray(a))
+    R, edge = int(DIS_TEXTURE_REACH), 40 + DIS_TEXTURE_WINDOW // 2
+    assert (wgt[:, : 40 + R] == 1).all()
+    assert (wgt[:, edge + 2 * R + 2:] == 0).all()
+    start = np.zeros((H, W, 2), np.float32)
+    start[..., 0], start[..., 1] = 2.0, 0.5
+    out = refine_flow_dis(a, b, start)
+    smooth = refine_flow_variational(a, b, start)
+    far = np.s_[:, edge + 2 * R + 2:]
+    np.testing.assert_allclose(out[far], smooth[far], atol=1e-5)
+    near = np.s_[16:-16, 8:32]
+    assert np.median(np.linalg.norm(out[near] - np.array([2.4, 0.8]), axis=-1)) < 0.2
+
+
+def test_bad_shapes_are_refused_and_non_finite_starts_become_zero():
+    a = texture(6)
+    with pytest.raises(ValueError, match="flow"):
+        refine_flow_dis(a, a, np.zeros((H, W), np.float32))
+    with pytest.raises(ValueError, match="img_t1"):
+        refine_flow_dis(a, a[:, :-1], np.zeros((H, W, 2), np.float32))
+    start = np.zeros((H, W, 2), np.float32)
+    start[5, 5] = np.nan
+    assert np.isfinite(refine_flow_dis(a, a.copy(), start)).all()
+
+
+def test_pipeline_flow_refine_dis_is_its_f_o(scene):
+    """``Pipeline(flow_refine="dis")``: F^o is the backend's flow refined by :func:`refine_flow_dis`
+    at the working size, and the run fingerprint names it."""
+    from effiscene.metrics.realcheck import runtime_flow
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+    from effiscene.runtime.runner import pipeline_fingerprint
+
+    p = scene
+    h, w = p.left_t.shape[:2]
+    noise = cv2.GaussianBlur(np.random.default_rng(1).normal(size=(h, w, 2)).astype(np.float32), (0, 0), 3.0)
+    biased = (p.flow + 1.0 * noise / noise.std()).astype(np.float32)
+    plain = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w))
+    ref = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w), flow_refine="dis")
+    r0 = plain(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    r1 = ref(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    np.testing.assert_array_equal(r1.flow_optical, refine_flow_dis(p.left_t, p.left_t1, biased))
+    assert np.array_equal(runtime_flow(ref, p.left_t, p.left_t1), r1.flow_optical)
+    err = lambda f: float(np.median(np.linalg.norm(f - p.flow, axis=-1)))  # noqa: E731
+    assert err(r1.flow_optical) < err(r0.flow_optical)
+    assert pipeline_fingerprint(ref)["flow_refine"] == "dis"
