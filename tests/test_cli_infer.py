@@ -118,6 +118,23 @@ def test_a_darker_frame_t1_is_brought_back_and_reported(pair, scene, models, tmp
     assert "as bright as frame t" not in res.output
 
 
+def test_flow_refine_dis_is_recorded_and_changes_f_o(pair, scene, models, tmp_path):
+    """``--flow-refine dis``: the run succeeds, report.json names it, and F^o differs from the
+    default's (variational) on the same pair while the pose, which reads the variational flow, is
+    the default's."""
+    runs = {}
+    for mode in ("variational", "dis"):
+        out = tmp_path / mode
+        res = runner.invoke(app, _args(pair, out, "--calib", str(pair / "calib.txt"), "--models", str(models),
+                                       "--threads", "1", "--size", "64x208", "--flow-refine", mode))
+        assert res.exit_code == 0, res.output
+        _check_outputs(out, *scene.left_t.shape[:2])
+        assert json.loads((out / "report.json").read_text())["options"]["flow_refine"] == mode
+        runs[mode] = (read_flow_png(out / "flow_optical.png")[0], read_pose_3x4(out / "pose.txt"))
+    assert np.abs(runs["dis"][0] - runs["variational"][0]).max() > 0.1
+    np.testing.assert_allclose(runs["dis"][1], runs["variational"][1], atol=1e-6)
+
+
 def test_onnx_models_with_flag_calibration(pair, scene, models, tmp_path):
     out, js = tmp_path / "out", tmp_path / "r.json"
     K = scene.K
@@ -225,6 +242,8 @@ def _bad(tiny, kind: str, pair: Path, tmp: Path, models: Path) -> tuple[list[str
         return _args(pair, out, *calib, "--classical", "--size", "256x"), "--size"
     if kind == "bad_pnp_mask":
         return _args(pair, out, *calib, "--classical", "--pnp-mask", "bogus"), "--pnp-mask"
+    if kind == "bad_flow_refine":
+        return _args(pair, out, *calib, "--models", str(models), "--flow-refine", "bogus"), "--flow-refine"
     if kind == "bad_depth_size":
         return _args(pair, out, *calib, "--models", str(models), "--depth-size", "16x16"), "--depth-size"
     raise AssertionError(kind)
@@ -234,7 +253,7 @@ def _bad(tiny, kind: str, pair: Path, tmp: Path, models: Path) -> tuple[list[str
     "kind",
     ["missing_file", "unreadable_image", "size_mismatch", "no_calibration", "incomplete_flags", "bad_calib_file",
      "wrong_kind", "wrong_version", "not_onnx", "no_models", "both_modes", "dnn_classical", "bad_size",
-     "bad_pnp_mask", "bad_depth_size"],
+     "bad_pnp_mask", "bad_flow_refine", "bad_depth_size"],
 )
 def test_bad_input_one_line_error_and_no_output(tiny, kind, pair, models, tmp_path):
     args, needle = _bad(tiny, kind, pair, tmp_path, models)
