@@ -143,3 +143,45 @@ def test_pnp_on_synthetic_ground_truth():
         assert res.valid
         rot, tr, _ = pose_error(res.T_t1_t, p.T_t1_t)
         assert rot < 0.01 and tr < 1e-3, (idx, rot, tr)
+
+
+def test_a_moving_layer_holding_most_points_loses_to_the_pose_that_explains_most_of_the_image():
+    """A near layer (8 m) moving on its own covers the right 40 % of the frame; the static scene is a
+    near strip (10 m, 25 % of the frame) and a far wall at 150 m (beyond PnP's ``max_depth``, so
+    none of PnP's points). RANSAC alone takes the layer's motion (it holds most points); the rival
+    pose on its outliers is the camera's, and its rigid flow explains the far wall too, so it is kept."""
+    from effiscene.geometry.pnp import explained_share
+
+    depth = np.full((H, W), 150.0, np.float32)
+    depth[:, : int(0.25 * W)] = 10.0
+    layer = np.zeros((H, W), bool)
+    layer[:, int(0.6 * W):] = True
+    depth[layer] = 8.0
+    T_obj = from_rt(exp_so3(np.deg2rad([0.0, -2.0, 0.5])), [-0.6, 0.05, 0.4])
+    f_cam, _ = rigid_flow(depth, T_GT, K)
+    f_obj, _ = rigid_flow(depth, T_obj, K)
+    flow = np.where(layer[..., None], f_obj, f_cam).astype(np.float32)
+    plain = pnp_from_flow(flow, depth, K, step=3, rival=False)
+    assert plain.valid and pose_error(plain.T_t1_t, T_obj)[0] < 0.05  # the layer's motion
+    res = pnp_from_flow(flow, depth, K, step=3)
+    assert res.valid
+    rot, tr, _ = errors(res)
+    assert rot < 0.01 and tr < 1e-3, (rot, tr)
+    assert explained_share(flow, depth, K, T_GT) > 0.55 > 0.45 > explained_share(flow, depth, K, T_obj)
+    # a scene the first pose explains (exact static flow) never swaps
+    f_static, _ = rigid_flow(street_depth(), T_GT, K)
+    assert np.allclose(pnp_from_flow(f_static, street_depth(), K, step=3).T_t1_t,
+                       pnp_from_flow(f_static, street_depth(), K, step=3, rival=False).T_t1_t)
+
+
+def test_explained_share_counts_pixels_with_depth_only():
+    from effiscene.geometry.pnp import explained_share
+
+    depth = street_depth()
+    flow, _ = rigid_flow(depth, T_GT, K)
+    assert explained_share(flow, depth, K, T_GT) == pytest.approx(1.0)
+    assert explained_share(flow, depth, K, np.eye(4)) < 0.2
+    d = depth.copy()
+    d[:, : W // 2] = 0.0  # no depth on the left half: not counted either way
+    assert explained_share(flow, d, K, T_GT) == pytest.approx(1.0)
+    assert explained_share(flow, np.zeros_like(depth), K, T_GT) == 0.0

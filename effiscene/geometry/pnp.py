@@ -19,10 +19,18 @@ import numpy as np
 
 from .camera import check_K
 
-__all__ = ["PnPResult", "pnp_from_flow", "select_points"]
+__all__ = ["PnPResult", "pnp_from_flow", "select_points", "explained_share", "PNP_ITERATIONS"]
 
 #: Fewest correspondences handed to RANSAC at all (EPnP needs >= 4, LM >= 6 for stability).
 MIN_POINTS = 6
+#: RANSAC iterations at most (OpenCV stops earlier at 99 % confidence). 100 until 2026-12-24: on
+#: a layered scene whose static points were 37 % of PnP's, 100 draws missed them (models/README.md).
+PNP_ITERATIONS = 300
+#: The rival pose (:func:`pnp_from_flow`): tried when the first leaves this share of the points
+#: unexplained; judged on a grid of this step, a pixel explained within this many pixels.
+RIVAL_MIN_SHARE = 0.25
+RIVAL_GRID = 4
+RIVAL_TOL_PX = 1.0
 
 
 @dataclass(frozen=True)
@@ -133,6 +141,85 @@ def _reproj_err(obj, img, K, rvec, tvec) -> np.ndarray:
     return np.where(z > 0, err, np.inf)
 
 
+def _solve(obj: np.ndarray, img: np.ndarray, K: np.ndarray, reproj_px: float, iterations: int, min_inliers: int,
+           seed: int, flags: int) -> tuple[np.ndarray, np.ndarray, int] | int:
+    """RANSAC + LM on correspondences: ``(rvec, tvec, inliers)``, or the inlier count of a failure."""
+    cv2.setRNGSeed(int(seed))
+    out = cv2.solvePnPRansac(
+        obj,
+        img,
+        K,
+        None,
+        iterationsCount=int(iterations),
+        reprojectionError=float(reproj_px),
+        confidence=0.99,
+        flags=int(flags),
+    )
+    # Classic flavour: (ok, rvec, tvec, inliers); OpenCV 5 USAC flavour:
+    # (ok, cameraMatrix, rvec, tvec, inliers).
+    if len(out) == 5:
+        ok, _, rvec, tvec, inl = out
+    else:
+        ok, rvec, tvec, inl = out
+    if not ok or inl is None or rvec is None or tvec is None:
+        return 0
+    inl = np.asarray(inl).reshape(-1)
+    if inl.size < min_inliers:
+        return int(inl.size)
+    rvec = np.asarray(rvec, np.float64).reshape(3, 1)
+    tvec = np.asarray(tvec, np.float64).reshape(3, 1)
+    if not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
+        return int(inl.size)
+    n_ransac = int(np.count_nonzero(_reproj_err(obj, img, K, rvec, tvec) <= reproj_px))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 1e-12)
+    r2, t2 = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec.copy(), tvec.copy(), criteria=criteria)
+    r2 = np.asarray(r2, np.float64).reshape(3, 1)
+    t2 = np.asarray(t2, np.float64).reshape(3, 1)
+    if np.isfinite(r2).all() and np.isfinite(t2).all():
+        n2 = int(np.count_nonzero(_reproj_err(obj, img, K, r2, t2) <= reproj_px))
+        if n2 >= n_ransac:
+            rvec, tvec, n_ransac = r2, t2, n2
+    if n_ransac < min_inliers:
+        return n_ransac
+    return rvec, tvec, n_ransac
+
+
+def _pose(rvec: np.ndarray, tvec: np.ndarray) -> np.ndarray:
+    R, _ = cv2.Rodrigues(rvec)
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = tvec.reshape(3)
+    return T
+
+
+def explained_share(flow: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.ndarray,
+                    step: int = RIVAL_GRID, tol_px: float = RIVAL_TOL_PX) -> float:
+    """The share of frame t's pixels with a depth (any depth, on a ``step`` grid) whose rigid flow
+    under ``T`` agrees with ``flow`` within ``tol_px``: how much of the image the camera motion ``T``
+    explains. Pixels without a finite positive depth or flow are left out; 0 when none is left."""
+    o = int(step) // 2
+    d = np.asarray(depth, np.float64)[o::step, o::step]
+    f = np.asarray(flow, np.float64)[o::step, o::step]
+    ii, jj = np.mgrid[o:depth.shape[0]:step, o:depth.shape[1]:step]
+    ii, jj = ii[: d.shape[0], : d.shape[1]], jj[: d.shape[0], : d.shape[1]]
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(d) & (d > 0) & np.isfinite(f).all(axis=-1)
+    if not ok.any():
+        return 0.0
+    K = check_K(K)
+    d, f, ii, jj = d[ok], f[ok], ii[ok].astype(np.float64), jj[ok].astype(np.float64)
+    fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
+    yn = (ii - cy) / fy
+    xn = (jj - cx - s * yn) / fx
+    P = np.stack([xn * d, yn * d, d], axis=1) @ T[:3, :3].T + T[:3, 3]
+    q = P @ K.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = q[:, 0] / q[:, 2] - jj
+        v = q[:, 1] / q[:, 2] - ii
+        agree = (P[:, 2] > 0) & (np.hypot(u - f[:, 0], v - f[:, 1]) <= tol_px)
+    return float(np.count_nonzero(agree)) / float(agree.size)
+
+
 def pnp_from_flow(
     flow: np.ndarray,
     depth: np.ndarray,
@@ -141,14 +228,23 @@ def pnp_from_flow(
     mask: np.ndarray | None = None,
     step: int = 4,
     reproj_px: float = 1.0,
-    iterations: int = 100,
+    iterations: int = PNP_ITERATIONS,
     min_inliers: int = 20,
     max_depth: float = 80.0,
     seed: int = 0,
     max_points: int = 4000,
     flags: int = cv2.SOLVEPNP_EPNP,
+    rival: bool = True,
 ) -> PnPResult:
     """Estimate ``T_t1_t`` from flow + depth: ``cv2.solvePnPRansac`` then ``cv2.solvePnPRefineLM``.
+
+    RANSAC takes the motion most correspondences agree with. Where a moving object holds more of
+    them than the static scene (a near, textured layer against a far or plain background), that is
+    the object's. So when the first pose leaves at least :data:`RIVAL_MIN_SHARE` of the points
+    unexplained (and at least ``min_inliers`` of them), RANSAC runs again on those, and of the two
+    poses the one whose rigid flow agrees with ``flow`` over the larger share of the image
+    (:func:`explained_share`: every pixel with a depth, far ones included) is kept: the camera's
+    motion moves the whole static scene, an object's only the object.
 
     Args:
         flow: ``(H, W, 2)`` optical flow t → t+1 in pixels (u right, v down).
@@ -157,12 +253,13 @@ def pnp_from_flow(
         mask: optional ``(H, W)`` bool of pixels allowed (fb-consistent, static...).
         step: grid subsample step (enlarged to respect ``max_points``).
         reproj_px: RANSAC inlier threshold in pixels.
-        iterations: RANSAC iterations.
+        iterations: RANSAC iterations (at most; OpenCV stops at 99 % confidence).
         min_inliers: fewer inliers than this → invalid.
         max_depth: farthest depth used, metres.
         seed: seed for OpenCV's RNG (``cv2.setRNGSeed``), so results repeat.
         max_points: cap on correspondences, which bounds the RANSAC and LM cost.
         flags: minimal solver for RANSAC (``SOLVEPNP_EPNP`` default; ``SOLVEPNP_SQPNP`` works too).
+        rival: try the second pose on the first one's outliers (above); False: the first pose.
 
     Returns:
         :class:`PnPResult`; identity and ``valid=False`` on any failure (never raises
@@ -175,48 +272,19 @@ def pnp_from_flow(
     if n < min_inliers:
         return _failed(n)
     try:
-        cv2.setRNGSeed(int(seed))
-        out = cv2.solvePnPRansac(
-            obj,
-            img,
-            K,
-            None,
-            iterationsCount=int(iterations),
-            reprojectionError=float(reproj_px),
-            confidence=0.99,
-            flags=int(flags),
-        )
-        # Classic flavour: (ok, rvec, tvec, inliers); OpenCV 5 USAC flavour:
-        # (ok, cameraMatrix, rvec, tvec, inliers).
-        if len(out) == 5:
-            ok, _, rvec, tvec, inl = out
-        else:
-            ok, rvec, tvec, inl = out
-        if not ok or inl is None or rvec is None or tvec is None:
-            return _failed(n)
-        inl = np.asarray(inl).reshape(-1)
-        if inl.size < min_inliers:
-            return _failed(n, inl.size)
-        rvec = np.asarray(rvec, np.float64).reshape(3, 1)
-        tvec = np.asarray(tvec, np.float64).reshape(3, 1)
-        if not (np.isfinite(rvec).all() and np.isfinite(tvec).all()):
-            return _failed(n, inl.size)
-        n_ransac = int(np.count_nonzero(_reproj_err(obj, img, K, rvec, tvec) <= reproj_px))
-        criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_COUNT, 30, 1e-12)
-        r2, t2 = cv2.solvePnPRefineLM(obj[inl], img[inl], K, None, rvec.copy(), tvec.copy(), criteria=criteria)
-        r2 = np.asarray(r2, np.float64).reshape(3, 1)
-        t2 = np.asarray(t2, np.float64).reshape(3, 1)
-        if np.isfinite(r2).all() and np.isfinite(t2).all():
-            inl2 = _reproj_err(obj, img, K, r2, t2) <= reproj_px
-            n2 = int(np.count_nonzero(inl2))
-            if n2 >= n_ransac:
-                rvec, tvec, n_ransac = r2, t2, n2
-        if n_ransac < min_inliers:
-            return _failed(n, n_ransac)
-        R, _ = cv2.Rodrigues(rvec)
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = tvec.reshape(3)
-        return PnPResult(T, n_ransac, n, True)
+        first = _solve(obj, img, K, reproj_px, iterations, min_inliers, seed, flags)
+        if isinstance(first, int):
+            return _failed(n, first)
+        rvec, tvec, n_inl = first
+        T = _pose(rvec, tvec)
+        rest = _reproj_err(obj, img, K, rvec, tvec) > reproj_px
+        n_rest = int(np.count_nonzero(rest))
+        if rival and n_rest >= max(min_inliers, RIVAL_MIN_SHARE * n):
+            second = _solve(obj[rest], img[rest], K, reproj_px, iterations, min_inliers, seed, flags)
+            if not isinstance(second, int):
+                T2 = _pose(second[0], second[1])
+                if explained_share(flow, depth, K, T2) > explained_share(flow, depth, K, T):
+                    T, n_inl = T2, second[2]
+        return PnPResult(T, n_inl, n, True)
     except (cv2.error, np.linalg.LinAlgError, FloatingPointError, ValueError, TypeError):
         return _failed(n)

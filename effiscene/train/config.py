@@ -161,7 +161,13 @@ class ModelConfig:
     )
     pnp_step: int = _knob(4, "pose", "PnP sampling step (px)", minimum=1)
     pnp_reproj_px: float = _knob(1.0, "pose", "PnP inlier threshold (px)", minimum=0.0)
-    pnp_iterations: int = _knob(100, "pose", "RANSAC iterations", minimum=1)
+    pnp_iterations: int = _knob(100, "pose", "RANSAC iterations (the runtime's: 300 since 2026-12-24, "
+                                "effiscene.geometry.pnp.PNP_ITERATIONS; 100 here, as the shipped runs had)", minimum=1)
+    pnp_rival: bool = _knob(
+        False, "pose", "PnP's rival pose on the first pose's outliers, kept where it explains more of the image "
+        "(effiscene.geometry.pnp.pnp_from_flow: the runtime's default since 2026-12-24; off here, as the shipped "
+        "runs had it)",
+    )
     pnp_refine: str = _knob(
         "lk", "pose", "PnP points: lk (Lucas-Kanade refinement of F^o at them), stereo (of the disparity "
         "too: the runtime's default since 2026-12-24; lk stays the default here, the stage-2 runs of the "

@@ -172,6 +172,7 @@ def pnp_poses(
             reproj_px=float(model_cfg.pnp_reproj_px),
             iterations=int(model_cfg.pnp_iterations),
             max_points=PNP_MAX_POINTS,
+            rival=bool(model_cfg.pnp_rival),
         )
         Ts.append(res.T_t1_t)
         ok.append(bool(res.valid))
