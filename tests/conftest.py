@@ -165,6 +165,13 @@ def synth_scene(index: int = 0, size=(120, 400)):
     return render_pair(index, 0, size=size)
 
 
+def blurred_noise(shape: tuple[int, ...], sigma: float, seed: int) -> np.ndarray:
+    """Unit-std white noise blurred over ``sigma`` px (each channel alike): a learned estimate's
+    kind of error, smooth over a few pixels; float32 of ``shape`` ``(H, W)`` or ``(H, W, C)``."""
+    n = cv2.GaussianBlur(np.random.default_rng(seed).normal(size=shape).astype(np.float32), (0, 0), sigma)
+    return (n / n.std()).astype(np.float32)
+
+
 def smooth_mask(p, win: int = 7) -> np.ndarray:
     """Pixels away from depth / flow discontinuities (where resampling is exact up to rounding)."""
     k = np.ones((win, win), np.uint8)

@@ -15,6 +15,7 @@ from effiscene.geometry.inverse_search import (
     texture_weight,
 )
 from effiscene.geometry.variational import refine_flow_variational
+from conftest import blurred_noise
 
 H, W = 96, 240  # H != W
 MOTION = (17.3, -6.6)  # px: beyond what DIS reaches from zero at 1/4 and 1/2 of this size
@@ -46,8 +47,7 @@ def test_a_large_motion_started_a_pixel_off_comes_out_to_a_fraction_of_a_pixel()
     refinement alone from the same start."""
     a = texture(3)
     b = moved(a, *MOTION)
-    noise = cv2.GaussianBlur(np.random.default_rng(0).normal(size=(H, W, 2)).astype(np.float32), (0, 0), 4.0)
-    start = (np.array(MOTION, np.float32) + 1.5 * noise / noise.std()).astype(np.float32)
+    start = np.array(MOTION, np.float32) + 1.5 * blurred_noise((H, W, 2), 4.0, 0)
     out = refine_flow_dis(a, b, start)
     assert out.shape == start.shape and out.dtype == np.float32
     inner = np.s_[16:-16, 24:-24]
@@ -55,7 +55,7 @@ def test_a_large_motion_started_a_pixel_off_comes_out_to_a_fraction_of_a_pixel()
     assert err(start) > 1.0
     assert err(out) < 0.2, err(out)
     assert err(out) < 0.5 * err(refine_flow_variational(a, b, start))
-    assert np.array_equal(start, (np.array(MOTION, np.float32) + 1.5 * noise / noise.std()))  # the start is kept
+    assert np.array_equal(start, np.array(MOTION, np.float32) + 1.5 * blurred_noise((H, W, 2), 4.0, 0))  # kept
 
 
 def test_flat_noisy_frames_get_the_variational_refinement_and_no_invented_motion():
@@ -114,8 +114,7 @@ def test_pipeline_flow_refine_dis_is_its_f_o(scene):
 
     p = scene
     h, w = p.left_t.shape[:2]
-    noise = cv2.GaussianBlur(np.random.default_rng(1).normal(size=(h, w, 2)).astype(np.float32), (0, 0), 3.0)
-    biased = (p.flow + 1.0 * noise / noise.std()).astype(np.float32)
+    biased = (p.flow + blurred_noise((h, w, 2), 3.0, 1)).astype(np.float32)
     plain = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w))
     ref = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w), flow_refine="dis")
     r0 = plain(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)

@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import blurred_noise
 from effiscene.geometry import pose_error
 from effiscene.geometry.lk import (
     LK_MAX_SHIFT_PX, LK_STEREO_MAX_DY_PX, refine_disp_lk, refine_flow_lk, refine_pnp_inputs,
@@ -316,8 +317,7 @@ def test_variational_refinement_sharpens_a_biased_flow_and_flattens_a_textureles
 
     a = texture(5)
     b = shifted(a, *SHIFT)
-    noise = cv2.GaussianBlur(np.random.default_rng(0).normal(size=(H, W, 2)).astype(np.float32), (0, 0), 2.0)
-    init = (np.array(SHIFT, np.float32) + 0.5 * noise / noise.std()).astype(np.float32)
+    init = np.array(SHIFT, np.float32) + 0.5 * blurred_noise((H, W, 2), 2.0, 0)
     out = refine_flow_variational(a, b, init)
     assert out.shape == init.shape and out.dtype == np.float32
     inner = np.s_[12:-12, 12:-12]
@@ -350,8 +350,7 @@ def test_pipeline_flow_refine_is_its_f_o_and_the_real_checks_score_it(scene):
 
     p = scene
     h, w = p.left_t.shape[:2]
-    noise = cv2.GaussianBlur(np.random.default_rng(1).normal(size=(h, w, 2)).astype(np.float32), (0, 0), 2.0)
-    biased = (p.flow + 0.5 * noise / noise.std()).astype(np.float32)
+    biased = (p.flow + 0.5 * blurred_noise((h, w, 2), 2.0, 1)).astype(np.float32)
     plain = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w))  # a given flow: "none" by default
     ref = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w), flow_refine="variational")
     r0 = plain(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
@@ -378,8 +377,7 @@ def test_disparity_refinement_sharpens_a_noisy_disparity_keeps_holes_and_pnp_rea
 
     left = texture(6)
     right = shifted(left, -DISP, 0.0)
-    noise = cv2.GaussianBlur(np.random.default_rng(2).normal(size=(H, W)).astype(np.float32), (0, 0), 2.0)
-    d = (DISP + 0.5 * noise / noise.std()).astype(np.float32)
+    d = (DISP + 0.5 * blurred_noise((H, W), 2.0, 2)).astype(np.float32)
     d[:8, :8] = 0.0  # a hole
     out = refine_disp_variational(left, right, d)
     assert out.shape == d.shape and out.dtype == np.float32
