@@ -1,18 +1,19 @@
 """Pose when the two cameras of the rig, or the two frames, differ in brightness, or the rig's
-rectification is off by a row offset, beside the OpenCV peer.
+rectification is off by a row offset or an in-plane rotation, beside the OpenCV peer.
 
 Rendered scenes have two views and two frames of the same exposure; a real rig's cameras differ in
 gain, offset and gamma, and auto-exposure changes a camera's brightness between frames. This runs
 the learned pipeline (``models/``, its defaults) and the OpenCV peer (``--classical``'s pipeline)
 on a KITTI-layout folder with one image (``--image right``, the default, or ``--image t1``, frame
 t+1 of the left camera) changed as ``clip(gain · image^gamma + offset, 0, 1)`` for each
-``--change GAIN,OFFSET,GAMMA``, or with the right image shifted down by ``--dy`` pixels
-(bilinear, borders replicated: a rectification error), and prints the mean rotation (°) and
+``--change GAIN,OFFSET,GAMMA``, or with the right image shifted down by ``--dy`` pixels or rotated
+by ``--roll`` degrees about its centre (bilinear, borders replicated: rectification errors; a
+roll of 0.1° moves the rows at the ends of an 832-px-wide image by 0.73 px), and prints the mean rotation (°) and
 relative translation (%) errors of the pose (``effiscene eval`` scores the depth by the KITTI
 protocol; this script does not).
 
     python benchmarks/pose_camera_gain.py data/tune_streets [--image right|t1] [--change 0.7,0,1 ...]
-        [--dy 1.0 ...] [--stop 40] [--json out.json]
+        [--dy 1.0 ...] [--roll 0.1 ...] [--stop 40] [--json out.json]
 """
 
 from __future__ import annotations
@@ -46,6 +47,16 @@ def _shift_down(img: np.ndarray, dy: float) -> np.ndarray:
     return cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
 
+def _roll(img: np.ndarray, deg: float) -> np.ndarray:
+    """``img`` rotated by ``deg`` degrees (counter-clockwise as displayed) about its centre
+    (bilinear; borders replicated)."""
+    import cv2
+
+    h, w = img.shape[:2]
+    m = cv2.getRotationMatrix2D(((w - 1) / 2.0, (h - 1) / 2.0), float(deg), 1.0)
+    return cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
 def main() -> None:
     from effiscene.data import Kitti2015
     from effiscene.geometry import pose_error
@@ -58,6 +69,8 @@ def main() -> None:
     ap.add_argument("--change", type=_change, action="append", default=None)
     ap.add_argument("--dy", type=float, action="append", default=None,
                     help="shift the right image down by DY px instead of changing its brightness (repeatable)")
+    ap.add_argument("--roll", type=float, action="append", default=None,
+                    help="rotate the right image by DEG degrees about its centre instead (repeatable)")
     ap.add_argument("--stop", type=int, default=None)
     ap.add_argument("--models", type=Path, default=ROOT / "models")
     ap.add_argument("--threads", type=int, default=2)
@@ -66,12 +79,13 @@ def main() -> None:
     ds = Kitti2015(a.data)
     stop = len(ds) if a.stop is None else min(a.stop, len(ds))
     pipes = {"effiscene": Pipeline.from_dir(a.models, threads=a.threads), "opencv": ClassicalPipeline(threads=a.threads)}
-    if a.dy and a.image != "right":
-        raise SystemExit("error: --dy shifts the right image; it does not go with --image t1")
+    if (a.dy or a.roll) and a.image != "right":
+        raise SystemExit("error: --dy and --roll move the right image; they do not go with --image t1")
     conditions = [(f"gain {g:g}, offset {o:g}, gamma {gm:g}", {"gain": g, "offset": o, "gamma": gm},
                    lambda img, g=g, o=o, gm=gm: np.clip(g * np.power(img, gm) + o, 0.0, 1.0).astype(np.float32))
-                  for g, o, gm in (a.change or (() if a.dy else DEFAULT_CHANGES))]
+                  for g, o, gm in (a.change or (() if a.dy or a.roll else DEFAULT_CHANGES))]
     conditions += [(f"{dy:g} px lower", {"dy": dy}, lambda img, dy=dy: _shift_down(img, dy)) for dy in a.dy or ()]
+    conditions += [(f"rolled {r:g}°", {"roll": r}, lambda img, r=r: _roll(img, r)) for r in a.roll or ()]
     rows = []
     for label, params, change in conditions:
         for name, pl in pipes.items():
@@ -90,7 +104,7 @@ def main() -> None:
             rows.append({**params, "change": label, "pipeline": name, "rot_deg": float(np.mean(rot)),
                          "trans_pct": float(np.mean(tr))})
     name = "right image" if a.image == "right" else "frame t+1"
-    print(f"{a.data}, scenes 0-{stop - 1}: {name} changed (gain · {name}^gamma + offset, or shifted down)")
+    print(f"{a.data}, scenes 0-{stop - 1}: {name} changed (gain · {name}^gamma + offset, shifted down or rolled)")
     print(f"| {name} | pipeline | pose ° / % |")
     print("|---|---|---|")
     for r in rows:

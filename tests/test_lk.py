@@ -155,6 +155,30 @@ def test_stereo_drops_tracks_off_the_common_row_too_far_or_behind():
         refine_disp_lk(left, left, init[..., None], 4)
 
 
+def test_stereo_keeps_the_tracks_of_a_rolled_rectification(monkeypatch):
+    """The right view rotated by 0.8° about its centre (a rolled rectification): rows at the ends
+    of the image are 1.1 px off, so the median offset alone drops more than half of the tracks;
+    the fitted row (a + b·x + c·y) keeps them, and the disparity is still measured."""
+    import effiscene.geometry.lk as LK
+
+    left = texture(7)
+    right = shifted(left, -DISP, 0.0)
+    M = cv2.getRotationMatrix2D(((W - 1) / 2.0, (H - 1) / 2.0), 0.8, 1.0)
+    rolled = cv2.warpAffine(right, M, (W, H), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    init = np.full((H, W), DISP, np.float32)
+    inner = grid_mask(4, margin=12)
+    refined, ok = refine_disp_lk(left, rolled, init, 4)
+    assert ok[inner].mean() > 0.9, ok[inner].mean()
+    # the roll moves x too (up to 0.67 px at the top and bottom rows): the disparity measured is
+    # the rolled one, x − (M · (x − DISP, y)).x
+    yy, xx = np.mgrid[0:H, 0:W].astype(np.float64)
+    expected = xx - (M[0, 0] * (xx - DISP) + M[0, 1] * yy + M[0, 2])
+    assert np.median(np.abs(refined[inner & ok] - expected[inner & ok])) < 0.1
+    monkeypatch.setattr(LK, "LK_ROW_FIT_DROP", 1.0)  # the median offset alone
+    _, ok_median = refine_disp_lk(left, rolled, init, 4)
+    assert ok_median[inner].mean() < 0.6, ok_median[inner].mean()
+
+
 def test_right_camera_gain_is_fitted_through_the_disparity_and_undone_beyond_tolerance():
     from effiscene.geometry.lk import LK_STEREO_GAIN_TOL, LK_STEREO_OFFSET_TOL, match_right_to_left
     from effiscene.io.images import gray_u8

@@ -43,10 +43,14 @@ PNP_REFINES = ("stereo", "lk", "none")
 LK_WINDOW, LK_LEVELS, LK_MAX_SHIFT_PX, LK_ITERATIONS = 9, 1, 2.0, 30
 
 #: Stereo refinement (:func:`refine_disp_lk`): a rectified pair has no vertical disparity, and a
-#: real rig's rectification error is an offset common to the whole image, so a track that ends
-#: farther than this (pixels) from the tracks' median vertical offset has locked onto another
+#: real rig's rectification error moves the rows of the whole image alike (a common offset, or
+#: one growing across it when the rectification is rolled), so a track that ends farther than
+#: this (pixels) from the row its neighbours share (:func:`_row_model`) has locked onto another
 #: structure and is dropped.
 LK_STEREO_MAX_DY_PX = 0.5
+#: The share of the stereo tracks the median offset may leave off their row before the row is
+#: fitted as ``a + b·x + c·y`` instead (a rolled rectification; :func:`_row_model`).
+LK_ROW_FIT_DROP = 0.3
 
 #: Two cameras of a real rig differ in gain and offset; Lucas–Kanade assumes the same brightness
 #: in both, and with the right camera at 0.7× the left's gain the stereo pass took the street
@@ -157,6 +161,36 @@ def refine_flow_lk(
     return refined, ok
 
 
+def _row_model(p0: np.ndarray, dy: np.ndarray, good: np.ndarray, max_dy: float) -> np.ndarray:
+    """The vertical offset each stereo track is expected at: a rig's rectification error.
+
+    A rectified pair has none. A real rig's residual error shifts the rows (a common offset) or
+    rolls them (an offset growing across the image). First the tracks' median offset, taken as 0
+    where it is within half of ``max_dy`` (LK's own noise about the true row 0). Where that leaves
+    more than :data:`LK_ROW_FIT_DROP` of the tracks off their row, ``dy ≈ a + b·x + c·y`` is fitted
+    by least squares (twice, the second time on the tracks within ``2 × max_dy`` of the first fit)
+    and used instead if it keeps more of them.
+    """
+    zero = np.zeros(dy.shape, np.float64)
+    if not np.any(good):
+        return zero
+    med = float(np.median(dy[good]))
+    model = zero if abs(med) <= 0.5 * max_dy else np.full(dy.shape, med)
+    kept = int(np.count_nonzero(good & (np.abs(dy - model) <= max_dy)))
+    n_good = int(np.count_nonzero(good))
+    if kept >= (1.0 - LK_ROW_FIT_DROP) * n_good:
+        return model
+    A = np.column_stack([np.ones(dy.size), p0[:, 0], p0[:, 1]]).astype(np.float64)
+    fit, use = model, good & (np.abs(dy - med) <= 2.0 * max_dy)
+    for _ in range(2):
+        if np.count_nonzero(use) < 8:
+            return model
+        coef, *_ = np.linalg.lstsq(A[use], dy[use].astype(np.float64), rcond=None)
+        fit = A @ coef
+        use = good & (np.abs(dy - fit) <= 2.0 * max_dy)
+    return fit if np.count_nonzero(good & (np.abs(dy - fit) <= max_dy)) > kept else model
+
+
 def refine_disp_lk(
     img_l: np.ndarray,
     img_r: np.ndarray,
@@ -178,7 +212,9 @@ def refine_disp_lk(
     precision where the image has texture. A track is kept when it succeeds, ends within
     ``max_shift`` of its start, at a positive disparity, and within ``max_dy`` of the row the
     tracks share: their median vertical offset (a rig whose rectification is a pixel off shifts
-    every track alike), taken as 0 when it is within half of ``max_dy``.
+    every track alike), taken as 0 when it is within half of ``max_dy``, or, where that drops many
+    tracks, an offset fitted over them as ``a + b·x + c·y`` (a rig whose rectification is rolled;
+    :func:`_row_model`).
 
     Args:
         img_l, img_r: ``(H, W, 3)`` RGB (float in [0, 1] or uint8) or ``(H, W)`` grey, rectified.
@@ -225,14 +261,7 @@ def refine_disp_lk(
     dy = p1r[:, 1] - p0[:, 1]
     with np.errstate(invalid="ignore"):
         good = tracked & (d > 0) & (np.abs(p1r[:, 0] - p1[:, 0]) <= float(max_shift))
-        # a rig's rectification error is a common vertical offset: the row check is taken about
-        # the tracks' median offset, so that a pair a pixel off keeps its tracks while a track off
-        # its neighbours' row is still dropped; a median within half of max_dy is LK's own noise
-        # about the true row 0 of a rectified pair, and the check stays about row 0
-        row = float(np.median(dy[good])) if np.any(good) else 0.0
-        if abs(row) <= 0.5 * float(max_dy):
-            row = 0.0
-        good &= np.abs(dy - row) <= float(max_dy)
+        good &= np.abs(dy - _row_model(p0, dy, good, float(max_dy))) <= float(max_dy)
     keep = idx[good]
     out = d0.copy()
     out[keep] = d[good]
