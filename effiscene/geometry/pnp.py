@@ -31,6 +31,10 @@ PNP_ITERATIONS = 300
 RIVAL_MIN_SHARE = 0.25
 RIVAL_GRID = 4
 RIVAL_TOL_PX = 1.0
+#: RANSAC draws for the rival. A rival worth having is a coherent set of at least
+#: ``RIVAL_MIN_SHARE`` of the points, found in few draws; scattered outliers (a classical flow's
+#: mismatches) have none and would use every draw: 25 ms on the bench frame with 300.
+RIVAL_ITERATIONS = 100
 
 
 @dataclass(frozen=True)
@@ -241,8 +245,9 @@ def pnp_from_flow(
     RANSAC takes the motion most correspondences agree with. Where a moving object holds more of
     them than the static scene (a near, textured layer against a far or plain background), that is
     the object's. So when the first pose leaves at least :data:`RIVAL_MIN_SHARE` of the points
-    unexplained (and at least ``min_inliers`` of them), RANSAC runs again on those, and of the two
-    poses the one whose rigid flow agrees with ``flow`` over the larger share of the image
+    unexplained (and at least ``min_inliers`` of them), RANSAC runs again on those (at most
+    :data:`RIVAL_ITERATIONS` draws; the rival must itself hold that share of the points), and of
+    the two poses the one whose rigid flow agrees with ``flow`` over the larger share of the image
     (:func:`explained_share`: every pixel with a depth, far ones included) is kept: the camera's
     motion moves the whole static scene, an object's only the object.
 
@@ -280,7 +285,8 @@ def pnp_from_flow(
         rest = _reproj_err(obj, img, K, rvec, tvec) > reproj_px
         n_rest = int(np.count_nonzero(rest))
         if rival and n_rest >= max(min_inliers, RIVAL_MIN_SHARE * n):
-            second = _solve(obj[rest], img[rest], K, reproj_px, iterations, min_inliers, seed, flags)
+            second = _solve(obj[rest], img[rest], K, reproj_px, min(int(iterations), RIVAL_ITERATIONS),
+                            max(min_inliers, int(math.ceil(RIVAL_MIN_SHARE * n))), seed, flags)
             if not isinstance(second, int):
                 T2 = _pose(second[0], second[1])
                 if explained_share(flow, depth, K, T2) > explained_share(flow, depth, K, T):
