@@ -32,15 +32,10 @@ __all__ = [
 ]
 
 #: DIS's finest and coarsest pyramid levels (0 = the working size itself): 1/2 and 1/4, the
-#: variational refinement's levels. The full size measured better on the real tuning pairs and
-#: cost 2.5× (models/README.md).
+#: variational refinement's levels, with the medium preset's patches and iterations. Down to the
+#: full size it measured better on the real tuning pairs, but the flow stage cost 61 ms more than
+#: the default's instead of 16 (`benchmarks/bench_options.py`, models/README.md).
 DIS_SCALES = (1, 2)
-#: Per level: gradient-descent iterations of each patch's search, and the variational
-#: refinement's iterations inside DIS (OpenCV's medium preset: 25 and 5; None keeps the preset's);
-#: the stride between patches (medium: 3).
-DIS_SEARCH_ITERATIONS: int | None = None
-DIS_VR_ITERATIONS: int | None = None
-DIS_PATCH_STRIDE: int | None = None
 #: The texture gate: the mean over a ``DIS_TEXTURE_WINDOW`` square of the squared central-
 #: difference gradient ``((I(x+1) − I(x−1)) / 2)² + (…y…)²`` of the 8-bit grey frame t. The real
 #: checks' flat frames with 2/255 noise (made at 375×1242, then resized) measure at most 0.53
@@ -127,12 +122,6 @@ def _search(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray) -> np.ndarray:
     dis.setFinestScale(int(finest))
     if hasattr(dis, "setCoarsestScale"):  # OpenCV >= 4.13; older ones pick the coarsest level by size
         dis.setCoarsestScale(int(coarsest))
-    if DIS_SEARCH_ITERATIONS is not None:
-        dis.setGradientDescentIterations(int(DIS_SEARCH_ITERATIONS))
-    if DIS_VR_ITERATIONS is not None:
-        dis.setVariationalRefinementIterations(int(DIS_VR_ITERATIONS))
-    if DIS_PATCH_STRIDE is not None:
-        dis.setPatchStride(int(DIS_PATCH_STRIDE))
     # calc starts from the flow it is given (of the frames' size, float32) and writes into it
     return dis.calc(g0, g1, np.array(flow, dtype=np.float32, order="C", copy=True))
 

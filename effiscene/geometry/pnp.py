@@ -200,28 +200,29 @@ def explained_share(flow: np.ndarray, depth: np.ndarray, K: np.ndarray, T: np.nd
                     step: int = RIVAL_GRID, tol_px: float = RIVAL_TOL_PX) -> float:
     """The share of frame t's pixels with a depth (any depth, on a ``step`` grid) whose rigid flow
     under ``T`` agrees with ``flow`` within ``tol_px``: how much of the image the camera motion ``T``
-    explains. Pixels without a finite positive depth or flow are left out; 0 when none is left."""
-    o = int(step) // 2
-    d = np.asarray(depth, np.float64)[o::step, o::step]
-    f = np.asarray(flow, np.float64)[o::step, o::step]
-    ii, jj = np.mgrid[o:depth.shape[0]:step, o:depth.shape[1]:step]
-    ii, jj = ii[: d.shape[0], : d.shape[1]], jj[: d.shape[0], : d.shape[1]]
-    with np.errstate(invalid="ignore"):
-        ok = np.isfinite(d) & (d > 0) & np.isfinite(f).all(axis=-1)
-    if not ok.any():
-        return 0.0
+    explains. Pixels without a finite positive depth or flow are left out; 0 when none is left.
+
+    The rigid flow is :func:`effiscene.geometry.flow.rigid_flow` on the grid itself: grid pixel
+    ``(i, j)`` is full pixel ``(o + step·i, o + step·j)``, so the grid's intrinsics are K with
+    ``fx, fy`` and the skew over ``step`` and the centre moved by ``−o`` first, and its flow is
+    the full flow over ``step``."""
+    from .flow import rigid_flow
+
+    s, o = int(step), int(step) // 2
+    d = np.asarray(depth, np.float32)[o::s, o::s]
+    f = np.asarray(flow, np.float32)[o::s, o::s]
     K = check_K(K)
-    d, f, ii, jj = d[ok], f[ok], ii[ok].astype(np.float64), jj[ok].astype(np.float64)
-    fx, fy, cx, cy, s = K[0, 0], K[1, 1], K[0, 2], K[1, 2], K[0, 1]
-    yn = (ii - cy) / fy
-    xn = (jj - cx - s * yn) / fx
-    P = np.stack([xn * d, yn * d, d], axis=1) @ T[:3, :3].T + T[:3, 3]
-    q = P @ K.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = q[:, 0] / q[:, 2] - jj
-        v = q[:, 1] / q[:, 2] - ii
-        agree = (P[:, 2] > 0) & (np.hypot(u - f[:, 0], v - f[:, 1]) <= tol_px)
-    return float(np.count_nonzero(agree)) / float(agree.size)
+    K_grid = np.array([[K[0, 0] / s, K[0, 1] / s, (K[0, 2] - o) / s], [0.0, K[1, 1] / s, (K[1, 2] - o) / s],
+                       [0.0, 0.0, 1.0]])
+    with np.errstate(invalid="ignore"):
+        known = np.isfinite(d) & (d > 0) & np.isfinite(f).all(axis=-1)
+    n = int(np.count_nonzero(known))
+    if n == 0:
+        return 0.0
+    rf, valid = rigid_flow(d, T, K_grid)
+    with np.errstate(invalid="ignore"):
+        agree = known & valid & (np.hypot(s * rf[..., 0] - f[..., 0], s * rf[..., 1] - f[..., 1]) <= tol_px)
+    return float(np.count_nonzero(agree)) / float(n)
 
 
 def pnp_from_flow(
