@@ -6,8 +6,10 @@ every row alike, and prints the median (and min / max) of the ``flow``, ``depth`
 and of the whole call in milliseconds, with the load average. Rows: the defaults, then one
 per ``--row KEY=VALUE[,KEY=VALUE...]`` (keyword arguments of ``Pipeline.from_dir``; values are
 strings, ``true`` / ``false`` booleans; ``models=DIR`` takes another models folder for that row;
-``classical=true`` is the OpenCV peer as ``--classical`` runs it, at its own default working size). Without ``--row``: every PnP refinement (``pnp_refine``) and the variational
-refinement of F^o (``flow_refine=variational``).
+``classical=true`` is the OpenCV peer as ``--classical`` runs it, at its own default working size;
+``beside=false`` runs that row's depth stage in turn after the flow stage, DepthCNN's session on
+all the threads: the pipeline as it ran before the two overlapped, to the byte). Without ``--row``:
+every PnP refinement (``pnp_refine``) and the variational refinement of F^o (``flow_refine=variational``).
 
     python benchmarks/bench_options.py [--runs 30] [--threads 2] [--models models] [--row pnp_refine=lk ...]
 """
@@ -55,14 +57,24 @@ def main() -> None:
     calib = read_calib(ex / "calib.txt")
     imgs = [read_image(ex / f"{n}.png") for n in ("left_t", "left_t1", "right_t")]
     names = ["defaults"] + [",".join(f"{k}={v}" for k, v in r.items()) for r in rows[1:]]
+    own = ("models", "classical", "beside")
+
     def build(r: dict) -> Pipeline:
+        kw = {k: v for k, v in r.items() if k not in own}
         if r.get("classical") is True:
             from effiscene.runtime.classical import ClassicalPipeline
 
-            return ClassicalPipeline(threads=args.threads, models_dir=Path(r.get("models", args.models)),
-                                     **{k: v for k, v in r.items() if k not in ("models", "classical")})
-        return Pipeline.from_dir(Path(r.get("models", args.models)), threads=args.threads,
-                                 **{k: v for k, v in r.items() if k not in ("models", "classical")})
+            pl = ClassicalPipeline(threads=args.threads, models_dir=Path(r.get("models", args.models)), **kw)
+        else:
+            pl = Pipeline.from_dir(Path(r.get("models", args.models)), threads=args.threads, **kw)
+        if r.get("beside", True) is False:
+            pl.backend.depth_beside_flow = False
+            model = getattr(pl.backend, "depth_model", None)
+            if model is not None:  # DepthCNN back on every thread, as when the stages ran in turn
+                from effiscene.runtime.models import load_model
+
+                pl.backend.depth_model = load_model(model.info.path, "depth", threads=args.threads)
+        return pl
 
     pipes = [build(r) for r in rows]
     times = [{"flow": [], "depth": [], "pose": [], "total": []} for _ in rows]

@@ -124,3 +124,26 @@ def test_pipeline_flow_refine_dis_is_its_f_o(scene):
     err = lambda f: float(np.median(np.linalg.norm(f - p.flow, axis=-1)))  # noqa: E731
     assert err(r1.flow_optical) < err(r0.flow_optical)
     assert pipeline_fingerprint(ref)["flow_refine"] == "dis"
+
+
+def test_smooth_may_be_given_as_a_function_called_after_the_search():
+    """``smooth`` as a function (the pipeline's pending refinement in another thread) gives the
+    bytes of ``smooth`` as an array, and is called once, where the gate needs it."""
+    a = texture(5)
+    a[:, : W // 2] = 0.5  # a flat half: there the blend needs the variational flow
+    b = moved(a, *MOTION)
+    start = np.array(MOTION, np.float32) + 1.5 * blurred_noise((H, W, 2), 4.0, 1)
+    g0, g1 = gray(a), gray(b)
+    smooth = refine_flow_variational(g0, g1, start)
+    calls = []
+
+    def later():
+        calls.append(1)
+        return smooth
+
+    out = refine_flow_dis(g0, g1, start, smooth=later)
+    assert calls == [1]
+    np.testing.assert_array_equal(out, refine_flow_dis(g0, g1, start, smooth=smooth))
+    assert not np.array_equal(out, smooth)  # the search was used on the textured half
+    with pytest.raises(ValueError, match="smooth must have"):
+        refine_flow_dis(g0, g1, start, smooth=lambda: smooth[:-1])

@@ -367,6 +367,58 @@ def test_depthcnn_runs_at_its_own_working_size(models_dir):
         Pipeline.from_dir(models_dir, threads=1, depth_working_size="largest")
 
 
+@pytest.mark.parametrize("flow_refine", ["variational", "dis"])
+def test_depth_runs_beside_the_flow_with_two_threads(models_dir, flow_refine):
+    """With two threads the depth stage runs in the depth worker while the flow stage runs, its
+    session on one thread fewer (and with ``dis`` the variational refinement beside the search);
+    the result is the one-thread pipeline's to the byte, the time the depth stage ran beside the
+    flow is reported as ``overlap``; one thread, or a backend that says no, runs the stages in
+    turn in the caller."""
+    import threading
+
+    rng = np.random.default_rng(11)
+    a, b, c = (rng.random((90, 250, 3)).astype(np.float32) for _ in range(3))
+    K = np.array([[200.0, 0, 120.0], [0, 190.0, 44.0], [0, 0, 1]])
+    runs = {}
+    for threads in (1, 2):
+        pl = Pipeline.from_dir(models_dir, threads=threads, working_size=(128, 416), flow_refine=flow_refine)
+        assert pl.backend.depth_model.session.get_session_options().intra_op_num_threads == 1
+        assert pl.backend.flow_model.session.get_session_options().intra_op_num_threads == threads
+        seen = []
+        disparity = pl.backend.disparity
+
+        def spy(left, right, disparity=disparity, seen=seen):
+            seen.append(threading.current_thread().name)
+            return disparity(left, right)
+
+        pl.backend.disparity = spy
+        runs[threads] = (pl(a, b, c, K, 0.54), seen)
+        if threads == 2:
+            pl.backend.depth_beside_flow = False
+            off = pl(a, b, c, K, 0.54)
+            assert seen[-1] == threading.current_thread().name and off.timings_ms["overlap"] == 0.0
+    (one, seen1), (two, seen2) = runs[1], runs[2]
+    assert seen1 == [threading.current_thread().name] and seen2[0].startswith("effiscene-depth")
+    for name in ("flow", "flow_optical", "disp", "depth", "rigidity", "T_t1_t"):
+        np.testing.assert_array_equal(getattr(one, name), getattr(two, name))
+    assert one.timings_ms["overlap"] == 0.0 and two.timings_ms["overlap"] > 0.0
+    assert two.timings_ms["overlap"] <= two.timings_ms["depth"] + two.timings_ms["resize"] + 1e-6
+
+
+def test_an_error_in_the_depth_worker_reaches_the_caller(models_dir):
+    rng = np.random.default_rng(12)
+    a = rng.random((64, 208, 3)).astype(np.float32)
+    K = np.array([[200.0, 0, 100.0], [0, 190.0, 30.0], [0, 0, 1]])
+    pl = Pipeline.from_dir(models_dir, threads=2, working_size=(64, 208))
+
+    def broken(left, right):
+        raise ModelError(pl.backend.depth_model.info.path, "disp output has shape (1, 2, 4, 4)")
+
+    pl.backend.disparity = broken
+    with pytest.raises(ModelError, match="disp output"):
+        pl(a, a, a, K, 0.54)
+
+
 def test_pipeline_onnx_end_to_end(tiny, models_dir):
     pl = Pipeline.from_dir(models_dir, threads=1, working_size=(64, 208))
     rng = np.random.default_rng(1)

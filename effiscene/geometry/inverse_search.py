@@ -21,6 +21,8 @@ working size. The scales, the gate and the iteration counts were picked on the t
 
 from __future__ import annotations
 
+from typing import Callable
+
 import numpy as np
 
 from .lk import gray_pair
@@ -127,14 +129,16 @@ def _search(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray) -> np.ndarray:
 
 
 def refine_flow_dis(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, *,
-                    smooth: np.ndarray | None = None) -> np.ndarray:
+                    smooth: np.ndarray | Callable[[], np.ndarray] | None = None) -> np.ndarray:
     """Refine ``flow`` (t → t+1) by DIS's patch inverse search started from it, where frame t has texture.
 
     Args:
         img_t, img_t1: ``(H, W, 3)`` RGB (float in [0, 1] or uint8) or ``(H, W)`` grey frames.
         flow: ``(H, W, 2)`` flow in pixels, the starting point (non-finite values start at 0).
         smooth: the variational refinement of ``flow`` on the same frames, where the caller
-            already has it (the pipeline does: PnP reads it); computed here when needed and absent.
+            already has it (the pipeline does: PnP reads it), or a function that returns it,
+            called after the search (the pipeline's runs the refinement in another thread
+            meanwhile); computed here when needed and absent.
 
     Returns:
         the refined ``(H, W, 2)`` float32 flow (a new array): the search's where the product of
@@ -154,14 +158,16 @@ def refine_flow_dis(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, *,
     w = texture_weight(g0) * inside_weight(f)
     if w.min() >= 1.0:
         return _search(g0, g1, f)
+    out = _search(g0, g1, f) if w.max() > 0.0 else None
     if smooth is None:
         smooth = refine_flow_variational(g0, g1, f)
-    elif np.shape(smooth) != f.shape:
+    elif callable(smooth):
+        smooth = smooth()
+    if np.shape(smooth) != f.shape:
         raise ValueError(f"smooth must have the flow's shape {f.shape}, got {np.shape(smooth)}")
     smooth = np.asarray(smooth, dtype=np.float32)
-    if w.max() <= 0.0:
+    if out is None:
         return smooth.copy()
-    out = _search(g0, g1, f)
     out -= smooth
     out *= w[..., None]
     out += smooth

@@ -248,6 +248,10 @@ class Backend:
     #: Whether the pipeline brings a very dark or bright pair's brightness into the range a
     #: learned flow was measured to hold in before the flow (``Pipeline.optical_flow``).
     brightness_guard = False
+    #: Whether the pipeline may run :meth:`disparity` in a worker thread while :meth:`flow` and the
+    #: flow's refinements run (it does with two threads or more, ``threads``): the two read
+    #: different frames and share no state. Off for a backend whose stages are not thread-safe.
+    depth_beside_flow = True
 
     def __init__(self) -> None:
         self.providers: list[str] = []
@@ -352,7 +356,9 @@ class OnnxBackend(Backend):
     ) -> "OnnxBackend":
         """Load ``flow``, ``depth``, ``rfm_boundary`` (and ``pose`` if ``need_pose``) from a folder.
 
-        With ``int8`` the ``*.int8.onnx`` twin of each model is used where it exists.
+        Every session runs on ``threads`` intra-op threads but DepthCNN's, on one fewer (it
+        runs beside the flow stage). With ``int8`` the ``*.int8.onnx`` twin of each model is used
+        where it exists.
         ``flow_net`` takes the folder's ``flow_NAME.onnx`` in place of ``flow.onnx``
         (:func:`~effiscene.runtime.models.flow_nets`).
 
@@ -373,11 +379,15 @@ class OnnxBackend(Backend):
             p = model_path(d, kind, int8=True, flow_net=flow_net) if int8 else None
             if p is None or not p.is_file():
                 p = model_path(d, kind, flow_net=flow_net)
-            return load_model(p, kind, threads=threads, providers=providers)
+            return load_model(p, kind, threads=depth_threads if kind == "depth" else threads, providers=providers)
 
         from effiscene.runtime.session import resolve_threads
 
         threads = resolve_threads(threads)
+        # DepthCNN runs beside the flow stage (Backend.depth_beside_flow), whose OpenCV refinements
+        # take the other threads: on all of them the two stages oversubscribe the cores, and the
+        # pipeline measured slower than with no overlap at all (models/README.md, "Depth beside flow")
+        depth_threads = threads - 1 if threads >= 2 else threads
         loaded = {k: _load(k) for k in REQUIRED_KINDS}
         pose = _load("pose") if need_pose else None
         backend = cls(loaded["flow"], loaded["depth"], loaded["rfm_boundary"], pose)

@@ -80,12 +80,13 @@ __all__ = [
 #: The paper's Table 5 row (P40 GPU), for reference.
 PAPER_ROW = {"method": "EffiScene (paper)", "device": "P40 GPU", "runtime_ms": 93.0, "fps": 10.74,
              "params_m": None, "seg_params_m": 0.0032}
-#: Stages timed by the pipeline itself: every timer but the total (``resize`` is both the
-#: resizing to the working size and back to the input size).
-_PIPE_STAGES = tuple(k for k in TIMING_KEYS if k != "total")
-#: Keys of each row's ``stages_ms``: the pipeline's stages, then ``io`` (the rest of the call:
-#: input checks, uint8 → float conversion, building the result).
-STAGES = _PIPE_STAGES + ("io",)
+#: Stages timed by the pipeline itself: every timer but the total and the overlap (``resize`` is
+#: both the resizing to the working size and back to the input size).
+_PIPE_STAGES = tuple(k for k in TIMING_KEYS if k not in ("total", "overlap"))
+#: Keys of each row's ``stages_ms``: the pipeline's stages, ``overlap`` (the depth stage's time
+#: spent beside the flow stage, which the wall time does not pay again), then ``io`` (the rest of
+#: the call: input checks, uint8 → float conversion, building the result).
+STAGES = _PIPE_STAGES + ("overlap", "io")
 
 #: The bar for the peak RSS of ``effiscene infer`` at 375×1242 (a laptop-class budget).
 MEMORY_LIMIT_MB = 1024.0
@@ -258,7 +259,8 @@ def _time_rows(pipelines: list[tuple[dict[str, Any], Any]], frames: tuple, runs:
         res = pipe(*frames)
         wall = (time.perf_counter() - t0) * 1000.0
         st = {k: float(res.timings_ms.get(k, 0.0)) for k in _PIPE_STAGES}
-        st["io"] = max(0.0, wall - sum(st.values()))
+        st["overlap"] = float(res.timings_ms.get("overlap", 0.0))
+        st["io"] = max(0.0, wall - (sum(st[k] for k in _PIPE_STAGES) - st["overlap"]))
         return wall, st
 
     for i in range(max(0, warmup)):

@@ -186,17 +186,42 @@ def _photometric_mask(
 _RESIZE_POOLS: dict[tuple[int, int], Any] = {}
 
 
-def _resize_runner(threads: int):
-    """``run(*fns) -> [fn() for fn in fns]``, the calls spread over ``threads`` threads (in turn for ≤ 1)."""
+_DEPTH_WORKERS: dict[int, Any] = {}
+
+
+def _depth_worker(threads: int):
+    """The one-thread executor the depth stage runs in beside the flow stage (per process), or None
+    with fewer than two threads: one thread means one core, and the stages run in turn."""
+    if int(threads or 0) < 2:
+        return None
+    pool = _DEPTH_WORKERS.get(os.getpid())
+    if pool is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = _DEPTH_WORKERS[os.getpid()] = ThreadPoolExecutor(max_workers=1, thread_name_prefix="effiscene-depth")
+    return pool
+
+
+def _thread_pool(threads: int):
+    """The process's executor of ``threads`` threads for the pipeline's side work (resizes, a
+    refinement beside another), or None for ``threads`` ≤ 1."""
     n = max(1, int(threads or 0))
     if n == 1:
-        return lambda *fns: [fn() for fn in fns]
+        return None
     key = (os.getpid(), n)
     pool = _RESIZE_POOLS.get(key)
     if pool is None:
         from concurrent.futures import ThreadPoolExecutor
 
         pool = _RESIZE_POOLS[key] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="effiscene-resize")
+    return pool
+
+
+def _resize_runner(threads: int):
+    """``run(*fns) -> [fn() for fn in fns]``, the calls spread over ``threads`` threads (in turn for ≤ 1)."""
+    pool = _thread_pool(threads)
+    if pool is None:
+        return lambda *fns: [fn() for fn in fns]
 
     def run(*fns):
         return [f.result() for f in [pool.submit(fn) for fn in fns]]
@@ -455,8 +480,13 @@ class Pipeline:
         from effiscene.io.images import gray_u8
 
         g0, g1 = gray_u8(img_t), gray_u8(img_t1)  # both refinements read grey: converted once
-        smooth = refine_flow_variational(g0, g1, flow)
-        return refine_flow_dis(g0, g1, flow, smooth=smooth), smooth
+        pool = _thread_pool(getattr(self.backend, "threads", 0))
+        if pool is None:
+            smooth = refine_flow_variational(g0, g1, flow)
+            return refine_flow_dis(g0, g1, flow, smooth=smooth), smooth
+        # the variational refinement (PnP's flow) runs in another thread while the search runs
+        pending = pool.submit(refine_flow_variational, g0, g1, flow)
+        return refine_flow_dis(g0, g1, flow, smooth=pending.result), pending.result()
 
     def working_size_for(self, h: int, w: int) -> tuple[int, int]:
         """Working size for an ``h × w`` input: aspect kept, sides multiples of the backend's divisor."""
@@ -545,6 +575,29 @@ class Pipeline:
         )
         t0 = lap("resize", t0)
 
+        # 4, beside 3. depth, at DepthCNN's own working size where it has one. It reads only frames
+        # t and right, so with two threads or more it runs in a worker while the flow stage runs
+        # (the OpenCV refinements of F^o leave a core free that DepthCNN uses; models/README.md)
+        dh, dw = self.depth_size_for(H, W)
+
+        def depth_stage() -> tuple[np.ndarray, np.ndarray, float, float]:
+            """(PnP's disparity, the dense one, both at the working size; resize ms, depth ms)"""
+            t_a = time.perf_counter()
+            if (dh, dw) == (wh, ww):
+                disp_net, disp_w = self._disparities(I_t, I_r)
+                return disp_net, disp_w, 0.0, (time.perf_counter() - t_a) * 1000.0
+            I_td, I_rd = (resize_image(imgs[name], (dh, dw)) for name in ("left_t", "right_t"))
+            t_b = time.perf_counter()
+            disp_net, disp_d = self._disparities(I_td, I_rd)
+            t_c = time.perf_counter()
+            disp_w = resize_disp(disp_d, (wh, ww))
+            disp_net = disp_w if disp_net is disp_d else resize_disp(disp_net, (wh, ww))
+            t_d = time.perf_counter()
+            return disp_net, disp_w, ((t_b - t_a) + (t_d - t_c)) * 1000.0, (t_c - t_b) * 1000.0
+
+        beside = _depth_worker(getattr(self.backend, "threads", 0)) if getattr(self.backend, "depth_beside_flow", False) else None
+        depth_future = None if beside is None else beside.submit(depth_stage)
+
         # 3. flow (again on frame t+1 brought to frame t's exposure where it changed)
         def flows(img_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
             """(F^o, PnP's flow, PnP's backward flow or None)"""
@@ -566,18 +619,16 @@ class Pipeline:
                 flow_o, flow_pnp, flow_bw = flows(I_t1)
         t0 = lap("flow", t0)
 
-        # 4. depth, at DepthCNN's own working size where it has one
-        dh, dw = self.depth_size_for(H, W)
-        if (dh, dw) == (wh, ww):
-            disp_net, disp_w = self._disparities(I_t, I_r)
-        else:  # the resizes around DepthCNN count as resize, the network as depth
-            I_td, I_rd = run(*(lambda name=name: resize_image(imgs[name], (dh, dw)) for name in ("left_t", "right_t")))
-            t0 = lap("resize", t0)
-            disp_net, disp_d = self._disparities(I_td, I_rd)
-            t0 = lap("depth", t0)
-            disp_w = resize_disp(disp_d, (wh, ww))
-            disp_net = disp_w if disp_net is disp_d else resize_disp(disp_net, (wh, ww))
-            t0 = lap("resize", t0)
+        if depth_future is None:
+            disp_net, disp_w, rs_ms, depth_ms = depth_stage()
+        else:
+            t_wait = time.perf_counter()
+            disp_net, disp_w, rs_ms, depth_ms = depth_future.result()
+            # what the depth stage ran beside the flow stage: its own time less the wait for it
+            tm["overlap"] = max(0.0, rs_ms + depth_ms - (time.perf_counter() - t_wait) * 1000.0)
+        tm["resize"] += rs_ms
+        tm["depth"] += depth_ms
+        t0 = time.perf_counter()
         depth_w = disp_to_depth(disp_w, Kw[0, 0], baseline).astype(np.float32)
         # PnP's depth: the network's own (the same array unless depth_refine is on)
         depth_pnp = depth_w if disp_net is disp_w else disp_to_depth(disp_net, Kw[0, 0], baseline).astype(np.float32)

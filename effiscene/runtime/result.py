@@ -10,8 +10,10 @@ import numpy as np
 __all__ = ["SceneResult", "TIMING_KEYS"]
 
 #: Keys of :attr:`SceneResult.timings_ms`, in pipeline order ("rfm" is RfM and fusion, one
-#: call; "total" is the wall time of the call).
-TIMING_KEYS = ("flow", "depth", "pose", "rigid", "evidence", "rfm", "resize", "total")
+#: call; "total" is the wall time of the call). "overlap" is the part of the depth stage (its
+#: network, refinement and resizes) that ran beside the flow stage, in a worker thread: the
+#: stages before it sum to about ``total + overlap``.
+TIMING_KEYS = ("flow", "depth", "pose", "rigid", "evidence", "rfm", "resize", "overlap", "total")
 
 
 @dataclass
