@@ -128,7 +128,7 @@ FlowRefineOpt = Annotated[
     Optional[str], typer.Option("--flow-refine", help="F^o: variational (the FlowCNN's flow refined densely by "
                                 "OpenCV's variational energy, coarse to fine), dis (refined by OpenCV DIS's patch "
                                 "search started from it, where the frame has texture) or none (as the network gives it). "
-                                "Default: variational for the networks, none for --classical.")
+                                "Default: dis for the networks, none for --classical.")
 ]
 DepthRefineOpt = Annotated[
     Optional[str], typer.Option("--depth-refine", help="disparity: select (each pixel takes the better-matching "

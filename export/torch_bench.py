@@ -50,9 +50,9 @@ class TorchBackend(Backend):
     """
 
     name = "torch"
-    #: the same pipeline as the ONNX backend's: a learned flow is refined (effiscene.geometry.variational),
+    #: the same pipeline as the ONNX backend's: a learned flow is refined (effiscene.geometry.inverse_search),
     #: a learned disparity sharpened (effiscene.geometry.select)
-    flow_refine = "variational"
+    flow_refine = "dis"
     depth_refine = "select"
     brightness_guard = True
     exposure_match = True

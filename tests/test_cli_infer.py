@@ -119,9 +119,9 @@ def test_a_darker_frame_t1_is_brought_back_and_reported(pair, scene, models, tmp
 
 
 def test_flow_refine_dis_is_recorded_and_changes_f_o(pair, scene, models, tmp_path):
-    """``--flow-refine dis``: the run succeeds, report.json names it, and F^o differs from the
-    default's (variational) on the same pair while the pose, which reads the variational flow, is
-    the default's."""
+    """``--flow-refine dis`` (the default) and ``variational``: each run succeeds, report.json names
+    it, and F^o differs between them on the same pair while the pose, which reads the variational
+    flow in both, is the same."""
     runs = {}
     for mode in ("variational", "dis"):
         out = tmp_path / mode
@@ -147,7 +147,7 @@ def test_onnx_models_with_flag_calibration(pair, scene, models, tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert rep["providers"] == ["CPUExecutionProvider"]
     # the networks' defaults, recorded with the outputs they shaped
-    assert rep["options"] == {"pnp_mask": "photometric", "pnp_refine": "stereo", "flow_refine": "variational",
+    assert rep["options"] == {"pnp_mask": "photometric", "pnp_refine": "stereo", "flow_refine": "dis",
                               "depth_refine": "select", "brightness_guard": True, "exposure_match": True}
     assert rep["models"]["flow"]["name"] == "tiny-flow" and rep["models"]["flow"]["version"] == "0.1.0"
     assert rep["working_size"][0] % 16 == 0 and rep["input_size"] == list(scene.left_t.shape[:2])

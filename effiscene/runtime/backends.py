@@ -315,7 +315,9 @@ class OnnxBackend(Backend):
     """
 
     name = "onnxruntime"
-    flow_refine = "variational"
+    #: since 2026-12-25 (models/README.md, "Depth beside flow"): the search costs what the depth
+    #: stage beside the flow stage saved
+    flow_refine = "dis"
     depth_refine = "select"
     brightness_guard = True
     exposure_match = True

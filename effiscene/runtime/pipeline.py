@@ -13,9 +13,12 @@ Steps (docs/DESIGN.md §1), with the stage names of ``timings_ms``:
    else 256×832; sides multiples of
    the lcm of the models' ``size_divisor``), resize the images with cv2 and K
    with ``resize_intrinsics`` (cv2's half-pixel alignment);
-3. ``flow``: F^o = FlowCNN(I_t, I_t+1), refined by the variational energy where the backend
-   declares it (``flow_refine``; :meth:`Pipeline.optical_flow`,
-   :mod:`effiscene.geometry.variational`: the networks' default, not the OpenCV peer's);
+3. ``flow``: F^o = FlowCNN(I_t, I_t+1), refined where the backend declares it (``flow_refine``;
+   :meth:`Pipeline.optical_flow`): by DIS's patch search started from it where frame t has
+   texture and the variational energy elsewhere (:mod:`effiscene.geometry.inverse_search`, the
+   networks' default), or by the variational energy alone (:mod:`effiscene.geometry.variational`);
+   the OpenCV peer's DIS flow is not refined. With two threads or more the depth stage (4) runs
+   beside this one in a worker thread;
 4. ``depth``: disparity = DepthCNN(I_t, I^R_t) (refined by the variational energy with the
    opt-in ``depth_refine="variational"``; PnP reads the network's own); depth = fx_work·B / disp. DepthCNN
    may run at its own working size (``depth_working_size``; by default, from
@@ -244,7 +247,7 @@ class Pipeline:
             :func:`effiscene.geometry.variational.refine_flow_variational` (``"variational"``)
             or :func:`effiscene.geometry.inverse_search.refine_flow_dis` (``"dis"``) before it is F^o
             (and the backward flow of ``pnp_mask="fb"`` likewise); None (default): as the
-            backend declares (``Backend.flow_refine``: ``"variational"`` for the networks,
+            backend declares (``Backend.flow_refine``: ``"dis"`` for the networks,
             ``"none"`` for the OpenCV peer and a given flow).
         depth_refine: one of :data:`DEPTH_REFINES`: DepthCNN's disparity at its working size
             sharpened at depth edges (``"select"``, :func:`effiscene.geometry.select.select_disparity`),
