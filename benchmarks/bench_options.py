@@ -5,7 +5,7 @@ example frames once per row, round-robin so that a change in the machine's load 
 every row alike, and prints the median (and min / max) of the ``flow``, ``depth`` and ``pose`` stages
 and of the whole call in milliseconds, with the load average. Rows: the defaults, then one
 per ``--row KEY=VALUE[,KEY=VALUE...]`` (keyword arguments of ``Pipeline.from_dir``; values are
-strings, ``true`` / ``false`` booleans; ``models=DIR`` takes another models folder for that row;
+strings, ``true`` / ``false`` booleans, ``HxW`` sizes; ``models=DIR`` takes another models folder for that row;
 ``classical=true`` is the OpenCV peer as ``--classical`` runs it, at its own default working size;
 ``beside=false`` runs that row's depth stage in turn after the flow stage, DepthCNN's session on
 all the threads: the pipeline as it ran before the two overlapped, to the byte). Without ``--row``:
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import time
 from pathlib import Path
 
@@ -33,6 +34,9 @@ def _row(spec: str) -> dict[str, str]:
         if not sep or not key:
             raise argparse.ArgumentTypeError(f"--row takes KEY=VALUE[,KEY=VALUE...], got {spec!r}")
         v = value.strip()
+        if re.fullmatch(r"\d+x\d+", v):  # a size HxW, as Pipeline.from_dir takes it
+            out[key.strip()] = tuple(int(n) for n in v.split("x"))
+            continue
         out[key.strip()] = {"true": True, "false": False}.get(v.lower(), v)  # booleans as such
     return out
 

@@ -50,8 +50,10 @@ def _pipelines(models: Path, threads: int, size: str, flow_net: str | None = Non
     ws = None if size == "default" else parse_hw(size)
     out: dict = {}
     try:
-        # both networks at --size (DepthCNN too, not at its training size): the columns are per size
-        out["learned"] = Pipeline.from_dir(models, threads=threads, working_size=ws, depth_working_size="same",
+        # "default": the networks as infer runs them (DepthCNN at its own size, its disparity brought
+        # to the working size and refined there); an explicit --size runs both networks at it
+        out["learned"] = Pipeline.from_dir(models, threads=threads, working_size=ws,
+                                          depth_working_size="model" if ws is None else "same",
                                           flow_net=flow_net,
                                           **{k: v for k, v in (("flow_refine", flow_refine), ("depth_refine", depth_refine))
                                              if v is not None})
@@ -91,7 +93,9 @@ def _stereo_rows(items: list, pipes: dict, size: str) -> list[dict]:
         if pipe is None:
             continue
         preds = [runtime_disparity(pipe, p.img1, p.img2) for p, _ in items]
-        ws = "x".join(map(str, pipe.working_size_for(*items[0][0].img1.shape[:2])))
+        hw = items[0][0].img1.shape[:2]
+        ws, ds = ("x".join(map(str, f(*hw))) for f in (pipe.working_size_for, pipe.depth_size_for))
+        ws = ws if ds == ws else f"{ws} (depth {ds})"
         rows.append({"family": "stereo", "size": size, "working_size": ws,
                      "method": "depthcnn" if method == "learned" else "sgbm",
                      **score_disparities(items, preds)})

@@ -63,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     from skimage import data as skdata
 
     from effiscene.data.transforms import fit_size
-    from effiscene.runtime.backends import OnnxBackend, resize_disp, resize_flow, resize_image
+    from effiscene.runtime.backends import OnnxBackend, resize_flow, resize_image
     from effiscene.runtime.classical import ClassicalBackend
     from effiscene.runtime.pipeline import Pipeline
 
@@ -89,12 +89,12 @@ def main(argv: list[str] | None = None) -> int:
 
     for name, be in backends.items():
         hw, dhw = size_of(be, "flow_model"), size_of(be, "depth_model")
-        l_d, r_d = resize_image(left, dhw), resize_image(right, dhw)
         # the pipeline's own depth and flow stages, with the backend's defaults unless an option is given
         opts = {k: v for k, v in (("flow_refine", args.flow_refine), ("depth_refine", args.depth_refine))
                 if v is not None and name == "effiscene"}
-        pl = Pipeline(be, **opts)
-        disp = resize_disp(pl.disparity(l_d, r_d), (H, W))
+        pl = Pipeline(be, working_size=hw, depth_working_size=dhw, **opts)
+        assert pl.working_size_for(H, W) == tuple(hw) and pl.depth_size_for(H, W) == tuple(dhw)
+        disp = pl.stereo_disparity(left, right)
         l_w, r_w = resize_image(left, hw), resize_image(right, hw)
         flow = resize_flow(pl.optical_flow(l_w, r_w), (H, W))
         rows[name] = {

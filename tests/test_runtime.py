@@ -359,7 +359,13 @@ def test_depthcnn_runs_at_its_own_working_size(models_dir):
     assert ds[0] < ws[0] and ds[1] < ws[1] and ds[0] % 16 == 0 and ds[1] % 16 == 0
     d = own.disparity(resize_image(a, ds), resize_image(c, ds))
     assert own.depth_refine == "select"
-    np.testing.assert_allclose(r.disp, resize_disp(resize_disp(d, ws), (H, W)), rtol=1e-6, atol=1e-6)
+    # brought to the working size and selected again there, the step scaled with the sizes
+    from effiscene.geometry.select import SELECT_STEP, SELECT_WORKING_PASSES, select_disparity
+
+    again = select_disparity(resize_image(a, ws), resize_image(c, ws), resize_disp(d, ws),
+                             step=round(SELECT_STEP * ws[1] / ds[1]), passes=SELECT_WORKING_PASSES)
+    np.testing.assert_allclose(r.disp, resize_disp(again, (H, W)), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(own.stereo_disparity(a, c), r.disp)
     assert not np.allclose(r.disp, r_same.disp)
     np.testing.assert_array_equal(r.flow_optical, r_same.flow_optical)  # the flow is untouched
     assert r.report()["depth_working_size"] == list(ds)

@@ -184,3 +184,32 @@ def test_the_networks_declare_selection_and_the_classical_peer_does_not(models_d
     assert Pipeline.from_dir(models_dir, threads=1).depth_refine == "select"
     assert Pipeline.from_dir(models_dir, threads=1, depth_refine="none").depth_refine == "none"
     assert ClassicalPipeline(threads=1).depth_refine == "none"
+
+
+def test_selection_runs_again_at_the_working_size_when_depthcnn_runs_smaller():
+    """DepthCNN at half the working size: its disparity, selected there and brought up, is blended
+    over twice the width at each depth edge; the pipeline selects again at the working size with
+    the step scaled by two, which takes most of that blend away. PnP still reads the backend's own."""
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+    from effiscene.runtime.backends import resize_disp, resize_image
+
+    left, right, gt, occluded = layered_stereo()
+    dhw = (H // 2, W // 2)
+    small = cv2.resize(gt, (dhw[1] // 4, dhw[0] // 4), interpolation=cv2.INTER_AREA) * np.float32(0.5)
+    net = cv2.resize(small, dhw[::-1], interpolation=cv2.INTER_LINEAR)  # a net at 1/4 of its own size
+    be = GroundTruthBackend(np.zeros((H, W, 2), np.float32), resize_disp(net, (H, W)))
+    pl = Pipeline(be, working_size=(H, W), depth_working_size=dhw, depth_refine="select")
+    assert pl.depth_size_for(H, W) == dhw
+    out = pl.stereo_disparity(left, right)
+    ld, rd = resize_image(left, dhw), resize_image(right, dhw)
+    at_depth = resize_disp(select_disparity(ld, rd, be.disparity(ld, rd)), (H, W))
+    np.testing.assert_array_equal(out, select_disparity(left, right, at_depth, step=2 * SELECT_STEP, passes=1))
+    edge = cv2.dilate((np.abs(cv2.Laplacian(gt, cv2.CV_32F)) > 0).astype(np.uint8), np.ones((13, 13))) > 0
+    edge &= ~occluded
+    err_depth, err_out = np.abs(at_depth - gt)[edge].mean(), np.abs(out - gt)[edge].mean()
+    assert err_out < 0.6 * err_depth, (err_out, err_depth)
+    # the full pipeline reports the same disparity; a "none" refinement leaves the resize as it is
+    p = pl(left, left, right, np.array([[100.0, 0, 88], [0, 100.0, 40], [0, 0, 1]]), 0.5)
+    np.testing.assert_array_equal(p.disp, out)
+    plain = Pipeline(be, working_size=(H, W), depth_working_size=dhw, depth_refine="none")
+    np.testing.assert_array_equal(plain.stereo_disparity(left, right), resize_disp(be.disparity(ld, rd), (H, W)))

@@ -16,8 +16,10 @@ its own surface's disparity one cell further out, where the blend has ended. A s
 disparity is one of the input's, so the pass cannot invent depth where nothing matches.
 
 ``Pipeline(depth_refine="select")`` applies it to DepthCNN's disparity at its working size, the
-networks' default (``Backend.depth_refine``); the step, window and passes were picked on the
-tuning splits (models/README.md). Costs about 3.5 ms at 128×416 on two threads.
+networks' default (``Backend.depth_refine``), and where that is smaller than the flow's working
+size once more after the disparity is resized up to it (:data:`SELECT_WORKING_PASSES`, the step
+scaled by the sizes' ratio: the resize widens every blend by it). The step, window and passes
+were picked on the tuning splits (models/README.md). Costs about 3.5 ms at 128×416 on two threads.
 
 """
 
@@ -25,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_PASSES", "SELECT_NORM_WINDOW", "SELECT_NORM_EPS",
+__all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_PASSES", "SELECT_WORKING_PASSES", "SELECT_NORM_WINDOW", "SELECT_NORM_EPS",
            "select_disparity"]
 
 #: How far the candidates lie, in pixels of the disparity's own size: one cell of DepthCNN's
@@ -35,6 +37,11 @@ SELECT_STEP = 4
 SELECT_WINDOW = 5
 #: Passes of the five candidates; each reaches one more cell.
 SELECT_PASSES = 2
+#: Passes of the second selection the pipeline runs at the flow's working size, where DepthCNN runs
+#: smaller (its step scaled by the sizes' ratio): one. The real tuning stereo pairs measured 0.575 px
+#: (DepthCNN's size only), 0.400 (and one pass here) and 0.346 (two), but the second pass cost the
+#: pipeline 2.4 ms a frame against 0.5 (models/README.md, "Selection at the working size").
+SELECT_WORKING_PASSES = 1
 
 #: The local normalisation of both images before they are compared: the box (px) of the mean and
 #: standard deviation, and the standard deviation's floor (grey in [0, 1]), which keeps flat

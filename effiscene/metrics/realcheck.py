@@ -407,11 +407,9 @@ def runtime_flow(pipe: Any, img1: np.ndarray, img2: np.ndarray) -> np.ndarray:
 
 
 def runtime_disparity(pipe: Any, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """The pipeline's disparity of ``left`` at the input size (0 = none), as the pipeline computes it."""
-    from effiscene.runtime.backends import resize_disp
-
-    d, hw = _at_working_size(pipe, left, right, pipe.disparity, pipe.depth_size_for)
-    return resize_disp(d, hw)
+    """The pipeline's disparity of ``left`` at the input size (0 = none), as the pipeline computes it
+    (:meth:`~effiscene.runtime.pipeline.Pipeline.stereo_disparity`)."""
+    return np.asarray(pipe.stereo_disparity(left, right), np.float32)
 
 
 def score_flows(pairs: Sequence[FlowPair], flows: Sequence[np.ndarray]) -> dict[str, Any]:

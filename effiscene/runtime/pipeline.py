@@ -433,6 +433,44 @@ class Pipeline:
                     *self._refine_flow(img_t1, img_t, np.asarray(bw, dtype=np.float32)))
         return self._refine_flow(img_t, img_t1, np.asarray(self.backend.flow(a, b), dtype=np.float32))
 
+    def stereo_disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """The left view's disparity of an input-size rectified pair, as the pipeline's depth stage
+        makes it (at DepthCNN's size, refined, brought to the working size and refined there),
+        resized back to the input size; ``(H, W)`` float32. The real stereo checks score it."""
+        H, W = np.asarray(left).shape[:2]
+        hw = self.working_size_for(H, W)
+        work_l, work_r = resize_image(left, hw), resize_image(right, hw)
+        return resize_disp(self._depth_stage(left, right, work_l, work_r, self.depth_size_for(H, W))[1], (H, W))
+
+    def _depth_stage(self, left: np.ndarray, right: np.ndarray, work_l: np.ndarray, work_r: np.ndarray,
+                     depth_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, float, float]:
+        """``(PnP's disparity, the dense one, resize ms, depth ms)`` of the pair ``left, right`` (input
+        size) whose working-size copies are ``work_l, work_r``, DepthCNN run at ``depth_hw``; both
+        disparities at the working size. Where DepthCNN's size is smaller and ``depth_refine``
+        selects, the selection runs again at the working size, its step scaled with the size
+        (:func:`effiscene.geometry.select.select_disparity`: the blend the resize adds at each depth
+        edge is that much wider; models/README.md, "Selection at the working size")."""
+        t_a = time.perf_counter()
+        wh, ww = work_l.shape[:2]
+        dh, dw = depth_hw
+        if (dh, dw) == (wh, ww):
+            disp_net, disp_w = self._disparities(work_l, work_r)
+            return disp_net, disp_w, 0.0, (time.perf_counter() - t_a) * 1000.0
+        ld, rd = (resize_image(img, (dh, dw)) for img in (left, right))
+        t_b = time.perf_counter()
+        disp_net, disp_d = self._disparities(ld, rd)
+        t_c = time.perf_counter()
+        disp_w = resize_disp(disp_d, (wh, ww))
+        disp_net = disp_w if disp_net is disp_d else resize_disp(disp_net, (wh, ww))
+        t_d = time.perf_counter()
+        if "select" in self.depth_refine.split("+") and ww > dw:
+            from effiscene.geometry.select import SELECT_STEP, SELECT_WORKING_PASSES, select_disparity
+
+            disp_w = select_disparity(work_l, work_r, disp_w, step=max(1, round(SELECT_STEP * ww / dw)),
+                                      passes=SELECT_WORKING_PASSES)
+        depth_ms = (t_c - t_b + time.perf_counter() - t_d) * 1000.0
+        return disp_net, disp_w, ((t_b - t_a) + (t_d - t_c)) * 1000.0, depth_ms
+
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """The left view's disparity of a pair already at DepthCNN's working size: the backend's,
         refined as ``depth_refine`` says; ``(H, W)`` float32. The pipeline's depth stage before
@@ -584,19 +622,7 @@ class Pipeline:
         dh, dw = self.depth_size_for(H, W)
 
         def depth_stage() -> tuple[np.ndarray, np.ndarray, float, float]:
-            """(PnP's disparity, the dense one, both at the working size; resize ms, depth ms)"""
-            t_a = time.perf_counter()
-            if (dh, dw) == (wh, ww):
-                disp_net, disp_w = self._disparities(I_t, I_r)
-                return disp_net, disp_w, 0.0, (time.perf_counter() - t_a) * 1000.0
-            I_td, I_rd = (resize_image(imgs[name], (dh, dw)) for name in ("left_t", "right_t"))
-            t_b = time.perf_counter()
-            disp_net, disp_d = self._disparities(I_td, I_rd)
-            t_c = time.perf_counter()
-            disp_w = resize_disp(disp_d, (wh, ww))
-            disp_net = disp_w if disp_net is disp_d else resize_disp(disp_net, (wh, ww))
-            t_d = time.perf_counter()
-            return disp_net, disp_w, ((t_b - t_a) + (t_d - t_c)) * 1000.0, (t_c - t_b) * 1000.0
+            return self._depth_stage(imgs["left_t"], imgs["right_t"], I_t, I_r, (dh, dw))
 
         beside = _depth_worker(getattr(self.backend, "threads", 0)) if getattr(self.backend, "depth_beside_flow", False) else None
         depth_future = None if beside is None else beside.submit(depth_stage)
