@@ -54,6 +54,7 @@ class TorchBackend(Backend):
     #: a learned disparity sharpened (effiscene.geometry.select)
     flow_refine = "dis"
     depth_refine = "select"
+    wide_disparity = True
     brightness_guard = True
     exposure_match = True
 

@@ -19,22 +19,22 @@ def _texture(seed: int, h: int, w: int) -> np.ndarray:
     return cv2.GaussianBlur(rng.random((h, w, 3)).astype(np.float32), (0, 0), 1.0)
 
 
-def layered_stereo() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def layered_stereo(d_far: int = D_FAR, d_near: int = D_NEAR) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """A rectified pair of a far textured plane and a near textured box, its true left disparity
     (``right(x − d(x)) = left(x)`` for every visible pixel, the near layer in front) and the left
     pixels the near layer hides in the right view (nothing there can be matched)."""
-    far, near = _texture(0, H, W + 2 * D_NEAR), _texture(1, H, W + 2 * D_NEAR)
+    far, near = _texture(0, H, W + 2 * d_near), _texture(1, H, W + 2 * d_near)
     inside = np.zeros((H, W), bool)
     inside[BOX] = True
-    gt = np.where(inside, D_NEAR, D_FAR).astype(np.float32)
+    gt = np.where(inside, d_near, d_far).astype(np.float32)
     xs = np.arange(W)
-    left = np.where(inside[..., None], near[:, xs + D_NEAR], far[:, xs + D_NEAR])
-    # right pixel x' sees the near layer where x' + D_NEAR lies inside the box, else the far one
+    left = np.where(inside[..., None], near[:, xs + d_near], far[:, xs + d_near])
+    # right pixel x' sees the near layer where x' + d_near lies inside the box, else the far one
     in_r = np.zeros((H, W), bool)
     ys, xb = np.nonzero(inside)
-    in_r[ys, xb - D_NEAR] = True
-    right = np.where(in_r[..., None], near[:, xs + 2 * D_NEAR], far[:, xs + D_FAR + D_NEAR])
-    occluded = ~inside & np.pad(in_r, ((0, 0), (D_FAR, 0)))[:, :W]  # far pixel x lands on x − D_FAR
+    in_r[ys, xb - d_near] = True
+    right = np.where(in_r[..., None], near[:, xs + 2 * d_near], far[:, xs + d_far + d_near])
+    occluded = ~inside & np.pad(in_r, ((0, 0), (d_far, 0)))[:, :W]  # far pixel x lands on x − d_far
     return left.astype(np.float32), right.astype(np.float32), gt, occluded
 
 
@@ -213,3 +213,67 @@ def test_selection_runs_again_at_the_working_size_when_depthcnn_runs_smaller():
     np.testing.assert_array_equal(p.disp, out)
     plain = Pipeline(be, working_size=(H, W), depth_working_size=dhw, depth_refine="none")
     np.testing.assert_array_equal(plain.stereo_disparity(left, right), resize_disp(be.disparity(ld, rd), (H, W)))
+
+
+def test_fusion_keeps_per_pixel_the_map_that_matches_and_checks_its_arguments():
+    from effiscene.geometry.select import fuse_disparities
+
+    left, right, gt, occluded = layered_stereo()
+    short = np.minimum(gt, np.float32(8.0))  # the near box out of reach
+    wrong_far = np.where(gt == D_FAR, np.float32(D_FAR + 5), gt)  # right near, wrong far
+    out = fuse_disparities(left, right, [short, wrong_far])
+    inner = np.zeros_like(occluded)
+    inner[4:-4, 20:-4] = True
+    inner &= ~cv2.dilate((np.abs(cv2.Laplacian(gt, cv2.CV_32F)) > 0).astype(np.uint8), np.ones((7, 7))).astype(bool)
+    inner &= ~occluded
+    assert np.mean(out[inner] == gt[inner]) > 0.98  # each layer from the map that has it right
+    assert np.all((out == short) | (out == wrong_far))  # only picks, never makes
+    np.testing.assert_array_equal(fuse_disparities(left, right, [gt, gt.copy()]), gt)
+    np.testing.assert_array_equal(fuse_disparities(left, right, [short]), short)
+    with pytest.raises(ValueError, match="candidates"):
+        fuse_disparities(left, right, [gt, gt[:, :-1]])
+    with pytest.raises(ValueError, match="candidates"):
+        fuse_disparities(left, right, [])
+    with pytest.raises(ValueError, match="window"):
+        fuse_disparities(left, right, [gt], window=4)
+
+
+def test_the_wide_pass_runs_where_the_scene_is_close_and_reaches_the_near_layer():
+    """A DepthCNN stand-in that reaches 20 px at any size: at full size the 30-px near box comes
+    out at 20, and more than 5 % of the pixels lie above 0.096 of the width, so the pipeline runs it
+    again at half the size (the box at 15 px, within reach), fuses the two and PnP's disparity
+    is the fused one; a far scene, or a backend that does not ask, gets the single pass."""
+    from effiscene.geometry.select import WIDE_MIN_DISP, needs_wide_pass
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+    from effiscene.runtime.backends import resize_disp
+
+    left, right, gt, occluded = layered_stereo(d_near=30)
+    calls = []
+
+    class Reach(GroundTruthBackend):
+        wide_disparity = True
+
+        def disparity(self, l, r):
+            calls.append(np.asarray(l).shape[:2])
+            return np.minimum(resize_disp(self._disp, np.asarray(l).shape[:2]), np.float32(20.0))
+
+    be = Reach(np.zeros((H, W, 2), np.float32), gt)
+    pl = Pipeline(be, working_size=(H, W), depth_refine="none")
+    net, dense = pl._disparities(left, right)
+    assert calls == [(H, W), (H // 2, W // 2)] and net is dense
+    box = np.zeros_like(occluded)
+    box[BOX] = True
+    inner = box & ~cv2.dilate((~box).astype(np.uint8), np.ones((9, 9))).astype(bool)
+    assert np.median(np.abs(dense[inner] - 30)) < 1.0  # the near box reached
+    far = ~box & ~occluded & ~cv2.dilate(box.astype(np.uint8), np.ones((9, 9))).astype(bool)
+    assert np.median(np.abs(dense[far] - D_FAR)) < 0.5  # the far plane kept
+    assert needs_wide_pass(np.minimum(gt, 20)) and not needs_wide_pass(np.full((H, W), WIDE_MIN_DISP * W * 0.9))
+    calls.clear()
+    Reach.wide_disparity = False
+    net, _ = pl._disparities(left, right)
+    assert calls == [(H, W)] and np.max(net) == 20.0
+    calls.clear()
+    Reach.wide_disparity = True
+    near_small = np.where(gt > D_FAR, np.float32(4), gt)  # a far scene: one pass
+    Pipeline(Reach(np.zeros((H, W, 2), np.float32), near_small), working_size=(H, W))._disparities(left, right)
+    assert calls == [(H, W)]

@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_PASSES", "SELECT_WORKING_PASSES", "SELECT_NORM_WINDOW", "SELECT_NORM_EPS",
-           "select_disparity"]
+           "WIDE_MIN_DISP", "WIDE_MIN_SHARE", "select_disparity", "fuse_disparities", "needs_wide_pass"]
 
 #: How far the candidates lie, in pixels of the disparity's own size: one cell of DepthCNN's
 #: 1/4 output, where the bilinear blend of an edge ends.
@@ -48,6 +48,15 @@ SELECT_WORKING_PASSES = 1
 #: regions from being amplified into noise.
 SELECT_NORM_WINDOW = 5
 SELECT_NORM_EPS = 0.02
+
+#: The wide-range pass (:func:`fuse_disparities`, ``Pipeline``): DepthCNN's disparity tops out near
+#: 60–70 px at its 128×416 (the tuning layered scenes' nearest layers, 100–200 px at 832 wide, came
+#: out at 82–108), far inside the 124 its cost volume represents. At half the size those layers lie
+#: within its reach. The pipeline runs that second pass only where more than
+#: :data:`WIDE_MIN_SHARE` of the pixels have a disparity above :data:`WIDE_MIN_DISP` × the width
+#: (40 px at 416: no tuning street scene, 42 % of the layered ones).
+WIDE_MIN_DISP = 40.0 / 416.0
+WIDE_MIN_SHARE = 0.05
 
 #: (dy, dx) of the candidates in cells; the centre first, so that ties keep a pixel's own value.
 _OFFSETS = ((0, 0), (-1, 0), (1, 0), (0, -1), (0, 1))
@@ -113,21 +122,63 @@ def select_disparity(
     L = _normalised(_gray(img_l, "img_l", (H, W)))
     R = _normalised(_gray(img_r, "img_r", (H, W)))
     d = np.where(np.isfinite(d), d, np.float32(0)).astype(np.float32)
-    xs = np.ascontiguousarray(np.broadcast_to(np.arange(W, dtype=np.float32), (H, W)))
-    ys = np.ascontiguousarray(np.broadcast_to(np.arange(H, dtype=np.float32)[:, None], (H, W)))
     s, box = int(step), (int(window), int(window))
     for _ in range(int(passes)):
         pad = cv2.copyMakeBorder(d, s, s, s, s, cv2.BORDER_REPLICATE)
-        best = cost_best = None
-        for oy, ox in _OFFSETS:
-            c = pad[s + oy * s:s + oy * s + H, s + ox * s:s + ox * s + W]
-            warped = cv2.remap(R, cv2.subtract(xs, c), ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-            cost = cv2.boxFilter(cv2.absdiff(L, warped), -1, box)
-            if best is None:
-                best, cost_best = c.copy(), cost
-                continue
-            cheaper = cv2.compare(cost, cost_best, cv2.CMP_LT)
-            cv2.copyTo(c, cheaper, best)
-            cv2.min(cost, cost_best, cost_best)
-        d = best
+        d = _cheapest(L, R, (pad[s + oy * s:s + oy * s + H, s + ox * s:s + ox * s + W] for oy, ox in _OFFSETS), box)
     return d
+
+
+def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int]) -> np.ndarray:
+    """Per pixel, the candidate disparity map whose match of the normalised images ``L``, ``R`` has
+    the lowest ``box``-summed absolute difference; the first candidate wins ties."""
+    import cv2
+
+    H, W = L.shape
+    xs = np.ascontiguousarray(np.broadcast_to(np.arange(W, dtype=np.float32), (H, W)))
+    ys = np.ascontiguousarray(np.broadcast_to(np.arange(H, dtype=np.float32)[:, None], (H, W)))
+    best = cost_best = None
+    for c in candidates:
+        warped = cv2.remap(R, cv2.subtract(xs, c), ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        cost = cv2.boxFilter(cv2.absdiff(L, warped), -1, box)
+        if best is None:
+            best, cost_best = c.copy(), cost
+            continue
+        cheaper = cv2.compare(cost, cost_best, cv2.CMP_LT)
+        cv2.copyTo(c, cheaper, best)
+        cv2.min(cost, cost_best, cost_best)
+    return best
+
+
+def needs_wide_pass(disp: np.ndarray) -> bool:
+    """Whether a DepthCNN disparity says the scene is close enough for the wide-range pass: more than
+    :data:`WIDE_MIN_SHARE` of its pixels above :data:`WIDE_MIN_DISP` × its width."""
+    d = np.asarray(disp, dtype=np.float32)
+    return bool(np.count_nonzero(d > np.float32(WIDE_MIN_DISP * d.shape[1])) > WIDE_MIN_SHARE * d.size)
+
+
+def fuse_disparities(img_l: np.ndarray, img_r: np.ndarray, candidates, *, window: int = SELECT_WINDOW) -> np.ndarray:
+    """Per pixel, the one of several disparity maps of the same pair whose right-image match costs
+    least (the cost of :func:`select_disparity`: the ``window``-px box of absolute differences of the
+    locally normalised grey images); the first map wins ties. The pipeline fuses DepthCNN's disparity
+    with its pass at half the size this way, where :func:`needs_wide_pass` says so.
+
+    Args:
+        img_l, img_r: ``(H, W, 3)`` RGB or ``(H, W)`` grey, rectified, at the maps' size.
+        candidates: ``(H, W)`` disparity maps of the left image (non-finite values read as 0).
+
+    Returns:
+        a new ``(H, W)`` float32 array whose every value is one of the candidates' at that pixel.
+
+    Raises:
+        ValueError: no candidate, shapes that do not agree, or a window that is not odd and ≥ 1.
+    """
+    maps = [np.where(np.isfinite(c), c, 0).astype(np.float32) for c in (np.asarray(c, dtype=np.float32) for c in candidates)]
+    if not maps or any(m.ndim != 2 or m.shape != maps[0].shape for m in maps):
+        raise ValueError(f"candidates must be (H, W) maps of one shape, got {[m.shape for m in maps]}")
+    if int(window) < 1 or int(window) % 2 == 0:
+        raise ValueError(f"window must be odd and >= 1, got {window}")
+    H, W = maps[0].shape
+    L = _normalised(_gray(img_l, "img_l", (H, W)))
+    R = _normalised(_gray(img_r, "img_r", (H, W)))
+    return _cheapest(L, R, maps, (int(window), int(window)))

@@ -252,6 +252,9 @@ class Backend:
     #: flow's refinements run (it does with two threads or more, ``threads``): the two read
     #: different frames and share no state. Off for a backend whose stages are not thread-safe.
     depth_beside_flow = True
+    #: Whether the pipeline fuses this backend's disparity with its pass at half the size where the
+    #: scene is close (``Pipeline._disparities``): on for a learned disparity, whose reach is short.
+    wide_disparity = False
 
     def __init__(self) -> None:
         self.providers: list[str] = []
@@ -319,6 +322,7 @@ class OnnxBackend(Backend):
     #: stage beside the flow stage saved
     flow_refine = "dis"
     depth_refine = "select"
+    wide_disparity = True
     brightness_guard = True
     exposure_match = True
 

@@ -479,9 +479,22 @@ class Pipeline:
 
     def _disparities(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """``(the backend's disparity, the dense one)``: the same array unless ``depth_refine`` is on.
+        Where the backend asks for it (``Backend.wide_disparity``) and the scene is close
+        (:func:`effiscene.geometry.select.needs_wide_pass`), the backend's disparity is first fused
+        with its pass at half the size (:func:`~effiscene.geometry.select.fuse_disparities`): its
+        nearest layers lie beyond what it reaches at full size (models/README.md, "A wide-range
+        pass").
         PnP reads the first (its own Lucas–Kanade pass refines it at its points; started from the
         refined one the pose was worse on the tuning splits, models/README.md), the rest the second."""
         d = np.asarray(self.backend.disparity(left, right), dtype=np.float32)
+        if getattr(self.backend, "wide_disparity", False):
+            from effiscene.geometry.select import fuse_disparities, needs_wide_pass
+
+            if needs_wide_pass(d):  # a close scene: DepthCNN at half the size reaches its nearest layers
+                h, w = d.shape
+                half = (max(1, h // 2), max(1, w // 2))
+                far = self.backend.disparity(resize_image(left, half), resize_image(right, half))
+                d = fuse_disparities(left, right, [d, resize_disp(np.asarray(far, dtype=np.float32), (h, w))])
         out = d
         steps = self.depth_refine.split("+")
         if "select" in steps:
