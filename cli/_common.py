@@ -68,6 +68,7 @@ __all__ = [
     "PnpMaskOpt",
     "PnpRefineOpt",
     "RfmEvidenceOpt",
+    "WideDepthOpt",
     "WorkersOpt",
     "OverwriteOpt",
     "run_resumable",
@@ -136,6 +137,12 @@ DepthRefineOpt = Annotated[
                                 "(refined densely by the same energy on the stereo pair; about 10 ms a frame more), "
                                 "select+variational, or none. Default: select for the networks, none for --classical.")
 ]
+WideDepthOpt = Annotated[
+    Optional[bool],
+    typer.Option("--wide-depth/--no-wide-depth", help="In a close scene (over 5% of DepthCNN's disparities above "
+                 "40 px at 416 wide) run it again at half its size and fuse the two disparities by their match "
+                 "cost. Default: on for the networks, off for --classical."),
+]
 RfmEvidenceOpt = Annotated[
     Optional[bool],
     typer.Option("--rfm-evidence/--no-rfm-evidence", help="RfM motion-evidence rule on / off (paper's layer); "
@@ -199,6 +206,7 @@ class PipelineOptions:
     pnp_refine: Optional[str] = None
     flow_refine: Optional[str] = None
     depth_refine: Optional[str] = None
+    wide_depth: Optional[bool] = None
 
     @classmethod
     def from_cli(cls, models: Optional[Path] = None, threads: Optional[int] = None, variant: str = "pnp",
@@ -206,7 +214,7 @@ class PipelineOptions:
                  pnp_mask: str = "photometric", rfm_evidence: Optional[bool] = None,
                  depth_size: str = "model", flow_net: Optional[str] = None,
                  pnp_refine: Optional[str] = None, flow_refine: Optional[str] = None,
-                 depth_refine: Optional[str] = None) -> "PipelineOptions":
+                 depth_refine: Optional[str] = None, wide_depth: Optional[bool] = None) -> "PipelineOptions":
         """Check the raw option values.
 
         Raises:
@@ -243,7 +251,7 @@ class PipelineOptions:
         if depth_refine is not None and depth_refine not in DEPTH_REFINES:
             raise InputError(None, f"--depth-refine must be one of {', '.join(DEPTH_REFINES)}, got {depth_refine!r}")
         return cls(models, threads, variant, classical, int8, hw, pnp_mask, rfm_evidence, dsize, flow_net, pnp_refine,
-                   flow_refine, depth_refine)
+                   flow_refine, depth_refine, wide_depth)
 
     def build(self, hint: str = "") -> Any:
         """The ONNX pipeline from the models folder, or the OpenCV classical one with ``--classical``.
@@ -255,7 +263,7 @@ class PipelineOptions:
             ModelError: no models folder, or a model in it is missing or invalid.
         """
         refine = {} if self.pnp_refine is None else {"pnp_refine": self.pnp_refine}
-        for key in ("flow_refine", "depth_refine"):
+        for key in ("flow_refine", "depth_refine", "wide_depth"):
             if getattr(self, key) is not None:
                 refine[key] = getattr(self, key)
         if self.classical:
@@ -286,6 +294,7 @@ _PIPELINE_PARAMS = (
     ("pnp_refine", PnpRefineOpt, None),
     ("flow_refine", FlowRefineOpt, None),
     ("depth_refine", DepthRefineOpt, None),
+    ("wide_depth", WideDepthOpt, None),
     ("rfm_evidence", RfmEvidenceOpt, None),
     ("depth_size", DepthSizeOpt, "model"),
     ("flow_net", FlowNetOpt, None),
@@ -297,7 +306,7 @@ def pipeline_options(fn: F) -> F:
 
     The decorated command declares ``pipe: PipelineOptions``; its command line
     shows ``--models --threads --variant --classical --int8 --size --pnp-mask
-    --pnp-refine --flow-refine --depth-refine --rfm-evidence --depth-size --flow-net`` there instead, and the command receives them checked
+    --pnp-refine --flow-refine --depth-refine --wide-depth --rfm-evidence --depth-size --flow-net`` there instead, and the command receives them checked
     (:meth:`PipelineOptions.from_cli`) as ``pipe``. Put :func:`guarded` above it
     so that a bad value is a one-line error.
     """

@@ -94,7 +94,19 @@ def test_classical_without_models(pair, scene, tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert rep["backend"] == "opencv-classical" and rep["inputs"]["left_t"].endswith("left_t.png")
     assert rep["options"] == {"pnp_mask": "photometric", "pnp_refine": "none", "flow_refine": "none",
-                              "depth_refine": "none", "brightness_guard": False, "exposure_match": False}
+                              "depth_refine": "none", "brightness_guard": False, "exposure_match": False,
+                              "wide_depth": False}
+
+
+def test_no_wide_depth_is_recorded(pair, scene, models, tmp_path):
+    """``--no-wide-depth`` turns the wide-range depth pass off: the run succeeds and report.json says so."""
+    out = tmp_path / "out"
+    res = runner.invoke(app, _args(pair, out, "--calib", str(pair / "calib.txt"), "--models", str(models),
+                                   "--threads", "1", "--size", "64x208", "--no-wide-depth"))
+    assert res.exit_code == 0, res.output
+    _check_outputs(out, *scene.left_t.shape[:2])
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["options"]["wide_depth"] is False and rep["depth_wide_pass"] is False
 
 
 def test_a_darker_frame_t1_is_brought_back_and_reported(pair, scene, models, tmp_path):
@@ -148,7 +160,9 @@ def test_onnx_models_with_flag_calibration(pair, scene, models, tmp_path):
     assert rep["providers"] == ["CPUExecutionProvider"]
     # the networks' defaults, recorded with the outputs they shaped
     assert rep["options"] == {"pnp_mask": "photometric", "pnp_refine": "stereo", "flow_refine": "dis",
-                              "depth_refine": "select", "brightness_guard": True, "exposure_match": True}
+                              "depth_refine": "select", "brightness_guard": True, "exposure_match": True,
+                              "wide_depth": True}
+    assert rep["depth_wide_pass"] is False  # a street-like pair: not a close scene
     assert rep["models"]["flow"]["name"] == "tiny-flow" and rep["models"]["flow"]["version"] == "0.1.0"
     assert rep["working_size"][0] % 16 == 0 and rep["input_size"] == list(scene.left_t.shape[:2])
     np.testing.assert_allclose(rep["K"], K)

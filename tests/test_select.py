@@ -259,8 +259,8 @@ def test_the_wide_pass_runs_where_the_scene_is_close_and_reaches_the_near_layer(
 
     be = Reach(np.zeros((H, W, 2), np.float32), gt)
     pl = Pipeline(be, working_size=(H, W), depth_refine="none")
-    net, dense = pl._disparities(left, right)
-    assert calls == [(H, W), (H // 2, W // 2)] and net is dense
+    net, dense, wide = pl._disparities(left, right)
+    assert calls == [(H, W), (H // 2, W // 2)] and net is dense and wide
     box = np.zeros_like(occluded)
     box[BOX] = True
     inner = box & ~cv2.dilate((~box).astype(np.uint8), np.ones((9, 9))).astype(bool)
@@ -269,11 +269,22 @@ def test_the_wide_pass_runs_where_the_scene_is_close_and_reaches_the_near_layer(
     assert np.median(np.abs(dense[far] - D_FAR)) < 0.5  # the far plane kept
     assert needs_wide_pass(np.minimum(gt, 20)) and not needs_wide_pass(np.full((H, W), WIDE_MIN_DISP * W * 0.9))
     calls.clear()
+    net, _, wide = Pipeline(be, working_size=(H, W), depth_refine="none", wide_depth=False)._disparities(left, right)
+    assert calls == [(H, W)] and np.max(net) == 20.0 and not wide  # asked off
+    calls.clear()
     Reach.wide_disparity = False
-    net, _ = pl._disparities(left, right)
-    assert calls == [(H, W)] and np.max(net) == 20.0
+    net, _, wide = Pipeline(be, working_size=(H, W), depth_refine="none")._disparities(left, right)
+    assert calls == [(H, W)] and np.max(net) == 20.0 and not wide  # a backend that does not declare it
     calls.clear()
     Reach.wide_disparity = True
     near_small = np.where(gt > D_FAR, np.float32(4), gt)  # a far scene: one pass
-    Pipeline(Reach(np.zeros((H, W, 2), np.float32), near_small), working_size=(H, W))._disparities(left, right)
-    assert calls == [(H, W)]
+    _, _, wide = Pipeline(Reach(np.zeros((H, W, 2), np.float32), near_small), working_size=(H, W))._disparities(left, right)
+    assert calls == [(H, W)] and not wide
+    # the whole pipeline reports it, and the fingerprint of its outputs names it
+    from effiscene.runtime.runner import pipeline_fingerprint
+
+    K = np.array([[100.0, 0, 88], [0, 100.0, 40], [0, 0, 1]])
+    r = pl(left, left, right, K, 0.5)
+    assert r.depth_wide_pass and r.report()["depth_wide_pass"] is True and r.report()["options"]["wide_depth"] is True
+    assert pipeline_fingerprint(pl).get("wide_depth") is True
+    assert "wide_depth" not in pipeline_fingerprint(Pipeline(be, working_size=(H, W), wide_depth=False))

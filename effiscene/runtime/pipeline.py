@@ -266,6 +266,11 @@ class Pipeline:
             backend declares (``Backend.exposure_match``: on for the networks, off for the OpenCV
             peer, whose DIS is robust to it, and a given flow). The ratio applied is the result's
             ``exposure_gain`` (1.0 when none was).
+        wide_depth: in a close scene (:func:`effiscene.geometry.select.needs_wide_pass`), run the depth
+            backend again at half its size and fuse the two disparities by their matching cost
+            (:func:`~effiscene.geometry.select.fuse_disparities`); PnP and the depth read the fusion.
+            None (default): as the backend declares (``Backend.wide_disparity``: on for the
+            networks, off for SGBM and a given disparity).
         photo_thresh: mean absolute RGB difference accepted by the photometric mask.
         pnp_kwargs: extra keyword arguments of ``effiscene.geometry.pnp.pnp_from_flow``
             (``step``, ``reproj_px``, ``iterations``, ``min_inliers``, ``max_depth``, ``seed``).
@@ -294,6 +299,7 @@ class Pipeline:
         depth_refine: str | None = None,
         brightness_guard: bool | None = None,
         exposure_match: bool | None = None,
+        wide_depth: bool | None = None,
     ) -> None:
         if variant not in VARIANTS:
             raise ValueError(f"variant must be one of {VARIANTS}, got {variant!r}")
@@ -325,6 +331,7 @@ class Pipeline:
                                      else brightness_guard)
         self.exposure_match = bool(getattr(backend, "exposure_match", False) if exposure_match is None
                                    else exposure_match)
+        self.wide_depth = bool(getattr(backend, "wide_disparity", False) if wide_depth is None else wide_depth)
         self.photo_thresh = float(photo_thresh)
         self.pnp_kwargs = dict(pnp_kwargs or {})
         self.evidence = evidence
@@ -443,9 +450,9 @@ class Pipeline:
         return resize_disp(self._depth_stage(left, right, work_l, work_r, self.depth_size_for(H, W))[1], (H, W))
 
     def _depth_stage(self, left: np.ndarray, right: np.ndarray, work_l: np.ndarray, work_r: np.ndarray,
-                     depth_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, float, float]:
-        """``(PnP's disparity, the dense one, resize ms, depth ms)`` of the pair ``left, right`` (input
-        size) whose working-size copies are ``work_l, work_r``, DepthCNN run at ``depth_hw``; both
+                     depth_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, float, float, bool]:
+        """``(PnP's disparity, the dense one, resize ms, depth ms, whether the wide pass ran)`` of the
+        pair ``left, right`` (input size) whose working-size copies are ``work_l, work_r``, DepthCNN run at ``depth_hw``; both
         disparities at the working size. Where DepthCNN's size is smaller and ``depth_refine``
         selects, the selection runs again at the working size, its step scaled with the size
         (:func:`effiscene.geometry.select.select_disparity`: the blend the resize adds at each depth
@@ -454,11 +461,11 @@ class Pipeline:
         wh, ww = work_l.shape[:2]
         dh, dw = depth_hw
         if (dh, dw) == (wh, ww):
-            disp_net, disp_w = self._disparities(work_l, work_r)
-            return disp_net, disp_w, 0.0, (time.perf_counter() - t_a) * 1000.0
+            disp_net, disp_w, wide = self._disparities(work_l, work_r)
+            return disp_net, disp_w, 0.0, (time.perf_counter() - t_a) * 1000.0, wide
         ld, rd = (resize_image(img, (dh, dw)) for img in (left, right))
         t_b = time.perf_counter()
-        disp_net, disp_d = self._disparities(ld, rd)
+        disp_net, disp_d, wide = self._disparities(ld, rd)
         t_c = time.perf_counter()
         disp_w = resize_disp(disp_d, (wh, ww))
         disp_net = disp_w if disp_net is disp_d else resize_disp(disp_net, (wh, ww))
@@ -469,7 +476,7 @@ class Pipeline:
             disp_w = select_disparity(work_l, work_r, disp_w, step=max(1, round(SELECT_STEP * ww / dw)),
                                       passes=SELECT_WORKING_PASSES)
         depth_ms = (t_c - t_b + time.perf_counter() - t_d) * 1000.0
-        return disp_net, disp_w, ((t_b - t_a) + (t_d - t_c)) * 1000.0, depth_ms
+        return disp_net, disp_w, ((t_b - t_a) + (t_d - t_c)) * 1000.0, depth_ms, wide
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """The left view's disparity of a pair already at DepthCNN's working size: the backend's,
@@ -477,9 +484,10 @@ class Pipeline:
         the depth is computed, callable alone (the real stereo checks score it)."""
         return self._disparities(left, right)[1]
 
-    def _disparities(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(the backend's disparity, the dense one)``: the same array unless ``depth_refine`` is on.
-        Where the backend asks for it (``Backend.wide_disparity``) and the scene is close
+    def _disparities(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """``(the backend's disparity, the dense one, whether the wide-range pass ran)``: the first two
+        the same array unless ``depth_refine`` is on.
+        With ``wide_depth`` (by default as ``Backend.wide_disparity`` says) and a close scene
         (:func:`effiscene.geometry.select.needs_wide_pass`), the backend's disparity is first fused
         with its pass at half the size (:func:`~effiscene.geometry.select.fuse_disparities`): its
         nearest layers lie beyond what it reaches at full size (models/README.md, "A wide-range
@@ -487,10 +495,12 @@ class Pipeline:
         PnP reads the first (its own Lucas–Kanade pass refines it at its points; started from the
         refined one the pose was worse on the tuning splits, models/README.md), the rest the second."""
         d = np.asarray(self.backend.disparity(left, right), dtype=np.float32)
-        if getattr(self.backend, "wide_disparity", False):
+        wide = False
+        if self.wide_depth:
             from effiscene.geometry.select import fuse_disparities, needs_wide_pass
 
-            if needs_wide_pass(d):  # a close scene: DepthCNN at half the size reaches its nearest layers
+            wide = needs_wide_pass(d)
+            if wide:  # a close scene: DepthCNN at half the size reaches its nearest layers
                 h, w = d.shape
                 half = (max(1, h // 2), max(1, w // 2))
                 far = self.backend.disparity(resize_image(left, half), resize_image(right, half))
@@ -505,7 +515,7 @@ class Pipeline:
             from effiscene.geometry.variational import refine_disp_variational
 
             out = refine_disp_variational(left, right, out)
-        return d, out
+        return d, out, wide
 
     def _guard_brightness(self, img_t: np.ndarray, img_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The pair the flow network sees: shifted by one offset so that its joint mean lies in
@@ -634,7 +644,7 @@ class Pipeline:
         # (the OpenCV refinements of F^o leave a core free that DepthCNN uses; models/README.md)
         dh, dw = self.depth_size_for(H, W)
 
-        def depth_stage() -> tuple[np.ndarray, np.ndarray, float, float]:
+        def depth_stage() -> tuple[np.ndarray, np.ndarray, float, float, bool]:
             return self._depth_stage(imgs["left_t"], imgs["right_t"], I_t, I_r, (dh, dw))
 
         beside = _depth_worker(getattr(self.backend, "threads", 0)) if getattr(self.backend, "depth_beside_flow", False) else None
@@ -662,10 +672,10 @@ class Pipeline:
         t0 = lap("flow", t0)
 
         if depth_future is None:
-            disp_net, disp_w, rs_ms, depth_ms = depth_stage()
+            disp_net, disp_w, rs_ms, depth_ms, wide = depth_stage()
         else:
             t_wait = time.perf_counter()
-            disp_net, disp_w, rs_ms, depth_ms = depth_future.result()
+            disp_net, disp_w, rs_ms, depth_ms, wide = depth_future.result()
             # what the depth stage ran beside the flow stage: its own time less the wait for it
             tm["overlap"] = max(0.0, rs_ms + depth_ms - (time.perf_counter() - t_wait) * 1000.0)
         tm["resize"] += rs_ms
@@ -776,7 +786,8 @@ class Pipeline:
             backend=b.name,
             options={"pnp_mask": self.pnp_mask, "pnp_refine": self.pnp_refine, "flow_refine": self.flow_refine,
                      "depth_refine": self.depth_refine, "brightness_guard": self.brightness_guard,
-                     "exposure_match": self.exposure_match},
+                     "exposure_match": self.exposure_match, "wide_depth": self.wide_depth},
+            depth_wide_pass=bool(wide),
             exposure_gain=float(exposure),
             threads=int(getattr(b, "threads", 0) or 0),
         )

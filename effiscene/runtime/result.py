@@ -42,6 +42,8 @@ class SceneResult:
         providers: onnxruntime execution providers actually used (empty for non-ONNX backends).
         exposure_gain: frame t+1's exposure over frame t's that the pipeline undid before the
             flow's second run (``Pipeline(exposure_match=...)``), 1.0 when it undid none.
+        depth_wide_pass: whether the depth stage ran its wide-range pass on this pair (a close
+            scene, ``Pipeline(wide_depth=...)``).
         models: per model kind, its metadata (name, version, …) for the report.
         input_size: ``(H, W)`` of the input images.
         working_size: ``(H, W)`` the networks ran at; depth_working_size: DepthCNN's, where it differs
@@ -82,6 +84,7 @@ class SceneResult:
     threads: int = 0
     options: dict[str, Any] = field(default_factory=dict)
     exposure_gain: float = 1.0
+    depth_wide_pass: bool = False
 
     @property
     def moving(self) -> np.ndarray:
@@ -111,6 +114,7 @@ class SceneResult:
             "threads": int(self.threads),
             "options": dict(self.options),
             "exposure_gain": round(float(self.exposure_gain), 4),
+            "depth_wide_pass": bool(self.depth_wide_pass),
             "input_size": [int(v) for v in self.input_size],
             "working_size": [int(v) for v in self.working_size],
             "depth_working_size": [int(v) for v in (self.depth_working_size if any(self.depth_working_size) else self.working_size)],

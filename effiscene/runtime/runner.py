@@ -176,6 +176,8 @@ def pipeline_fingerprint(pipeline: Any) -> dict[str, Any]:
         fp["brightness_guard"] = True
     if getattr(pipeline, "exposure_match", False):
         fp["exposure_match"] = True
+    if getattr(pipeline, "wide_depth", False):
+        fp["wide_depth"] = True
     if not files and hasattr(b, "dis_preset"):
         fp["dis_preset"] = b.dis_preset
     return _jsonable(fp)
