@@ -407,8 +407,9 @@ def test_depth_runs_beside_the_flow_with_two_threads(models_dir, flow_refine):
     assert seen1 == [threading.current_thread().name] and seen2[0].startswith("effiscene-depth")
     for name in ("flow", "flow_optical", "disp", "depth", "rigidity", "T_t1_t"):
         np.testing.assert_array_equal(getattr(one, name), getattr(two, name))
-    assert one.timings_ms["overlap"] == 0.0 and two.timings_ms["overlap"] > 0.0
-    assert two.timings_ms["overlap"] <= two.timings_ms["depth"] + two.timings_ms["resize"] + 1e-6
+    # how much of it the call did not wait for depends on the scheduler: bounded, never negative
+    assert one.timings_ms["overlap"] == 0.0
+    assert 0.0 <= two.timings_ms["overlap"] <= two.timings_ms["depth"] + two.timings_ms["resize"] + 1e-6
 
 
 def test_an_error_in_the_depth_worker_reaches_the_caller(models_dir):

@@ -27,8 +27,9 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_PASSES", "SELECT_WORKING_PASSES", "SELECT_NORM_WINDOW", "SELECT_NORM_EPS",
-           "WIDE_MIN_DISP", "WIDE_MIN_SHARE", "select_disparity", "fuse_disparities", "needs_wide_pass"]
+__all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_PASSES", "SELECT_WORKING_PASSES", "SELECT_NORM_WINDOW",
+           "SELECT_NORM_EPS", "WIDE_MIN_DISP", "WIDE_MIN_SHARE", "select_disparity", "fuse_disparities",
+           "needs_wide_pass"]
 
 #: How far the candidates lie, in pixels of the disparity's own size: one cell of DepthCNN's
 #: 1/4 output, where the bilinear blend of an edge ends.
@@ -173,7 +174,7 @@ def fuse_disparities(img_l: np.ndarray, img_r: np.ndarray, candidates, *, window
     Raises:
         ValueError: no candidate, shapes that do not agree, or a window that is not odd and ≥ 1.
     """
-    maps = [np.where(np.isfinite(c), c, 0).astype(np.float32) for c in (np.asarray(c, dtype=np.float32) for c in candidates)]
+    maps = [np.nan_to_num(np.asarray(c, dtype=np.float32), nan=0.0, posinf=0.0, neginf=0.0) for c in candidates]
     if not maps or any(m.ndim != 2 or m.shape != maps[0].shape for m in maps):
         raise ValueError(f"candidates must be (H, W) maps of one shape, got {[m.shape for m in maps]}")
     if int(window) < 1 or int(window) % 2 == 0:

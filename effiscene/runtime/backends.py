@@ -391,8 +391,8 @@ class OnnxBackend(Backend):
 
         threads = resolve_threads(threads)
         # DepthCNN runs beside the flow stage (Backend.depth_beside_flow), whose OpenCV refinements
-        # take the other threads: on all of them the two stages oversubscribe the cores, and the
-        # pipeline measured slower than with no overlap at all (models/README.md, "Depth beside flow")
+        # take the other threads: on all of them the two oversubscribe the cores (the stages alone
+        # measured no faster beside than in turn; models/README.md, "Depth beside flow")
         depth_threads = threads - 1 if threads >= 2 else threads
         loaded = {k: _load(k) for k in REQUIRED_KINDS}
         pose = _load("pose") if need_pose else None

@@ -186,38 +186,31 @@ def _photometric_mask(
 #: Thread pools of the resize stage, by (process, size): cv2.resize releases the GIL and
 #: runs one image on one core at these sizes, so the stage's independent resizes are
 #: spread over the threads the pipeline was given (byte-identical to running them in turn).
-_RESIZE_POOLS: dict[tuple[int, int], Any] = {}
+_EXECUTORS: dict[tuple[int, str, int], Any] = {}
 
 
-_DEPTH_WORKERS: dict[int, Any] = {}
+def _executor(name: str, workers: int):
+    """The process's thread pool ``effiscene-NAME`` of ``workers`` threads (made on first use)."""
+    key = (os.getpid(), name, int(workers))
+    pool = _EXECUTORS.get(key)
+    if pool is None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        pool = _EXECUTORS[key] = ThreadPoolExecutor(max_workers=int(workers), thread_name_prefix=f"effiscene-{name}")
+    return pool
 
 
 def _depth_worker(threads: int):
-    """The one-thread executor the depth stage runs in beside the flow stage (per process), or None
-    with fewer than two threads: one thread means one core, and the stages run in turn."""
-    if int(threads or 0) < 2:
-        return None
-    pool = _DEPTH_WORKERS.get(os.getpid())
-    if pool is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        pool = _DEPTH_WORKERS[os.getpid()] = ThreadPoolExecutor(max_workers=1, thread_name_prefix="effiscene-depth")
-    return pool
+    """The one-thread executor the depth stage runs in beside the flow stage, or None with fewer
+    than two threads: one thread means one core, and the stages run in turn."""
+    return _executor("depth", 1) if int(threads or 0) >= 2 else None
 
 
 def _thread_pool(threads: int):
-    """The process's executor of ``threads`` threads for the pipeline's side work (resizes, a
-    refinement beside another), or None for ``threads`` ≤ 1."""
+    """The executor of ``threads`` threads for the pipeline's side work (resizes, a refinement
+    beside another), or None for ``threads`` ≤ 1."""
     n = max(1, int(threads or 0))
-    if n == 1:
-        return None
-    key = (os.getpid(), n)
-    pool = _RESIZE_POOLS.get(key)
-    if pool is None:
-        from concurrent.futures import ThreadPoolExecutor
-
-        pool = _RESIZE_POOLS[key] = ThreadPoolExecutor(max_workers=n, thread_name_prefix="effiscene-resize")
-    return pool
+    return None if n == 1 else _executor("resize", n)
 
 
 def _resize_runner(threads: int):
@@ -452,8 +445,8 @@ class Pipeline:
     def _depth_stage(self, left: np.ndarray, right: np.ndarray, work_l: np.ndarray, work_r: np.ndarray,
                      depth_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, float, float, bool]:
         """``(PnP's disparity, the dense one, resize ms, depth ms, whether the wide pass ran)`` of the
-        pair ``left, right`` (input size) whose working-size copies are ``work_l, work_r``, DepthCNN run at ``depth_hw``; both
-        disparities at the working size. Where DepthCNN's size is smaller and ``depth_refine``
+        pair ``left, right`` (input size) whose working-size copies are ``work_l, work_r``, DepthCNN
+        run at ``depth_hw``; both disparities at the working size. Where DepthCNN's size is smaller and ``depth_refine``
         selects, the selection runs again at the working size, its step scaled with the size
         (:func:`effiscene.geometry.select.select_disparity`: the blend the resize adds at each depth
         edge is that much wider; models/README.md, "Selection at the working size")."""
@@ -479,9 +472,9 @@ class Pipeline:
         return disp_net, disp_w, ((t_b - t_a) + (t_d - t_c)) * 1000.0, depth_ms, wide
 
     def disparity(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """The left view's disparity of a pair already at DepthCNN's working size: the backend's,
-        refined as ``depth_refine`` says; ``(H, W)`` float32. The pipeline's depth stage before
-        the depth is computed, callable alone (the real stereo checks score it)."""
+        """The left view's disparity of a pair already at DepthCNN's working size: the backend's
+        (with the wide-range pass where it applies), refined as ``depth_refine`` says; ``(H, W)``
+        float32. The depth stage up to DepthCNN's size; :meth:`stereo_disparity` is the whole of it."""
         return self._disparities(left, right)[1]
 
     def _disparities(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
@@ -504,7 +497,7 @@ class Pipeline:
                 h, w = d.shape
                 half = (max(1, h // 2), max(1, w // 2))
                 far = self.backend.disparity(resize_image(left, half), resize_image(right, half))
-                d = fuse_disparities(left, right, [d, resize_disp(np.asarray(far, dtype=np.float32), (h, w))])
+                d = fuse_disparities(left, right, [d, resize_disp(far, (h, w))])
         out = d
         steps = self.depth_refine.split("+")
         if "select" in steps:
@@ -647,8 +640,9 @@ class Pipeline:
         def depth_stage() -> tuple[np.ndarray, np.ndarray, float, float, bool]:
             return self._depth_stage(imgs["left_t"], imgs["right_t"], I_t, I_r, (dh, dw))
 
-        beside = _depth_worker(getattr(self.backend, "threads", 0)) if getattr(self.backend, "depth_beside_flow", False) else None
-        depth_future = None if beside is None else beside.submit(depth_stage)
+        beside = getattr(self.backend, "depth_beside_flow", False)
+        worker = _depth_worker(getattr(self.backend, "threads", 0)) if beside else None
+        depth_future = None if worker is None else worker.submit(depth_stage)
 
         # 3. flow (again on frame t+1 brought to frame t's exposure where it changed)
         def flows(img_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
