@@ -131,11 +131,11 @@ def test_a_darker_frame_t1_is_brought_back_and_reported(pair, scene, models, tmp
 
 
 def test_flow_refine_dis_is_recorded_and_changes_f_o(pair, scene, models, tmp_path):
-    """``--flow-refine dis`` (the default) and ``variational``: each run succeeds, report.json names
-    it, and F^o differs between them on the same pair while the pose, which reads the variational
-    flow in both, is the same."""
+    """``--flow-refine dis`` (the default), ``dis-fine`` and ``variational``: each run succeeds,
+    report.json names it, and F^o differs between them on the same pair while the pose, which
+    reads the variational flow in all three, is the same."""
     runs = {}
-    for mode in ("variational", "dis"):
+    for mode in ("variational", "dis", "dis-fine"):
         out = tmp_path / mode
         res = runner.invoke(app, _args(pair, out, "--calib", str(pair / "calib.txt"), "--models", str(models),
                                        "--threads", "1", "--size", "64x208", "--flow-refine", mode))
@@ -144,7 +144,9 @@ def test_flow_refine_dis_is_recorded_and_changes_f_o(pair, scene, models, tmp_pa
         assert json.loads((out / "report.json").read_text())["options"]["flow_refine"] == mode
         runs[mode] = (read_flow_png(out / "flow_optical.png")[0], read_pose_3x4(out / "pose.txt"))
     assert np.abs(runs["dis"][0] - runs["variational"][0]).max() > 0.1
+    assert np.abs(runs["dis-fine"][0] - runs["dis"][0]).max() > 0.1
     np.testing.assert_allclose(runs["dis"][1], runs["variational"][1], atol=1e-6)
+    np.testing.assert_allclose(runs["dis-fine"][1], runs["variational"][1], atol=1e-6)
 
 
 def test_onnx_models_with_flag_calibration(pair, scene, models, tmp_path):

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from effiscene.geometry.inverse_search import (
+    DIS_SEARCHES,
     DIS_TEXTURE_MIN,
     DIS_TEXTURE_REACH,
     DIS_TEXTURE_WINDOW,
@@ -105,6 +106,41 @@ def test_bad_shapes_are_refused_and_non_finite_starts_become_zero():
     assert np.isfinite(refine_flow_dis(a, a.copy(), start)).all()
 
 
+def photo_warp(h: int = 192, w: int = 624) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A real photograph (scikit-image's coffee) at ``h × w`` and its image under a sub-pixel-rich
+    homography (zoom, rotation, perspective), with the exact flow: ``(img_t, img_t1, flow)``."""
+    from skimage import data
+
+    img = cv2.resize(data.coffee(), (w, h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
+    Hm = np.array([[1.021, 0.013, -3.7], [-0.009, 1.017, 2.3], [2.0e-5, -1.5e-5, 1.0]])
+    out = cv2.warpPerspective(img, Hm, (w, h), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT)
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
+    p = np.stack([xs, ys, np.ones_like(xs)], -1) @ Hm.T
+    flow = (p[..., :2] / p[..., 2:] - np.stack([xs, ys], -1)).astype(np.float32)
+    return img, np.clip(out, 0, 1).astype(np.float32), flow
+
+
+def test_the_fine_search_is_more_precise_on_a_photograph_and_the_default_is_the_medium_preset():
+    """``search="dis-fine"`` goes down to the working size: on a photograph under a homography,
+    started a pixel off, its interior error is well below the default search's. ``"dis"`` is
+    OpenCV's medium preset from 1/2 (the default F^o's bytes before the searches were named)."""
+    a, b, flow = photo_warp()
+    h, w = flow.shape[:2]
+    start = flow + 1.2 * blurred_noise((h, w, 2), 6.0, 2)
+    inner = np.s_[24:-24, 40:-40]
+    err = lambda f: float(np.mean(np.linalg.norm(f[inner] - flow[inner], axis=-1)))  # noqa: E731
+    coarse, fine = (refine_flow_dis(a, b, start, search=s) for s in ("dis", "dis-fine"))
+    assert err(start) > 1.0
+    assert err(fine) < 0.75 * err(coarse), (err(fine), err(coarse))
+    preset = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
+    d = DIS_SEARCHES["dis"]
+    assert (d.patch_stride, d.descent_iterations, d.variational_iterations) == (
+        preset.getPatchStride(), preset.getGradientDescentIterations(), preset.getVariationalRefinementIterations())
+    assert d.scales == (1, 2) and DIS_SEARCHES["dis-fine"].scales[0] == 0
+    with pytest.raises(ValueError, match="search must be one of"):
+        refine_flow_dis(a, b, start, search="fine")
+
+
 def test_pipeline_flow_refine_dis_is_its_f_o(scene):
     """``Pipeline(flow_refine="dis")``: F^o is the backend's flow refined by :func:`refine_flow_dis`
     at the working size, and the run fingerprint names it."""
@@ -124,6 +160,12 @@ def test_pipeline_flow_refine_dis_is_its_f_o(scene):
     err = lambda f: float(np.median(np.linalg.norm(f - p.flow, axis=-1)))  # noqa: E731
     assert err(r1.flow_optical) < err(r0.flow_optical)
     assert pipeline_fingerprint(ref)["flow_refine"] == "dis"
+    fine = Pipeline(GroundTruthBackend(biased, p.disp), working_size=(h, w), flow_refine="dis-fine")
+    r2 = fine(p.left_t, p.left_t1, p.right_t, p.K, p.baseline)
+    np.testing.assert_array_equal(r2.flow_optical, refine_flow_dis(p.left_t, p.left_t1, biased, search="dis-fine"))
+    assert not np.array_equal(r2.flow_optical, r1.flow_optical)
+    np.testing.assert_array_equal(r2.T_t1_t, r1.T_t1_t)  # PnP reads the variational flow in both
+    assert pipeline_fingerprint(fine)["flow_refine"] == "dis-fine"
 
 
 def test_smooth_may_be_given_as_a_function_called_after_the_search():

@@ -5,39 +5,64 @@ prior where it cannot match; DIS (dense inverse search) is right to a fraction o
 where there is texture, but it starts from zero at a coarse level, so large motions and
 textureless regions defeat it, and on a pair of flat noisy frames it matches the noise
 (models/README.md: up to 31.5 px of invented motion). Started from the network's flow
-(``calc`` with an initial flow) at 1/4 and 1/2 of the working size (:data:`DIS_SCALES`), it
-keeps the network's reach and gains its precision; its spatial propagation carries good
-vectors a few patches into the weakly textured regions around them.
+(``calc`` with an initial flow) at 1/4 and 1/2 of the working size, it keeps the network's
+reach and gains its precision; its spatial propagation carries good vectors a few patches
+into the weakly textured regions around them. :data:`DIS_SEARCHES` names the two searches on
+offer: ``"dis"`` stops at 1/2 of the working size; ``"dis-fine"`` goes down to the working size
+itself. That is more precise on real photographs and costs more CPU per frame.
 
 Where the frame has no texture within reach (:func:`texture_weight`: no pixel within
 :data:`DIS_TEXTURE_REACH` px whose local gradient energy exceeds :data:`DIS_TEXTURE_MIN`), the
 search has nothing to match but noise: there F^o is the network's flow refined by the
 variational energy alone (:func:`effiscene.geometry.variational.refine_flow_variational`, the
 previous default), blended linearly over one more reach. A frame textured everywhere skips that
-second refinement. ``Pipeline(flow_refine="dis")`` (``--flow-refine dis``) applies it at the
-working size. The scales, the gate and the iteration counts were picked on the tuning split
+second refinement. ``Pipeline(flow_refine="dis")`` (``--flow-refine dis``, the networks'
+default) or ``"dis-fine"`` applies it at the working size. The scales, the gate and the iteration counts were picked on the tuning split
 (models/README.md, "F^o refined by a patch inverse search").
 """
 
 from __future__ import annotations
 
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 
 from .lk import gray_pair
 
 __all__ = [
-    "DIS_SCALES", "DIS_TEXTURE_WINDOW", "DIS_TEXTURE_MIN", "DIS_TEXTURE_REACH",
+    "DisSearch", "DIS_SEARCHES", "DIS_TEXTURE_WINDOW", "DIS_TEXTURE_MIN", "DIS_TEXTURE_REACH",
     "DIS_NOISE_FACTOR", "DIS_INSIDE_MARGIN",
     "texture_energy", "noise_energy", "texture_weight", "inside_weight", "refine_flow_dis",
 ]
 
-#: DIS's finest and coarsest pyramid levels (0 = the working size itself): 1/2 and 1/4, the
-#: variational refinement's levels, with the medium preset's patches and iterations. Down to the
-#: full size it measured better on the real tuning pairs, but the flow stage cost 61 ms more than
-#: the default's instead of 16 (`benchmarks/bench_options.py`, models/README.md).
-DIS_SCALES = (1, 2)
+class DisSearch(NamedTuple):
+    """One configuration of DIS's search: its finest and coarsest pyramid levels (0 = the working
+    size itself, 1 = half of it, ...), its patch stride (px; the patches are the medium preset's
+    8 px), its gradient-descent iterations per patch, and its own variational-refinement
+    iterations per level."""
+
+    scales: tuple[int, int]
+    patch_stride: int
+    descent_iterations: int
+    variational_iterations: int
+
+
+#: The searches :func:`refine_flow_dis` offers, by the ``flow_refine`` name that selects them.
+#:
+#: - ``"dis"``: the medium preset at 1/2 and 1/4. Down to the full size, the medium preset
+#:   measured better on the real tuning pairs, but its flow stage cost 61 ms more than the
+#:   default's instead of 16 (`benchmarks/bench_options.py`).
+#: - ``"dis-fine"``: down to the working size, from 1/2. The network's flow is right to about a
+#:   pixel, within a patch's reach, so no coarser level is needed. The medium preset at these
+#:   levels took 41 ms a search on two threads, against the default's 11.5; these settings take
+#:   17–20 ms. They were picked on the real tuning pairs: homography 0.229 → 0.143 px, layered
+#:   0.799 → 0.549. In the pipeline they cost about 20 ms a frame on two cores. The grid and the
+#:   figures are in models/README.md, "The search down to the working size".
+DIS_SEARCHES = {
+    "dis": DisSearch((1, 2), 3, 25, 5),
+    "dis-fine": DisSearch((0, 1), 5, 12, 2),
+}
+
 #: The texture gate: the mean over a ``DIS_TEXTURE_WINDOW`` square of the squared central-
 #: difference gradient ``((I(x+1) − I(x−1)) / 2)² + (…y…)²`` of the 8-bit grey frame t. The real
 #: checks' flat frames with 2/255 noise (made at 375×1242, then resized) measure at most 0.53
@@ -116,20 +141,24 @@ def inside_weight(flow: np.ndarray, margin: float = DIS_INSIDE_MARGIN) -> np.nda
     return np.clip(depth, 0.0, 1.0, out=depth)
 
 
-def _search(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray) -> np.ndarray:
+def _search(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray, search: DisSearch) -> np.ndarray:
     import cv2
 
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    finest, coarsest = DIS_SCALES
+    finest, coarsest = search.scales
     dis.setFinestScale(int(finest))
     if hasattr(dis, "setCoarsestScale"):  # OpenCV >= 4.13; older ones pick the coarsest level by size
         dis.setCoarsestScale(int(coarsest))
+    dis.setPatchStride(int(search.patch_stride))
+    dis.setGradientDescentIterations(int(search.descent_iterations))
+    dis.setVariationalRefinementIterations(int(search.variational_iterations))
     # calc starts from the flow it is given (of the frames' size, float32) and writes into it
     return dis.calc(g0, g1, np.array(flow, dtype=np.float32, order="C", copy=True))
 
 
 def refine_flow_dis(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, *,
-                    smooth: np.ndarray | Callable[[], np.ndarray] | None = None) -> np.ndarray:
+                    smooth: np.ndarray | Callable[[], np.ndarray] | None = None,
+                    search: str = "dis") -> np.ndarray:
     """Refine ``flow`` (t → t+1) by DIS's patch inverse search started from it, where frame t has texture.
 
     Args:
@@ -139,6 +168,7 @@ def refine_flow_dis(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, *,
             already has it (the pipeline does: PnP reads it), or a function that returns it,
             called after the search (the pipeline's runs the refinement in another thread
             meanwhile); computed here when needed and absent.
+        search: a name in :data:`DIS_SEARCHES`.
 
     Returns:
         the refined ``(H, W, 2)`` float32 flow (a new array): the search's where the product of
@@ -146,10 +176,13 @@ def refine_flow_dis(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, *,
         it is 0, blended between.
 
     Raises:
-        ValueError: shapes that do not agree.
+        ValueError: shapes that do not agree, or an unknown ``search``.
     """
     from .variational import refine_flow_variational
 
+    if search not in DIS_SEARCHES:
+        raise ValueError(f"search must be one of {tuple(DIS_SEARCHES)}, got {search!r}")
+    config = DIS_SEARCHES[search]
     f = np.array(flow, dtype=np.float32, copy=True)
     if f.ndim != 3 or f.shape[2] != 2:
         raise ValueError(f"flow must have shape (H, W, 2), got {f.shape}")
@@ -157,8 +190,8 @@ def refine_flow_dis(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, *,
     f[~np.isfinite(f)] = 0.0
     w = texture_weight(g0) * inside_weight(f)
     if w.min() >= 1.0:
-        return _search(g0, g1, f)
-    out = _search(g0, g1, f) if w.max() > 0.0 else None
+        return _search(g0, g1, f, config)
+    out = _search(g0, g1, f, config) if w.max() > 0.0 else None
     if smooth is None:
         smooth = refine_flow_variational(g0, g1, f)
     elif callable(smooth):

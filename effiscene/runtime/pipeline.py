@@ -104,8 +104,10 @@ PNP_MASKS = ("photometric", "fb", "none")
 PNP_REFINES = _LK_PNP_REFINES
 #: What is done to the FlowCNN's output before it is F^o: nothing, the dense variational
 #: refinement of :mod:`effiscene.geometry.variational`, or DIS's patch inverse search started
-#: from it where the frame has texture (:mod:`effiscene.geometry.inverse_search`).
-FLOW_REFINES = ("none", "variational", "dis")
+#: from it where the frame has texture (:mod:`effiscene.geometry.inverse_search`), down to half
+#: the working size (``"dis"``) or to the working size itself (``"dis-fine"``: more precise, and
+#: about 20 ms more a frame on two cores; ``DIS_SEARCHES`` there).
+FLOW_REFINES = ("none", "variational", "dis", "dis-fine")
 #: The joint mean brightness (RGB in [0, 1]) a pair is brought into, by one offset added to both
 #: frames, before a learned FlowCNN sees it (``Backend.brightness_guard``); pairs already inside are
 #: untouched. On identical uniform frames the FastFlowCNN invents under 1 px from 0.25 to 0.75 grey
@@ -238,7 +240,8 @@ class Pipeline:
             points), ``"lk"`` (of F^o alone) or ``"none"``.
         flow_refine: one of :data:`FLOW_REFINES`: the FlowCNN's flow refined densely by
             :func:`effiscene.geometry.variational.refine_flow_variational` (``"variational"``)
-            or :func:`effiscene.geometry.inverse_search.refine_flow_dis` (``"dis"``) before it is F^o
+            or :func:`effiscene.geometry.inverse_search.refine_flow_dis` (``"dis"``, or ``"dis-fine"``
+            for its search down to the working size) before it is F^o
             (and the backward flow of ``pnp_mask="fb"`` likewise); None (default): as the
             backend declares (``Backend.flow_refine``: ``"dis"`` for the networks,
             ``"none"`` for the OpenCV peer and a given flow).
@@ -422,10 +425,10 @@ class Pipeline:
 
     def _flows(self, img_t: np.ndarray, img_t1: np.ndarray, backward: bool = False) -> tuple:
         """``(F^o, PnP's flow)`` of two working-size frames, and with ``backward`` the same two of
-        the backward flow after them. PnP's flow is F^o except with ``flow_refine="dis"``: there it
-        is the variational refinement the search is blended with (PnP, its mask and the exposure
-        match read it; started from the search's flow the pose was worse on both tuning splits,
-        models/README.md)."""
+        the backward flow after them. PnP's flow is F^o except with ``flow_refine="dis"`` or
+        ``"dis-fine"``: there it is the variational refinement the search is blended with (PnP, its
+        mask and the exposure match read it; started from the search's flow the pose was worse on
+        both tuning splits, models/README.md)."""
         a, b = self._guard_brightness(img_t, img_t1)
         if backward:
             fw, bw = self.backend.flow_fb(a, b)
@@ -540,10 +543,10 @@ class Pipeline:
         pool = _thread_pool(getattr(self.backend, "threads", 0))
         if pool is None:
             smooth = refine_flow_variational(g0, g1, flow)
-            return refine_flow_dis(g0, g1, flow, smooth=smooth), smooth
+            return refine_flow_dis(g0, g1, flow, smooth=smooth, search=self.flow_refine), smooth
         # the variational refinement (PnP's flow) runs in another thread while the search runs
         pending = pool.submit(refine_flow_variational, g0, g1, flow)
-        return refine_flow_dis(g0, g1, flow, smooth=pending.result), pending.result()
+        return refine_flow_dis(g0, g1, flow, smooth=pending.result, search=self.flow_refine), pending.result()
 
     def working_size_for(self, h: int, w: int) -> tuple[int, int]:
         """Working size for an ``h × w`` input: aspect kept, sides multiples of the backend's divisor."""
