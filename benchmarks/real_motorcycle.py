@@ -14,6 +14,8 @@ aspect ratio kept (``effiscene.data.transforms.fit_size`` to about the area
 its model declares: ``working_size``, else ``train_size``, else 256×832;
 sides a multiple of the models' divisor), and its output is resized back to
 the full 500×741 before scoring, exactly as the runtime does. Scores: EPE (px) over valid GT pixels
+(for a disparity, those the method gives one: SGBM leaves holes, so the networks' disparity is
+also scored on the pixels SGBM covers)
 and the bad-3 rate (EPE > 3 px and > 5 % of |GT|, the KITTI D1/Fl rule), in
 percent.
 
@@ -81,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # noqa: BLE001 - report and go on with the peer
         print(f"note: no learned models ({exc}); only the OpenCV row", file=sys.stderr)
 
-    rows = {}
+    rows, disps = {}, {}
     def size_of(be, attr: str) -> tuple[int, int]:
         """The runtime's default working size of one network of ``be`` (``Pipeline.from_dir``'s rule)."""
         info = getattr(getattr(be, attr, None), "info", None)
@@ -94,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
                 if v is not None and name == "effiscene"}
         pl = Pipeline(be, working_size=hw, depth_working_size=dhw, **opts)
         assert pl.working_size_for(H, W) == tuple(hw) and pl.depth_size_for(H, W) == tuple(dhw)
-        disp = pl.stereo_disparity(left, right)
+        disp = disps[name] = pl.stereo_disparity(left, right)
         l_w, r_w = resize_image(left, hw), resize_image(right, hw)
         flow = resize_flow(pl.optical_flow(l_w, r_w), (H, W))
         rows[name] = {
@@ -104,6 +106,11 @@ def main(argv: list[str] | None = None) -> int:
             "flow_left_to_right": _score(flow, flow_gt, valid),
         }
 
+    # SGBM leaves holes where it finds no match, and its EPE is over the pixels it covers, the
+    # easier ones; the networks' disparity is scored there too, on the same pixels
+    if "effiscene" in rows:
+        rows["effiscene"]["disparity_on_opencv_pixels"] = _score(disps["effiscene"], disp_gt,
+                                                                 valid & (disps["opencv"] > 0) & (disps["effiscene"] > 0))
     print(f"Middlebury motorcycle (skimage), {H}x{W}, GT valid {valid.mean():.1%}")
     print(f"{'method':<10} {'flow at':>9} {'disp EPE':>9} {'disp bad3%':>10} {'cover%':>7} {'flow EPE':>9} {'flow bad3%':>10}")
     for name, r in rows.items():
@@ -112,6 +119,9 @@ def main(argv: list[str] | None = None) -> int:
             f"{name:<10} {r['working_size'][0]:>4}x{r['working_size'][1]:<4} {d['epe']:>9.2f} {d['bad3_pct']:>10.1f} "
             f"{d['coverage_pct']:>7.1f} {f['epe']:>9.2f} {f['bad3_pct']:>10.1f}"
         )
+    if "effiscene" in rows:
+        d = rows["effiscene"]["disparity_on_opencv_pixels"]
+        print(f"effiscene disparity on the pixels SGBM covers: EPE {d['epe']:.2f}, bad-3 {d['bad3_pct']:.1f} %")
     if args.json:
         args.json.write_text(json.dumps(rows, indent=2) + "\n")
     return 0

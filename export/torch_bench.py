@@ -52,7 +52,7 @@ class TorchBackend(Backend):
     name = "torch"
     #: the same pipeline as the ONNX backend's: a learned flow is refined (effiscene.geometry.inverse_search),
     #: a learned disparity sharpened (effiscene.geometry.select)
-    flow_refine = "dis"
+    flow_refine = "dis-fine"
     depth_refine = "select"
     wide_disparity = True
     brightness_guard = True

@@ -131,7 +131,7 @@ def test_a_darker_frame_t1_is_brought_back_and_reported(pair, scene, models, tmp
 
 
 def test_flow_refine_dis_is_recorded_and_changes_f_o(pair, scene, models, tmp_path):
-    """``--flow-refine dis`` (the default), ``dis-fine`` and ``variational``: each run succeeds,
+    """``--flow-refine dis``, ``dis-fine`` (the default) and ``variational``: each run succeeds,
     report.json names it, and F^o differs between them on the same pair while the pose, which
     reads the variational flow in all three, is the same."""
     runs = {}
@@ -161,7 +161,7 @@ def test_onnx_models_with_flag_calibration(pair, scene, models, tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert rep["providers"] == ["CPUExecutionProvider"]
     # the networks' defaults, recorded with the outputs they shaped
-    assert rep["options"] == {"pnp_mask": "photometric", "pnp_refine": "stereo", "flow_refine": "dis",
+    assert rep["options"] == {"pnp_mask": "photometric", "pnp_refine": "stereo", "flow_refine": "dis-fine",
                               "depth_refine": "select", "brightness_guard": True, "exposure_match": True,
                               "wide_depth": True}
     assert rep["depth_wide_pass"] is False  # a street-like pair: not a close scene

@@ -373,7 +373,7 @@ def test_depthcnn_runs_at_its_own_working_size(models_dir):
         Pipeline.from_dir(models_dir, threads=1, depth_working_size="largest")
 
 
-@pytest.mark.parametrize("flow_refine", ["variational", "dis"])
+@pytest.mark.parametrize("flow_refine", ["variational", "dis", "dis-fine"])
 def test_depth_runs_beside_the_flow_with_two_threads(models_dir, flow_refine):
     """With two threads the depth stage runs in the depth worker while the flow stage runs, its
     session on one thread fewer (and with ``dis`` the variational refinement beside the search);

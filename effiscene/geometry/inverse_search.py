@@ -5,28 +5,30 @@ prior where it cannot match; DIS (dense inverse search) is right to a fraction o
 where there is texture, but it starts from zero at a coarse level, so large motions and
 textureless regions defeat it, and on a pair of flat noisy frames it matches the noise
 (models/README.md: up to 31.5 px of invented motion). Started from the network's flow
-(``calc`` with an initial flow) at 1/4 and 1/2 of the working size, it keeps the network's
-reach and gains its precision; its spatial propagation carries good vectors a few patches
-into the weakly textured regions around them. :data:`DIS_SEARCHES` names the two searches on
-offer: ``"dis"`` stops at 1/2 of the working size; ``"dis-fine"`` goes down to the working size
-itself. That is more precise on real photographs and costs more CPU per frame.
+(``calc`` with an initial flow), it keeps the network's reach and gains its precision; its
+spatial propagation carries good vectors a few patches into the weakly textured regions around
+them. :data:`DIS_SEARCHES` names the two searches on offer: ``"dis"`` stops at 1/2 of the
+working size; ``"dis-fine"``, the networks' default, goes down to the working size itself,
+which is more precise on real photographs.
 
 Where the frame has no texture within reach (:func:`texture_weight`: no pixel within
 :data:`DIS_TEXTURE_REACH` px whose local gradient energy exceeds :data:`DIS_TEXTURE_MIN`), the
 search has nothing to match but noise: there F^o is the network's flow refined by the
 variational energy alone (:func:`effiscene.geometry.variational.refine_flow_variational`, the
 previous default), blended linearly over one more reach. A frame textured everywhere skips that
-second refinement. ``Pipeline(flow_refine="dis")`` (``--flow-refine dis``, the networks'
-default) or ``"dis-fine"`` applies it at the working size. The scales, the gate and the iteration counts were picked on the tuning split
-(models/README.md, "F^o refined by a patch inverse search").
+second refinement. ``Pipeline(flow_refine="dis-fine")`` (``--flow-refine dis-fine``, the
+networks' default) or ``"dis"`` applies it at the working size. The levels, the gate and the
+iteration counts were picked on the tuning split (models/README.md, "F^o refined by a patch
+inverse search" and "The search down to the working size").
 """
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from typing import Any, Callable, NamedTuple
 
 import numpy as np
 
+from .cv_cache import cached
 from .lk import gray_pair
 
 __all__ = [
@@ -54,9 +56,10 @@ class DisSearch(NamedTuple):
 #:   default's instead of 16 (`benchmarks/bench_options.py`).
 #: - ``"dis-fine"``: down to the working size, from 1/2. The network's flow is right to about a
 #:   pixel, within a patch's reach, so no coarser level is needed. The medium preset at these
-#:   levels took 41 ms a search on two threads, against the default's 11.5; these settings take
+#:   levels took 41 ms a search on two threads, against 11.5 for ``"dis"``; these settings take
 #:   17–20 ms. They were picked on the real tuning pairs: homography 0.229 → 0.143 px, layered
-#:   0.799 → 0.549. In the pipeline they cost about 20 ms a frame on two cores. The grid and the
+#:   0.799 → 0.549. With its DIS object kept per thread (:mod:`effiscene.geometry.cv_cache`), the
+#:   pipeline is about 6 ms a frame slower than with ``"dis"`` on two cores. The grid and the
 #:   figures are in models/README.md, "The search down to the working size".
 DIS_SEARCHES = {
     "dis": DisSearch((1, 2), 3, 25, 5),
@@ -141,7 +144,7 @@ def inside_weight(flow: np.ndarray, margin: float = DIS_INSIDE_MARGIN) -> np.nda
     return np.clip(depth, 0.0, 1.0, out=depth)
 
 
-def _search(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray, search: DisSearch) -> np.ndarray:
+def _make_dis(search: DisSearch) -> Any:
     import cv2
 
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
@@ -152,6 +155,12 @@ def _search(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray, search: DisSearch)
     dis.setPatchStride(int(search.patch_stride))
     dis.setGradientDescentIterations(int(search.descent_iterations))
     dis.setVariationalRefinementIterations(int(search.variational_iterations))
+    return dis
+
+
+def _search(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray, search: DisSearch) -> np.ndarray:
+    # this thread's DIS for the configuration and size, its buffers kept from the last call
+    dis = cached(("dis", search, g0.shape), lambda: _make_dis(search))
     # calc starts from the flow it is given (of the frames' size, float32) and writes into it
     return dis.calc(g0, g1, np.array(flow, dtype=np.float32, order="C", copy=True))
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .cv_cache import cached
 from .lk import gray_pair
 
 __all__ = [
@@ -43,12 +44,17 @@ VR_ALPHA, VR_DELTA, VR_GAMMA = 20.0, 5.0, 10.0
 def _refine_once(g0: np.ndarray, g1: np.ndarray, flow: np.ndarray, fixed_point: int, sor: int) -> np.ndarray:
     import cv2
 
-    vr = cv2.VariationalRefinement_create()
-    vr.setFixedPointIterations(int(fixed_point))
-    vr.setSorIterations(int(sor))
-    vr.setAlpha(VR_ALPHA)
-    vr.setDelta(VR_DELTA)
-    vr.setGamma(VR_GAMMA)
+    def make():
+        vr = cv2.VariationalRefinement_create()
+        vr.setFixedPointIterations(int(fixed_point))
+        vr.setSorIterations(int(sor))
+        vr.setAlpha(VR_ALPHA)
+        vr.setDelta(VR_DELTA)
+        vr.setGamma(VR_GAMMA)
+        return vr
+
+    # this thread's refinement for the iteration counts and size, its buffers kept (cv_cache)
+    vr = cached(("variational", int(fixed_point), int(sor), g0.shape), make)
     # calc writes into the flow it is given: a copy, so the caller's start is kept
     return vr.calc(g0, g1, np.array(flow, dtype=np.float32, order="C", copy=True))
 

@@ -318,9 +318,10 @@ class OnnxBackend(Backend):
     """
 
     name = "onnxruntime"
-    #: since 2026-12-25 (models/README.md, "Depth beside flow"): the search costs what the depth
-    #: stage beside the flow stage saved
-    flow_refine = "dis"
+    #: the search down to the working size since 2026-12-25 (models/README.md, "The search down to
+    #: the working size"): with its OpenCV objects kept per thread it costs about 6 ms a frame more
+    #: than the search to 1/2 ("dis", the default from the morning of that day)
+    flow_refine = "dis-fine"
     depth_refine = "select"
     wide_disparity = True
     brightness_guard = True

@@ -105,8 +105,8 @@ PNP_REFINES = _LK_PNP_REFINES
 #: What is done to the FlowCNN's output before it is F^o: nothing, the dense variational
 #: refinement of :mod:`effiscene.geometry.variational`, or DIS's patch inverse search started
 #: from it where the frame has texture (:mod:`effiscene.geometry.inverse_search`), down to half
-#: the working size (``"dis"``) or to the working size itself (``"dis-fine"``: more precise, and
-#: about 20 ms more a frame on two cores; ``DIS_SEARCHES`` there).
+#: the working size (``"dis"``) or to the working size itself (``"dis-fine"``, the networks'
+#: default: more precise, and about 6 ms more a frame on two cores; ``DIS_SEARCHES`` there).
 FLOW_REFINES = ("none", "variational", "dis", "dis-fine")
 #: The joint mean brightness (RGB in [0, 1]) a pair is brought into, by one offset added to both
 #: frames, before a learned FlowCNN sees it (``Backend.brightness_guard``); pairs already inside are
@@ -243,7 +243,7 @@ class Pipeline:
             or :func:`effiscene.geometry.inverse_search.refine_flow_dis` (``"dis"``, or ``"dis-fine"``
             for its search down to the working size) before it is F^o
             (and the backward flow of ``pnp_mask="fb"`` likewise); None (default): as the
-            backend declares (``Backend.flow_refine``: ``"dis"`` for the networks,
+            backend declares (``Backend.flow_refine``: ``"dis-fine"`` for the networks,
             ``"none"`` for the OpenCV peer and a given flow).
         depth_refine: one of :data:`DEPTH_REFINES`: DepthCNN's disparity at its working size
             sharpened at depth edges (``"select"``, :func:`effiscene.geometry.select.select_disparity`),
