@@ -7,10 +7,14 @@ import numpy as np
 import pytest
 
 from effiscene.geometry.inverse_search import (
+    DIS_EXTEND_MAX,
+    DIS_EXTEND_WINDOW,
     DIS_SEARCHES,
     DIS_TEXTURE_MIN,
     DIS_TEXTURE_REACH,
     DIS_TEXTURE_WINDOW,
+    extend_correction,
+    inside_weight,
     refine_flow_dis,
     texture_energy,
     texture_weight,
@@ -77,7 +81,8 @@ def test_flat_noisy_frames_get_the_variational_refinement_and_no_invented_motion
 def test_the_search_is_trusted_near_texture_and_gives_way_beyond_twice_its_reach():
     """Texture in the left 40 columns of a flat noisy frame (textured as far as the energy's window
     reaches, 4 px more): the weight is 1 within the reach of it, 0 beyond twice the reach; the
-    refined flow is the search's there and the variational one far away."""
+    refined flow is the search's there, and the variational one beyond the extended correction's
+    window past that."""
     a = flat_noisy(4)
     a[:, :40] = texture(5)[:, :40]
     b = moved(a, 2.4, 0.8)
@@ -89,7 +94,7 @@ def test_the_search_is_trusted_near_texture_and_gives_way_beyond_twice_its_reach
     start[..., 0], start[..., 1] = 2.0, 0.5
     out = refine_flow_dis(a, b, start)
     smooth = refine_flow_variational(a, b, start)
-    far = np.s_[:, edge + 2 * R + 2:]
+    far = np.s_[:, edge + 2 * R + 2 + DIS_EXTEND_WINDOW:]
     np.testing.assert_allclose(out[far], smooth[far], atol=1e-5)
     near = np.s_[16:-16, 8:32]
     assert np.median(np.linalg.norm(out[near] - np.array([2.4, 0.8]), axis=-1)) < 0.2
@@ -139,6 +144,44 @@ def test_the_fine_search_is_more_precise_on_a_photograph_and_the_default_is_the_
     assert d.scales == (1, 2) and DIS_SEARCHES["dis-fine"].scales[0] == 0
     with pytest.raises(ValueError, match="search must be one of"):
         refine_flow_dis(a, b, start, search="fine")
+
+
+def test_the_correction_is_carried_a_window_past_the_trusted_pixels_and_shortened():
+    """``extend_correction``: the trusted pixels' mean correction reaches about a window past their
+    edge, nothing beyond, and a correction longer than ``DIS_EXTEND_MAX`` comes out that long."""
+    h, w = 64, 200
+    trust = np.zeros((h, w), np.float32)
+    trust[:, :100] = 1.0
+    corr = np.zeros((h, w, 2), np.float32)
+    corr[:, :100] = (0.8, -0.6)  # 1 px long
+    ext = extend_correction(corr, trust)
+    assert ext.shape == corr.shape and ext.dtype == np.float32
+    np.testing.assert_allclose(ext[:, 40:100], np.broadcast_to((0.8, -0.6), (h, 60, 2)), atol=1e-4)
+    np.testing.assert_allclose(ext[:, 100 + DIS_EXTEND_WINDOW // 4], np.broadcast_to((0.8, -0.6), (h, 2)), atol=1e-4)
+    assert np.abs(ext[:, 100 + DIS_EXTEND_WINDOW + 2:]).max() == 0.0  # beyond the window: nothing
+    long = extend_correction(corr * 5.0, trust)  # 5 px long
+    np.testing.assert_allclose(np.linalg.norm(long[:, 40:100], axis=-1), DIS_EXTEND_MAX, rtol=1e-4)
+
+
+def test_pixels_that_leave_the_frame_get_the_correction_of_those_inside():
+    """A pair moved by ``MOTION``, started about 1.5 px off everywhere: inside the frame the search
+    removes the offset, and the pixels whose flow leaves the frame a few pixels past the trusted ones,
+    where the search gives way, get most of that correction from their neighbours instead of
+    keeping the variational flow's error."""
+    a = texture(7)
+    b = moved(a, *MOTION)
+    start = np.broadcast_to(np.array(MOTION, np.float32) + (1.2, 0.9), (H, W, 2)).copy()
+    g0, g1 = gray(a), gray(b)
+    smooth = refine_flow_variational(g0, g1, start)
+    out = refine_flow_dis(g0, g1, start, smooth=smooth)
+    trusted = inside_weight(start) == 1.0
+    dist = cv2.distanceTransform((~trusted).astype(np.uint8), cv2.DIST_L2, 3)
+    # out of the frame, within 12 px of trusted pixels (the inside weight ramps over 8 of them)
+    near = (inside_weight(start) == 0.0) & (dist <= 12)
+    assert near.sum() > 100
+    err = lambda f, m: float(np.median(np.linalg.norm(f[m] - np.array(MOTION), axis=-1)))  # noqa: E731
+    assert err(out, trusted) < 0.3
+    assert err(out, near) < 0.5 * err(smooth, near), (err(out, near), err(smooth, near))
 
 
 def test_pipeline_flow_refine_dis_is_its_f_o(scene):

@@ -15,8 +15,10 @@ Where the frame has no texture within reach (:func:`texture_weight`: no pixel wi
 :data:`DIS_TEXTURE_REACH` px whose local gradient energy exceeds :data:`DIS_TEXTURE_MIN`), the
 search has nothing to match but noise: there F^o is the network's flow refined by the
 variational energy alone (:func:`effiscene.geometry.variational.refine_flow_variational`, the
-previous default), blended linearly over one more reach. A frame textured everywhere skips that
-second refinement. ``Pipeline(flow_refine="dis-fine")`` (``--flow-refine dis-fine``, the
+previous default), blended linearly over one more reach, and likewise where the flow leaves the
+frame. Those pixels also get the search's correction of the trusted pixels next to them
+(:func:`extend_correction`), at most :data:`DIS_EXTEND_MAX` px of it. A frame textured everywhere
+skips that second refinement. ``Pipeline(flow_refine="dis-fine")`` (``--flow-refine dis-fine``, the
 networks' default) or ``"dis"`` applies it at the working size. The levels, the gate and the
 iteration counts were picked on the tuning split (models/README.md, "F^o refined by a patch
 inverse search" and "The search down to the working size").
@@ -33,7 +35,7 @@ from .lk import gray_pair
 
 __all__ = [
     "DisSearch", "DIS_SEARCHES", "DIS_TEXTURE_WINDOW", "DIS_TEXTURE_MIN", "DIS_TEXTURE_REACH",
-    "DIS_NOISE_FACTOR", "DIS_INSIDE_MARGIN",
+    "DIS_NOISE_FACTOR", "DIS_INSIDE_MARGIN", "DIS_EXTEND_WINDOW", "DIS_EXTEND_MAX", "extend_correction",
     "texture_energy", "noise_energy", "texture_weight", "inside_weight", "refine_flow_dis",
 ]
 
@@ -88,6 +90,17 @@ DIS_NOISE_FACTOR = 5.0
 #: t+1, and given way to the variational refinement over as far again outside it. A pixel that
 #: leaves the frame has nothing to match there (the image borders of a forward-moving camera).
 DIS_INSIDE_MARGIN = 4.0
+#: Where the search gives way (out of the frame, far from texture), the variational flow gets the
+#: search's correction of its trusted neighbours (:func:`extend_correction`): their mean over a
+#: ``DIS_EXTEND_WINDOW``-px square, weighted by the trust, at most ``DIS_EXTEND_MAX`` px long. The
+#: network's bias is smooth where the scene is, and a search that cannot see a pixel corrects its
+#: neighbours. Unbounded, the extended correction made the street tuning scenes' F^o 3–4 % worse:
+#: their fast-moving road leaves the frame, and the search's corrections near its edge are large.
+#: Bounded at 2 px, the real tuning pairs went from 0.143 to 0.131 px on the homographies and from
+#: 0.549 to 0.532 on the layered pairs; the streets stayed within 0.2 % (models/README.md,
+#: "The search's correction carried past its edge").
+DIS_EXTEND_WINDOW = 15
+DIS_EXTEND_MAX = 2.0
 
 
 def texture_energy(gray: np.ndarray, window: int = DIS_TEXTURE_WINDOW) -> np.ndarray:
@@ -144,6 +157,35 @@ def inside_weight(flow: np.ndarray, margin: float = DIS_INSIDE_MARGIN) -> np.nda
     return np.clip(depth, 0.0, 1.0, out=depth)
 
 
+def extend_correction(corr: np.ndarray, trust: np.ndarray, window: int = DIS_EXTEND_WINDOW,
+                      max_px: float = DIS_EXTEND_MAX) -> np.ndarray:
+    """The correction ``corr`` (H, W, 2) carried to every pixel from the trusted ones around it: the
+    ``trust``-weighted mean of ``corr`` over a ``window``-px square (0 where no pixel in it is
+    trusted), shortened to at most ``max_px`` px; float32 (H, W, 2). It is computed at half the
+    size and brought back bilinearly, a smooth field where the trust is 0 (at the full size: the
+    same figures on the real tuning pairs, at four times the cost)."""
+    import cv2
+
+    H, W = trust.shape
+    t = np.ascontiguousarray(trust, dtype=np.float32)
+    weighted = cv2.multiply(np.ascontiguousarray(corr, dtype=np.float32), cv2.merge([t, t]))
+    half = (max(1, W // 2), max(1, H // 2))
+    box = (max(1, int(window) // 2),) * 2
+    den = cv2.boxFilter(cv2.resize(t, half, interpolation=cv2.INTER_AREA), -1, box, normalize=False,
+                        borderType=cv2.BORDER_CONSTANT)
+    num = cv2.boxFilter(cv2.resize(weighted, half, interpolation=cv2.INTER_AREA), -1, box, normalize=False,
+                        borderType=cv2.BORDER_CONSTANT)
+    inv = cv2.divide(1.0, cv2.max(den, 1e-3))
+    inv[den <= np.float32(1e-3)] = 0.0  # no trusted pixel in the window: no correction
+    ex, ey = (cv2.multiply(c, inv) for c in cv2.split(num))
+    # the length by single rounded operations: cv2.magnitude's fused multiply-add runs on some
+    # elements and not others, by their memory alignment, so its last bit changes from call to call
+    length = cv2.sqrt(cv2.add(cv2.multiply(ex, ex), cv2.multiply(ey, ey)))
+    scale = cv2.min(cv2.divide(float(max_px), cv2.max(length, 1e-6)), 1.0)
+    ext = cv2.merge([cv2.multiply(ex, scale), cv2.multiply(ey, scale)])
+    return cv2.resize(ext, (W, H), interpolation=cv2.INTER_LINEAR)
+
+
 def _make_dis(search: DisSearch) -> Any:
     import cv2
 
@@ -180,9 +222,10 @@ def refine_flow_dis(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, *,
         search: a name in :data:`DIS_SEARCHES`.
 
     Returns:
-        the refined ``(H, W, 2)`` float32 flow (a new array): the search's where the product of
-        :func:`texture_weight` and :func:`inside_weight` is 1, the variational refinement's where
-        it is 0, blended between.
+        the refined ``(H, W, 2)`` float32 flow (a new array): the search's where the product ``w``
+        of :func:`texture_weight` and :func:`inside_weight` is 1; elsewhere the variational
+        refinement's plus ``w`` × the search's correction of it plus ``1 − w`` × that correction
+        carried from the trusted pixels nearby (:func:`extend_correction`).
 
     Raises:
         ValueError: shapes that do not agree, or an unknown ``search``.
@@ -210,7 +253,10 @@ def refine_flow_dis(img_t: np.ndarray, img_t1: np.ndarray, flow: np.ndarray, *,
     smooth = np.asarray(smooth, dtype=np.float32)
     if out is None:
         return smooth.copy()
-    out -= smooth
+    out -= smooth  # the search's correction of the variational flow
+    ext = extend_correction(out, w)
     out *= w[..., None]
+    ext *= (np.float32(1.0) - w)[..., None]
+    out += ext
     out += smooth
     return out
