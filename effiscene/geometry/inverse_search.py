@@ -61,7 +61,7 @@ class DisSearch(NamedTuple):
 #:   levels took 41 ms a search on two threads, against 11.5 for ``"dis"``; these settings take
 #:   17–20 ms. They were picked on the real tuning pairs: homography 0.229 → 0.143 px, layered
 #:   0.799 → 0.549. With its DIS object kept per thread (:mod:`effiscene.geometry.cv_cache`), the
-#:   pipeline is about 6 ms a frame slower than with ``"dis"`` on two cores. The grid and the
+#:   pipeline is 6–9 ms a frame slower than with ``"dis"`` on two cores. The grid and the
 #:   figures are in models/README.md, "The search down to the working size".
 DIS_SEARCHES = {
     "dis": DisSearch((1, 2), 3, 25, 5),

@@ -106,7 +106,7 @@ PNP_REFINES = _LK_PNP_REFINES
 #: refinement of :mod:`effiscene.geometry.variational`, or DIS's patch inverse search started
 #: from it where the frame has texture (:mod:`effiscene.geometry.inverse_search`), down to half
 #: the working size (``"dis"``) or to the working size itself (``"dis-fine"``, the networks'
-#: default: more precise, and about 6 ms more a frame on two cores; ``DIS_SEARCHES`` there).
+#: default: more precise, and 6–9 ms more a frame on two cores; ``DIS_SEARCHES`` there).
 FLOW_REFINES = ("none", "variational", "dis", "dis-fine")
 #: The joint mean brightness (RGB in [0, 1]) a pair is brought into, by one offset added to both
 #: frames, before a learned FlowCNN sees it (``Backend.brightness_guard``); pairs already inside are
