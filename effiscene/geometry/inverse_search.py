@@ -163,7 +163,7 @@ def extend_correction(corr: np.ndarray, trust: np.ndarray, window: int = DIS_EXT
     ``trust``-weighted mean of ``corr`` over a ``window``-px square (0 where no pixel in it is
     trusted), shortened to at most ``max_px`` px; float32 (H, W, 2). It is computed at half the
     size and brought back bilinearly, a smooth field where the trust is 0 (at the full size: the
-    same figures on the real tuning pairs, at four times the cost)."""
+    same figures on the real tuning pairs, 1.9 ms against 1.2 at 192×624)."""
     import cv2
 
     H, W = trust.shape
