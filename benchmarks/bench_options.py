@@ -10,8 +10,6 @@ strings, ``true`` / ``false`` booleans, ``HxW`` sizes; ``models=DIR`` takes anot
 ``beside=false`` runs that row's depth stage in turn after the flow stage, DepthCNN's session on
 all the threads: the pipeline as it ran before the two overlapped, to the byte). Without ``--row``:
 every PnP refinement (``pnp_refine``) and the variational refinement of F^o (``flow_refine=variational``).
-The process keeps freed memory as the ``effiscene`` command does (``effiscene.runtime.memory``), so
-its figures compare with ``effiscene bench``'s.
 
     python benchmarks/bench_options.py [--runs 30] [--threads 2] [--models models] [--row pnp_refine=lk ...]
 """
@@ -47,9 +45,6 @@ def main() -> None:
     from effiscene.geometry.lk import PNP_REFINES
     from effiscene.io import read_calib, read_image
     from effiscene.runtime import Pipeline
-    from effiscene.runtime.memory import keep_freed_memory
-
-    keep_freed_memory()
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=30)
     ap.add_argument("--warmup", type=int, default=3)

@@ -119,9 +119,6 @@ def profile_flow(models: Path, size: tuple[int, int], threads: int, folder: Path
 
 
 def main(argv: list[str] | None = None) -> int:
-    from effiscene.runtime.memory import keep_freed_memory
-
-    keep_freed_memory()  # as the effiscene command does: its figures compare with effiscene bench's
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--ckpt", type=Path, help="trainer checkpoint (default: random weights)")
     ap.add_argument("--models", type=Path, help="models folder to export into (default: a temp folder)")

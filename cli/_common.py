@@ -130,7 +130,7 @@ FlowRefineOpt = Annotated[
                                 "OpenCV's variational energy, coarse to fine), dis (refined by OpenCV DIS's patch "
                                 "search started from it, where the frame has texture, down to half the working size), "
                                 "dis-fine (the same search down to the working size: more precise on real "
-                                "photographs, 6-9 ms more a frame on two cores) or none (as the network "
+                                "photographs, 4-8 ms more a frame than dis on two cores) or none (as the network "
                                 "gives it). Default: dis-fine for the networks, none for --classical.")
 ]
 DepthRefineOpt = Annotated[

@@ -40,9 +40,6 @@ def _root(
     ),
 ) -> None:
     """EffiScene command line."""
-    from effiscene.runtime.memory import keep_freed_memory
-
-    keep_freed_memory()  # freed frames' memory reused, not faulted in again (effiscene.runtime.memory)
 
 
 for _name in COMMAND_MODULES:  # a module that fails to import is an error, never a missing command

@@ -60,8 +60,8 @@ class DisSearch(NamedTuple):
 #:   pixel, within a patch's reach, so no coarser level is needed. The medium preset at these
 #:   levels took 41 ms a search on two threads, against 11.5 for ``"dis"``; these settings take
 #:   17–20 ms. They were picked on the real tuning pairs: homography 0.229 → 0.143 px, layered
-#:   0.799 → 0.549. With its DIS object kept per thread (:mod:`effiscene.geometry.cv_cache`), the
-#:   pipeline is 6–9 ms a frame slower than with ``"dis"`` on two cores. The grid and the
+#:   0.799 → 0.549. With both searches' DIS objects kept per thread (:mod:`effiscene.geometry.cv_cache`),
+#:   the pipeline measured 4–8 ms a frame slower than with ``"dis"`` on two cores. The grid and the
 #:   figures are in models/README.md, "The search down to the working size".
 DIS_SEARCHES = {
     "dis": DisSearch((1, 2), 3, 25, 5),
@@ -166,24 +166,24 @@ def extend_correction(corr: np.ndarray, trust: np.ndarray, window: int = DIS_EXT
     same figures on the real tuning pairs, 1.9 ms against 1.2 at 192×624)."""
     import cv2
 
+    from effiscene.runtime.backends import resize_image
+
     H, W = trust.shape
     t = np.ascontiguousarray(trust, dtype=np.float32)
     weighted = cv2.multiply(np.ascontiguousarray(corr, dtype=np.float32), cv2.merge([t, t]))
-    half = (max(1, W // 2), max(1, H // 2))
+    half = (max(1, H // 2), max(1, W // 2))
     box = (max(1, int(window) // 2),) * 2
-    den = cv2.boxFilter(cv2.resize(t, half, interpolation=cv2.INTER_AREA), -1, box, normalize=False,
-                        borderType=cv2.BORDER_CONSTANT)
-    num = cv2.boxFilter(cv2.resize(weighted, half, interpolation=cv2.INTER_AREA), -1, box, normalize=False,
-                        borderType=cv2.BORDER_CONSTANT)
-    inv = cv2.divide(1.0, cv2.max(den, 1e-3))
-    inv[den <= np.float32(1e-3)] = 0.0  # no trusted pixel in the window: no correction
+    den, num = (cv2.boxFilter(resize_image(x, half), -1, box, normalize=False, borderType=cv2.BORDER_CONSTANT)
+                for x in (t, weighted))
+    floor = 1e-3  # the trust summed over the window below which nothing is carried
+    inv = cv2.divide(1.0, cv2.max(den, floor))
+    inv[den <= np.float32(floor)] = 0.0
     ex, ey = (cv2.multiply(c, inv) for c in cv2.split(num))
     # the length by single rounded operations: cv2.magnitude's fused multiply-add runs on some
     # elements and not others, by their memory alignment, so its last bit changes from call to call
     length = cv2.sqrt(cv2.add(cv2.multiply(ex, ex), cv2.multiply(ey, ey)))
     scale = cv2.min(cv2.divide(float(max_px), cv2.max(length, 1e-6)), 1.0)
-    ext = cv2.merge([cv2.multiply(ex, scale), cv2.multiply(ey, scale)])
-    return cv2.resize(ext, (W, H), interpolation=cv2.INTER_LINEAR)
+    return resize_image(cv2.merge([cv2.multiply(ex, scale), cv2.multiply(ey, scale)]), (H, W))
 
 
 def _make_dis(search: DisSearch) -> Any:

@@ -319,7 +319,7 @@ class OnnxBackend(Backend):
 
     name = "onnxruntime"
     #: the search down to the working size since 2026-12-25 (models/README.md, "The search down to
-    #: the working size"): with its OpenCV objects kept per thread it costs 6–9 ms a frame more
+    #: the working size"): with the OpenCV objects kept per thread it costs 4–8 ms a frame more
     #: than the search to 1/2 ("dis", the default from the morning of that day)
     flow_refine = "dis-fine"
     depth_refine = "select"

@@ -60,7 +60,6 @@ from typing import Any, Callable, Optional
 import numpy as np
 
 from effiscene.runtime.result import TIMING_KEYS
-from effiscene.runtime.memory import freed_memory_kept
 from effiscene.runtime.session import resolve_spinning
 
 __all__ = [
@@ -625,7 +624,6 @@ def run_bench(
     return {
         "threads": threads,
         "spinning": resolve_spinning(),
-        "freed_memory_kept": freed_memory_kept(),
         "size": [int(size[0]), int(size[1])],
         "runs": runs,
         "warmup": warmup,
@@ -655,8 +653,7 @@ def bench_tables(result: dict[str, Any]) -> tuple[Any, ...]:
     wss = sorted({tuple(r.get("working_size", (h, w))) for r in rows} - {(h, w)})
     at = f"{h}x{w}" + (" input, networks at " + ", ".join(f"{a}x{b}" for a, b in wss) if wss else "")
     title = (f"EffiScene complexity (paper Table 5) at {at}, {result['threads']} threads"
-             f"{' (spinning)' if result.get('spinning') else ''}"
-             f"{', freed memory kept' if result.get('freed_memory_kept') else ''}, "
+             f"{' (spinning)' if result.get('spinning') else ''}, "
              f"median of {result['runs']} runs after {result['warmup']} warm-up")
     stage_keys = list(rows[0]["stages_ms"]) if rows else list(STAGES)
     def size_label(r: dict[str, Any]) -> str:

@@ -81,6 +81,7 @@ from typing import Any
 import numpy as np
 
 from effiscene.errors import InputError
+from effiscene.geometry.inverse_search import DIS_SEARCHES
 from effiscene.geometry.lk import PNP_REFINES as _LK_PNP_REFINES
 from effiscene.runtime.backends import (
     Backend,
@@ -106,8 +107,8 @@ PNP_REFINES = _LK_PNP_REFINES
 #: refinement of :mod:`effiscene.geometry.variational`, or DIS's patch inverse search started
 #: from it where the frame has texture (:mod:`effiscene.geometry.inverse_search`), down to half
 #: the working size (``"dis"``) or to the working size itself (``"dis-fine"``, the networks'
-#: default: more precise, and 6–9 ms more a frame on two cores; ``DIS_SEARCHES`` there).
-FLOW_REFINES = ("none", "variational", "dis", "dis-fine")
+#: default: more precise, and 4–8 ms more a frame on two cores): the names of ``DIS_SEARCHES``.
+FLOW_REFINES = ("none", "variational", *DIS_SEARCHES)
 #: The joint mean brightness (RGB in [0, 1]) a pair is brought into, by one offset added to both
 #: frames, before a learned FlowCNN sees it (``Backend.brightness_guard``); pairs already inside are
 #: untouched. On identical uniform frames the FastFlowCNN invents under 1 px from 0.25 to 0.75 grey
