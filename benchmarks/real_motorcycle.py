@@ -14,9 +14,13 @@ aspect ratio kept (``effiscene.data.transforms.fit_size`` to about the area
 its model declares: ``working_size``, else ``train_size``, else 256×832;
 sides a multiple of the models' divisor), and its output is resized back to
 the full 500×741 before scoring, exactly as the runtime does. Scores: EPE (px) over valid GT pixels
-(for a disparity, those the method gives one: SGBM leaves holes, so the networks' disparity is
-also scored on the pixels SGBM covers)
-and the bad-3 rate (EPE > 3 px and > 5 % of |GT|, the KITTI D1/Fl rule), in
+and the bad-3 rate. A disparity is scored three ways, since SGBM leaves holes (about 18 % of the
+pixels here, most of them the hard ones: occluded, or next to a depth edge):
+- dense, the project's protocol (docs/DESIGN.md §4, as on the KITTI server): holes filled by the
+  devkit's background interpolation, every valid GT pixel scored;
+- on the pixels the method itself covers (SGBM's own figure);
+- the networks' disparity on the pixels SGBM covers, the same pixels as SGBM's own figure.
+The bad-3 rate is (EPE > 3 px and > 5 % of |GT|, the KITTI D1/Fl rule), in
 percent.
 
 The motorcycle pair has disparities of 7–60 px at 741 px width; the shipped
@@ -65,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     from skimage import data as skdata
 
     from effiscene.data.transforms import fit_size
+    from effiscene.metrics.flow import interpolate_background
     from effiscene.runtime.backends import OnnxBackend, resize_flow, resize_image
     from effiscene.runtime.classical import ClassicalBackend
     from effiscene.runtime.pipeline import Pipeline
@@ -99,10 +104,13 @@ def main(argv: list[str] | None = None) -> int:
         disp = disps[name] = pl.stereo_disparity(left, right)
         l_w, r_w = resize_image(left, hw), resize_image(right, hw)
         flow = resize_flow(pl.optical_flow(l_w, r_w), (H, W))
+        covered = np.isfinite(disp) & (disp > 0)
         rows[name] = {
             "working_size": list(hw),
             "depth_working_size": list(dhw),
-            "disparity": _score(disp, disp_gt, valid & (disp > 0)) | {"coverage_pct": float(100 * (valid & (disp > 0)).sum() / valid.sum())},
+            "disparity": _score(disp, disp_gt, valid & covered) | {"coverage_pct": float(100 * (valid & covered).sum() / valid.sum())},
+            "disparity_dense": _score(interpolate_background(np.where(covered, disp, 0).astype(np.float32), covered),
+                                      disp_gt, valid),
             "flow_left_to_right": _score(flow, flow_gt, valid),
         }
 
@@ -112,13 +120,15 @@ def main(argv: list[str] | None = None) -> int:
         rows["effiscene"]["disparity_on_opencv_pixels"] = _score(disps["effiscene"], disp_gt,
                                                                  valid & (disps["opencv"] > 0) & (disps["effiscene"] > 0))
     print(f"Middlebury motorcycle (skimage), {H}x{W}, GT valid {valid.mean():.1%}")
-    print(f"{'method':<10} {'flow at':>9} {'disp EPE':>9} {'disp bad3%':>10} {'cover%':>7} {'flow EPE':>9} {'flow bad3%':>10}")
+    print(f"{'method':<10} {'flow at':>9} {'disp EPE':>9} {'disp bad3%':>10} {'cover%':>7} {'dense EPE':>9} "
+          f"{'dense bad3%':>11} {'flow EPE':>9} {'flow bad3%':>10}")
     for name, r in rows.items():
-        d, f = r["disparity"], r["flow_left_to_right"]
+        d, dd, f = r["disparity"], r["disparity_dense"], r["flow_left_to_right"]
         print(
             f"{name:<10} {r['working_size'][0]:>4}x{r['working_size'][1]:<4} {d['epe']:>9.2f} {d['bad3_pct']:>10.1f} "
-            f"{d['coverage_pct']:>7.1f} {f['epe']:>9.2f} {f['bad3_pct']:>10.1f}"
+            f"{d['coverage_pct']:>7.1f} {dd['epe']:>9.2f} {dd['bad3_pct']:>11.1f} {f['epe']:>9.2f} {f['bad3_pct']:>10.1f}"
         )
+    print("disp: on the pixels the method covers; dense: holes filled as the KITTI devkit does, every pixel")
     if "effiscene" in rows:
         d = rows["effiscene"]["disparity_on_opencv_pixels"]
         print(f"effiscene disparity on the pixels SGBM covers: EPE {d['epe']:.2f}, bad-3 {d['bad3_pct']:.1f} %")

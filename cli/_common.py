@@ -135,9 +135,11 @@ FlowRefineOpt = Annotated[
 ]
 DepthRefineOpt = Annotated[
     Optional[str], typer.Option("--depth-refine", help="disparity: select (each pixel takes the better-matching "
-                                "disparity of a neighbour one output cell away: sharper depth edges), variational "
-                                "(refined densely by the same energy on the stereo pair; about 10 ms a frame more), "
-                                "select+variational, or none. Default: select for the networks, none for --classical.")
+                                "disparity of a neighbour one output cell away: sharper depth edges), match+select "
+                                "(the same, with OpenCV's block matcher offering its matches as one more candidate), "
+                                "variational (refined densely by the same energy on the stereo pair; about 10 ms a "
+                                "frame more), select+variational, or none. Default: match+select for the networks, "
+                                "none for --classical.")
 ]
 WideDepthOpt = Annotated[
     Optional[bool],

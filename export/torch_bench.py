@@ -53,7 +53,7 @@ class TorchBackend(Backend):
     #: the same pipeline as the ONNX backend's: a learned flow is refined (effiscene.geometry.inverse_search),
     #: a learned disparity sharpened (effiscene.geometry.select)
     flow_refine = "dis-fine"
-    depth_refine = "select"
+    depth_refine = "match+select"
     wide_disparity = True
     brightness_guard = True
     exposure_match = True

@@ -162,7 +162,7 @@ def test_onnx_models_with_flag_calibration(pair, scene, models, tmp_path):
     assert rep["providers"] == ["CPUExecutionProvider"]
     # the networks' defaults, recorded with the outputs they shaped
     assert rep["options"] == {"pnp_mask": "photometric", "pnp_refine": "stereo", "flow_refine": "dis-fine",
-                              "depth_refine": "select", "brightness_guard": True, "exposure_match": True,
+                              "depth_refine": "match+select", "brightness_guard": True, "exposure_match": True,
                               "wide_depth": True}
     assert rep["depth_wide_pass"] is False  # a street-like pair: not a close scene
     assert rep["models"]["flow"]["name"] == "tiny-flow" and rep["models"]["flow"]["version"] == "0.1.0"

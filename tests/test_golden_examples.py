@@ -12,7 +12,9 @@ the example pair's pose error 0.0073° / 0.67 % → 0.0024° / 0.14 %), and agai
 the networks' disparity became DepthCNN's sharpened by candidate selection on locally normalised
 grey images (``depth_refine="select"``;
 F^o and the pose unchanged) and ``rigid_flow`` went to float32 (the classical case's fused flow moved
-by 2.7e-4 px, the default's, with the selection off, by 1.9e-4 px). Any change to the runtime's
+by 2.7e-4 px, the default's, with the selection off, by 1.9e-4 px), and again on 2026-12-25 when
+the block matcher's disparity joined the selection's candidates (``depth_refine="match+select"``:
+the disparity and what follows from it moved; F^o, the pose and the classical case unchanged). Any change to the runtime's
 numbers shows here: flows and disparities must stay within 1e-4 px, the motion
 masks must be identical, and the pose within 1e-6.
 """

@@ -183,7 +183,7 @@ def test_real_checks_script_builds_the_learned_pipeline_with_its_defaults(models
     spec.loader.exec_module(mod)
     pipes = mod._pipelines(models_dir, 1, "default")
     assert set(pipes) == {"learned", "dis", "zero"}
-    assert pipes["learned"].flow_refine == "dis-fine" and pipes["learned"].depth_refine == "select"
+    assert pipes["learned"].flow_refine == "dis-fine" and pipes["learned"].depth_refine == "match+select"
     pipes = mod._pipelines(models_dir, 1, "64x208", None, "none", "variational")
     assert pipes["learned"].flow_refine == "none" and pipes["learned"].depth_refine == "variational"
     assert pipes["learned"].working_size == (64, 208)

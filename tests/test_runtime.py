@@ -358,7 +358,7 @@ def test_depthcnn_runs_at_its_own_working_size(models_dir):
     assert ws == r_same.working_size == r_same.depth_working_size and ds == own.depth_size_for(H, W)
     assert ds[0] < ws[0] and ds[1] < ws[1] and ds[0] % 16 == 0 and ds[1] % 16 == 0
     d = own.disparity(resize_image(a, ds), resize_image(c, ds))
-    assert own.depth_refine == "select"
+    assert own.depth_refine == "match+select"
     # brought to the working size and selected again there, the step scaled with the sizes
     from effiscene.geometry.select import SELECT_STEP, SELECT_WORKING_PASSES, select_disparity
 

@@ -181,7 +181,7 @@ def blurred_like(disp: np.ndarray) -> np.ndarray:
 def test_the_networks_declare_selection_and_the_classical_peer_does_not(models_dir):
     from effiscene.runtime import ClassicalPipeline, Pipeline
 
-    assert Pipeline.from_dir(models_dir, threads=1).depth_refine == "select"
+    assert Pipeline.from_dir(models_dir, threads=1).depth_refine == "match+select"
     assert Pipeline.from_dir(models_dir, threads=1, depth_refine="none").depth_refine == "none"
     assert ClassicalPipeline(threads=1).depth_refine == "none"
 

@@ -13,10 +13,14 @@ deviation), so that a gain, offset or gamma between the two cameras, which a rea
 rendered pair does not, does not decide the match. A pixel on the far side of an edge finds
 its own surface's disparity one cell further out, where the blend has ended. A second pass
 (:data:`SELECT_PASSES`) reaches two cells. Values are only moved, never made: every output
-disparity is one of the input's, so the pass cannot invent depth where nothing matches.
+disparity is one of the input's, so the pass cannot invent depth where nothing matches. The one
+exception is a disparity ``offered`` from a matcher (``Pipeline(depth_refine="match+select")``:
+OpenCV's block matcher, :mod:`effiscene.geometry.block_match`), one more candidate of the first
+pass where it found a match.
 
-``Pipeline(depth_refine="select")`` applies it to DepthCNN's disparity at its working size, the
-networks' default (``Backend.depth_refine``), and where that is smaller than the flow's working
+``Pipeline(depth_refine="select")`` applies it to DepthCNN's disparity at its working size
+(``"match+select"``, the networks' default, ``Backend.depth_refine``: with the block matcher's
+disparity offered in the first pass), and where that is smaller than the flow's working
 size once more after the disparity is resized up to it (:data:`SELECT_WORKING_PASSES`, the step
 scaled by the sizes' ratio: the resize widens every blend by it). The step, window and passes
 were picked on the tuning splits (models/README.md). Costs about 3.5 ms at 128×416 on two threads.
@@ -94,6 +98,7 @@ def select_disparity(
     step: int = SELECT_STEP,
     window: int = SELECT_WINDOW,
     passes: int = SELECT_PASSES,
+    offered: np.ndarray | None = None,
 ) -> np.ndarray:
     """The disparity after ``passes`` rounds of candidate selection (module docstring).
 
@@ -104,10 +109,14 @@ def select_disparity(
         step: candidate distance in pixels (≥ 1).
         window: odd box side in pixels (≥ 1).
         passes: rounds of selection (≥ 1).
+        offered: an optional ``(H, W)`` disparity from elsewhere (the block matcher's,
+            :func:`effiscene.geometry.block_match.block_match`), one more candidate of the first
+            pass at each pixel where it is positive and finite; later passes can carry what it
+            won to the neighbours.
 
     Returns:
-        a new ``(H, W)`` float32 array whose every value is one of ``disp``'s (non-finite
-        values are read as 0).
+        a new ``(H, W)`` float32 array whose every value is one of ``disp``'s or ``offered``'s
+        (non-finite values of ``disp`` are read as 0).
 
     Raises:
         ValueError: shapes that do not agree, or a step, window or pass count out of range.
@@ -123,10 +132,19 @@ def select_disparity(
     L = _normalised(_gray(img_l, "img_l", (H, W)))
     R = _normalised(_gray(img_r, "img_r", (H, W)))
     d = np.where(np.isfinite(d), d, np.float32(0)).astype(np.float32)
+    extra = None
+    if offered is not None:
+        o = np.asarray(offered, dtype=np.float32)
+        if o.shape != (H, W):
+            raise ValueError(f"offered must be {H}x{W} like the disparity, got {o.shape}")
+        extra = np.where(np.isfinite(o) & (o > 0), o, d).astype(np.float32)  # elsewhere: the pixel's own
     s, box = int(step), (int(window), int(window))
-    for _ in range(int(passes)):
+    for i in range(int(passes)):
         pad = cv2.copyMakeBorder(d, s, s, s, s, cv2.BORDER_REPLICATE)
-        d = _cheapest(L, R, (pad[s + oy * s:s + oy * s + H, s + ox * s:s + ox * s + W] for oy, ox in _OFFSETS), box)
+        cands = [pad[s + oy * s:s + oy * s + H, s + ox * s:s + ox * s + W] for oy, ox in _OFFSETS]
+        if i == 0 and extra is not None:
+            cands.append(extra)
+        d = _cheapest(L, R, cands, box)
     return d
 
 

@@ -322,7 +322,9 @@ class OnnxBackend(Backend):
     #: the working size"): with the OpenCV objects kept per thread it costs 4–8 ms a frame more
     #: than the search to 1/2 ("dis", the default from the morning of that day)
     flow_refine = "dis-fine"
-    depth_refine = "select"
+    #: the block matcher's candidates in the selection since 2026-12-25 (models/README.md,
+    #: "Block-matcher candidates in the selection")
+    depth_refine = "match+select"
     wide_disparity = True
     brightness_guard = True
     exposure_match = True

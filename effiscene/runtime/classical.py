@@ -41,10 +41,13 @@ __all__ = ["ClassicalBackend", "ClassicalPipeline", "DIS_PRESETS", "sgbm_num_dis
 DIS_PRESETS = ("ultrafast", "fast", "medium")
 
 
-def sgbm_num_disparities(width: int, fraction: float = 0.15) -> int:
-    """SGBM disparity range for an image ``width`` pixels wide: a multiple of 16, 16..256."""
-    n = int(round(width * fraction / 16.0)) * 16
-    return int(min(256, max(16, n)))
+def sgbm_num_disparities(width: int) -> int:
+    """SGBM's disparity range for an image ``width`` pixels wide
+    (:func:`effiscene.geometry.block_match.num_disparities`: the multiple of 16 nearest to 15 %
+    of it, within 16..256)."""
+    from effiscene.geometry.block_match import num_disparities
+
+    return num_disparities(width)
 
 
 class ClassicalBackend(Backend):

@@ -117,9 +117,11 @@ FLOW_REFINES = ("none", "variational", *DIS_SEARCHES)
 FLOW_BRIGHTNESS_RANGE = (0.25, 0.75)
 #: What is done to DepthCNN's disparity before the depth, F^r and RfM read it: nothing, the
 #: candidate selection of :mod:`effiscene.geometry.select` (sharper edges; the networks' default),
-#: the variational energy (:func:`effiscene.geometry.variational.refine_disp_variational`; about
-#: 10 ms a frame), or the selection and then the energy. PnP reads the network's own.
-DEPTH_REFINES = ("none", "select", "variational", "select+variational")
+#: the same selection with OpenCV's block matcher offering one more candidate in its first pass
+#: at DepthCNN's size (``"match+select"``, :mod:`effiscene.geometry.block_match`), the variational
+#: energy (:func:`effiscene.geometry.variational.refine_disp_variational`; about 10 ms a frame),
+#: or the selection and then the energy. PnP reads the network's own.
+DEPTH_REFINES = ("none", "select", "match+select", "variational", "select+variational")
 
 
 def as_rgb_float(img: np.ndarray, name: str) -> np.ndarray:
@@ -247,8 +249,9 @@ class Pipeline:
             backend declares (``Backend.flow_refine``: ``"dis-fine"`` for the networks,
             ``"none"`` for the OpenCV peer and a given flow).
         depth_refine: one of :data:`DEPTH_REFINES`: DepthCNN's disparity at its working size
-            sharpened at depth edges (``"select"``, :func:`effiscene.geometry.select.select_disparity`),
-            refined by the variational energy (``"variational"``,
+            sharpened at depth edges (``"select"``, :func:`effiscene.geometry.select.select_disparity`;
+            ``"match+select"`` with :func:`effiscene.geometry.block_match.block_match`'s disparity
+            among the first pass's candidates at DepthCNN's size), refined by the variational energy (``"variational"``,
             :func:`effiscene.geometry.variational.refine_disp_variational`), both in that order, or
             left alone, for the depth, F^r and RfM; PnP reads the network's own. None (default): as
             the backend declares (``Backend.depth_refine``: ``"select"`` for the networks, ``"none"``
@@ -507,7 +510,12 @@ class Pipeline:
         if "select" in steps:
             from effiscene.geometry.select import select_disparity
 
-            out = select_disparity(left, right, out)
+            offered = None
+            if "match" in steps:  # the block matcher's answers, one more candidate of the first pass
+                from effiscene.geometry.block_match import block_match
+
+                offered = block_match(left, right)
+            out = select_disparity(left, right, out, offered=offered)
         if "variational" in steps:
             from effiscene.geometry.variational import refine_disp_variational
 

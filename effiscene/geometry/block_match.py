@@ -1,0 +1,92 @@
+"""OpenCV's block matcher as a source of disparity candidates for DepthCNN's selection.
+
+DepthCNN matches on features at 1/4 of its working size whose receptive field spans tens of
+pixels, so near a depth edge it lends a surface's disparity to the pixels around it, and it
+rounds off structure smaller than a few of its cells. ``cv2.StereoBM`` matches 9×9 windows of
+grey values at the full working size: where a window is textured and its best match unique, its
+answer is a real match at a finer scale than the network's; elsewhere it gives none.
+:func:`block_match` returns those answers (0 where there is none), and
+:func:`effiscene.geometry.select.select_disparity` offers them as one more candidate in its first
+pass (``Pipeline(depth_refine="match+select")``, the networks' default): a pixel takes the
+block matcher's value only where the right image agrees with it better than with every
+network candidate, so the network still decides where the block matcher is silent or wrong.
+
+The settings follow the OpenCV peer's SGBM (``effiscene.runtime.classical``): the disparity
+range is :func:`num_disparities` of the width, a left-right check to 1 px, a uniqueness ratio of
+10 % and a speckle filter; the block size and texture threshold are the matcher's own. Picked on
+the tuning splits (models/README.md, "Block-matcher candidates in the selection"). Costs about
+3 ms at 128×416 on two threads.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from effiscene.geometry.cv_cache import cached
+
+__all__ = ["num_disparities", "block_match", "BM_BLOCK", "BM_RANGE", "BM_UNIQUENESS", "BM_TEXTURE",
+           "BM_SPECKLE_WINDOW", "BM_SPECKLE_RANGE", "BM_LR_MAX_DIFF"]
+
+#: Side (px) of the block matcher's windows.
+BM_BLOCK = 9
+#: Its disparity range as a fraction of the image width (:func:`num_disparities`): KITTI's nearest
+#: cars reach about 0.19 of the width, the OpenCV peer's SGBM searches 0.15.
+BM_RANGE = 0.15
+#: A match is kept only when it beats every other disparity's cost by this many percent.
+BM_UNIQUENESS = 10
+#: Windows whose summed absolute grey gradient is below this (per pixel) give no match.
+BM_TEXTURE = 10
+#: Speckle filter: connected regions of fewer pixels than this, whose disparities differ by at
+#: most the range below from their neighbours', are removed.
+BM_SPECKLE_WINDOW = 50
+BM_SPECKLE_RANGE = 2
+#: Left-right check: the largest disagreement (px) between the two views' matches that is kept.
+BM_LR_MAX_DIFF = 1
+
+
+def num_disparities(width: int, fraction: float = BM_RANGE) -> int:
+    """Disparity range of OpenCV's matchers for an image ``width`` pixels wide: the multiple of 16
+    nearest to ``fraction`` of it, within 16..256."""
+    n = int(round(width * fraction / 16.0)) * 16
+    return int(min(256, max(16, n)))
+
+
+def _matcher(nd: int):
+    import cv2
+
+    bm = cv2.StereoBM_create(nd, BM_BLOCK)
+    bm.setUniquenessRatio(BM_UNIQUENESS)
+    bm.setTextureThreshold(BM_TEXTURE)
+    bm.setSpeckleWindowSize(BM_SPECKLE_WINDOW)
+    bm.setSpeckleRange(BM_SPECKLE_RANGE)
+    bm.setDisp12MaxDiff(BM_LR_MAX_DIFF)
+    return bm
+
+
+def block_match(img_l: np.ndarray, img_r: np.ndarray) -> np.ndarray:
+    """``cv2.StereoBM``'s disparity of the left image of a rectified pair (module docstring).
+
+    Args:
+        img_l, img_r: ``(H, W, 3)`` RGB (float in [0, 1] or uint8) or ``(H, W)`` grey, one size.
+
+    Returns:
+        ``(H, W)`` float32 disparity in pixels (``x_right = x_left − d``), 0 where the matcher
+        found no reliable match (among them the left band the range does not fit in).
+
+    Raises:
+        ValueError: images of different sizes, or smaller than a block.
+    """
+    from effiscene.io.images import gray_u8
+
+    gl, gr = gray_u8(img_l), gray_u8(img_r)
+    if gl.shape != gr.shape:
+        raise ValueError(f"img_l is {gl.shape[1]}x{gl.shape[0]} but img_r is {gr.shape[1]}x{gr.shape[0]} (WxH)")
+    H, W = gl.shape
+    if min(H, W) < BM_BLOCK:
+        raise ValueError(f"images must be at least {BM_BLOCK} px on each side, got {W}x{H}")
+    nd = num_disparities(W)
+    # the object is kept per thread (its buffers are the frame's size)
+    bm = cached(("stereo_bm", nd, H, W), lambda: _matcher(nd))
+    d = bm.compute(gl, gr).astype(np.float32) * np.float32(1 / 16.0)
+    d[d <= 0] = 0.0  # no match is −1 (scaled), and a match at 0 is no depth
+    return d

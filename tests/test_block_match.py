@@ -1,0 +1,110 @@
+"""OpenCV's block matcher as a source of candidates (effiscene.geometry.block_match) and the
+pipeline's ``depth_refine="match+select"`` that offers them to the selection."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from effiscene.geometry.block_match import BM_BLOCK, block_match, num_disparities
+from effiscene.geometry.select import select_disparity
+
+from test_select import BOX, D_FAR, D_NEAR, H, W, blurred, layered_stereo
+
+
+def _shifted(d: float, h: int = 96, w: int = 200, seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    """A textured plane at a constant disparity ``d`` (sub-pixel allowed): right(x − d) = left(x)."""
+    rng = np.random.default_rng(seed)
+    tex = cv2.GaussianBlur(rng.random((h, w + 64)).astype(np.float32), (0, 0), 1.2)
+    xs = np.arange(w, dtype=np.float32)
+    ys = np.arange(h, dtype=np.float32)[:, None]
+    mx = np.broadcast_to(xs + 32, (h, w)).astype(np.float32)
+    my = np.broadcast_to(ys, (h, w)).astype(np.float32)
+    left = cv2.remap(tex, mx, my, cv2.INTER_CUBIC)
+    right = cv2.remap(tex, mx + np.float32(d), my, cv2.INTER_CUBIC)
+    norm = lambda a: np.clip((a - tex.min()) / (tex.max() - tex.min()), 0, 1).astype(np.float32)  # noqa: E731
+    return norm(left), norm(right)
+
+
+@pytest.mark.parametrize("d", [6.0, 9.5])
+def test_block_match_recovers_a_known_shift_and_leaves_the_left_band_empty(d):
+    left, right = _shifted(d)
+    out = block_match(left, right)
+    h, w = left.shape
+    assert out.shape == (h, w) and out.dtype == np.float32
+    nd = num_disparities(w)
+    assert nd == 32
+    assert np.all(out[:, : nd - 1] == 0)  # no full range of candidates there: no answer
+    inner = out[BM_BLOCK:-BM_BLOCK, nd + BM_BLOCK:-BM_BLOCK]
+    assert np.mean(inner > 0) > 0.9
+    assert np.median(np.abs(inner[inner > 0] - d)) < 0.25  # sub-pixel, from the matcher's own fit
+    # RGB and grey, float and uint8 give the same answer (one grey conversion)
+    rgb = [np.repeat(a[..., None], 3, axis=2) for a in (left, right)]
+    np.testing.assert_array_equal(block_match(*rgb), out)
+
+
+def test_block_match_finds_nothing_on_a_textureless_pair_and_checks_its_arguments():
+    grey = np.full((64, 128), 0.5, np.float32)
+    assert not block_match(grey, grey).any()
+    left, right = _shifted(5.0)
+    with pytest.raises(ValueError, match="img_r"):
+        block_match(left, right[:, :-1])
+    with pytest.raises(ValueError, match="at least"):
+        block_match(left[:BM_BLOCK - 1], right[:BM_BLOCK - 1])
+
+
+def test_num_disparities_is_the_rule_the_sgbm_peer_uses():
+    from effiscene.runtime.classical import sgbm_num_disparities
+
+    assert [num_disparities(w) for w in (60, 200, 416, 832, 1242, 4000)] == [16, 32, 64, 128, 192, 256]
+    assert all(sgbm_num_disparities(w) == num_disparities(w) for w in range(16, 3000, 37))
+
+
+def test_an_offered_disparity_wins_only_where_it_matches_better():
+    """The near box's disparity offered where the network's candidates are all wrong (a blend three
+    cells wide, out of the selection's reach) is taken there; an offer that is wrong everywhere
+    changes nothing that the selection alone decides well; an offer of zeros is no offer."""
+    left, right, gt, occluded = layered_stereo()
+    d = blurred(gt, cell=16)  # blended far past two cells of 4 px
+    alone = select_disparity(left, right, d)
+    np.testing.assert_array_equal(select_disparity(left, right, d, offered=np.zeros_like(d)), alone)
+    offer = np.zeros_like(gt)
+    offer[BOX] = D_NEAR  # a matcher that only answered inside the box, rightly
+    out = select_disparity(left, right, d, offered=offer)
+    inner = np.zeros_like(occluded)
+    inner[BOX] = True
+    inner = cv2.erode(inner.astype(np.uint8), np.ones((7, 7))).astype(bool)
+    assert np.mean(out[inner] == D_NEAR) > 0.98
+    assert np.mean(alone[inner] == D_NEAR) < 0.5  # the selection alone could not reach it
+    assert np.all(np.isin(out, d) | (out == D_NEAR))  # the offer is the only new value
+    wrong = np.full_like(gt, np.float32(D_FAR + 7))
+    bad = select_disparity(left, right, gt, offered=wrong)
+    np.testing.assert_array_equal(bad[~occluded], gt[~occluded])  # the truth matches better
+    with pytest.raises(ValueError, match="offered"):
+        select_disparity(left, right, d, offered=offer[:, :-1])
+
+
+def test_pipeline_match_select_offers_the_block_matcher_at_depthcnns_size(models_dir):
+    """``depth_refine="match+select"``: the selection at DepthCNN's size with the block matcher's
+    disparity offered, then the working-size pass as before; PnP still reads the backend's own.
+    It is the networks' default; the OpenCV peer keeps none."""
+    from effiscene.runtime import ClassicalPipeline, GroundTruthBackend, Pipeline
+    from effiscene.runtime.pipeline import DEPTH_REFINES
+    from effiscene.runtime.runner import pipeline_fingerprint
+
+    assert "match+select" in DEPTH_REFINES
+    left, right, gt, occluded = layered_stereo()
+    d = blurred(gt)
+    be = GroundTruthBackend(np.zeros((H, W, 2), np.float32), d)
+    ms = Pipeline(be, working_size=(H, W), depth_refine="match+select")
+    out = ms.stereo_disparity(left, right)
+    np.testing.assert_array_equal(out, select_disparity(left, right, d, offered=block_match(left, right)))
+    K = np.array([[100.0, 0, 88], [0, 100.0, 40], [0, 0, 1]])
+    r = ms(left, left, right, K, 0.5)
+    np.testing.assert_array_equal(r.disp, out)
+    r0 = Pipeline(be, working_size=(H, W), depth_refine="select")(left, left, right, K, 0.5)
+    np.testing.assert_array_equal(r.T_t1_t, r0.T_t1_t)  # PnP read the backend's disparity in both
+    assert pipeline_fingerprint(ms)["depth_refine"] == "match+select"
+    assert Pipeline.from_dir(models_dir, threads=1).depth_refine == "match+select"
+    assert ClassicalPipeline(threads=1).depth_refine == "none"
