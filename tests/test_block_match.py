@@ -44,14 +44,16 @@ def test_block_match_recovers_a_known_shift_and_leaves_the_left_band_empty(d):
     np.testing.assert_array_equal(block_match(*rgb), out)
 
 
-def test_block_match_finds_nothing_on_a_textureless_pair_and_checks_its_arguments():
+def test_block_match_finds_nothing_on_a_textureless_or_tiny_pair_and_checks_its_arguments():
     grey = np.full((64, 128), 0.5, np.float32)
     assert not block_match(grey, grey).any()
     left, right = _shifted(5.0)
     with pytest.raises(ValueError, match="img_r"):
         block_match(left, right[:, :-1])
-    with pytest.raises(ValueError, match="at least"):
-        block_match(left[:BM_BLOCK - 1], right[:BM_BLOCK - 1])
+    for h, w in ((BM_BLOCK, 40), (40, BM_BLOCK), (BM_BLOCK - 2, BM_BLOCK - 2)):  # no side longer than a block
+        small = block_match(left[:h, :w], right[:h, :w])
+        assert small.shape == (h, w) and not small.any()
+    assert block_match(left[:BM_BLOCK + 1, :40], right[:BM_BLOCK + 1, :40]).shape == (BM_BLOCK + 1, 40)
 
 
 def test_num_disparities_is_the_rule_the_sgbm_peer_uses():

@@ -71,10 +71,11 @@ def block_match(img_l: np.ndarray, img_r: np.ndarray) -> np.ndarray:
 
     Returns:
         ``(H, W)`` float32 disparity in pixels (``x_right = x_left − d``), 0 where the matcher
-        found no reliable match (among them the left band the range does not fit in).
+        found no reliable match (among them the left band the range does not fit in, and the
+        whole image where a side is not longer than a block: the matcher takes none such).
 
     Raises:
-        ValueError: images of different sizes, or smaller than a block.
+        ValueError: images of different sizes.
     """
     from effiscene.io.images import gray_u8
 
@@ -82,8 +83,8 @@ def block_match(img_l: np.ndarray, img_r: np.ndarray) -> np.ndarray:
     if gl.shape != gr.shape:
         raise ValueError(f"img_l is {gl.shape[1]}x{gl.shape[0]} but img_r is {gr.shape[1]}x{gr.shape[0]} (WxH)")
     H, W = gl.shape
-    if min(H, W) < BM_BLOCK:
-        raise ValueError(f"images must be at least {BM_BLOCK} px on each side, got {W}x{H}")
+    if min(H, W) <= BM_BLOCK:  # cv2.StereoBM rejects a window as large as a side
+        return np.zeros((H, W), np.float32)
     nd = num_disparities(W)
     # the object is kept per thread (its buffers are the frame's size)
     bm = cached(("stereo_bm", nd, H, W), lambda: _matcher(nd))
