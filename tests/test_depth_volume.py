@@ -197,3 +197,73 @@ def test_band_correlation_equals_the_stacked_views(shape, D):
     # one value by hand: pixel (y=1, x=4) at d=3 pairs left x=4 with right x=1
     assert float(band[0, 3, 1, 4]) == pytest.approx(float((fl[0, :, 1, 4] * fr[0, :, 1, 1]).mean()), abs=1e-5)
     assert float(band[0, 5, 1, 4].abs()) == 0.0  # x − d = −1: outside
+
+
+def _guided_pair(seed: int = 0) -> tuple[VolumeDepthCNN, VolumeDepthCNN]:
+    """An unguided net and the same net with a guide (its last layer at zero, as made)."""
+    plain = small_net(seed)
+    torch.manual_seed(seed + 1)
+    guided = VolumeDepthCNN(VolumeDepthConfig(guide=(8, 8), guide_dilations=(1, 2, 4))).eval()
+    guided.load_state_dict({**guided.state_dict(), **plain.state_dict()})
+    return plain, guided
+
+
+def test_a_guide_starts_as_the_unguided_net_and_is_trained_by_the_loss():
+    """Made, the guide adds nothing (the same output to the bit, so a shipped net fine-tuned with
+    it starts where it was); its residual reaches the output, and its parameters get gradients."""
+    plain, guided = _guided_pair()
+    left, right = shifted_pair(64, 128, 6)
+    with torch.no_grad():
+        assert torch.equal(plain(left, right), guided(left, right))
+        outs = guided.forward_train(left, right)
+        assert len(outs) == 3 and torch.equal(outs[2], guided(left, right))
+        assert torch.equal(outs[1], plain.forward_train(left, right)[1])
+    with pytest.raises(ValueError, match="guide widths"):
+        VolumeDepthCNN(VolumeDepthConfig(guide=(8, 8, 8, 8)))
+    opt = torch.optim.SGD(guided.guide.parameters(), lr=0.1)
+    for _ in range(2):  # the first step moves the zero layer, the second reaches the rest
+        opt.zero_grad()
+        (guided(left, right) - 3.0).abs().mean().backward()
+        opt.step()
+    assert all(p.grad is not None and p.grad.abs().sum() > 0 for p in guided.guide.parameters())
+    with torch.no_grad():
+        assert not torch.equal(plain(left, right), guided(left, right))
+        assert float(guided(left, right).min()) >= 0.0
+
+
+def test_a_guided_net_round_trips_a_checkpoint_and_exports_at_a_second_size(tmp_path):
+    ort = pytest.importorskip("onnxruntime")
+    from effiscene.train.checkpoint import load_nets, save_checkpoint
+    from effiscene.train.config import default_config
+    from effiscene.train.stages import build_nets
+
+    cfg = default_config(1)
+    cfg.model.depth_kind = "volume"
+    cfg.model.depth_guide = [8, 8]
+    nets = build_nets(cfg.model)
+    net = nets["depth"]
+    assert net.guide is not None and len(net.config.guide) == 2
+    with torch.no_grad():  # non-zero everywhere, so the whole graph is checked
+        for m in (net.aggregate[-1], net.refine[-1], net.guide[-1]):
+            m.weight.normal_(0.0, 0.05)
+    back = load_nets(save_checkpoint(tmp_path / "g.ckpt", nets=nets, config=cfg, step=1))["depth"]
+    left, right = shifted_pair(64, 160, 8)
+    with torch.no_grad():
+        assert torch.equal(back(left, right), net.eval()(left, right))
+    path = tmp_path / "depth.onnx"
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            net, (left, right), str(path), dynamo=False, opset_version=17,
+            input_names=["left", "right"], output_names=["disp"],
+            dynamic_axes={k: {0: "B", 2: "H", 3: "W"} for k in ("left", "right", "disp")},
+        )
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = 1
+    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    left, right = shifted_pair(96, 124, 12, seed=5)  # another size, H != W
+    with torch.no_grad():
+        ref = net(left, right).numpy()
+    got = sess.run(None, {"left": left.numpy(), "right": right.numpy()})[0]
+    assert got.shape == ref.shape == (1, 1, 96, 124)
+    assert float(np.abs(got - ref).max()) <= 1e-3 + 1e-4 * float(np.abs(ref).max())

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # DepthCNN fine-tuned on street and layered scenes, resumably:
-#   bash configs/depth/train.sh [STEPS [LAYERS]]
+#   bash configs/depth/train.sh [STEPS [LAYERS [VARIANT]]]
 # from models/weights.pt's DepthCNN, on the street training scenes and LAYERS layered ones
 # (configs/depth/mix.sh; default 960), into RUN (a rerun resumes from its last.ckpt), STEPS total
 # (default 2,000). At the end the mean of its last five checkpoints (configs/fast/mean_inputs.sh)
@@ -8,14 +8,20 @@
 # merge), the checkpoint to export and measure (benchmarks/measure_depth.sh). The runs:
 #   LAYERS 960: configs/depth/stage1_mix.toml, runs/depth_mix (2,000 steps, 30 min beside another run)
 #   LAYERS 480: configs/depth/stage1_mix3.toml, runs/depth_mix3: three street scenes to one layered
+# A third argument names a variant of the 480 run, tried and not kept (models/README.md, "Block-matcher
+# candidates in the selection"):
+#   bash configs/depth/train.sh 1500 480 lr     configs/depth/stage1_mix3_lr.toml, runs/depth_lr
+#   bash configs/depth/train.sh 1500 480 guide  configs/depth/stage1_mix3_guide.toml, runs/depth_guide
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
-STEPS=${1:-2000}; LAYERS=${2:-960}
-case $LAYERS in
-  960) OUT=runs/depth_mix; CONFIG=configs/depth/stage1_mix.toml; DATA=data/synth_mix ;;
-  480) OUT=runs/depth_mix3; CONFIG=configs/depth/stage1_mix3.toml; DATA=data/synth_mix_480 ;;
-  *) echo "error: LAYERS must be 960 (stage1_mix.toml) or 480 (stage1_mix3.toml), got $LAYERS" >&2; exit 2 ;;
+STEPS=${1:-2000}; LAYERS=${2:-960}; VARIANT=${3:-}
+case $LAYERS/$VARIANT in
+  960/) OUT=runs/depth_mix; CONFIG=configs/depth/stage1_mix.toml; DATA=data/synth_mix ;;
+  480/) OUT=runs/depth_mix3; CONFIG=configs/depth/stage1_mix3.toml; DATA=data/synth_mix_480 ;;
+  480/lr) OUT=runs/depth_lr; CONFIG=configs/depth/stage1_mix3_lr.toml; DATA=data/synth_mix_480 ;;
+  480/guide) OUT=runs/depth_guide; CONFIG=configs/depth/stage1_mix3_guide.toml; DATA=data/synth_mix_480 ;;
+  *) echo "error: LAYERS must be 960 (stage1_mix.toml) or 480 (stage1_mix3.toml; VARIANT lr or guide), got $LAYERS $VARIANT" >&2; exit 2 ;;
 esac
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 [ -d data/synth_layers_train ] || effiscene synth data/synth_layers_train -n 1000 --seed 2 --size 256x832 --family layers

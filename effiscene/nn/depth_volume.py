@@ -23,7 +23,12 @@ the disparity:
 - a bounded multiplicative refinement from the left features, the soft-argmin's
   confidence (max probability), the entropy and the feature matching error at
   ``d_1/4``: ``d = d_1/4 · exp(0.5·tanh(r))`` (positive, started at identity);
-- bilinear ×4 upsampling to the input (values scaled by 4).
+- bilinear ×4 upsampling to the input (values scaled by 4); with a ``guide`` stack
+  (``VolumeDepthConfig.guide``, off by default) plus a residual: convolutions at 1/2 read the left
+  image's 1/2 features, the disparity brought to 1/2 and the features' matching error there, and
+  their output, brought up ×2, is added at the input size (kept ≥ 0; the last layer starts at zero, so the
+  guided net starts as the unguided one). The cost aggregation sees no image, so it spreads each
+  surface's disparity past its edges; the guide can stop it where the left image has an edge.
 
 Interface: the same as :class:`~effiscene.nn.depth_pwc.DepthCNN` (``forward``,
 ``forward_both``, ``forward_train`` → [soft-argmin, refined], ``size_divisor`` = 4).
@@ -61,7 +66,9 @@ class VolumeDepthConfig:
     1/4 (level pixels, a multiple of 4 so the aggregation's input stays in
     onnxruntime's blocked layout); ``aggregation`` / ``aggregation_dilations``: the
     cost-only 2-D convs; ``refine`` / ``refine_dilations``: the refinement convs;
-    ``beta``: the cost's starting weight in the logits.
+    ``beta``: the cost's starting weight in the logits; ``guide`` / ``guide_dilations``: the
+    image-guided refinement at 1/2 (empty: none, the net ends at 1/4; the dilations are the
+    first ``len(guide)`` of ``guide_dilations``).
     """
 
     features: tuple[int, int] = (16, 32)
@@ -71,6 +78,8 @@ class VolumeDepthConfig:
     refine: tuple[int, ...] = (32, 32)
     refine_dilations: tuple[int, ...] = (1, 2)
     beta: float = 10.0
+    guide: tuple[int, ...] = ()
+    guide_dilations: tuple[int, ...] = (1, 2, 4)
     preset: str = field(default="small", compare=False)
 
     @staticmethod
@@ -143,16 +152,26 @@ class VolumeDepthCNN(nn.Module):
         self.aggregate = _stack(cfg.max_disp, cfg.aggregation, cfg.aggregation_dilations, cfg.max_disp)
         self.log_beta = nn.Parameter(torch.tensor(float(cfg.beta)).log())
         self.refine = _stack(c2 + 4, cfg.refine, cfg.refine_dilations, 1)
+        guide = tuple(int(w) for w in cfg.guide)
+        if len(guide) > len(cfg.guide_dilations):
+            raise ValueError(f"VolumeDepthCNN: {len(guide)} guide widths but {len(cfg.guide_dilations)} dilations")
+        # the left image's 1/2 features, the disparity there and the features' matching error
+        self.guide = _stack(c1 + 2, guide, tuple(cfg.guide_dilations[:len(guide)]), 1) if guide else None
         self.register_buffer(
             "disp_values", torch.arange(cfg.max_disp, dtype=torch.float32).view(1, -1, 1, 1), persistent=False
         )
 
     def _quarter(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
         """``(soft-argmin, refined)`` disparities at 1/4, in level pixels."""
+        return self._levels(left, right)[:2]
+
+    def _levels(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``(soft-argmin, refined)`` at 1/4 and the 1/2 features of both images (stacked)."""
         check_pair("VolumeDepthCNN", left, right)
         check_divisible("VolumeDepthCNN", left, self.size_divisor)
         x = torch.cat([left, right], dim=0) * 2.0 - 1.0
-        f = self.features(x)
+        half = self.features[:2](x)
+        f = self.features[2:](half)
         f = f - f.mean(dim=(2, 3), keepdim=True)
         fl, fr = torch.chunk(F.normalize(f, dim=1), 2, dim=0)
         cost = correlation_1d_band(fl, fr, self.config.max_disp, mean=False)  # the cosine
@@ -164,15 +183,34 @@ class VolumeDepthCNN(nn.Module):
         warped = linear_sample_x(fr, coords_x(fl) - d4)
         err = (fl - warped).abs().mean(dim=1, keepdim=True)
         r = self.refine(torch.cat([fl, d4 * (1.0 / float(self.config.max_disp)), conf, entropy, err], dim=1))
-        return d4, d4 * torch.exp(0.5 * torch.tanh(r))
+        return d4, d4 * torch.exp(0.5 * torch.tanh(r)), half
+
+    def _guided(self, d: Tensor, half: Tensor) -> Tensor:
+        """The refined 1/4 disparity ``d`` at the input size, corrected by :attr:`guide`: its
+        residual, read at 1/2 from the left 1/2 features (of ``half``, both images stacked), the
+        disparity there and the features' matching error, is brought up ×2 and added; ≥ 0."""
+        hl, hr = torch.chunk(half, 2, dim=0)
+        d2 = upsample_bilinear(d, 2)
+        nl, nr = F.normalize(hl, dim=1), F.normalize(hr, dim=1)
+        err = (nl - linear_sample_x(nr, coords_x(nl) - d2)).abs().mean(dim=1, keepdim=True)
+        g = self.guide(torch.cat([hl, d2 * (1.0 / float(2 * self.config.max_disp)), err], dim=1))
+        return torch.clamp(upsample_bilinear(d, 4) + upsample_bilinear(g, 2), min=0.0)
 
     def forward_train(self, left: Tensor, right: Tensor) -> list[Tensor]:
-        """``[soft-argmin, refined]`` left disparities, each ``(B, 1, H, W)`` in input pixels."""
-        return [upsample_bilinear(d, 4) for d in self._quarter(left, right)]
+        """``[soft-argmin, refined]`` left disparities (and the guided one where there is a
+        guide), each ``(B, 1, H, W)`` in input pixels."""
+        d4, dr, half = self._levels(left, right)
+        out = [upsample_bilinear(d4, 4), upsample_bilinear(dr, 4)]
+        if self.guide is not None:
+            out.append(self._guided(dr, half))
+        return out
 
     def forward(self, left: Tensor, right: Tensor) -> Tensor:
         """Left disparity ``(B, 1, H, W)`` in input pixels, ≥ 0 (the export path)."""
-        return upsample_bilinear(self._quarter(left, right)[1], 4)
+        _, dr, half = self._levels(left, right)
+        if self.guide is None:
+            return upsample_bilinear(dr, 4)
+        return self._guided(dr, half)
 
     def forward_both(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
         """``(disp_left, disp_right)``; the right one by the flip trick, one batched pass."""

@@ -127,6 +127,10 @@ class ModelConfig:
         None, "depth", "largest disparity of the volume, 1/4-level px (preset: 32)", arg="max_disp", minimum=1,
         only=("depth_kind", "volume"),
     )
+    depth_guide: list[int] | None = _knob(
+        None, "depth", "widths of the image-guided refinement at 1/2 (preset: none)", arg="guide",
+        only=("depth_kind", "volume"),
+    )
     depth_out_level: int | None = _knob(
         None, "depth", "finest pyramid level estimated (preset 2 = 1/4; 1 = 1/2)", arg="out_level", minimum=1,
         only=("depth_kind", "pwc"),
