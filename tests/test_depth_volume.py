@@ -134,12 +134,10 @@ def test_factory_and_training_config(tmp_path):
         cfg.validate()
 
 
-def test_onnx_parity_at_second_size(tmp_path):
+def _onnx_matches_torch_at_a_second_size(net: VolumeDepthCNN, tmp_path: Path) -> np.ndarray:
+    """``net`` traced at 64×160 and run by onnxruntime at 96×124 (H != W): the same disparity as
+    torch's there, within float32 rounding; returns torch's."""
     ort = pytest.importorskip("onnxruntime")
-    net = small_net(3)
-    with torch.no_grad():  # non-zero aggregation and refinement, so the whole graph is checked
-        for m in (net.aggregate[-1], net.refine[-1]):
-            m.weight.normal_(0.0, 0.05)
     path = tmp_path / "depth.onnx"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -151,13 +149,21 @@ def test_onnx_parity_at_second_size(tmp_path):
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    left, right = shifted_pair(96, 124, 12, seed=5)  # another size, H != W
+    left, right = shifted_pair(96, 124, 12, seed=5)
     with torch.no_grad():
         ref = net(left, right).numpy()
     got = sess.run(None, {"left": left.numpy(), "right": right.numpy()})[0]
-    tol = 1e-3 + 1e-4 * float(np.abs(ref).max())
     assert got.shape == ref.shape == (1, 1, 96, 124)
-    assert float(np.abs(got - ref).max()) <= tol
+    assert float(np.abs(got - ref).max()) <= 1e-3 + 1e-4 * float(np.abs(ref).max())
+    return ref
+
+
+def test_onnx_parity_at_second_size(tmp_path):
+    net = small_net(3)
+    with torch.no_grad():  # non-zero aggregation and refinement, so the whole graph is checked
+        for m in (net.aggregate[-1], net.refine[-1]):
+            m.weight.normal_(0.0, 0.05)
+    ref = _onnx_matches_torch_at_a_second_size(net, tmp_path)
     assert float(np.median(ref[0, 0, 8:-8, 40:-8])) > 4.0  # a real disparity went through, not zeros
 
 
@@ -232,7 +238,6 @@ def test_a_guide_starts_as_the_unguided_net_and_is_trained_by_the_loss():
 
 
 def test_a_guided_net_round_trips_a_checkpoint_and_exports_at_a_second_size(tmp_path):
-    ort = pytest.importorskip("onnxruntime")
     from effiscene.train.checkpoint import load_nets, save_checkpoint
     from effiscene.train.config import default_config
     from effiscene.train.stages import build_nets
@@ -250,20 +255,4 @@ def test_a_guided_net_round_trips_a_checkpoint_and_exports_at_a_second_size(tmp_
     left, right = shifted_pair(64, 160, 8)
     with torch.no_grad():
         assert torch.equal(back(left, right), net.eval()(left, right))
-    path = tmp_path / "depth.onnx"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(
-            net, (left, right), str(path), dynamo=False, opset_version=17,
-            input_names=["left", "right"], output_names=["disp"],
-            dynamic_axes={k: {0: "B", 2: "H", 3: "W"} for k in ("left", "right", "disp")},
-        )
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = 1
-    sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
-    left, right = shifted_pair(96, 124, 12, seed=5)  # another size, H != W
-    with torch.no_grad():
-        ref = net(left, right).numpy()
-    got = sess.run(None, {"left": left.numpy(), "right": right.numpy()})[0]
-    assert got.shape == ref.shape == (1, 1, 96, 124)
-    assert float(np.abs(got - ref).max()) <= 1e-3 + 1e-4 * float(np.abs(ref).max())
+    _onnx_matches_torch_at_a_second_size(net, tmp_path)
