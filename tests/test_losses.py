@@ -450,3 +450,63 @@ def test_still_loss_is_the_weighted_squared_flow_of_the_still_samples_only():
     assert float(z.detach()) == 0.0 and float(x.grad.abs().sum()) == 0.0
     with pytest.raises(ValueError, match="still must be"):
         still_loss([fw], [bw], torch.ones(2))
+
+
+def _box_stereo(d_far: int = 3, d_near: int = 14):
+    """Left/right disparities (B, 1, H, W) of a near box over a far plane, exact for every pixel
+    of each view (the near layer in front), and the left pixels the right view does not see."""
+    import numpy as np
+
+    H, W, box = 40, 96, (slice(10, 30), slice(40, 70))
+    inside = np.zeros((H, W), bool)
+    inside[box] = True
+    d_l = np.where(inside, d_near, d_far).astype(np.float32)
+    in_r = np.zeros((H, W), bool)  # right pixel x' shows the box where x' + d_near is inside it
+    ys, xs = np.nonzero(inside)
+    in_r[ys, xs - d_near] = True
+    d_r = np.where(in_r, d_near, d_far).astype(np.float32)
+    hidden = np.zeros((H, W), bool)  # far left pixel x lands on x − d_far, covered by the box there
+    fy, fx = np.nonzero(~inside)
+    ok = fx - d_far >= 0
+    hidden[fy[ok], fx[ok]] = in_r[fy[ok], fx[ok] - d_far]
+    t = lambda a: torch.from_numpy(a)[None, None]  # noqa: E731
+    return t(d_l), t(d_r), torch.from_numpy(hidden), W
+
+
+def test_visibility_marks_exactly_the_band_the_other_view_does_not_see():
+    from effiscene.losses.depth import visibility
+
+    d_l, d_r, hidden, W = _box_stereo()
+    vis = visibility(d_r, 1.0)[0, 0]
+    assert vis.shape == hidden.shape and float(vis.min()) >= 0.0 and float(vis.max()) <= 1.0
+    inner = torch.zeros_like(hidden)
+    inner[:, 3 + 1:W - 1] = True  # the right view reaches left pixels x >= d_far only
+    assert torch.all(vis[hidden] == 0.0)
+    assert torch.all(vis[inner & ~hidden] == 1.0)
+    assert int(hidden.sum()) == 20 * (14 - 3)  # a band as wide as the disparity step, per row of the box
+    # the right view's own: what the left camera does not see lies right of the box there
+    vis_r = visibility(d_l, -1.0)[0, 0]
+    assert int((vis_r[:, 4:W - 4] == 0).sum()) == 20 * (14 - 3)
+    with pytest.raises(ValueError, match="disp"):
+        visibility(d_r[0], 1.0)
+
+
+def test_depth_loss_with_occlusion_ignores_the_hidden_band():
+    """Pixels the right view does not see cannot be matched: with ``occlusion`` their photometric
+    error is left out, so scrambling the right image only there (where nothing of it is seen from
+    the left) leaves the left term as it was; without it the loss moves."""
+    from effiscene.losses import depth_losses
+
+    d_l, d_r, hidden, W = _box_stereo()
+    g = torch.Generator().manual_seed(0)
+    left = torch.rand(1, 3, 40, W, generator=g)
+    right = torch.rand(1, 3, 40, W, generator=g)
+    base = depth_losses(left, right, d_l, d_r, occlusion=True)["L_d_photo"]
+    other = left.clone()
+    other[..., hidden] = torch.rand(1, 3, int(hidden.sum()), generator=g)  # the hidden band changed
+    a = depth_losses(other, right, d_l, d_r, occlusion=True)
+    b = depth_losses(other, right, d_l, d_r, occlusion=False)
+    b0 = depth_losses(left, right, d_l, d_r, occlusion=False)["L_d_photo"]
+    assert float(b["L_d_photo"]) != pytest.approx(float(b0), abs=1e-6)
+    # the left term ignores the band; the right term reads left pixels at x' + d_r, never in it
+    assert float(a["L_d_photo"]) == pytest.approx(float(base), abs=2e-3)

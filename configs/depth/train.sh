@@ -12,6 +12,7 @@
 # candidates in the selection"):
 #   bash configs/depth/train.sh 1500 480 lr     configs/depth/stage1_mix3_lr.toml, runs/depth_lr
 #   bash configs/depth/train.sh 1500 480 guide  configs/depth/stage1_mix3_guide.toml, runs/depth_guide
+#   bash configs/depth/train.sh 1500 480 occ    configs/depth/stage1_mix3_occ.toml, runs/depth_occ
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
@@ -21,7 +22,8 @@ case $LAYERS/$VARIANT in
   480/) OUT=runs/depth_mix3; CONFIG=configs/depth/stage1_mix3.toml; DATA=data/synth_mix_480 ;;
   480/lr) OUT=runs/depth_lr; CONFIG=configs/depth/stage1_mix3_lr.toml; DATA=data/synth_mix_480 ;;
   480/guide) OUT=runs/depth_guide; CONFIG=configs/depth/stage1_mix3_guide.toml; DATA=data/synth_mix_480 ;;
-  *) echo "error: LAYERS must be 960 (stage1_mix.toml) or 480 (stage1_mix3.toml; VARIANT lr or guide), got $LAYERS $VARIANT" >&2; exit 2 ;;
+  480/occ) OUT=runs/depth_occ; CONFIG=configs/depth/stage1_mix3_occ.toml; DATA=data/synth_mix_480 ;;
+  *) echo "error: LAYERS must be 960 (stage1_mix.toml) or 480 (stage1_mix3.toml; VARIANT lr, guide or occ), got $LAYERS $VARIANT" >&2; exit 2 ;;
 esac
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 [ -d data/synth_layers_train ] || effiscene synth data/synth_layers_train -n 1000 --seed 2 --size 256x832 --family layers

@@ -14,6 +14,12 @@ image from the left one with ``(+d_r, 0)``.
   over inside pixels, on disparities divided by the image width (Monodepth's
   units, so ``w_lr`` does not depend on the resolution).
 
+With ``occlusion`` (config ``loss.depth_occlusion``, off by default) each view's photometric
+term also leaves out the pixels the other view does not see, by the other view's disparity
+(:func:`visibility`: every pixel of that view splatted onto the one it sees): the band left of a
+nearer surface, hidden from the right camera, has no right pixel to match, and without the mask
+the loss asks it to match one anyway.
+
 Convention: images ``(B, 3, H, W)`` in [0, 1], disparities ``(B, 1, H, W)``
 in pixels of those images.
 """
@@ -26,7 +32,7 @@ from effiscene.geometry.torch_ops import warp
 from effiscene.losses.photometric import LAMBDA_RHO_PAPER, fill_outside, masked_mean, photometric_distance
 from effiscene.losses.smoothness import edge_aware_smoothness
 
-__all__ = ["disp_flow", "stereo_warp", "depth_losses"]
+__all__ = ["disp_flow", "stereo_warp", "visibility", "depth_losses"]
 
 
 def disp_flow(disp: torch.Tensor, sign: float) -> torch.Tensor:
@@ -45,6 +51,31 @@ def stereo_warp(src: torch.Tensor, disp: torch.Tensor, sign: float) -> tuple[tor
     return warp(src, disp_flow(disp, sign))
 
 
+def visibility(disp: torch.Tensor, sign: float) -> torch.Tensor:
+    """``(B, 1, H, W)`` in [0, 1]: how much of each pixel of one view the other view sees.
+
+    Every pixel ``x`` of the other view, whose disparity is ``disp``, sees the pixel
+    ``x + sign·disp`` of this one (``sign = +1``: ``disp`` is the right view's and the result is
+    the left view's visibility; ``−1`` the reverse); its weight 1 is splatted there linearly
+    onto the two nearest pixels, and the sum is clipped at 1. A pixel that no other-view pixel
+    lands on scores 0: occluded. No gradient flows through it.
+    """
+    if disp.dim() != 4 or disp.shape[1] != 1:
+        raise ValueError(f"disp must have shape (B, 1, H, W), got {tuple(disp.shape)}")
+    B, _, H, W = disp.shape
+    with torch.no_grad():
+        x = torch.arange(W, device=disp.device, dtype=disp.dtype).view(1, 1, 1, W) + sign * disp
+        x0 = torch.floor(x)
+        w1 = (x - x0).reshape(B * H, W)
+        # columns shifted by one, with a bin on either side for what lands outside the image
+        i0 = (x0.clamp(-1, W) + 1).long().reshape(B * H, W)
+        i1 = (i0 + 1).clamp(max=W + 1)
+        acc = disp.new_zeros(B * H, W + 2)
+        acc.scatter_add_(1, i0, 1.0 - w1)
+        acc.scatter_add_(1, i1, w1)
+        return acc[:, 1:W + 1].clamp(max=1.0).reshape(B, 1, H, W)
+
+
 def depth_losses(
     left: torch.Tensor,
     right: torch.Tensor,
@@ -55,6 +86,7 @@ def depth_losses(
     smooth_weight: float = 0.1,
     lr_weight: float = 1.0,
     smooth_beta: float = 10.0,
+    occlusion: bool = False,
 ) -> dict[str, torch.Tensor]:
     """Stereo loss L_d and its parts.
 
@@ -65,6 +97,8 @@ def depth_losses(
             photometric and the left-right terms are skipped).
         lambda_rho: ρ's L1 weight; smooth_weight, lr_weight: w_s, w_lr;
         smooth_beta: edge sensitivity of the smoothness.
+        occlusion: leave out of each photometric term the pixels the other view does not see
+            (:func:`visibility`; needs ``disp_r``).
 
     Returns:
         ``{"L_d", "L_d_photo", "L_d_smooth", "L_d_lr"}`` scalars; all 0 for a
@@ -79,13 +113,15 @@ def depth_losses(
 
     rec_l, in_l = stereo_warp(right, disp_l, -1.0)
     rec_l = fill_outside(rec_l, left, in_l)
-    photo = masked_mean(photometric_distance(left, rec_l, lambda_rho), in_l)
+    seen_l = in_l if not (occlusion and disp_r is not None) else in_l * (visibility(disp_r, 1.0) > 0.5)
+    photo = masked_mean(photometric_distance(left, rec_l, lambda_rho), seen_l)
     smooth = edge_aware_smoothness(disp_l / (disp_l.mean((2, 3), keepdim=True) + 1e-6), left, order=1, beta=smooth_beta)
     lr = left.new_zeros(())
     if disp_r is not None:
         rec_r, in_r = stereo_warp(left, disp_r, 1.0)
         rec_r = fill_outside(rec_r, right, in_r)
-        photo = 0.5 * (photo + masked_mean(photometric_distance(right, rec_r, lambda_rho), in_r))
+        seen_r = in_r * (visibility(disp_l, -1.0) > 0.5) if occlusion else in_r
+        photo = 0.5 * (photo + masked_mean(photometric_distance(right, rec_r, lambda_rho), seen_r))
         smooth_r = edge_aware_smoothness(disp_r / (disp_r.mean((2, 3), keepdim=True) + 1e-6), right, order=1, beta=smooth_beta)
         smooth = 0.5 * (smooth + smooth_r)
         r_in_l, _ = stereo_warp(disp_r, disp_l, -1.0)  # right disparity seen from the left view

@@ -298,6 +298,7 @@ class LossConfig:
     smooth_beta: float = 10.0
     depth_smooth: float = 0.1
     depth_lr: float = 1.0
+    depth_occlusion: bool = False
     occ_after: int = 1000
     min_noc: float = 0.05
     photo_scales: list[int] = field(default_factory=lambda: [1])

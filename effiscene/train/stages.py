@@ -340,6 +340,7 @@ class StageModel(nn.Module):
             return depth_losses(
                 b["img1"], b["right"], disp_l, disp_r, lambda_rho=lc.lambda_rho,
                 smooth_weight=lc.depth_smooth, lr_weight=lc.depth_lr, smooth_beta=lc.smooth_beta,
+                occlusion=lc.depth_occlusion,
             )
         fw, bw = self._flows_train(b["img1"], b["img2"])
         fw_l, bw_l, gamma = self.sequence_loss_inputs(fw, bw)
@@ -366,6 +367,7 @@ class StageModel(nn.Module):
             depth_losses(
                 b["img1"], b["right"], disp_l, disp_r, lambda_rho=lc.lambda_rho,
                 smooth_weight=lc.depth_smooth, lr_weight=lc.depth_lr, smooth_beta=lc.smooth_beta,
+                occlusion=lc.depth_occlusion,
             )
         )
         if self.pose is not None:  # −dnn: PoseNet + depth by the rigid photometric term, M_R ≡ 1
@@ -454,6 +456,7 @@ class StageModel(nn.Module):
             depth_losses(
                 b["img1"], b["right"], disp_l, disp_r, lambda_rho=lc.lambda_rho,
                 smooth_weight=lc.depth_smooth, lr_weight=lc.depth_lr, smooth_beta=lc.smooth_beta,
+                occlusion=lc.depth_occlusion,
             )
         )
         if lc.lambda_f or lc.lambda_s:
