@@ -45,6 +45,7 @@ def main() -> None:
     from effiscene.geometry.lk import PNP_REFINES
     from effiscene.io import read_calib, read_image
     from effiscene.runtime import Pipeline
+
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runs", type=int, default=30)
     ap.add_argument("--warmup", type=int, default=3)

@@ -56,19 +56,17 @@ def test_block_match_finds_nothing_on_a_textureless_or_tiny_pair_and_checks_its_
     assert block_match(left[:BM_BLOCK + 1, :40], right[:BM_BLOCK + 1, :40]).shape == (BM_BLOCK + 1, 40)
 
 
-def test_num_disparities_is_the_rule_the_sgbm_peer_uses():
-    from effiscene.runtime.classical import sgbm_num_disparities
-
+def test_num_disparities_is_the_nearest_multiple_of_16_to_15_percent_within_16_to_256():
     assert [num_disparities(w) for w in (60, 200, 416, 832, 1242, 4000)] == [16, 32, 64, 128, 192, 256]
-    assert all(sgbm_num_disparities(w) == num_disparities(w) for w in range(16, 3000, 37))
+    assert [num_disparities(w) for w in (159, 160, 1600, 1601)] == [16, 32, 240, 240]  # 1.49 and 1.5 sixteens
 
 
 def test_an_offered_disparity_wins_only_where_it_matches_better():
-    """The near box's disparity offered where the network's candidates are all wrong (a blend three
-    cells wide, out of the selection's reach) is taken there; an offer that is wrong everywhere
+    """The near box's disparity offered where the network's candidates are all wrong (a blend of
+    about 16 px, past the two 4 px cells the selection reaches) is taken there; an offer that is wrong everywhere
     changes nothing that the selection alone decides well; an offer of zeros is no offer."""
     left, right, gt, occluded = layered_stereo()
-    d = blurred(gt, cell=16)  # blended far past two cells of 4 px
+    d = blurred(gt, cell=16)
     alone = select_disparity(left, right, d)
     np.testing.assert_array_equal(select_disparity(left, right, d, offered=np.zeros_like(d)), alone)
     offer = np.zeros_like(gt)

@@ -11,10 +11,10 @@ pass (``Pipeline(depth_refine="match+select")``, the networks' default): a pixel
 block matcher's value only where the right image agrees with it better than with every
 network candidate, so the network still decides where the block matcher is silent or wrong.
 
-The settings follow the OpenCV peer's SGBM (``effiscene.runtime.classical``): the disparity
-range is :func:`num_disparities` of the width, a left-right check to 1 px, a uniqueness ratio of
-10 % and a speckle filter; the block size and texture threshold are the matcher's own. Picked on
-the tuning splits (models/README.md, "Block-matcher candidates in the selection"). Costs about
+The disparity range, the left-right check (1 px), the uniqueness ratio (10 %) and the speckle
+range are those of the OpenCV peer's SGBM (``effiscene.runtime.classical``, which takes its range
+from :func:`num_disparities` too); the block size, the texture threshold and the speckle window
+are this matcher's own. The block size was picked on the tuning splits (models/README.md, "Block-matcher candidates in the selection"). Costs about
 3 ms at 128×416 on two threads.
 """
 
@@ -34,7 +34,8 @@ BM_BLOCK = 9
 BM_RANGE = 0.15
 #: A match is kept only when it beats every other disparity's cost by this many percent.
 BM_UNIQUENESS = 10
-#: Windows whose summed absolute grey gradient is below this (per pixel) give no match.
+#: Windows whose sum of absolute x-derivatives (of the matcher's prefiltered image) is below this
+#: give no match: too little texture to match.
 BM_TEXTURE = 10
 #: Speckle filter: connected regions of fewer pixels than this, whose disparities differ by at
 #: most the range below from their neighbours', are removed.
@@ -87,7 +88,7 @@ def block_match(img_l: np.ndarray, img_r: np.ndarray) -> np.ndarray:
         return np.zeros((H, W), np.float32)
     nd = num_disparities(W)
     # the object is kept per thread (its buffers are the frame's size)
-    bm = cached(("stereo_bm", nd, H, W), lambda: _matcher(nd))
+    bm = cached(("stereo_bm", H, W), lambda: _matcher(nd))  # nd follows from W
     d = bm.compute(gl, gr).astype(np.float32) * np.float32(1 / 16.0)
     d[d <= 0] = 0.0  # no match is −1 (scaled), and a match at 0 is no depth
     return d

@@ -1,7 +1,8 @@
 """OpenCV algorithm objects kept per thread, so that their buffers outlive a call.
 
 ``cv2.DISOpticalFlow`` and ``cv2.VariationalRefinement`` allocate their pyramids and work
-images on the first ``calc`` of a size and keep them for the next. Made anew on every call,
+images on the first ``calc`` of a size and keep them for the next (``cv2.StereoBM``, of
+:mod:`effiscene.geometry.block_match`, its buffers likewise). Made anew on every call,
 each frame pays for those allocations again: large blocks come from fresh memory pages, and
 the first touch of each page is a page fault. With DIS's search down to the working size, the
 pipeline took 11.3k minor page faults and 39 ms of system CPU a frame with the objects made
@@ -20,9 +21,9 @@ from typing import Any, Callable, Hashable
 
 __all__ = ["CACHE_SIZE", "cached"]
 
-#: Objects kept per thread: a configuration at a size each (the pipeline uses five or fewer:
-#: the search and the refinement's two levels, forward and, with ``pnp_mask="fb"``, backward at
-#: the same sizes).
+#: Objects kept per thread: a configuration at a size each (the pipeline's flow thread uses five
+#: or fewer: the search and the refinement's two levels, forward and, with ``pnp_mask="fb"``,
+#: backward at the same sizes; its depth worker one block matcher).
 CACHE_SIZE = 8
 
 _local = threading.local()

@@ -98,7 +98,8 @@ def depth_losses(
         lambda_rho: ρ's L1 weight; smooth_weight, lr_weight: w_s, w_lr;
         smooth_beta: edge sensitivity of the smoothness.
         occlusion: leave out of each photometric term the pixels the other view does not see
-            (:func:`visibility`; needs ``disp_r``).
+            (:func:`visibility`; without ``disp_r`` there is nothing to tell them by, and it is
+            ignored).
 
     Returns:
         ``{"L_d", "L_d_photo", "L_d_smooth", "L_d_lr"}`` scalars; all 0 for a
@@ -113,7 +114,7 @@ def depth_losses(
 
     rec_l, in_l = stereo_warp(right, disp_l, -1.0)
     rec_l = fill_outside(rec_l, left, in_l)
-    seen_l = in_l if not (occlusion and disp_r is not None) else in_l * (visibility(disp_r, 1.0) > 0.5)
+    seen_l = in_l * (visibility(disp_r, 1.0) > 0.5) if occlusion and disp_r is not None else in_l
     photo = masked_mean(photometric_distance(left, rec_l, lambda_rho), seen_l)
     smooth = edge_aware_smoothness(disp_l / (disp_l.mean((2, 3), keepdim=True) + 1e-6), left, order=1, beta=smooth_beta)
     lr = left.new_zeros(())

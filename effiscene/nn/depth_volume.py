@@ -121,6 +121,12 @@ def _stack(c_in: int, widths: tuple[int, ...], dilations: tuple[int, ...], out: 
     return nn.Sequential(*layers)
 
 
+def _match_error(fl: Tensor, fr: Tensor, d: Tensor) -> Tensor:
+    """``(B, 1, H, W)``: the channel mean of ``|fl(x) − fr(x − d)|``, how badly the left features
+    match the right ones at the disparity ``d`` (level pixels)."""
+    return (fl - linear_sample_x(fr, coords_x(fl) - d)).abs().mean(dim=1, keepdim=True)
+
+
 class VolumeDepthCNN(nn.Module):
     """Cost-volume stereo network; see the module docstring for the interface."""
 
@@ -180,8 +186,7 @@ class VolumeDepthCNN(nn.Module):
         d4 = (prob * self.disp_values).sum(dim=1, keepdim=True)
         conf = prob.max(dim=1, keepdim=True).values
         entropy = -(prob * torch.log(prob.clamp_min(1e-6))).sum(dim=1, keepdim=True) * (1.0 / float(self.config.max_disp))
-        warped = linear_sample_x(fr, coords_x(fl) - d4)
-        err = (fl - warped).abs().mean(dim=1, keepdim=True)
+        err = _match_error(fl, fr, d4)
         r = self.refine(torch.cat([fl, d4 * (1.0 / float(self.config.max_disp)), conf, entropy, err], dim=1))
         return d4, d4 * torch.exp(0.5 * torch.tanh(r)), half
 
@@ -191,8 +196,7 @@ class VolumeDepthCNN(nn.Module):
         disparity there and the features' matching error, is brought up ×2 and added; ≥ 0."""
         hl, hr = torch.chunk(half, 2, dim=0)
         d2 = upsample_bilinear(d, 2)
-        nl, nr = F.normalize(hl, dim=1), F.normalize(hr, dim=1)
-        err = (nl - linear_sample_x(nr, coords_x(nl) - d2)).abs().mean(dim=1, keepdim=True)
+        err = _match_error(F.normalize(hl, dim=1), F.normalize(hr, dim=1), d2)
         g = self.guide(torch.cat([hl, d2 * (1.0 / float(2 * self.config.max_disp)), err], dim=1))
         return torch.clamp(upsample_bilinear(d, 4) + upsample_bilinear(g, 2), min=0.0)
 

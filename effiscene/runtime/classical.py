@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from effiscene.geometry.block_match import num_disparities as sgbm_num_disparities  # SGBM's range: the one rule
 from effiscene.io.images import gray_u8
 from effiscene.rfm.constants import EVIDENCE_DELTA, EVIDENCE_TAU
 from effiscene.runtime.backends import Backend
@@ -39,15 +40,6 @@ from effiscene.runtime.pipeline import Pipeline
 __all__ = ["ClassicalBackend", "ClassicalPipeline", "DIS_PRESETS", "sgbm_num_disparities"]
 
 DIS_PRESETS = ("ultrafast", "fast", "medium")
-
-
-def sgbm_num_disparities(width: int) -> int:
-    """SGBM's disparity range for an image ``width`` pixels wide
-    (:func:`effiscene.geometry.block_match.num_disparities`: the multiple of 16 nearest to 15 %
-    of it, within 16..256)."""
-    from effiscene.geometry.block_match import num_disparities
-
-    return num_disparities(width)
 
 
 class ClassicalBackend(Backend):

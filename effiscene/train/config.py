@@ -261,7 +261,8 @@ class LossConfig:
     census distance instead of ρ for L_f; ``gamma``: sequence decay over
     RAFT iterations; ``smooth_beta``: edge sensitivity β; ``depth_smooth`` /
     ``depth_lr``: weights of the disparity smoothness and left-right parts
-    inside L_d; ``occ_after``: steps before the forward-backward occlusion
+    inside L_d; ``depth_occlusion``: L_d's photometric terms leave out what the
+    other view does not see (:func:`effiscene.losses.depth.visibility`); ``occ_after``: steps before the forward-backward occlusion
     mask is used (until then, and for any image where fewer than ``min_noc``
     of the pixels pass the check, the loss uses every pixel whose target is
     inside the image — an untrained net's flows are not yet consistent);

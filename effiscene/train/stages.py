@@ -300,6 +300,14 @@ class StageModel(nn.Module):
     def _disp_both(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
         return self.depth.forward_both(left, right)
 
+    def _depth_terms(self, b: dict[str, Tensor], disp_l: Tensor, disp_r: Tensor) -> dict[str, Tensor]:
+        """L_d and its parts for the batch's stereo pair, with the loss config's weights."""
+        lc = self.loss_cfg
+        return depth_losses(
+            b["img1"], b["right"], disp_l, disp_r, lambda_rho=lc.lambda_rho, smooth_weight=lc.depth_smooth,
+            lr_weight=lc.depth_lr, smooth_beta=lc.smooth_beta, occlusion=lc.depth_occlusion,
+        )
+
     def depth_from_disp(self, disp: Tensor, batch: dict[str, Tensor]) -> Tensor:
         """Metric depth ``fx·B / max(disp, MIN_DISP_PX)`` ``(B, 1, H, W)`` for the batch's cameras."""
         return disp_to_depth(disp.clamp(min=MIN_DISP_PX), batch["K"][:, 0, 0], batch["baseline"])
@@ -337,11 +345,7 @@ class StageModel(nn.Module):
             return {"L_p": pose_distillation_loss(self.pose(b["img1"], b["img2"]), b["teacher_pose"], b["teacher_pose_valid"])}
         if not (lc.lambda_f or lc.lambda_s or lc.lambda_t or lc.lambda_z) and self.pose is None:  # DepthCNN alone: skip the flow net
             disp_l, disp_r = self._disp_both(b["img1"], b["right"])
-            return depth_losses(
-                b["img1"], b["right"], disp_l, disp_r, lambda_rho=lc.lambda_rho,
-                smooth_weight=lc.depth_smooth, lr_weight=lc.depth_lr, smooth_beta=lc.smooth_beta,
-                occlusion=lc.depth_occlusion,
-            )
+            return self._depth_terms(b, disp_l, disp_r)
         fw, bw = self._flows_train(b["img1"], b["img2"])
         fw_l, bw_l, gamma = self.sequence_loss_inputs(fw, bw)
         if lc.lambda_f or lc.lambda_s:
@@ -363,13 +367,7 @@ class StageModel(nn.Module):
         if not lc.lambda_d and self.pose is None:  # FlowCNN alone: skip the depth net
             return out
         disp_l, disp_r = self._disp_both(b["img1"], b["right"])
-        out.update(
-            depth_losses(
-                b["img1"], b["right"], disp_l, disp_r, lambda_rho=lc.lambda_rho,
-                smooth_weight=lc.depth_smooth, lr_weight=lc.depth_lr, smooth_beta=lc.smooth_beta,
-                occlusion=lc.depth_occlusion,
-            )
-        )
+        out.update(self._depth_terms(b, disp_l, disp_r))
         if self.pose is not None:  # −dnn: PoseNet + depth by the rigid photometric term, M_R ≡ 1
             depth = self.depth_from_disp(disp_l, b)
             T, _ = self.camera_pose(b, fw[-1], depth, noc)  # PoseNet: noc is not read
@@ -452,13 +450,7 @@ class StageModel(nn.Module):
             "L_bnd": boundary_loss(m_r, valid_r),
             "L_unc": uncover_loss(flow_o, flow_r, m_r, uncover_region(noc, flow_o, valid_r, flow_r)),
         }
-        out.update(
-            depth_losses(
-                b["img1"], b["right"], disp_l, disp_r, lambda_rho=lc.lambda_rho,
-                smooth_weight=lc.depth_smooth, lr_weight=lc.depth_lr, smooth_beta=lc.smooth_beta,
-                occlusion=lc.depth_occlusion,
-            )
-        )
+        out.update(self._depth_terms(b, disp_l, disp_r))
         if lc.lambda_f or lc.lambda_s:
             fw_l, bw_l, gamma = self.sequence_loss_inputs(fw, bw)
             fl = flow_losses(
