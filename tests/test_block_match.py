@@ -108,3 +108,39 @@ def test_pipeline_match_select_offers_the_block_matcher_at_depthcnns_size(models
     assert pipeline_fingerprint(ms)["depth_refine"] == "match+select"
     assert Pipeline.from_dir(models_dir, threads=1).depth_refine == "match+select"
     assert ClassicalPipeline(threads=1).depth_refine == "none"
+
+
+def test_pipeline_full_selects_once_more_at_the_input_size():
+    """``depth_refine="match+select+full"``: where the input is larger than the working size, the
+    working size's disparity, resized up, is selected once more at the input's size; its edges
+    are then nearer the truth than the resize's.
+    The depth outputs read it; F^r, the pose and the flows are the working size's, unchanged. At an
+    input no larger than the working size it is ``match+select``."""
+    from effiscene.geometry import select as sel
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+    from effiscene.geometry.camera import disp_to_depth
+    from effiscene.runtime.backends import resize_disp, resize_image
+
+    left, right, gt, occluded = layered_stereo()
+    be = GroundTruthBackend(np.zeros((H, W, 2), np.float32), gt)
+    ws = (H // 2, W // 2)
+    base = Pipeline(be, working_size=ws, depth_refine="match+select")
+    full = Pipeline(be, working_size=ws, depth_refine="match+select+full")
+    d_base, d_full = base.stereo_disparity(left, right), full.stereo_disparity(left, right)
+    work = base._depth_stage(left, right, resize_image(left, ws), resize_image(right, ws), ws)[1]
+    expect = select_disparity(left, right, resize_disp(work, (H, W)), step=sel.SELECT_STEP * 2,
+                              passes=sel.SELECT_FULL_PASSES, margin=sel.SELECT_FULL_MARGIN)
+    np.testing.assert_array_equal(d_full, expect)
+    vis = ~occluded
+    err_base, err_full = (np.abs(d - gt)[vis] for d in (d_base, d_full))
+    assert np.mean(err_full > 0.5) < 0.7 * np.mean(err_base > 0.5)  # much of the resize's blend undone
+    assert err_full.mean() < err_base.mean()
+    K = np.array([[100.0, 0, 88], [0, 100.0, 40], [0, 0, 1]])
+    r_base, r_full = base(left, left, right, K, 0.5), full(left, left, right, K, 0.5)
+    np.testing.assert_array_equal(r_full.disp, d_full)
+    np.testing.assert_array_equal(r_full.depth, disp_to_depth(d_full, 100.0, 0.5).astype(np.float32))
+    for name in ("flow", "flow_optical", "flow_rigid", "T_t1_t"):
+        np.testing.assert_array_equal(getattr(r_full, name), getattr(r_base, name))
+    same = Pipeline(be, working_size=(H, W), depth_refine="match+select+full")
+    np.testing.assert_array_equal(same.stereo_disparity(left, right),
+                                  Pipeline(be, working_size=(H, W), depth_refine="match+select").stereo_disparity(left, right))

@@ -31,7 +31,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_PASSES", "SELECT_WORKING_PASSES", "SELECT_NORM_WINDOW",
+__all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_PASSES", "SELECT_WORKING_PASSES", "SELECT_FULL_PASSES",
+           "SELECT_FULL_MARGIN", "SELECT_NORM_WINDOW",
            "SELECT_NORM_EPS", "WIDE_MIN_DISP", "WIDE_MIN_SHARE", "select_disparity", "fuse_disparities",
            "needs_wide_pass"]
 
@@ -47,6 +48,13 @@ SELECT_PASSES = 2
 #: (DepthCNN's size only), 0.400 (and one pass here) and 0.346 (two), but the second pass cost the
 #: pipeline 2.4 ms a frame against 0.5 (models/README.md, "Selection at the working size").
 SELECT_WORKING_PASSES = 1
+#: The selection once more at the input's own size (``Pipeline(depth_refine="match+select+full")``),
+#: where the input is wider than the working size: its passes (the step scaled by the input's width
+#: over the working size's) and its margin (``select_disparity(margin=)``: without one, on slanted
+#: street surfaces, neighbours a step away won by noise and the tuning streets' AbsRel rose 1.5–5 %).
+#: Picked on the tuning splits (models/README.md, "Selection at the input's size").
+SELECT_FULL_PASSES = 2
+SELECT_FULL_MARGIN = 0.1
 
 #: The local normalisation of both images before they are compared: the box (px) of the mean and
 #: standard deviation, and the standard deviation's floor (grey in [0, 1]), which keeps flat
@@ -99,6 +107,7 @@ def select_disparity(
     window: int = SELECT_WINDOW,
     passes: int = SELECT_PASSES,
     offered: np.ndarray | None = None,
+    margin: float = 0.0,
 ) -> np.ndarray:
     """The disparity after ``passes`` rounds of candidate selection (module docstring).
 
@@ -128,6 +137,8 @@ def select_disparity(
         raise ValueError(f"disp must have shape (H, W), got {d.shape}")
     if int(step) < 1 or int(passes) < 1 or int(window) < 1 or int(window) % 2 == 0:
         raise ValueError(f"step and passes must be >= 1 and window odd and >= 1, got {step}, {passes}, {window}")
+    if not 0.0 <= float(margin) < 1.0:
+        raise ValueError(f"margin must be in [0, 1), got {margin}")
     H, W = d.shape
     L = _normalised(_gray(img_l, "img_l", (H, W)))
     R = _normalised(_gray(img_r, "img_r", (H, W)))
@@ -144,13 +155,14 @@ def select_disparity(
         cands = [pad[s + oy * s:s + oy * s + H, s + ox * s:s + ox * s + W] for oy, ox in _OFFSETS]
         if i == 0 and extra is not None:
             cands.append(extra)
-        d = _cheapest(L, R, cands, box)
+        d = _cheapest(L, R, cands, box, float(margin))
     return d
 
 
-def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int]) -> np.ndarray:
+def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int], margin: float = 0.0) -> np.ndarray:
     """Per pixel, the candidate disparity map whose match of the normalised images ``L``, ``R`` has
-    the lowest ``box``-summed absolute difference; the first candidate wins ties."""
+    the lowest ``box``-summed absolute difference; the first candidate wins ties, and with a
+    ``margin`` every candidate not cheaper than ``(1 − margin)`` × the cost of the one held."""
     import cv2
 
     H, W = L.shape
@@ -163,9 +175,13 @@ def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int]) ->
         if best is None:
             best, cost_best = c.copy(), cost
             continue
-        cheaper = cv2.compare(cost, cost_best, cv2.CMP_LT)
+        if margin > 0.0:
+            cheaper = cv2.compare(cost, cost_best * np.float32(1.0 - margin), cv2.CMP_LT)
+            cv2.copyTo(cost, cheaper, cost_best)
+        else:
+            cheaper = cv2.compare(cost, cost_best, cv2.CMP_LT)
+            cv2.min(cost, cost_best, cost_best)
         cv2.copyTo(c, cheaper, best)
-        cv2.min(cost, cost_best, cost_best)
     return best
 
 

@@ -120,8 +120,10 @@ FLOW_BRIGHTNESS_RANGE = (0.25, 0.75)
 #: the same selection with OpenCV's block matcher offering one more candidate in its first pass
 #: at DepthCNN's size (``"match+select"``, :mod:`effiscene.geometry.block_match`), the variational
 #: energy (:func:`effiscene.geometry.variational.refine_disp_variational`; about 10 ms a frame),
-#: or the selection and then the energy. PnP reads the network's own.
-DEPTH_REFINES = ("none", "select", "match+select", "variational", "select+variational")
+#: or the selection and then the energy. ``"match+select+full"`` runs the matcher and the selection
+#: once more at the input's own size, where it is larger than the working size (the disparity the
+#: depth outputs read; F^r and RfM read the working size's). PnP reads the network's own.
+DEPTH_REFINES = ("none", "select", "match+select", "match+select+full", "variational", "select+variational")
 
 
 def as_rgb_float(img: np.ndarray, name: str) -> np.ndarray:
@@ -447,7 +449,24 @@ class Pipeline:
         H, W = np.asarray(left).shape[:2]
         hw = self.working_size_for(H, W)
         work_l, work_r = resize_image(left, hw), resize_image(right, hw)
-        return resize_disp(self._depth_stage(left, right, work_l, work_r, self.depth_size_for(H, W))[1], (H, W))
+        return self._disp_at_input(left, right, self._depth_stage(left, right, work_l, work_r,
+                                                                   self.depth_size_for(H, W))[1])
+
+    def _disp_at_input(self, left: np.ndarray, right: np.ndarray, disp_w: np.ndarray) -> np.ndarray:
+        """The working size's disparity ``disp_w`` brought to the input size of ``left, right``; with
+        ``depth_refine="match+select+full"`` and an input wider than the working size, selected once
+        more there (:data:`~effiscene.geometry.select.SELECT_FULL_PASSES` passes, the step scaled by
+        the widths' ratio, a candidate taken only where it matches better by
+        :data:`~effiscene.geometry.select.SELECT_FULL_MARGIN`): the resize blends every depth edge
+        over that many more pixels, which the input's own pixels can place."""
+        H, W = np.asarray(left).shape[:2]
+        d = resize_disp(disp_w, (H, W))
+        if "full" not in self.depth_refine.split("+") or W <= disp_w.shape[1]:
+            return d
+        from effiscene.geometry.select import SELECT_FULL_MARGIN, SELECT_FULL_PASSES, SELECT_STEP, select_disparity
+
+        return select_disparity(left, right, d, step=max(1, round(SELECT_STEP * W / disp_w.shape[1])),
+                                passes=SELECT_FULL_PASSES, margin=SELECT_FULL_MARGIN)
 
     def _depth_stage(self, left: np.ndarray, right: np.ndarray, work_l: np.ndarray, work_r: np.ndarray,
                      depth_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, float, float, bool]:
@@ -649,12 +668,24 @@ class Pipeline:
         # (the OpenCV refinements of F^o leave a core free that DepthCNN uses; models/README.md)
         dh, dw = self.depth_size_for(H, W)
 
+        full = "full" in self.depth_refine.split("+") and W > ww
+
         def depth_stage() -> tuple[np.ndarray, np.ndarray, float, float, bool]:
             return self._depth_stage(imgs["left_t"], imgs["right_t"], I_t, I_r, (dh, dw))
 
         beside = getattr(self.backend, "depth_beside_flow", False)
         worker = _depth_worker(getattr(self.backend, "threads", 0)) if beside else None
         depth_future = None if worker is None else worker.submit(depth_stage)
+
+        def full_stage() -> tuple[np.ndarray, float]:
+            """With ``+full``, the input size's disparity and its time: it reads only frames t and
+            right and the working size's disparity, so in the worker it runs after the depth stage,
+            beside the pose and the fusion."""
+            t_f = time.perf_counter()
+            disp_in = self._disp_at_input(imgs["left_t"], imgs["right_t"], depth_future.result()[1])
+            return disp_in, (time.perf_counter() - t_f) * 1000.0
+
+        full_future = worker.submit(full_stage) if (full and worker is not None) else None
 
         # 3. flow (again on frame t+1 brought to frame t's exposure where it changed)
         def flows(img_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
@@ -750,8 +781,21 @@ class Pipeline:
             v = valid_r.copy() if (wh, ww) == (H, W) else resize_scalar(valid_r.astype(np.float32), hw) > 0.5
             return zero_invalid_flow(f, v), v
 
+        disp_in_full = None
+        if full:  # the input size's pass: done beside the pose where a worker ran it, else now
+            t_f = time.perf_counter()
+            if full_future is None:
+                disp_in_full = self._disp_at_input(imgs["left_t"], imgs["right_t"], disp_w)
+                tm["depth"] += (time.perf_counter() - t_f) * 1000.0
+            else:
+                disp_in_full, full_ms = full_future.result()
+                tm["depth"] += full_ms
+                # what it ran beside the pose and the fusion: its own time less the wait for it
+                tm["overlap"] += max(0.0, full_ms - (time.perf_counter() - t_f) * 1000.0)
+            t0 = time.perf_counter()
+
         def disp_depth_in() -> tuple[np.ndarray, np.ndarray]:
-            d = resize_disp(disp_w, hw)
+            d = resize_disp(disp_w, hw) if disp_in_full is None else disp_in_full
             return d, disp_to_depth(d, K[0, 0], baseline).astype(np.float32)
 
         flow_in, flow_o_in, (flow_r_in, valid_r_in), (disp_in, depth_in), rig_in = run(
