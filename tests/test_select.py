@@ -288,3 +288,26 @@ def test_the_wide_pass_runs_where_the_scene_is_close_and_reaches_the_near_layer(
     assert r.depth_wide_pass and r.report()["depth_wide_pass"] is True and r.report()["options"]["wide_depth"] is True
     assert pipeline_fingerprint(pl).get("wide_depth") is True
     assert "wide_depth" not in pipeline_fingerprint(Pipeline(be, working_size=(H, W), wide_depth=False))
+
+
+def test_a_margin_keeps_the_held_value_unless_a_candidate_matches_clearly_better():
+    """``margin=m``: a candidate displaces the held disparity only where its cost is below (1 − m)
+    × the held one's. In one pass the pixels it changes are a subset of those the plain selection
+    changes, noise alone moves fewer of them, and 0 is the plain selection."""
+    left, right, gt, occluded = layered_stereo()
+    rng = np.random.default_rng(5)
+    noisy = np.clip(right + rng.normal(0, 0.03, right.shape).astype(np.float32), 0, 1)
+    d = blurred(gt)
+    plain = select_disparity(left, noisy, d, passes=1)
+    np.testing.assert_array_equal(select_disparity(left, noisy, d, passes=1, margin=0.0), plain)
+    held = select_disparity(left, noisy, d, passes=1, margin=0.1)
+    moved_plain, moved_held = plain != d, held != d
+    assert not np.any(moved_held & ~moved_plain)
+    assert 0 < moved_held.sum() < moved_plain.sum()
+    # where the plain selection mends a blend by more than a pixel, the margin mostly does too
+    err = lambda a: np.abs(a - gt)  # noqa: E731
+    mended = (err(plain) < err(d) - 1.0) & ~occluded
+    assert mended.sum() > 100 and np.mean(err(held)[mended] < err(d)[mended] - 1.0) > 0.8
+    for bad in (-0.1, 1.0):
+        with pytest.raises(ValueError, match="margin"):
+            select_disparity(left, right, d, margin=bad)
