@@ -144,3 +144,23 @@ def test_pipeline_full_selects_once_more_at_the_input_size():
     same = Pipeline(be, working_size=(H, W), depth_refine="match+select+full")
     np.testing.assert_array_equal(same.stereo_disparity(left, right),
                                   Pipeline(be, working_size=(H, W), depth_refine="match+select").stereo_disparity(left, right))
+
+
+def test_pipeline_full_in_the_depth_worker_writes_what_stereo_disparity_gives():
+    """With two threads the input size's pass runs in the depth worker after the depth stage,
+    beside the pose; the disparity written is the one :meth:`Pipeline.stereo_disparity` gives, and
+    its time is counted in the depth stage's."""
+    from effiscene.runtime import Pipeline
+    from effiscene.runtime.classical import ClassicalBackend
+
+    left, right, gt, occluded = layered_stereo()
+    K = np.array([[100.0, 0, 88], [0, 100.0, 40], [0, 0, 1]])
+    runs = {}
+    for mode in ("match+select", "match+select+full"):
+        p = Pipeline(ClassicalBackend(threads=2), working_size=(H // 2, W // 2), depth_refine=mode)
+        r = p(left, left, right, K, 0.5)
+        np.testing.assert_array_equal(r.disp, p.stereo_disparity(left, right))
+        runs[mode] = r
+    assert np.any(runs["match+select+full"].disp != runs["match+select"].disp)
+    np.testing.assert_array_equal(runs["match+select+full"].flow, runs["match+select"].flow)
+    assert runs["match+select+full"].timings_ms["depth"] > 0

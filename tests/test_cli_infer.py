@@ -323,3 +323,24 @@ def test_a_missing_command_module_fails_loudly():
             "import effiscene.cli.main\n")
     res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert res.returncode != 0 and "ModuleNotFoundError" in res.stderr and "effiscene.cli.bench" in res.stderr
+
+
+def test_depth_refine_full_changes_only_the_written_disparity(tmp_path):
+    """``--depth-refine match+select+full`` on the bundled example frames with the OpenCV peer at a
+    working size below the input: exit 0, report.json names it, the written disparity differs from
+    ``match+select``'s, and the flows and the pose (which read the working size's) are the same."""
+    ex = Path(__file__).resolve().parents[1] / "examples"
+    args = [str(ex / "left_t.png"), str(ex / "left_t1.png"), str(ex / "right_t.png"), "--calib", str(ex / "calib.txt"),
+            "--classical", "--size", "128x416", "--threads", "1"]
+    runs = {}
+    for mode in ("match+select", "match+select+full"):
+        out = tmp_path / mode.replace("+", "_")
+        res = CliRunner().invoke(app, ["infer", *args, "--depth-refine", mode, "-o", str(out)])
+        assert res.exit_code == 0, res.output
+        assert json.loads((out / "report.json").read_text())["options"]["depth_refine"] == mode
+        runs[mode] = (read_disp_png(out / "disp.png")[0], read_flow_png(out / "flow.png")[0], read_pose_3x4(out / "pose.txt"))
+    (d0, f0, T0), (d1, f1, T1) = runs["match+select"], runs["match+select+full"]
+    assert d0.shape == d1.shape == cv2.imread(str(ex / "left_t.png")).shape[:2]
+    assert np.mean(np.abs(d1 - d0) > 0.25) > 0.001  # the edges moved
+    np.testing.assert_array_equal(f1, f0)
+    np.testing.assert_array_equal(T1, T0)

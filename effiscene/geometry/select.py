@@ -22,8 +22,12 @@ pass where it found a match.
 (``"match+select"``, the networks' default, ``Backend.depth_refine``: with the block matcher's
 disparity offered in the first pass), and where that is smaller than the flow's working
 size once more after the disparity is resized up to it (:data:`SELECT_WORKING_PASSES`, the step
-scaled by the sizes' ratio: the resize widens every blend by it). The step, window and passes
-were picked on the tuning splits (models/README.md). Costs about 3.5 ms at 128×416 on two threads.
+scaled by the sizes' ratio: the resize widens every blend by it). ``"match+select+full"`` runs it
+a third time on the disparity the pipeline writes, at the input's own size where that is wider
+than the working size (:data:`SELECT_FULL_PASSES`, with a ``margin``: there a candidate must match
+clearly better, since on a slanted surface neighbours a scaled step away differ by a little and
+noise would otherwise pick among them). The step, window, passes and margin were picked on the
+tuning splits (models/README.md). Costs about 3.5 ms at 128×416 on two threads.
 
 """
 

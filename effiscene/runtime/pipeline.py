@@ -120,9 +120,9 @@ FLOW_BRIGHTNESS_RANGE = (0.25, 0.75)
 #: the same selection with OpenCV's block matcher offering one more candidate in its first pass
 #: at DepthCNN's size (``"match+select"``, :mod:`effiscene.geometry.block_match`), the variational
 #: energy (:func:`effiscene.geometry.variational.refine_disp_variational`; about 10 ms a frame),
-#: or the selection and then the energy. ``"match+select+full"`` runs the matcher and the selection
-#: once more at the input's own size, where it is larger than the working size (the disparity the
-#: depth outputs read; F^r and RfM read the working size's). PnP reads the network's own.
+#: or the selection and then the energy. ``"match+select+full"`` is ``"match+select"`` and the
+#: selection once more at the input's own size where that is wider than the working size (the
+#: disparity and depth outputs read it; F^r and RfM read the working size's). PnP reads the network's own.
 DEPTH_REFINES = ("none", "select", "match+select", "match+select+full", "variational", "select+variational")
 
 
@@ -253,10 +253,11 @@ class Pipeline:
         depth_refine: one of :data:`DEPTH_REFINES`: DepthCNN's disparity at its working size
             sharpened at depth edges (``"select"``, :func:`effiscene.geometry.select.select_disparity`;
             ``"match+select"`` with :func:`effiscene.geometry.block_match.block_match`'s disparity
-            among the first pass's candidates at DepthCNN's size), refined by the variational energy (``"variational"``,
+            among the first pass's candidates at DepthCNN's size; ``"match+select+full"`` and once more
+            at the input's size, for the disparity and depth outputs only), refined by the variational energy (``"variational"``,
             :func:`effiscene.geometry.variational.refine_disp_variational`), both in that order, or
             left alone, for the depth, F^r and RfM; PnP reads the network's own. None (default): as
-            the backend declares (``Backend.depth_refine``: ``"select"`` for the networks, ``"none"``
+            the backend declares (``Backend.depth_refine``: ``"match+select"`` for the networks, ``"none"``
             for SGBM and a given disparity); models/README.md has the tuning figures of each.
         brightness_guard: shift a very dark or bright pair into :data:`FLOW_BRIGHTNESS_RANGE` before
             the flow network (:meth:`optical_flow`); None (default): as the backend declares
