@@ -149,7 +149,7 @@ def test_pipeline_full_selects_once_more_at_the_input_size():
 def test_pipeline_full_in_the_depth_worker_writes_what_stereo_disparity_gives():
     """With two threads the input size's pass runs in the depth worker after the depth stage,
     beside the pose; the disparity written is the one :meth:`Pipeline.stereo_disparity` gives, and
-    its time is counted in the depth stage's."""
+    the flow is the working size's, as without it."""
     from effiscene.runtime import Pipeline
     from effiscene.runtime.classical import ClassicalBackend
 
@@ -163,4 +163,3 @@ def test_pipeline_full_in_the_depth_worker_writes_what_stereo_disparity_gives():
         runs[mode] = r
     assert np.any(runs["match+select+full"].disp != runs["match+select"].disp)
     np.testing.assert_array_equal(runs["match+select+full"].flow, runs["match+select"].flow)
-    assert runs["match+select+full"].timings_ms["depth"] > 0

@@ -179,12 +179,9 @@ def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int], ma
         if best is None:
             best, cost_best = c.copy(), cost
             continue
-        if margin > 0.0:
-            cheaper = cv2.compare(cost, cost_best * np.float32(1.0 - margin), cv2.CMP_LT)
-            cv2.copyTo(cost, cheaper, cost_best)
-        else:
-            cheaper = cv2.compare(cost, cost_best, cv2.CMP_LT)
-            cv2.min(cost, cost_best, cost_best)
+        bar = cost_best if margin == 0.0 else cost_best * np.float32(1.0 - margin)
+        cheaper = cv2.compare(cost, bar, cv2.CMP_LT)
+        cv2.copyTo(cost, cheaper, cost_best)
         cv2.copyTo(c, cheaper, best)
     return best
 

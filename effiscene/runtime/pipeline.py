@@ -453,6 +453,10 @@ class Pipeline:
         return self._disp_at_input(left, right, self._depth_stage(left, right, work_l, work_r,
                                                                    self.depth_size_for(H, W))[1])
 
+    def _selects_at_input(self, input_w: int, working_w: int) -> bool:
+        """Whether :meth:`_disp_at_input` selects at the input's size: ``+full`` and a wider input."""
+        return "full" in self.depth_refine.split("+") and input_w > working_w
+
     def _disp_at_input(self, left: np.ndarray, right: np.ndarray, disp_w: np.ndarray) -> np.ndarray:
         """The working size's disparity ``disp_w`` brought to the input size of ``left, right``; with
         ``depth_refine="match+select+full"`` and an input wider than the working size, selected once
@@ -462,7 +466,7 @@ class Pipeline:
         over that many more pixels, which the input's own pixels can place."""
         H, W = np.asarray(left).shape[:2]
         d = resize_disp(disp_w, (H, W))
-        if "full" not in self.depth_refine.split("+") or W <= disp_w.shape[1]:
+        if not self._selects_at_input(W, disp_w.shape[1]):
             return d
         from effiscene.geometry.select import SELECT_FULL_MARGIN, SELECT_FULL_PASSES, SELECT_STEP, select_disparity
 
@@ -669,7 +673,7 @@ class Pipeline:
         # (the OpenCV refinements of F^o leave a core free that DepthCNN uses; models/README.md)
         dh, dw = self.depth_size_for(H, W)
 
-        full = "full" in self.depth_refine.split("+") and W > ww
+        full = self._selects_at_input(W, ww)
 
         def depth_stage() -> tuple[np.ndarray, np.ndarray, float, float, bool]:
             return self._depth_stage(imgs["left_t"], imgs["right_t"], I_t, I_r, (dh, dw))
