@@ -13,8 +13,10 @@ else its training size, for the networks, 256×832 for OpenCV; ``--flow-net
 NAME`` takes the models folder's ``flow_NAME.onnx``), its flow resized back to the pair's 375×1242
 and scored there: EPE-all (valid pixels incl. occluded), EPE-noc, Fl-all
 (pooled, KITTI: > 3 px and > 5 %), and max |F| (on textureless pairs: the
-motion a method invents). ``--stereo`` adds layered fronto-parallel stereo
-pairs: DepthCNN vs SGBM, disparity EPE and bad-3 on pixels visible in both.
+motion a method invents). ``--stereo`` adds the stereo pairs of both
+families (``effiscene.metrics.realcheck.STEREO_FAMILIES``: layered fronto-parallel
+planes, and slanted planes with thin structure in front seen by unequal cameras):
+DepthCNN vs SGBM, disparity EPE and bad-3 on pixels visible in both.
 
 Prints a markdown table per split and writes everything (and the load
 average, since the machine may be shared: timings, not accuracy, depend on
@@ -85,7 +87,7 @@ def _flow_rows(pairs: list, pipes: dict, size: str) -> list[dict]:
     return rows
 
 
-def _stereo_rows(items: list, pipes: dict, size: str) -> list[dict]:
+def _stereo_rows(items: list, pipes: dict, size: str, family: str) -> list[dict]:
     from effiscene.metrics.realcheck import runtime_disparity, score_disparities
 
     rows = []
@@ -96,10 +98,14 @@ def _stereo_rows(items: list, pipes: dict, size: str) -> list[dict]:
         hw = items[0][0].img1.shape[:2]
         ws, ds = ("x".join(map(str, f(*hw))) for f in (pipe.working_size_for, pipe.depth_size_for))
         ws = ws if ds == ws else f"{ws} (depth {ds})"
-        rows.append({"family": "stereo", "size": size, "working_size": ws,
+        rows.append({"family": family, "size": size, "working_size": ws,
                      "method": "depthcnn" if method == "learned" else "sgbm",
                      **score_disparities(items, preds)})
     return rows
+
+
+#: The stereo table's name of each family.
+_STEREO_LABEL = {"layered": "layered planes", "slanted": "slanted + thin, unequal cameras"}
 
 
 def _fmt(v: object, nd: int = 2) -> str:
@@ -117,7 +123,7 @@ def _print_tables(split: str, flow_rows: list[dict], stereo_rows: list[dict], n_
         print("\n| stereo | --size | working | method | disp EPE px | bad-3 % | holes % |")
         print("|---|---|---|---|---:|---:|---:|")
         for r in stereo_rows:
-            print(f"| layered planes | {r['size']} | {r['working_size']} | {r['method']} | {_fmt(r['epe'])} | "
+            print(f"| {_STEREO_LABEL[r['family']]} | {r['size']} | {r['working_size']} | {r['method']} | {_fmt(r['epe'])} | "
                   f"{_fmt(r['bad3'], 1)} | {_fmt(r['invalid_pct'], 1)} |")
 
 
@@ -135,14 +141,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--size", action="append", help="working size HxW or 'default'; repeatable")
     ap.add_argument("-n", type=int, default=8, help="pairs per photograph family (default 8)")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--stereo", action="store_true", help="also the layered stereo check (DepthCNN vs SGBM)")
+    ap.add_argument("--stereo", action="store_true", help="also the stereo checks of both families (DepthCNN vs SGBM)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--cache", type=Path, default=None, help="opencv-doc photo cache (default: as photos fetch)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
 
     from effiscene.errors import InputError
-    from effiscene.metrics.realcheck import make_pairs, make_stereo_pairs
+    from effiscene.metrics.realcheck import STEREO_FAMILIES, make_pairs, make_stereo_pairs
 
     splits = args.split or ["val"]
     sizes = args.size or ["default"]
@@ -151,7 +157,8 @@ def main(argv: list[str] | None = None) -> int:
     for split in splits:
         try:
             pairs = make_pairs(split, n=args.n, seed=args.seed, cache=args.cache)
-            stereo = make_stereo_pairs(split, n=args.n, seed=args.seed, cache=args.cache) if args.stereo else []
+            stereo = {fam: make_stereo_pairs(split, n=args.n, seed=args.seed, cache=args.cache, family=fam)
+                      for fam in (STEREO_FAMILIES if args.stereo else ())}
         except InputError as exc:
             print(f"error: {exc}", file=sys.stderr)
             return 2
@@ -159,11 +166,11 @@ def main(argv: list[str] | None = None) -> int:
         for size in sizes:
             pipes = _pipelines(args.models, args.threads, size, args.flow_net, args.flow_refine, args.depth_refine)
             flow_rows += _flow_rows(pairs, pipes, size)
-            if stereo:
-                stereo_rows += _stereo_rows(stereo, pipes, size)
+            for fam, items in stereo.items():
+                stereo_rows += _stereo_rows(items, pipes, size, fam)
         n_pairs = {f: sum(p.family == f for p in pairs) for f in dict.fromkeys(p.family for p in pairs)}
-        if stereo:
-            n_pairs["stereo"] = len(stereo)
+        for fam, items in stereo.items():
+            n_pairs[f"stereo {fam}"] = len(items)
         _print_tables(split, flow_rows, stereo_rows, n_pairs)
         report["splits"][split] = {"pairs": {p.name: list(p.photos) for p in pairs},
                                    "flow": flow_rows, "stereo": stereo_rows}

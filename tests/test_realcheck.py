@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from effiscene.data import photos as P
+from effiscene.errors import InputError
 from effiscene.geometry.flow import warp_backward
 from effiscene.metrics import realcheck as R
 
@@ -144,6 +145,46 @@ def test_stereo_pair_disparity():
     assert r["invalid_pct"] == 100.0 and r["epe"] == pytest.approx(float(disp[pair.noc].mean()), rel=1e-5)
 
 
+def _slanted(seed=5, unequal=False):
+    rng = np.random.default_rng(seed)
+    return R.slanted_stereo_pair(_smooth_texture((300, 900), 0), [_smooth_texture((200, 200), 1)], rng, HW,
+                                 unequal=unequal)
+
+
+def test_slanted_stereo_pair_layers_are_planes_in_front_with_exact_gt():
+    pair, disp = _slanted()
+    assert not pair.flow[..., 1].any() and (disp >= 1.0 - 1e-4).all()
+    assert disp.max() <= R.STEREO_MAX_DISP * HW[1] + 1e-3
+    ids = pair.layer_ids
+    assert set(np.unique(ids)) == {0, 1, 2, 3}  # the background, a patch, two thin layers
+    y, x = np.mgrid[0:HW[0], 0:HW[1]].astype(np.float64)
+    planes = {}
+    for j in range(4):  # each layer's disparity is a plane a + b x + c y, and a slanted one
+        m = ids == j
+        X = np.stack([np.ones(m.sum()), x[m], y[m]], 1)
+        coef, *_ = np.linalg.lstsq(X, disp[m].astype(np.float64), rcond=None)
+        assert np.abs(X @ coef - disp[m]).max() < 1e-3
+        planes[j] = coef
+    assert abs(planes[0][1]) + abs(planes[0][2]) > 1e-3
+    bg = planes[0][0] + planes[0][1] * x + planes[0][2] * y
+    for j in (1, 2, 3):  # nearer than the background wherever it is seen
+        assert (disp[ids == j] > bg[ids == j]).all()
+    for j in (2, 3):  # thin: no visible pixel more than a few pixels from the layer's edge
+        dist = cv2.distanceTransform((ids == j).astype(np.uint8), cv2.DIST_L2, 3)
+        assert 0 < dist.max() <= 3.0
+    assert _warp_error(pair, pair.flow) < 0.01  # the right image sampled at x − d is the left one
+    r = R.score_disparities([(pair, disp)], [disp])
+    assert r["epe"] == pytest.approx(0.0, abs=1e-5)
+
+
+def test_slanted_stereo_pair_unequal_cameras_change_the_pictures_not_the_truth():
+    (a, da), (b, db) = _slanted(unequal=False), _slanted(unequal=True)
+    assert np.array_equal(da, db) and np.array_equal(a.noc, b.noc)
+    diff = np.abs(b.img2 - a.img2).mean()
+    assert 0.003 < diff < 0.2 and np.abs(b.img1 - a.img1).mean() < diff
+    assert _warp_error(b, b.flow) > 2 * _warp_error(a, a.flow)
+
+
 def test_runtime_flow_is_the_pipelines_flow_optical():
     from effiscene.runtime.classical import ClassicalPipeline
 
@@ -170,6 +211,13 @@ def test_make_pairs_deterministic_and_from_their_split():
     assert names and all(P.split_of(n) == "tune" for n in names)
     st = R.make_stereo_pairs("val", n=1, hw=hw)
     assert len(st) == 1 and st[0][1].shape == hw
+    sl = R.make_stereo_pairs("tune", n=2, seed=4, hw=hw, family="slanted")
+    again = R.make_stereo_pairs("tune", n=2, seed=4, hw=hw, family="slanted")
+    assert [p.name for p, _ in sl] == ["tune/stereo-slanted/00", "tune/stereo-slanted/01"]
+    assert all(np.array_equal(p.img2, q.img2) and np.array_equal(d, e) for (p, d), (q, e) in zip(sl, again))
+    assert all(P.split_of(n) == "tune" for p, _ in sl for n in p.photos)
+    with pytest.raises(InputError, match="unknown stereo family 'fence'"):
+        R.make_stereo_pairs("tune", n=1, hw=hw, family="fence")
 
 
 def test_real_checks_script_builds_the_learned_pipeline_with_its_defaults(models_dir):

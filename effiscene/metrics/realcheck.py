@@ -40,7 +40,12 @@ Scoring (:func:`score_flows`) uses :class:`~effiscene.metrics.flow.FlowAccumulat
 :func:`runtime_flow` gives a pipeline's F^o exactly as the runtime computes it
 (resize to the working size, the backend's flow, resize back). A layered
 *stereo* pair (:func:`stereo_pair`, layers shifted horizontally by known
-disparities, nearer layers in front) is scored by :func:`score_disparities`.
+disparities, nearer layers in front) is scored by :func:`score_disparities`. Its harder sibling
+(:func:`slanted_stereo_pair`, :data:`STEREO_FAMILIES` ``"slanted"``) is built like a close-range
+indoor scene: every layer a slanted plane (its disparity affine in the image, so its right-image
+motion is an affine map and the ground truth stays exact), thin bars and wires in front (a few
+pixels wide, as spokes, railings or cables are), and the right camera's gain, offset, gamma and
+sensor noise unlike the left's.
 
 numpy + OpenCV, no torch.
 """
@@ -69,6 +74,9 @@ __all__ = [
     "layered_pair",
     "textureless_pairs",
     "stereo_pair",
+    "slanted_stereo_pair",
+    "STEREO_FAMILIES",
+    "STEREO_MAX_DISP",
     "make_pairs",
     "make_stereo_pairs",
     "runtime_flow",
@@ -84,6 +92,13 @@ PAIR_SIZE = (375, 1242)
 MAX_SHIFT_PX = 45.0
 #: Largest motion of a frame corner under a homography, in pixels at 375×1242.
 MAX_CORNER_PX = 60.0
+
+#: The stereo checks' families: fronto-parallel layers (:func:`stereo_pair`) and slanted layers with
+#: thin structure in front and unequal cameras (:func:`slanted_stereo_pair`).
+STEREO_FAMILIES = ("layered", "slanted")
+#: The slanted pairs' nearest disparity, as a fraction of the width: the OpenCV peer's SGBM searches
+#: as far (``effiscene.geometry.block_match.BM_RANGE``).
+STEREO_MAX_DISP = 0.15
 
 _SPLIT_PHOTOS = {"tune": "tune", "val": "eval"}
 
@@ -313,6 +328,111 @@ def stereo_pair(background: np.ndarray, foregrounds: Sequence[np.ndarray], rng: 
     return pair, (-pair.flow[..., 0]).astype(np.float32)
 
 
+def _slanted(rng: np.random.Generator, dc: float, cx: float, cy: float, half_w: float, half_h: float,
+             swing: float) -> tuple[np.ndarray, Callable[[np.ndarray, np.ndarray], np.ndarray]]:
+    """A slanted plane's right-image map and its disparity: ``d(x, y) = dc + gx (x − cx) + gy (y − cy)``,
+    the gradients drawn so that ``d`` changes by at most ``swing × dc`` from the centre to a side of the
+    ``2 half_w × 2 half_h`` extent (and stays ≥ 1 there). A rectified camera sees a plane's disparity
+    affine in the image, and the right image's ``x − d(x, y)`` is the affine map returned."""
+    gx = rng.uniform(-swing, swing) * dc / half_w
+    gy = rng.uniform(-swing, swing) * dc / half_h
+    low = dc - abs(gx) * half_w - abs(gy) * half_h
+    if low < 1.0:  # keep the nearest point of the extent at a disparity of 1 px or more
+        f = (dc - 1.0) / max(dc - low, 1e-9)
+        gx, gy = gx * f, gy * f
+    A = np.array([[1.0 - gx, -gy, -(dc - gx * cx - gy * cy)], [0, 1.0, 0], [0, 0, 1.0]])
+    return A, lambda x, y: dc + gx * (x - cx) + gy * (y - cy)
+
+
+def _thin_mask(rng: np.random.Generator, h: int, w: int, k: float) -> np.ndarray:
+    """Thin structure on an ``h × w`` patch, float32 {0, 1}: 3–8 straight bars of 2–6 px (at 1242 wide,
+    ``k`` the width's ratio to it) across it, at any angle but mostly near vertical (where a stereo
+    matcher has to place them), or a fence of such bars with a rail or two."""
+    import cv2
+
+    m = np.zeros((h, w), np.uint8)
+    thick = lambda: max(2, int(round(rng.uniform(2, 6) * k)))  # noqa: E731
+    if rng.random() < 0.5:
+        for _ in range(int(rng.integers(3, 9))):
+            a = rng.normal(math.pi / 2, 0.5)
+            cx, cy, r = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(0.3, 0.7) * max(h, w)
+            p0 = (int(cx - r * math.cos(a)), int(cy - r * math.sin(a)))
+            p1 = (int(cx + r * math.cos(a)), int(cy + r * math.sin(a)))
+            cv2.line(m, p0, p1, 1, thick(), cv2.LINE_8)
+    else:
+        n = int(rng.integers(3, 9))
+        xs = np.sort(rng.uniform(0.05, 0.95, n)) * w
+        for x in xs:
+            cv2.line(m, (int(x), 0), (int(x + rng.uniform(-0.1, 0.1) * h), h - 1), 1, thick(), cv2.LINE_8)
+        for _ in range(int(rng.integers(1, 3))):
+            y = int(rng.uniform(0.1, 0.9) * h)
+            cv2.line(m, (0, y), (w - 1, y + int(rng.uniform(-0.05, 0.05) * h)), 1, thick(), cv2.LINE_8)
+    return m.astype(np.float32)
+
+
+def _unequal_cameras(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """``img`` as a second camera of the rig sees it: its own gain (±12 %), offset (±0.03), gamma
+    (0.9–1.1) and sensor noise (σ 1–3 grey levels of 255)."""
+    g = np.clip(img, 0, 1) ** rng.uniform(0.9, 1.1) * rng.uniform(0.88, 1.12) + rng.uniform(-0.03, 0.03)
+    return np.clip(g + rng.normal(0, rng.uniform(1, 3) / 255.0, img.shape), 0, 1).astype(np.float32)
+
+
+def _thin_layer(photo: np.ndarray, rng: np.random.Generator, hw: tuple[int, int]) -> Layer:
+    """A :func:`_thin_mask` patch of 0.5–0.9 of the frame's height and 0.3–0.7 of its width, textured
+    from ``photo``, at a random place (its motion ``A`` is left to the caller)."""
+    H, W = hw
+    ph, pw = int(rng.uniform(0.5, 0.9) * H), int(rng.uniform(0.3, 0.7) * W)
+    P = _translate(rng.uniform(-0.1, 1.1) * W - pw / 2, rng.uniform(0.1, 0.9) * H - ph / 2)
+    return Layer(_cover(photo, (ph, pw), rng), P, np.eye(3), _thin_mask(rng, ph, pw, W / PAIR_SIZE[1]))
+
+
+def slanted_stereo_pair(background: np.ndarray, foregrounds: Sequence[np.ndarray], rng: np.random.Generator,
+                        hw: tuple[int, int] = PAIR_SIZE, name: str = "stereo-slanted",
+                        photos: tuple[str, ...] = (), unequal: bool = True) -> tuple[FlowPair, np.ndarray]:
+    """A rectified stereo pair like a close-range scene: left = frame t, right = frame t+1.
+
+    The background is a slanted plane (disparity 4–30 px at the centre at 1242 wide, changing by up to
+    60 % of that to the frame's sides). Each of ``foregrounds`` gives a star-shaped patch and then a
+    two thin-structure layers (:func:`_thin_layer`), all textured from it. Each layer lies in front of
+    the layers drawn before it where their extents overlap: its centre's disparity is 5–60 px (a patch)
+    or 3–20 px (thin structure) above their largest disparity over the overlap, and it is slanted by
+    up to 30 % (20 %) of that from its centre to its sides, and no layer's centre disparity above what
+    keeps its nearest point within :data:`STEREO_MAX_DISP` of the width. With ``unequal`` the right image is then
+    redrawn as a second camera would see it (:func:`_unequal_cameras`) and the left gets its own
+    sensor noise. Returns the pair (``flow = (−d, 0)``) and the ``(H, W)`` GT disparity of the left
+    image; score on ``pair.noc`` (visible in both).
+    """
+    H, W = hw
+    k = W / PAIR_SIZE[1]
+    A, d_bg = _slanted(rng, rng.uniform(4, 30) * k, (W - 1) / 2, (H - 1) / 2, W / 2, H / 2, 0.6)
+    layers = [_background(background, rng, hw, A)]
+    placed = [((0.0, 0.0, W - 1.0, H - 1.0), d_bg)]  # (frame box, disparity of the plane) of each layer
+    for f in foregrounds:
+        for thin in (False, True, True):
+            L = _thin_layer(f, rng, hw) if thin else _foreground(f, rng, hw)
+            ph, pw = L.src.shape[:2]
+            cx, cy = (float(v[0]) for v in _apply(L.P, np.array([pw / 2]), np.array([ph / 2])))
+            r = 0.5 * math.hypot(pw, ph)  # the patch's reach from its centre, rotated or not
+            box = (max(0.0, cx - r), max(0.0, cy - r), min(W - 1.0, cx + r), min(H - 1.0, cy + r))
+            under = 0.0
+            for (x0, y0, x1, y1), d in placed:  # planes are affine: the largest value is at a corner
+                ix0, iy0, ix1, iy1 = max(x0, box[0]), max(y0, box[1]), min(x1, box[2]), min(y1, box[3])
+                if ix0 <= ix1 and iy0 <= iy1:
+                    under = max(under, float(np.max(d(np.array([ix0, ix1, ix0, ix1]), np.array([iy0, iy0, iy1, iy1])))))
+            dc = under + (rng.uniform(3, 20) if thin else rng.uniform(5, 60)) * k
+            swing = 0.2 if thin else 0.3
+            dc = min(dc, STEREO_MAX_DISP * W / (1 + swing))
+            L.A, d = _slanted(rng, dc, cx, cy, r, r, swing)
+            layers.append(L)
+            placed.append((box, d))
+    pair = render_layers(layers, hw, name, "stereo-slanted", photos)
+    if unequal:
+        pair.img1 = np.clip(pair.img1 + rng.normal(0, rng.uniform(1, 3) / 255.0, pair.img1.shape), 0, 1).astype(
+            np.float32)
+        pair.img2 = _unequal_cameras(pair.img2, rng)
+    return pair, (-pair.flow[..., 0]).astype(np.float32)
+
+
 # ----------------------------------------------------------------------------- pair sets
 
 
@@ -378,11 +498,21 @@ def make_pairs(split: str, n: int = 8, seed: int = 0, hw: tuple[int, int] = PAIR
 
 
 def make_stereo_pairs(split: str, n: int = 8, seed: int = 0, hw: tuple[int, int] = PAIR_SIZE,
-                      cache: Path | str | None = None) -> list[tuple[FlowPair, np.ndarray]]:
-    """``n`` layered stereo pairs (:func:`stereo_pair`) of a split, as ``(pair, gt_disparity)``."""
-    return [stereo_pair(bg.load(), [f.load() for f in fg], rng, hw, f"{split}/stereo/{i:02d}",
-                        (bg.name,) + tuple(f.name for f in fg))
-            for i, rng, bg, fg in _draws(split, n, seed, cache, 3)]
+                      cache: Path | str | None = None, family: str = "layered") -> list[tuple[FlowPair, np.ndarray]]:
+    """``n`` stereo pairs of a split and one of :data:`STEREO_FAMILIES` (``"layered"``:
+    :func:`stereo_pair`; ``"slanted"``: :func:`slanted_stereo_pair`), as ``(pair, gt_disparity)``.
+
+    Raises:
+        InputError: an unknown split or family, or the photographs are not installed.
+    """
+    from effiscene.errors import InputError
+
+    if family not in STEREO_FAMILIES:
+        raise InputError(None, f"unknown stereo family {family!r}; choose from {', '.join(STEREO_FAMILIES)}")
+    make, tag, label = (stereo_pair, 3, "stereo") if family == "layered" else (slanted_stereo_pair, 4, "stereo-slanted")
+    return [make(bg.load(), [f.load() for f in fg], rng, hw, f"{split}/{label}/{i:02d}",
+                 (bg.name,) + tuple(f.name for f in fg))
+            for i, rng, bg, fg in _draws(split, n, seed, cache, tag)]
 
 
 # ----------------------------------------------------------------------------- running and scoring
