@@ -7,10 +7,10 @@ import cv2
 import numpy as np
 import pytest
 
-from effiscene.geometry.block_match import BM_BLOCK, block_match, num_disparities
+from effiscene.geometry.block_match import BM_BLOCK, BM_PRIOR_PAD, block_match, num_disparities, prior_num_disparities
 from effiscene.geometry.select import select_disparity
 
-from test_select import BOX, D_FAR, D_NEAR, H, W, blurred, layered_stereo
+from test_select import BOX, D_FAR, D_NEAR, H, W, _texture, blurred, layered_stereo
 
 
 def _shifted(d: float, h: int = 96, w: int = 200, seed: int = 3) -> tuple[np.ndarray, np.ndarray]:
@@ -59,6 +59,56 @@ def test_block_match_finds_nothing_on_a_textureless_or_tiny_pair_and_checks_its_
 def test_num_disparities_is_the_nearest_multiple_of_16_to_15_percent_within_16_to_256():
     assert [num_disparities(w) for w in (60, 200, 416, 832, 1242, 4000)] == [16, 32, 64, 128, 192, 256]
     assert [num_disparities(w) for w in (159, 160, 1600, 1601)] == [16, 32, 240, 240]  # 1.49 and 1.5 sixteens
+
+
+def test_prior_num_disparities_covers_the_prior_and_its_pad_in_sixteens():
+    assert BM_PRIOR_PAD == 16
+    assert [prior_num_disparities(np.array([[0.0, v]])) for v in (0.0, 32.0, 40.0, 48.0, 48.5, 400.0)] == \
+        [16, 48, 64, 64, 80, 256]
+    assert prior_num_disparities(np.array([[np.nan, np.inf], [-np.inf, 20.0]])) == 48  # the finite values
+    assert prior_num_disparities(np.full((2, 2), np.nan)) == 16
+
+
+def test_block_match_searches_the_range_it_is_given_and_the_kept_matcher_forgets_it():
+    left, right = _shifted(9.5)
+    wide = block_match(left, right)
+    narrow = block_match(left, right, 16)
+    assert np.all(narrow[:, :15] == 0) and np.mean(narrow[:, 16:32] > 0) > 0.5  # a narrower empty band
+    inner = np.s_[BM_BLOCK:-BM_BLOCK, 32 + BM_BLOCK:-BM_BLOCK]
+    both = (narrow[inner] > 0) & (wide[inner] > 0)
+    assert both.mean() > 0.8 and np.median(np.abs(narrow[inner][both] - wide[inner][both])) < 0.1
+    assert narrow.max() < 16  # nothing beyond the range searched
+    np.testing.assert_array_equal(block_match(left, right), wide)  # the cached object's range set anew
+    with pytest.raises(ValueError, match="multiple of 16"):
+        block_match(left, right, 24)
+
+
+def _bar_pair(width: int, d_far: int = 4, d_bar: int = 14, h: int = 96, w: int = 320):
+    """A far textured plane and a vertical bar ``width`` px wide nearer, other texture: left, right, GT."""
+    far, near = _texture(0, h, w + 64), _texture(1, h, w + 64)
+    bar = np.zeros((h, w), bool)
+    bar[:, 150:150 + width] = True
+    xs = np.arange(w)
+    left = np.where(bar[..., None], near[:, xs + 32], far[:, xs + 32])
+    in_r = np.zeros((h, w), bool)
+    in_r[:, 150 - d_bar:150 - d_bar + width] = True
+    right = np.where(in_r[..., None], near[:, xs + 32 + d_bar], far[:, xs + 32 + d_far])
+    return left.astype(np.float32), right.astype(np.float32), np.where(bar, d_bar, d_far).astype(np.float32), bar
+
+
+def test_pipeline_full_finds_a_bar_thinner_than_the_networks_cell():
+    """A 6-px bar the working size's disparity does not have (a network's cell is wider): no
+    neighbour offers its value, the block matcher at the input's size does, and ``+full`` takes it."""
+    from effiscene.runtime import GroundTruthBackend, Pipeline
+
+    left, right, gt, bar = _bar_pair(6)
+    h, w = gt.shape
+    be = GroundTruthBackend(np.zeros((h, w, 2), np.float32), np.full((h, w), 4.0, np.float32))
+    got = {mode: Pipeline(be, working_size=(h // 2, w // 2), depth_refine=mode).stereo_disparity(left, right)
+           for mode in ("match+select", "match+select+full")}
+    hit = {m: float(np.mean(np.abs(d - gt)[bar] < 1.0)) for m, d in got.items()}
+    assert hit["match+select"] == 0.0 and hit["match+select+full"] > 0.6
+    assert np.abs(got["match+select+full"] - gt)[~bar].mean() < 0.05  # the plane stays where it was
 
 
 def test_an_offered_disparity_wins_only_where_it_matches_better():
@@ -128,8 +178,9 @@ def test_pipeline_full_selects_once_more_at_the_input_size():
     full = Pipeline(be, working_size=ws, depth_refine="match+select+full")
     d_base, d_full = base.stereo_disparity(left, right), full.stereo_disparity(left, right)
     work = base._depth_stage(left, right, resize_image(left, ws), resize_image(right, ws), ws)[1]
-    expect = select_disparity(left, right, resize_disp(work, (H, W)), step=sel.SELECT_STEP * 2,
-                              passes=sel.SELECT_FULL_PASSES, margin=sel.SELECT_FULL_MARGIN)
+    up = resize_disp(work, (H, W))
+    expect = select_disparity(left, right, up, step=sel.SELECT_STEP * 2, passes=sel.SELECT_FULL_PASSES,
+                              margin=sel.SELECT_FULL_MARGIN, offered=block_match(left, right, prior_num_disparities(up)))
     np.testing.assert_array_equal(d_full, expect)
     vis = ~occluded
     err_base, err_full = (np.abs(d - gt)[vis] for d in (d_base, d_full))

@@ -24,7 +24,7 @@ import numpy as np
 
 from effiscene.geometry.cv_cache import cached
 
-__all__ = ["num_disparities", "block_match", "BM_BLOCK", "BM_RANGE", "BM_UNIQUENESS", "BM_TEXTURE",
+__all__ = ["num_disparities", "prior_num_disparities", "block_match", "BM_PRIOR_PAD", "BM_BLOCK", "BM_RANGE", "BM_UNIQUENESS", "BM_TEXTURE",
            "BM_SPECKLE_WINDOW", "BM_SPECKLE_RANGE", "BM_LR_MAX_DIFF"]
 
 #: Side (px) of the block matcher's windows.
@@ -43,6 +43,8 @@ BM_SPECKLE_WINDOW = 50
 BM_SPECKLE_RANGE = 2
 #: Left-right check: the largest disagreement (px) between the two views' matches that is kept.
 BM_LR_MAX_DIFF = 1
+#: Pixels searched beyond a prior disparity's largest value (:func:`prior_num_disparities`).
+BM_PRIOR_PAD = 16
 
 
 def num_disparities(width: int, fraction: float = BM_RANGE) -> int:
@@ -64,11 +66,23 @@ def _matcher(nd: int):
     return bm
 
 
-def block_match(img_l: np.ndarray, img_r: np.ndarray) -> np.ndarray:
+def prior_num_disparities(prior: np.ndarray) -> int:
+    """Disparity range of the block matcher bounded by a ``prior`` disparity of the same pair: the
+    multiple of 16 that covers its largest finite value plus :data:`BM_PRIOR_PAD`, within 16..256.
+    A candidate beyond that could only win the selection where the prior is wrong by more than the
+    pad; searching less also leaves fewer rivals for the uniqueness test, so more matches are kept."""
+    p = np.asarray(prior, dtype=np.float32)
+    top = float(p[np.isfinite(p)].max()) if np.isfinite(p).any() else 0.0
+    return int(min(256, max(16, int(np.ceil((max(top, 0.0) + BM_PRIOR_PAD) / 16.0)) * 16)))
+
+
+def block_match(img_l: np.ndarray, img_r: np.ndarray, num_disp: int | None = None) -> np.ndarray:
     """``cv2.StereoBM``'s disparity of the left image of a rectified pair (module docstring).
 
     Args:
         img_l, img_r: ``(H, W, 3)`` RGB (float in [0, 1] or uint8) or ``(H, W)`` grey, one size.
+        num_disp: the range searched, a multiple of 16 (None: :func:`num_disparities` of the width;
+            :func:`prior_num_disparities` bounds it by a disparity already known).
 
     Returns:
         ``(H, W)`` float32 disparity in pixels (``x_right = x_left − d``), 0 where the matcher
@@ -86,9 +100,12 @@ def block_match(img_l: np.ndarray, img_r: np.ndarray) -> np.ndarray:
     H, W = gl.shape
     if min(H, W) <= BM_BLOCK:  # cv2.StereoBM rejects a window as large as a side
         return np.zeros((H, W), np.float32)
-    nd = num_disparities(W)
-    # the object is kept per thread (its buffers are the frame's size)
-    bm = cached(("stereo_bm", H, W), lambda: _matcher(nd))  # nd follows from W
+    nd = num_disparities(W) if num_disp is None else int(num_disp)
+    if nd < 16 or nd % 16:
+        raise ValueError(f"num_disp must be a positive multiple of 16, got {num_disp}")
+    # the object is kept per thread (its buffers are the frame's size); its range is set per call
+    bm = cached(("stereo_bm", H, W), lambda: _matcher(nd))
+    bm.setNumDisparities(nd)
     d = bm.compute(gl, gr).astype(np.float32) * np.float32(1 / 16.0)
     d[d <= 0] = 0.0  # no match is −1 (scaled), and a match at 0 is no depth
     return d

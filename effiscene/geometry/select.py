@@ -26,7 +26,8 @@ scaled by the sizes' ratio: the resize widens every blend by it). ``"match+selec
 a third time on the disparity the pipeline writes, at the input's own size where that is wider
 than the working size (:data:`SELECT_FULL_PASSES`, with a ``margin``: there a candidate must match
 clearly better, since on a slanted surface neighbours a scaled step away differ by a little and
-noise would otherwise pick among them). The step, window, passes and margin were picked on the
+noise would otherwise pick among them), the block matcher's disparity at the input's size offered
+in it. The step, window, passes and margin were picked on the
 tuning splits (models/README.md). Costs about 3.5 ms at 128×416 on two threads.
 
 """
@@ -56,8 +57,10 @@ SELECT_WORKING_PASSES = 1
 #: where the input is wider than the working size: its passes (the step scaled by the input's width
 #: over the working size's) and its margin (``select_disparity(margin=)``: without one, on slanted
 #: street surfaces, neighbours a step away won by noise and the tuning streets' AbsRel rose 1.5–5 %).
-#: Picked on the tuning splits (models/README.md, "Selection at the input's size").
-SELECT_FULL_PASSES = 2
+#: One pass: with the block matcher's disparity at that size offered, a second measured within 2 %
+#: on the slanted tuning stereo pairs for 6 ms more at 375×1242. Picked on the tuning splits
+#: (models/README.md, "Selection at the input's size" and "The block matcher at the input's size").
+SELECT_FULL_PASSES = 1
 SELECT_FULL_MARGIN = 0.1
 
 #: The local normalisation of both images before they are compared: the box (px) of the mean and

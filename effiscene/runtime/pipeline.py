@@ -121,8 +121,9 @@ FLOW_BRIGHTNESS_RANGE = (0.25, 0.75)
 #: at DepthCNN's size (``"match+select"``, :mod:`effiscene.geometry.block_match`), the variational
 #: energy (:func:`effiscene.geometry.variational.refine_disp_variational`; about 10 ms a frame),
 #: or the selection and then the energy. ``"match+select+full"`` is ``"match+select"`` and the
-#: selection once more at the input's own size where that is wider than the working size (the
-#: disparity and depth outputs read it; F^r and RfM read the working size's). PnP reads the network's own.
+#: selection once more at the input's own size where that is wider than the working size, with the
+#: block matcher's disparity at that size among its candidates (the disparity and depth outputs
+#: read it; F^r and RfM read the working size's). PnP reads the network's own.
 DEPTH_REFINES = ("none", "select", "match+select", "match+select+full", "variational", "select+variational")
 
 
@@ -254,7 +255,8 @@ class Pipeline:
             sharpened at depth edges (``"select"``, :func:`effiscene.geometry.select.select_disparity`;
             ``"match+select"`` with :func:`effiscene.geometry.block_match.block_match`'s disparity
             among the first pass's candidates at DepthCNN's size; ``"match+select+full"`` and once more
-            at the input's size, for the disparity and depth outputs only), refined by the variational energy (``"variational"``,
+            at the input's size, the block matcher's disparity there among the candidates, for the
+            disparity and depth outputs only), refined by the variational energy (``"variational"``,
             :func:`effiscene.geometry.variational.refine_disp_variational`), both in that order, or
             left alone, for the depth, F^r and RfM; PnP reads the network's own. None (default): as
             the backend declares (``Backend.depth_refine``: ``"match+select"`` for the networks, ``"none"``
@@ -463,15 +465,20 @@ class Pipeline:
         more there (:data:`~effiscene.geometry.select.SELECT_FULL_PASSES` passes, the step scaled by
         the widths' ratio, a candidate taken only where it matches better by
         :data:`~effiscene.geometry.select.SELECT_FULL_MARGIN`): the resize blends every depth edge
-        over that many more pixels, which the input's own pixels can place."""
+        over that many more pixels, which the input's own pixels can place. The block matcher's
+        disparity at the input's size is offered too (its range bounded by the resized disparity,
+        :func:`~effiscene.geometry.block_match.prior_num_disparities`): it resolves structure thinner
+        than a cell of DepthCNN's output, which no neighbour's value can give."""
         H, W = np.asarray(left).shape[:2]
         d = resize_disp(disp_w, (H, W))
         if not self._selects_at_input(W, disp_w.shape[1]):
             return d
+        from effiscene.geometry.block_match import block_match, prior_num_disparities
         from effiscene.geometry.select import SELECT_FULL_MARGIN, SELECT_FULL_PASSES, SELECT_STEP, select_disparity
 
+        offered = block_match(left, right, prior_num_disparities(d))
         return select_disparity(left, right, d, step=max(1, round(SELECT_STEP * W / disp_w.shape[1])),
-                                passes=SELECT_FULL_PASSES, margin=SELECT_FULL_MARGIN)
+                                passes=SELECT_FULL_PASSES, margin=SELECT_FULL_MARGIN, offered=offered)
 
     def _depth_stage(self, left: np.ndarray, right: np.ndarray, work_l: np.ndarray, work_r: np.ndarray,
                      depth_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, float, float, bool]:
