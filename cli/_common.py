@@ -139,7 +139,7 @@ DepthRefineOpt = Annotated[
                                 "(the same, with OpenCV's block matcher offering its matches as one more candidate), "
                                 "match+select+full (and the selection once more at the input's size, the block matcher's "
                                 "matches there among its candidates, for the written disparity and depth: sharper edges "
-                                "and thin structure on real photographs, about 34 ms a frame more at 375x1242), "
+                                "and thin structure on real photographs, 31-34 ms a frame more at 375x1242), "
                                 "variational (refined densely by the same energy on the stereo pair; about 10 ms a "
                                 "frame more), select+variational, or none. Default: match+select for the networks, "
                                 "none for --classical.")

@@ -14,7 +14,8 @@ network candidate, so the network still decides where the block matcher is silen
 The disparity range, the left-right check (1 px), the uniqueness ratio (10 %) and the speckle
 range are those of the OpenCV peer's SGBM (``effiscene.runtime.classical``, which takes its range
 from :func:`num_disparities` too); the block size, the texture threshold and the speckle window
-are this matcher's own. The block size was picked on the tuning splits (models/README.md, "Block-matcher candidates in the selection"). Costs about
+are this matcher's own. At the input's size (``"match+select+full"``) the range is bounded by the
+network's disparity instead (:func:`prior_num_disparities`). The block size was picked on the tuning splits (models/README.md, "Block-matcher candidates in the selection"). Costs about
 3 ms at 128×416 on two threads.
 """
 
@@ -24,8 +25,8 @@ import numpy as np
 
 from effiscene.geometry.cv_cache import cached
 
-__all__ = ["num_disparities", "prior_num_disparities", "block_match", "BM_PRIOR_PAD", "BM_BLOCK", "BM_RANGE", "BM_UNIQUENESS", "BM_TEXTURE",
-           "BM_SPECKLE_WINDOW", "BM_SPECKLE_RANGE", "BM_LR_MAX_DIFF"]
+__all__ = ["num_disparities", "prior_num_disparities", "block_match", "BM_BLOCK", "BM_RANGE", "BM_UNIQUENESS",
+           "BM_TEXTURE", "BM_SPECKLE_WINDOW", "BM_SPECKLE_RANGE", "BM_LR_MAX_DIFF", "BM_PRIOR_PAD"]
 
 #: Side (px) of the block matcher's windows.
 BM_BLOCK = 9
@@ -98,11 +99,11 @@ def block_match(img_l: np.ndarray, img_r: np.ndarray, num_disp: int | None = Non
     if gl.shape != gr.shape:
         raise ValueError(f"img_l is {gl.shape[1]}x{gl.shape[0]} but img_r is {gr.shape[1]}x{gr.shape[0]} (WxH)")
     H, W = gl.shape
-    if min(H, W) <= BM_BLOCK:  # cv2.StereoBM rejects a window as large as a side
-        return np.zeros((H, W), np.float32)
     nd = num_disparities(W) if num_disp is None else int(num_disp)
     if nd < 16 or nd % 16:
         raise ValueError(f"num_disp must be a positive multiple of 16, got {num_disp}")
+    if min(H, W) <= BM_BLOCK:  # cv2.StereoBM rejects a window as large as a side
+        return np.zeros((H, W), np.float32)
     # the object is kept per thread (its buffers are the frame's size); its range is set per call
     bm = cached(("stereo_bm", H, W), lambda: _matcher(nd))
     bm.setNumDisparities(nd)
