@@ -2,8 +2,8 @@
 
 Writes ``ROOT/training/`` in the KITTI 2015 layout (images, flow_occ/noc,
 disp_occ_0/noc_0, obj_map, calib_cam_to_cam, pose) of one scene family
-(``--family``: the streets, or layers of photographs on planes, boxes and
-curved sheets) and, with ``--odometry``, also an odometry sequence (always a
+(``--family``: the streets, layers of photographs on planes, boxes and
+curved sheets, or still stereo pairs of photographs on slanted planes and thin bars) and, with ``--odometry``, also an odometry sequence (always a
 street) ``ROOT/sequences/SS/`` + ``ROOT/poses/SS.txt``.
 Everything goes through a staging folder: a failed or interrupted run leaves
 ROOT as it was.
@@ -53,8 +53,10 @@ def synth(
     seq: Annotated[int, typer.Option("--seq", min=0, max=99, help="Odometry sequence number.")] = 0,
     workers: Annotated[int, typer.Option("--workers", min=1, help="Rendering processes.")] = 1,
     family: Annotated[
-        str, typer.Option("--family", help="Scene family: streets, or layers (photographs on "
-                          "planes, boxes and curved sheets, 6-DoF rig, moving layers).")
+        str, typer.Option("--family", help="Scene family: streets, layers (photographs on "
+                          "planes, boxes and curved sheets, 6-DoF rig, moving layers), or slanted (still "
+                          "stereo pairs of the training photographs on slanted planes and thin bars, "
+                          "unequal cameras; needs `effiscene photos fetch`).")
     ] = "streets",
     json_path: JsonOpt = None,
 ) -> None:

@@ -13,6 +13,8 @@
 #   bash configs/depth/train.sh 1500 480 lr     configs/depth/stage1_mix3_lr.toml, runs/depth_lr
 #   bash configs/depth/train.sh 1500 480 guide  configs/depth/stage1_mix3_guide.toml, runs/depth_guide
 #   bash configs/depth/train.sh 1500 480 occ    configs/depth/stage1_mix3_occ.toml, runs/depth_occ
+#   bash configs/depth/train.sh 1500 480 slanted  configs/depth/stage1_mix3.toml on the 480 mix plus 480
+#                                               photograph stereo scenes (--family slanted), runs/depth_slanted
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
@@ -23,11 +25,17 @@ case $LAYERS/$VARIANT in
   480/lr) OUT=runs/depth_lr; CONFIG=configs/depth/stage1_mix3_lr.toml; DATA=data/synth_mix_480 ;;
   480/guide) OUT=runs/depth_guide; CONFIG=configs/depth/stage1_mix3_guide.toml; DATA=data/synth_mix_480 ;;
   480/occ) OUT=runs/depth_occ; CONFIG=configs/depth/stage1_mix3_occ.toml; DATA=data/synth_mix_480 ;;
-  *) echo "error: LAYERS must be 960 (stage1_mix.toml) or 480 (stage1_mix3.toml; VARIANT lr, guide or occ), got $LAYERS $VARIANT" >&2; exit 2 ;;
+  480/slanted) OUT=runs/depth_slanted; CONFIG=configs/depth/stage1_mix3.toml; DATA=data/synth_mix_480_p480 ;;
+  *) echo "error: LAYERS must be 960 (stage1_mix.toml) or 480 (stage1_mix3.toml; VARIANT lr, guide, occ or slanted), got $LAYERS $VARIANT" >&2; exit 2 ;;
 esac
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 [ -d data/synth_layers_train ] || effiscene synth data/synth_layers_train -n 1000 --seed 2 --size 256x832 --family layers
-bash configs/depth/mix.sh "$LAYERS"
+if [ "$VARIANT" = slanted ]; then
+  [ -d data/slanted_train ] || effiscene synth data/slanted_train -n 480 --seed 11 --size 256x832 --family slanted --workers 2
+  bash configs/depth/mix.sh "$LAYERS" 480
+else
+  bash configs/depth/mix.sh "$LAYERS"
+fi
 if [ -f "$OUT/last.ckpt" ]; then
   effiscene train --stage 1 --data "$DATA" --out "$OUT" --steps "$STEPS" --resume
 else

@@ -16,8 +16,9 @@ For scene ``i`` (name ``NNNNNN = f"{i:06d}"``) under ``ROOT/training/``:
 Scene ``i`` depends only on ``(family, seed, i, size)``: the number of
 workers and the order in which scenes finish never change a byte. The
 family (:data:`FAMILIES`) is the scene generator: ``"streets"``
-(:func:`effiscene.synth.render.render_pair`) or ``"layers"``
-(:func:`effiscene.synth.layers.render_layers`); both write this one layout.
+(:func:`effiscene.synth.render.render_pair`), ``"layers"``
+(:func:`effiscene.synth.layers.render_layers`) or ``"slanted"`` (still stereo pairs of real
+photographs, :func:`effiscene.synth.photo_stereo.render_photo_stereo`); all write this one layout.
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ __all__ = ["write_kitti2015", "write_pair", "projection_matrices", "parse_size",
            "FAMILIES"]
 
 #: Scene families ``write_kitti2015`` can make (the first is the default).
-FAMILIES = ("streets", "layers")
+FAMILIES = ("streets", "layers", "slanted")
 
 PathArg = str | os.PathLike[str]
 
@@ -89,7 +90,9 @@ def write_pair(base: PathArg, name: str, p: SynthPair) -> None:
 
 def _job(base: str, index: int, seed: int, size: tuple[int, int],
          family: str = "streets") -> tuple[int, int]:
-    p = (render_layers if family == "layers" else render_pair)(index, seed, size)
+    from effiscene.synth.photo_stereo import render_photo_stereo
+
+    p = {"streets": render_pair, "layers": render_layers, "slanted": render_photo_stereo}[family](index, seed, size)
     write_pair(base, f"{index:06d}", p)
     return index, p.n_moving
 
