@@ -392,12 +392,12 @@ def slanted_stereo_pair(background: np.ndarray, foregrounds: Sequence[np.ndarray
     """A rectified stereo pair like a close-range scene: left = frame t, right = frame t+1.
 
     The background is a slanted plane (disparity 4–30 px at the centre at 1242 wide, changing by up to
-    60 % of that to the frame's sides). Each of ``foregrounds`` gives a star-shaped patch and then a
+    60 % of that to the frame's sides). Each of ``foregrounds`` gives a star-shaped patch and then
     two thin-structure layers (:func:`_thin_layer`), all textured from it. Each layer lies in front of
     the layers drawn before it where their extents overlap: its centre's disparity is 5–60 px (a patch)
-    or 3–20 px (thin structure) above their largest disparity over the overlap, and it is slanted by
-    up to 30 % (20 %) of that from its centre to its sides, and no layer's centre disparity above what
-    keeps its nearest point within :data:`STEREO_MAX_DISP` of the width. With ``unequal`` the right image is then
+    or 3–20 px (thin structure) above their largest disparity over the overlap, it is slanted by up
+    to 30 % (20 %) of that from its centre to its sides, and its centre's disparity is capped where
+    its nearest point would pass :data:`STEREO_MAX_DISP` of the width. With ``unequal`` the right image is then
     redrawn as a second camera would see it (:func:`_unequal_cameras`) and the left gets its own
     sensor noise. Returns the pair (``flow = (−d, 0)``) and the ``(H, W)`` GT disparity of the left
     image; score on ``pair.noc`` (visible in both).
