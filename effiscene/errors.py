@@ -26,6 +26,11 @@ class InputError(EffisceneError, ValueError):
         self.problem = problem
         super().__init__(problem if self.what is None else f"{self.what}: {problem}")
 
+    def __reduce__(self):
+        # rebuilt from (what, problem), so that an error raised in a worker process reaches the
+        # parent as itself (the default pickles the one-line message, which __init__ cannot take)
+        return (type(self), (self.what, self.problem))
+
 
 class FormatError(InputError):
     """A file exists but its content is not the format it should be."""

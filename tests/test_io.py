@@ -431,3 +431,14 @@ def test_atomic_writes_get_umask_permissions_not_mkstemps_0600(tmp_path):
         os.umask(old)
     assert stat.S_IMODE(os.stat(p).st_mode) == 0o644
     assert p.read_bytes() == b"abc"
+
+
+def test_input_errors_survive_pickling_as_themselves():
+    """A worker process's error reaches the parent as the same class and message."""
+    import pickle
+
+    from effiscene.errors import ModelError
+
+    for err in (InputError("a.png", "not a PNG"), FormatError(None, "bad header"), ModelError("m.onnx", "old")):
+        back = pickle.loads(pickle.dumps(err))
+        assert type(back) is type(err) and str(back) == str(err) and (back.what, back.problem) == (err.what, err.problem)

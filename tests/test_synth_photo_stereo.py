@@ -9,13 +9,14 @@ import pytest
 from effiscene.data import photos as P
 from effiscene.geometry.flow import warp_backward
 
-pytestmark = pytest.mark.skipif(not P.is_fetched(), reason="opencv-doc not fetched (run `effiscene photos fetch`)")
+fetched = pytest.mark.skipif(not P.is_fetched(), reason="opencv-doc not fetched (run `effiscene photos fetch`)")
 
 HW = (96, 320)
 
 
+@fetched
 def test_scene_is_seeded_still_and_its_disparity_explains_the_right_view():
-    from effiscene.synth.photo_stereo import _train_photos, render_photo_stereo
+    from effiscene.synth.photo_stereo import train_photos, render_photo_stereo
 
     p, again, other = (render_photo_stereo(i, s, HW) for i, s in ((3, 5), (3, 5), (4, 5)))
     assert np.array_equal(p.right_t, again.right_t) and np.array_equal(p.disp, again.disp)
@@ -33,9 +34,10 @@ def test_scene_is_seeded_still_and_its_disparity_explains_the_right_view():
     still, _ = warp_backward(p.right_t, np.zeros_like(p.flow))
     corr = lambda a: float(np.corrcoef(a.mean(-1)[noc], p.left_t.mean(-1)[noc])[0, 1])  # noqa: E731
     assert corr(hit) > 0.95 and corr(still) < corr(hit) - 0.1
-    assert all(P.split_of(ph.name) == "train" for ph in _train_photos())
+    assert all(P.split_of(ph.name) == "train" for ph in train_photos())
 
 
+@fetched
 def test_write_kitti2015_writes_the_family_and_reads_back(tmp_path):
     from effiscene.io import read_disp_png, read_image
     from effiscene.synth.photo_stereo import render_photo_stereo
@@ -49,3 +51,21 @@ def test_write_kitti2015_writes_the_family_and_reads_back(tmp_path):
     d, valid = read_disp_png(base / "disp_noc_0" / "000001_10.png")
     assert np.array_equal(valid, p.valid_disp_noc)
     np.testing.assert_allclose(d[valid], p.disp[valid], atol=1 / 256 + 1e-6)  # KITTI's 1/256 px steps
+
+
+def test_synth_without_the_photographs_fails_in_one_line_and_writes_nothing(tmp_path):
+    """With two workers too: the photographs are looked for before any worker starts."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, EFFISCENE_DATA=str(tmp_path / "empty"))
+    out = tmp_path / "scenes"
+    code = "import sys; from effiscene.cli.main import app; sys.argv[0] = 'effiscene'; app()"
+    r = subprocess.run([sys.executable, "-c", code, "synth", str(out), "-n", "2", "--size", "64x208", "--family",
+                        "slanted", "--workers", "2"], env=env, capture_output=True, text=True, cwd=tmp_path,
+                       timeout=120)
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and "opencv-doc photographs are not installed" in lines[0]
+    assert not out.exists()

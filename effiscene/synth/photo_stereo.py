@@ -25,11 +25,16 @@ import numpy as np
 from effiscene.synth.render import SynthPair
 from effiscene.synth.scene import BASELINE, kitti_intrinsics
 
-__all__ = ["render_photo_stereo"]
+__all__ = ["render_photo_stereo", "train_photos"]
 
 
 @lru_cache(maxsize=1)
-def _train_photos() -> tuple:
+def train_photos() -> tuple:
+    """The ``"train"`` photographs the family draws from, sorted by name (once per process).
+
+    Raises:
+        InputError: the opencv-doc photographs are not installed (``effiscene photos fetch``).
+    """
     from effiscene.data.photos import photos
 
     return tuple(photos("train", strict=True))
@@ -37,7 +42,7 @@ def _train_photos() -> tuple:
 
 @lru_cache(maxsize=64)
 def _load(name: str) -> np.ndarray:
-    return next(p for p in _train_photos() if p.name == name).load()
+    return next(p for p in train_photos() if p.name == name).load()
 
 
 def _u8(img: np.ndarray) -> np.ndarray:
@@ -55,7 +60,7 @@ def render_photo_stereo(index: int, seed: int, size: tuple[int, int] = (375, 124
     from effiscene.metrics.realcheck import slanted_stereo_pair
 
     H, W = int(size[0]), int(size[1])
-    ph = _train_photos()
+    ph = train_photos()
     rng = np.random.default_rng([int(seed), int(index)])
     bg = ph[int(rng.integers(len(ph)))]
     others = [p for p in ph if p.name != bg.name]

@@ -133,6 +133,10 @@ def write_kitti2015(
         raise ValueError(f"workers must be >= 1, got {workers}")
     check_size(size)
     size = (int(size[0]), int(size[1]))
+    if family == "slanted":  # its photographs must be there before a worker starts on them
+        from effiscene.synth.photo_stereo import train_photos
+
+        train_photos()
     base = Path(root) / "training"
     base.mkdir(parents=True, exist_ok=True)
     report = reporter(progress, "synth", n)
