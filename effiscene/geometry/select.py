@@ -57,8 +57,8 @@ SELECT_WORKING_PASSES = 1
 #: where the input is wider than the working size: its passes (the step scaled by the input's width
 #: over the working size's) and its margin (``select_disparity(margin=)``: without one, on slanted
 #: street surfaces, neighbours a step away won by noise and the tuning streets' AbsRel rose 1.5–5 %).
-#: One pass: with the block matcher's disparity at that size offered, a second measured within 2 %
-#: on the slanted tuning stereo pairs for 6 ms more at 375×1242. Picked on the tuning splits
+#: One pass: with the block matcher's disparity at that size offered, a second gained 1.2 % on the
+#: slanted tuning stereo pairs (4.659 → 4.602 px) for 6 ms more at 375×1242. Picked on the tuning splits
 #: (models/README.md, "Selection at the input's size" and "The block matcher at the input's size").
 SELECT_FULL_PASSES = 1
 SELECT_FULL_MARGIN = 0.1
