@@ -34,6 +34,8 @@ tuning splits (models/README.md). Costs about 3.5 ms at 128×416 on two threads.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 
 __all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_PASSES", "SELECT_WORKING_PASSES", "SELECT_FULL_PASSES",
@@ -166,24 +168,45 @@ def select_disparity(
     return d
 
 
+def _grid(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    """The pixel grid ``(x, y)`` of an ``H × W`` image, float32, read-only, kept per size."""
+    return _grids(int(H), int(W))
+
+
+@lru_cache(maxsize=8)
+def _grids(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
+    xs = np.ascontiguousarray(np.broadcast_to(np.arange(W, dtype=np.float32), (H, W)))
+    ys = np.ascontiguousarray(np.broadcast_to(np.arange(H, dtype=np.float32)[:, None], (H, W)))
+    xs.flags.writeable = ys.flags.writeable = False
+    return xs, ys
+
+
 def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int], margin: float = 0.0) -> np.ndarray:
     """Per pixel, the candidate disparity map whose match of the normalised images ``L``, ``R`` has
     the lowest ``box``-summed absolute difference; the first candidate wins ties, and with a
-    ``margin`` every candidate not cheaper than ``(1 − margin)`` × the cost of the one held."""
+    ``margin`` every candidate not cheaper than ``(1 − margin)`` × the cost of the one held.
+
+    Every candidate is scored into the same few buffers (OpenCV's ``dst``): at 192×624 and above a
+    fresh array a step is a fresh block of memory pages, and the first touch of each page is a
+    page fault (models/README.md, "Buffers kept across the selection's candidates")."""
     import cv2
 
     H, W = L.shape
-    xs = np.ascontiguousarray(np.broadcast_to(np.arange(W, dtype=np.float32), (H, W)))
-    ys = np.ascontiguousarray(np.broadcast_to(np.arange(H, dtype=np.float32)[:, None], (H, W)))
+    xs, ys = _grid(H, W)
+    mapx, warped, diff, cost = (np.empty((H, W), np.float32) for _ in range(4))
+    bar = np.empty((H, W), np.float32) if margin else None
+    cheaper = np.empty((H, W), np.uint8)
     best = cost_best = None
     for c in candidates:
-        warped = cv2.remap(R, cv2.subtract(xs, c), ys, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        cost = cv2.boxFilter(cv2.absdiff(L, warped), -1, box)
+        cv2.subtract(xs, c, dst=mapx)
+        cv2.remap(R, mapx, ys, cv2.INTER_LINEAR, dst=warped, borderMode=cv2.BORDER_REPLICATE)
+        cv2.absdiff(L, warped, dst=diff)
         if best is None:
-            best, cost_best = c.copy(), cost
+            best, cost_best = np.array(c, dtype=np.float32), cv2.boxFilter(diff, -1, box)
             continue
-        bar = cost_best if margin == 0.0 else cost_best * np.float32(1.0 - margin)
-        cheaper = cv2.compare(cost, bar, cv2.CMP_LT)
+        cv2.boxFilter(diff, -1, box, dst=cost)
+        held = cost_best if bar is None else np.multiply(cost_best, np.float32(1.0 - margin), out=bar)
+        cv2.compare(cost, held, cv2.CMP_LT, dst=cheaper)
         cv2.copyTo(cost, cheaper, cost_best)
         cv2.copyTo(c, cheaper, best)
     return best
