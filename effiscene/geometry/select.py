@@ -168,13 +168,9 @@ def select_disparity(
     return d
 
 
+@lru_cache(maxsize=8)
 def _grid(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
     """The pixel grid ``(x, y)`` of an ``H × W`` image, float32, read-only, kept per size."""
-    return _grids(int(H), int(W))
-
-
-@lru_cache(maxsize=8)
-def _grids(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
     xs = np.ascontiguousarray(np.broadcast_to(np.arange(W, dtype=np.float32), (H, W)))
     ys = np.ascontiguousarray(np.broadcast_to(np.arange(H, dtype=np.float32)[:, None], (H, W)))
     xs.flags.writeable = ys.flags.writeable = False
