@@ -3,8 +3,8 @@
 Writes ``ROOT/training/`` in the KITTI 2015 layout (images, flow_occ/noc,
 disp_occ_0/noc_0, obj_map, calib_cam_to_cam, pose) of one scene family
 (``--family``: the streets, layers of photographs on planes, boxes and
-curved sheets, or still stereo pairs of photographs on slanted planes and thin bars) and, with ``--odometry``, also an odometry sequence (always a
-street) ``ROOT/sequences/SS/`` + ``ROOT/poses/SS.txt``.
+curved sheets, or still stereo pairs of photographs on slanted planes and thin
+bars) and, with ``--odometry``, also an odometry sequence (always a street) ``ROOT/sequences/SS/`` + ``ROOT/poses/SS.txt``.
 Everything goes through a staging folder: a failed or interrupted run leaves
 ROOT as it was.
 """

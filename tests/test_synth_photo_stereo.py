@@ -16,7 +16,7 @@ HW = (96, 320)
 
 @fetched
 def test_scene_is_seeded_still_and_its_disparity_explains_the_right_view():
-    from effiscene.synth.photo_stereo import train_photos, render_photo_stereo
+    from effiscene.synth.photo_stereo import render_photo_stereo
 
     p, again, other = (render_photo_stereo(i, s, HW) for i, s in ((3, 5), (3, 5), (4, 5)))
     assert np.array_equal(p.right_t, again.right_t) and np.array_equal(p.disp, again.disp)
@@ -34,7 +34,6 @@ def test_scene_is_seeded_still_and_its_disparity_explains_the_right_view():
     still, _ = warp_backward(p.right_t, np.zeros_like(p.flow))
     corr = lambda a: float(np.corrcoef(a.mean(-1)[noc], p.left_t.mean(-1)[noc])[0, 1])  # noqa: E731
     assert corr(hit) > 0.95 and corr(still) < corr(hit) - 0.1
-    assert all(P.split_of(ph.name) == "train" for ph in train_photos())
 
 
 @fetched

@@ -19,20 +19,21 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 export OMP_WAIT_POLICY=PASSIVE
 STEPS=${1:-2000}; LAYERS=${2:-960}; VARIANT=${3:-}
+SLANTED=480  # the slanted variant's photograph stereo scenes
 case $LAYERS/$VARIANT in
   960/) OUT=runs/depth_mix; CONFIG=configs/depth/stage1_mix.toml; DATA=data/synth_mix ;;
   480/) OUT=runs/depth_mix3; CONFIG=configs/depth/stage1_mix3.toml; DATA=data/synth_mix_480 ;;
   480/lr) OUT=runs/depth_lr; CONFIG=configs/depth/stage1_mix3_lr.toml; DATA=data/synth_mix_480 ;;
   480/guide) OUT=runs/depth_guide; CONFIG=configs/depth/stage1_mix3_guide.toml; DATA=data/synth_mix_480 ;;
   480/occ) OUT=runs/depth_occ; CONFIG=configs/depth/stage1_mix3_occ.toml; DATA=data/synth_mix_480 ;;
-  480/slanted) OUT=runs/depth_slanted; CONFIG=configs/depth/stage1_mix3.toml; DATA=data/synth_mix_480_p480 ;;
+  480/slanted) OUT=runs/depth_slanted; CONFIG=configs/depth/stage1_mix3.toml; DATA=data/synth_mix_480_p$SLANTED ;;
   *) echo "error: LAYERS must be 960 (stage1_mix.toml) or 480 (stage1_mix3.toml; VARIANT lr, guide, occ or slanted), got $LAYERS $VARIANT" >&2; exit 2 ;;
 esac
 [ -d data/synth_train ] || effiscene synth data/synth_train -n 1500 --seed 1 --size 256x832
 [ -d data/synth_layers_train ] || effiscene synth data/synth_layers_train -n 1000 --seed 2 --size 256x832 --family layers
 if [ "$VARIANT" = slanted ]; then
-  [ -d data/slanted_train ] || effiscene synth data/slanted_train -n 480 --seed 11 --size 256x832 --family slanted --workers 2
-  bash configs/depth/mix.sh "$LAYERS" 480
+  [ -d data/slanted_train ] || effiscene synth data/slanted_train -n "$SLANTED" --seed 11 --size 256x832 --family slanted --workers 2
+  bash configs/depth/mix.sh "$LAYERS" "$SLANTED"
 else
   bash configs/depth/mix.sh "$LAYERS"
 fi

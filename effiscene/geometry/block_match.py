@@ -15,8 +15,9 @@ The disparity range, the left-right check (1 px), the uniqueness ratio (10 %) an
 range are those of the OpenCV peer's SGBM (``effiscene.runtime.classical``, which takes its range
 from :func:`num_disparities` too); the block size, the texture threshold and the speckle window
 are this matcher's own. At the input's size (``"match+select+full"``) the range is bounded by the
-network's disparity instead (:func:`prior_num_disparities`). The block size was picked on the tuning splits (models/README.md, "Block-matcher candidates in the selection"). Costs about
-3 ms at 128×416 on two threads.
+network's disparity instead (:func:`prior_num_disparities`). The block size was picked on the
+tuning splits (models/README.md, "Block-matcher candidates in the selection"). Costs about 3 ms at
+128×416 on two threads.
 """
 
 from __future__ import annotations

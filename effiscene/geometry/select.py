@@ -27,8 +27,8 @@ a third time on the disparity the pipeline writes, at the input's own size where
 than the working size (:data:`SELECT_FULL_PASSES`, with a ``margin``: there a candidate must match
 clearly better, since on a slanted surface neighbours a scaled step away differ by a little and
 noise would otherwise pick among them), the block matcher's disparity at the input's size offered
-in it. The step, window, passes and margin were picked on the
-tuning splits (models/README.md). Costs about 3.5 ms at 128×416 on two threads.
+in it. The step, window, passes and margin were picked on the tuning splits (models/README.md).
+Costs about 3.5 ms at 128×416 on two threads.
 
 """
 

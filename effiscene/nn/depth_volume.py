@@ -167,10 +167,6 @@ class VolumeDepthCNN(nn.Module):
             "disp_values", torch.arange(cfg.max_disp, dtype=torch.float32).view(1, -1, 1, 1), persistent=False
         )
 
-    def _quarter(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
-        """``(soft-argmin, refined)`` disparities at 1/4, in level pixels."""
-        return self._levels(left, right)[:2]
-
     def _levels(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``(soft-argmin, refined)`` at 1/4 and the 1/2 features of both images (stacked)."""
         check_pair("VolumeDepthCNN", left, right)

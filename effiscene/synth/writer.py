@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from effiscene.synth.layers import render_layers
+from effiscene.synth.photo_stereo import render_photo_stereo, train_photos
 from effiscene.synth.render import SynthPair, render_pair
 from effiscene.progress import reporter
 from effiscene.sizes import parse_hw
@@ -90,9 +91,9 @@ def write_pair(base: PathArg, name: str, p: SynthPair) -> None:
 
 def _job(base: str, index: int, seed: int, size: tuple[int, int],
          family: str = "streets") -> tuple[int, int]:
-    from effiscene.synth.photo_stereo import render_photo_stereo
-
-    p = {"streets": render_pair, "layers": render_layers, "slanted": render_photo_stereo}[family](index, seed, size)
+    # looked up at the call, so that a test can stand in for a renderer
+    render = {"streets": render_pair, "layers": render_layers, "slanted": render_photo_stereo}[family]
+    p = render(index, seed, size)
     write_pair(base, f"{index:06d}", p)
     return index, p.n_moving
 
@@ -134,8 +135,6 @@ def write_kitti2015(
     check_size(size)
     size = (int(size[0]), int(size[1]))
     if family == "slanted":  # its photographs must be there before a worker starts on them
-        from effiscene.synth.photo_stereo import train_photos
-
         train_photos()
     base = Path(root) / "training"
     base.mkdir(parents=True, exist_ok=True)
