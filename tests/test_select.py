@@ -68,8 +68,8 @@ def test_selection_restores_blended_edges_and_only_moves_values():
 def test_selection_matches_a_direct_reading_of_the_rule():
     """One pass against a loop over the five candidates written out in numpy: the cheapest of the
     centre and the pixels one step above, below, left and right (border replicated), the cost the
-    box sum of |left − right sampled at x − d| of the locally normalised grey images, ties to the
-    first in that order."""
+    least box sum of |left − right sampled at x − d| of the locally normalised grey images over
+    the boxes that hold the pixel (shiftable windows), ties to the first in that order."""
     from effiscene.geometry.select import SELECT_NORM_EPS, SELECT_NORM_WINDOW
 
     left, right, gt, occluded = layered_stereo()
@@ -98,7 +98,9 @@ def test_selection_matches_a_direct_reading_of_the_rule():
         a = xr - x0
         rows = np.arange(H)[:, None]
         warped = (1 - a) * R[rows, x0] + a * R[rows, x1]
-        cost = box(np.abs(L - warped), 3)
+        summed = box(np.abs(L - warped), 3)
+        held = np.pad(summed, 1, mode="edge")  # the boxes centred on the 3 × 3 pixels around a pixel
+        cost = np.min([held[i:i + H, j:j + W] for i in range(3) for j in range(3)], axis=0)
         if best is None:
             best, cost_best = c, cost
         else:
@@ -107,6 +109,38 @@ def test_selection_matches_a_direct_reading_of_the_rule():
             cost_best = np.minimum(cost, cost_best)
     agree = np.isclose(out, best)
     assert agree.mean() > 0.995  # float32 against float64 may flip a near tie
+
+
+def test_shiftable_windows_keep_the_near_layer_from_fattening(monkeypatch):
+    """A disparity fattened by 3 px around the near box (a window matcher's error) with the far
+    value a step away: a box centred on a far pixel next to the edge holds near pixels too, which
+    match best under the near disparity where their texture is the stronger; some box that holds
+    the pixel lies wholly on the far side, so the shiftable cost gives the far pixels back, and the
+    near ones keep theirs."""
+    import effiscene.geometry.select as S
+
+    left, right, gt, occluded = layered_stereo()
+    near = np.zeros((H, W), bool)
+    near[BOX] = True
+    in_r = np.zeros((H, W), bool)  # the right pixels that see the near box
+    ys, xb = np.nonzero(near)
+    in_r[ys, xb - D_NEAR] = True
+    # the near box's texture as it was, the far plane's faded to 15 % of its contrast in both views
+    faint = lambda img: (0.5 + 0.15 * (img - 0.5)).astype(np.float32)  # noqa: E731
+    left = np.where(near[..., None], left, faint(left))
+    right = np.where(in_r[..., None], right, faint(right))
+    fat = cv2.dilate(near.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    # 2-3 px out (at 1 px the 5-px normalisation window straddles the edge: neither cost can tell)
+    away = cv2.distanceTransform((~near).astype(np.uint8), cv2.DIST_C, 3)
+    band = (away >= 2) & (away <= 3) & ~occluded
+    d = np.where(fat, D_NEAR, D_FAR).astype(np.float32)
+    wrong = {}
+    for shiftable in (False, True):
+        monkeypatch.setattr(S, "SELECT_SHIFTABLE", shiftable)
+        out = select_disparity(left, right, d, passes=1)
+        wrong[shiftable] = float(np.mean(np.abs(out - gt)[band] > 0.5))
+        assert np.mean(np.abs(out - gt)[near & ~occluded] < 0.5) > 0.97  # the box keeps its own
+    assert wrong[True] < 0.2 and wrong[False] > 0.6, wrong
 
 
 def test_selection_holds_under_a_gain_and_offset_between_the_cameras():
@@ -125,7 +159,12 @@ def test_selection_keeps_a_right_disparity_and_checks_its_arguments():
     left, right, gt, occluded = layered_stereo()
     inner = ~occluded
     out = select_disparity(left, right, gt)
-    np.testing.assert_array_equal(out[inner], gt[inner])  # the truth matches best wherever it is seen
+    # the truth matches best wherever it is seen, but for a few pixels on the box's top and bottom
+    # rows, where the normalisation window straddles the edge and a box that holds the pixel at its
+    # border, the rest of it on the other layer, can beat the truth's
+    off = (out != gt) & inner
+    edge = cv2.dilate((np.abs(cv2.Laplacian(gt, cv2.CV_32F)) > 0).astype(np.uint8), np.ones((3, 3))) > 0
+    assert off.sum() <= 0.001 * inner.sum() and not (off & ~edge).any()
     grey = select_disparity(cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY), gt)
     np.testing.assert_array_equal(grey, out)
     u8 = select_disparity((left * 255).round().astype(np.uint8), (right * 255).round().astype(np.uint8), gt)

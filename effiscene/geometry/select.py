@@ -7,7 +7,9 @@ few pixels of a depth edge, 1.7 px away from one; models/README.md). The pass he
 without a network: for each pixel, the candidates are the disparity there and at the four
 pixels one cell (:data:`SELECT_STEP` px) above, below, left and right; each is scored by the
 windowed absolute difference of the left image and the right image sampled at ``x − d``
-(:data:`SELECT_WINDOW` px box) and the cheapest is kept. Both images are first normalised
+(the least sum over the :data:`SELECT_WINDOW` px boxes that hold the pixel, :data:`SELECT_SHIFTABLE`:
+shiftable windows, so that a box may keep to the pixel's own side of a depth edge) and the
+cheapest is kept. Both images are first normalised
 locally (each grey value minus its :data:`SELECT_NORM_WINDOW`-px mean, over that window's standard
 deviation), so that a gain, offset or gamma between the two cameras, which a real rig has and a
 rendered pair does not, does not decide the match. A pixel on the far side of an edge finds
@@ -38,7 +40,7 @@ from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_PASSES", "SELECT_WORKING_PASSES", "SELECT_FULL_PASSES",
+__all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_SHIFTABLE", "SELECT_PASSES", "SELECT_WORKING_PASSES", "SELECT_FULL_PASSES",
            "SELECT_FULL_MARGIN", "SELECT_NORM_WINDOW",
            "SELECT_NORM_EPS", "WIDE_MIN_DISP", "WIDE_MIN_SHARE", "select_disparity", "fuse_disparities",
            "needs_wide_pass"]
@@ -48,6 +50,13 @@ __all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_PASSES", "SELECT_WORKING_PASS
 SELECT_STEP = 4
 #: Side of the box (px) the absolute differences are summed over for each candidate.
 SELECT_WINDOW = 5
+#: Shiftable windows: a candidate's cost at a pixel is the least sum over every box of the window's
+#: side that holds the pixel (a min filter of that side over the box sums), not only over the box
+#: centred on it. Near a depth edge the centred box straddles it, and the nearer surface's texture
+#: decides the match for pixels of the farther one (a window matcher "fattens" the foreground);
+#: some box that holds the pixel lies on its own side. False: the centred box alone. Picked on the
+#: tuning splits (models/README.md, "Shiftable windows in the selection").
+SELECT_SHIFTABLE = True
 #: Passes of the five candidates; each reaches one more cell.
 SELECT_PASSES = 2
 #: Passes of the second selection the pipeline runs at the flow's working size, where DepthCNN runs
@@ -177,9 +186,16 @@ def _grid(H: int, W: int) -> tuple[np.ndarray, np.ndarray]:
     return xs, ys
 
 
+@lru_cache(maxsize=4)
+def _min_kernel(box: tuple[int, int]) -> np.ndarray | None:
+    """The min filter's structuring element of shiftable ``box`` windows; None for a 1-px box."""
+    return None if box == (1, 1) else np.ones(box[::-1], np.uint8)
+
+
 def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int], margin: float = 0.0) -> np.ndarray:
     """Per pixel, the candidate disparity map whose match of the normalised images ``L``, ``R`` has
-    the lowest ``box``-summed absolute difference; the first candidate wins ties, and with a
+    the lowest ``box``-summed absolute difference (the least over the boxes that hold the pixel,
+    :data:`SELECT_SHIFTABLE`); the first candidate wins ties, and with a
     ``margin`` every candidate not cheaper than ``(1 − margin)`` × the cost of the one held.
 
     Every candidate is scored into the same few buffers (OpenCV's ``dst``): at 192×624 and above a
@@ -189,18 +205,24 @@ def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int], ma
 
     H, W = L.shape
     xs, ys = _grid(H, W)
-    mapx, warped, diff, cost = (np.empty((H, W), np.float32) for _ in range(4))
+    mapx, warped, diff, summed, cost = (np.empty((H, W), np.float32) for _ in range(5))
     bar = np.empty((H, W), np.float32) if margin else None
     cheaper = np.empty((H, W), np.uint8)
+    shift = _min_kernel(box) if SELECT_SHIFTABLE else None
     best = cost_best = None
     for c in candidates:
         cv2.subtract(xs, c, dst=mapx)
         cv2.remap(R, mapx, ys, cv2.INTER_LINEAR, dst=warped, borderMode=cv2.BORDER_REPLICATE)
         cv2.absdiff(L, warped, dst=diff)
+        out = cost if best is not None else np.empty((H, W), np.float32)
+        if shift is None:
+            cv2.boxFilter(diff, -1, box, dst=out)
+        else:  # the least box sum among the boxes that hold the pixel
+            cv2.boxFilter(diff, -1, box, dst=summed)
+            cv2.erode(summed, shift, dst=out, borderType=cv2.BORDER_REPLICATE)
         if best is None:
-            best, cost_best = np.array(c, dtype=np.float32), cv2.boxFilter(diff, -1, box)
+            best, cost_best = np.array(c, dtype=np.float32), out
             continue
-        cv2.boxFilter(diff, -1, box, dst=cost)
         held = cost_best if bar is None else np.multiply(cost_best, np.float32(1.0 - margin), out=bar)
         cv2.compare(cost, held, cv2.CMP_LT, dst=cheaper)
         cv2.copyTo(cost, cheaper, cost_best)
