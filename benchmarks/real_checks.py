@@ -16,7 +16,9 @@ and scored there: EPE-all (valid pixels incl. occluded), EPE-noc, Fl-all
 motion a method invents). ``--stereo`` adds the stereo pairs of both
 families (``effiscene.metrics.realcheck.STEREO_FAMILIES``: layered fronto-parallel
 planes, and slanted planes with thin structure in front seen by unequal cameras):
-DepthCNN vs SGBM, disparity EPE and bad-3 on pixels visible in both.
+DepthCNN vs SGBM, disparity EPE and bad-3 on pixels visible in both (SGBM's holes filled as the
+KITTI devkit does), and again on the pixels SGBM covers (unfilled: SGBM's own figure, and the
+networks' on the same pixels, the motorcycle check's protocol).
 
 Prints a markdown table per split and writes everything (and the load
 average, since the machine may be shared: timings, not accuracy, depend on
@@ -90,17 +92,19 @@ def _flow_rows(pairs: list, pipes: dict, size: str) -> list[dict]:
 def _stereo_rows(items: list, pipes: dict, size: str, family: str) -> list[dict]:
     from effiscene.metrics.realcheck import runtime_disparity, score_disparities
 
-    rows = []
-    for method, pipe in pipes.items():
-        if pipe is None:
-            continue
-        preds = [runtime_disparity(pipe, p.img1, p.img2) for p, _ in items]
+    rows, preds = [], {}
+    # the OpenCV peer first: every row is also scored on the pixels SGBM covers (its own figure, and
+    # the motorcycle check's protocol for the networks)
+    for method in sorted((m for m, pipe in pipes.items() if pipe is not None), key=lambda m: m == "learned"):
+        pipe = pipes[method]
+        preds[method] = [runtime_disparity(pipe, p.img1, p.img2) for p, _ in items]
+        covers = [d > 0 for d in preds["dis"]] if "dis" in preds else None
         hw = items[0][0].img1.shape[:2]
         ws, ds = ("x".join(map(str, f(*hw))) for f in (pipe.working_size_for, pipe.depth_size_for))
         ws = ws if ds == ws else f"{ws} (depth {ds})"
         rows.append({"family": family, "size": size, "working_size": ws,
                      "method": "depthcnn" if method == "learned" else "sgbm",
-                     **score_disparities(items, preds)})
+                     **score_disparities(items, preds[method], among=covers)})
     return rows
 
 
@@ -120,11 +124,12 @@ def _print_tables(split: str, flow_rows: list[dict], stereo_rows: list[dict], n_
         print(f"| {r['family']} | {r['size']} | {r['working_size'] or '–'} | {r['method']} | {_fmt(r['epe_all'])} | "
               f"{_fmt(r['epe_noc'])} | {_fmt(r['fl_all'], 1)} | {_fmt(r['max_abs_flow'], 1)} |")
     if stereo_rows:
-        print("\n| stereo | --size | working | method | disp EPE px | bad-3 % | holes % |")
-        print("|---|---|---|---|---:|---:|---:|")
+        print("\n| stereo | --size | working | method | disp EPE px | bad-3 % | holes % | on SGBM's pixels: EPE px | bad-3 % |")
+        print("|---|---|---|---|---:|---:|---:|---:|---:|")
         for r in stereo_rows:
             print(f"| {_STEREO_LABEL[r['family']]} | {r['size']} | {r['working_size']} | {r['method']} | {_fmt(r['epe'])} | "
-                  f"{_fmt(r['bad3'], 1)} | {_fmt(r['invalid_pct'], 1)} |")
+                  f"{_fmt(r['bad3'], 1)} | {_fmt(r['invalid_pct'], 1)} | {_fmt(r.get('epe_among'))} | "
+                  f"{_fmt(r.get('bad3_among'), 1)} |")
 
 
 def main(argv: list[str] | None = None) -> int:

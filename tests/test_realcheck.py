@@ -143,6 +143,20 @@ def test_stereo_pair_disparity():
     assert r["epe"] == pytest.approx(0.0, abs=1e-5) and r["bad3"] == 0.0
     r = R.score_disparities([(pair, disp)], [np.zeros_like(disp)])  # no prediction at all: filled with 0
     assert r["invalid_pct"] == 100.0 and r["epe"] == pytest.approx(float(disp[pair.noc].mean()), rel=1e-5)
+    # on another method's pixels: a prediction 2 px off on the left half, right on the rest, scored
+    # where the other covers the left half only, then where it covers the right half
+    off = disp + np.where(np.arange(HW[1]) < HW[1] // 2, np.float32(2.0), np.float32(0.0))[None, :]
+    left = np.zeros(HW, bool)
+    left[:, :HW[1] // 2] = True
+    holey = np.where(left, off, 0).astype(np.float32)  # a prediction of its own with holes
+    r = R.score_disparities([(pair, disp)], [off], among=[left])
+    assert r["epe_among"] == pytest.approx(2.0, abs=1e-4) and r["bad3_among"] == 0.0
+    assert r["epe"] == pytest.approx(float(np.abs(off - disp)[pair.noc].mean()), rel=1e-5)
+    assert R.score_disparities([(pair, disp)], [off], among=[~left])["epe_among"] == pytest.approx(0.0, abs=1e-5)
+    # its own holes are left out, not filled, on the pixels both cover
+    assert R.score_disparities([(pair, disp)], [holey], among=[np.ones(HW, bool)])["epe_among"] == pytest.approx(2.0, abs=1e-4)
+    with pytest.raises(ValueError, match="one mask a pair"):
+        R.score_disparities([(pair, disp)], [off], among=[])
 
 
 def _slanted(seed=5, unequal=False):

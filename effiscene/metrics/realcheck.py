@@ -561,19 +561,37 @@ def score_flows(pairs: Sequence[FlowPair], flows: Sequence[np.ndarray]) -> dict[
             "mean_abs_flow": float(np.mean(means)) if means else None}
 
 
-def score_disparities(items: Sequence[tuple[FlowPair, np.ndarray]], preds: Sequence[np.ndarray]) -> dict[str, Any]:
+def score_disparities(items: Sequence[tuple[FlowPair, np.ndarray]], preds: Sequence[np.ndarray],
+                      among: Sequence[np.ndarray] | None = None) -> dict[str, Any]:
     """EPE (px) and bad-3 (%, KITTI D1: > 3 px and > 5 %) of disparities on each pair's ``noc`` pixels;
     invalid predictions (≤ 0) are filled as the KITTI devkit does (:func:`interpolate_background`).
-    EPE is the mean of per-pair means, bad-3 pooled; ``invalid_pct`` the predictions' holes."""
+    EPE is the mean of per-pair means, bad-3 pooled; ``invalid_pct`` the predictions' holes.
+
+    With ``among`` (one ``(H, W)`` mask a pair: the pixels another method, SGBM, covers), also
+    ``epe_among`` and ``bad3_among``: the same on the ``noc`` pixels that both it and the
+    prediction cover, unfilled, as the motorcycle check scores the networks on SGBM's pixels
+    (``benchmarks/real_motorcycle.py``); a method's own coverage as ``among`` gives its own figure."""
+    if among is not None and len(among) != len(items):
+        raise ValueError(f"among must hold one mask a pair: {len(among)} masks for {len(items)} pairs")
     epes, bad, tot, holes = [], 0, 0, []
-    for (p, gt), d in zip(items, preds, strict=True):
+    epes_a, bad_a, tot_a = [], 0, 0
+    for i, ((p, gt), d) in enumerate(zip(items, preds, strict=True)):
         d = np.asarray(d, np.float32)
         ok = np.isfinite(d) & (d > 0)
         holes.append(100.0 * (1 - ok.mean()))
+        if among is not None:
+            m = p.noc & ok & np.asarray(among[i], bool)
+            e = np.abs(d[m] - gt[m])
+            epes_a.append(float(e.mean()) if e.size else 0.0)
+            bad_a += int(flow_outliers(e, gt[m]).sum())
+            tot_a += e.size
         d = interpolate_background(np.where(ok, d, 0), ok)
         e = np.abs(d - gt)[p.noc]
         epes.append(float(e.mean()))
         bad += int(flow_outliers(e, gt[p.noc]).sum())
         tot += e.size
-    return {"n": len(items), "epe": float(np.mean(epes)), "bad3": 100.0 * bad / max(tot, 1),
-            "invalid_pct": float(np.mean(holes))}
+    out = {"n": len(items), "epe": float(np.mean(epes)), "bad3": 100.0 * bad / max(tot, 1),
+           "invalid_pct": float(np.mean(holes))}
+    if among is not None:
+        out |= {"epe_among": float(np.mean(epes_a)), "bad3_among": 100.0 * bad_a / max(tot_a, 1)}
+    return out
