@@ -14,7 +14,10 @@ grey images (``depth_refine="select"``;
 F^o and the pose unchanged) and ``rigid_flow`` went to float32 (the classical case's fused flow moved
 by 2.7e-4 px, the default's, with the selection off, by 1.9e-4 px), and again on 2026-12-25 when
 the block matcher's disparity joined the selection's candidates (``depth_refine="match+select"``:
-the disparity and what follows from it moved; F^o, the pose and the classical case unchanged). Any change to the runtime's
+the disparity and what follows from it moved; F^o, the pose and the classical case unchanged), and
+again later that day when the selection's cost became shiftable windows (``SELECT_SHIFTABLE``: the
+disparity and what follows from it moved, by 0.25 px on average; F^o, the pose and the classical
+case unchanged). Any change to the runtime's
 numbers shows here: flows and disparities must stay within 1e-4 px, the motion
 masks must be identical, and the pose within 1e-6.
 """

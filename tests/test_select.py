@@ -38,6 +38,15 @@ def layered_stereo(d_far: int = D_FAR, d_near: int = D_NEAR) -> tuple[np.ndarray
     return left.astype(np.float32), right.astype(np.float32), gt, occluded
 
 
+def near_an_edge(gt: np.ndarray, occluded: np.ndarray, px: int = 2) -> np.ndarray:
+    """The pixels within ``px`` of a depth edge of ``gt`` or of an ``occluded`` pixel: there the
+    5-px normalisation window holds pixels the other view does not show alike, so even the true
+    disparity's cost is not zero, and a box that holds the pixel at its border, the rest of it
+    elsewhere, can beat it."""
+    edge = (np.abs(cv2.Laplacian(gt, cv2.CV_32F)) > 0) | occluded
+    return cv2.dilate(edge.astype(np.uint8), np.ones((2 * px + 1, 2 * px + 1), np.uint8)) > 0
+
+
 def blurred(gt: np.ndarray, cell: int = SELECT_STEP) -> np.ndarray:
     """``gt`` as a network at 1/``cell`` with bilinear upsampling returns it: blended at edges."""
     small = cv2.resize(gt, (W // cell, H // cell), interpolation=cv2.INTER_AREA)
@@ -159,12 +168,9 @@ def test_selection_keeps_a_right_disparity_and_checks_its_arguments():
     left, right, gt, occluded = layered_stereo()
     inner = ~occluded
     out = select_disparity(left, right, gt)
-    # the truth matches best wherever it is seen, but for a few pixels on the box's top and bottom
-    # rows, where the normalisation window straddles the edge and a box that holds the pixel at its
-    # border, the rest of it on the other layer, can beat the truth's
+    # the truth matches best wherever it is seen, but for a few pixels next to an edge
     off = (out != gt) & inner
-    edge = cv2.dilate((np.abs(cv2.Laplacian(gt, cv2.CV_32F)) > 0).astype(np.uint8), np.ones((3, 3))) > 0
-    assert off.sum() <= 0.001 * inner.sum() and not (off & ~edge).any()
+    assert off.sum() <= 0.001 * inner.sum() and not (off & ~near_an_edge(gt, occluded, 1)).any()
     grey = select_disparity(cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY), gt)
     np.testing.assert_array_equal(grey, out)
     u8 = select_disparity((left * 255).round().astype(np.uint8), (right * 255).round().astype(np.uint8), gt)
