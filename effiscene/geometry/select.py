@@ -30,7 +30,8 @@ than the working size (:data:`SELECT_FULL_PASSES`, with a ``margin``: there a ca
 clearly better, since on a slanted surface neighbours a scaled step away differ by a little and
 noise would otherwise pick among them), the block matcher's disparity at the input's size offered
 in it. The step, window, passes and margin were picked on the tuning splits (models/README.md).
-Costs about 3.5 ms at 128×416 on two threads.
+Costs about 5.4 ms at 128×416 on two threads (two passes, the block matcher's candidate offered;
+4.8 ms with the centred box alone, on the same host).
 
 """
 
@@ -205,7 +206,7 @@ def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int], ma
 
     H, W = L.shape
     xs, ys = _grid(H, W)
-    mapx, warped, diff, summed, cost = (np.empty((H, W), np.float32) for _ in range(5))
+    mapx, warped, diff, cost = (np.empty((H, W), np.float32) for _ in range(4))
     bar = np.empty((H, W), np.float32) if margin else None
     cheaper = np.empty((H, W), np.uint8)
     shift = _min_kernel(box) if SELECT_SHIFTABLE else None
@@ -217,9 +218,9 @@ def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int], ma
         out = cost if best is not None else np.empty((H, W), np.float32)
         if shift is None:
             cv2.boxFilter(diff, -1, box, dst=out)
-        else:  # the least box sum among the boxes that hold the pixel
-            cv2.boxFilter(diff, -1, box, dst=summed)
-            cv2.erode(summed, shift, dst=out, borderType=cv2.BORDER_REPLICATE)
+        else:  # the least box sum among the boxes that hold the pixel (warped is free again by now)
+            cv2.boxFilter(diff, -1, box, dst=warped)
+            cv2.erode(warped, shift, dst=out, borderType=cv2.BORDER_REPLICATE)
         if best is None:
             best, cost_best = np.array(c, dtype=np.float32), out
             continue
