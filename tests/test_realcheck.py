@@ -155,6 +155,9 @@ def test_stereo_pair_disparity():
     assert R.score_disparities([(pair, disp)], [off], among=[~left])["epe_among"] == pytest.approx(0.0, abs=1e-5)
     # its own holes are left out, not filled, on the pixels both cover
     assert R.score_disparities([(pair, disp)], [holey], among=[np.ones(HW, bool)])["epe_among"] == pytest.approx(2.0, abs=1e-4)
+    none = R.score_disparities([(pair, disp)] * 2, [off, off], among=[np.zeros(HW, bool), left])
+    assert none["epe_among"] == pytest.approx(2.0, abs=1e-4)  # the pair with no shared pixel left out
+    assert R.score_disparities([(pair, disp)], [off], among=[np.zeros(HW, bool)])["epe_among"] is None
     with pytest.raises(ValueError, match="one mask a pair"):
         R.score_disparities([(pair, disp)], [off], among=[])
 

@@ -570,7 +570,8 @@ def score_disparities(items: Sequence[tuple[FlowPair, np.ndarray]], preds: Seque
     With ``among`` (one ``(H, W)`` mask a pair: the pixels another method, SGBM, covers), also
     ``epe_among`` and ``bad3_among``: the same on the ``noc`` pixels that both it and the
     prediction cover, unfilled, as the motorcycle check scores the networks on SGBM's pixels
-    (``benchmarks/real_motorcycle.py``); a method's own coverage as ``among`` gives its own figure."""
+    (``benchmarks/real_motorcycle.py``); a method's own coverage as ``among`` gives its own figure.
+    A pair with no such pixel is left out of ``epe_among`` (None where no pair has one)."""
     if among is not None and len(among) != len(items):
         raise ValueError(f"among must hold one mask a pair: {len(among)} masks for {len(items)} pairs")
     epes, bad, tot, holes = [], 0, 0, []
@@ -582,7 +583,8 @@ def score_disparities(items: Sequence[tuple[FlowPair, np.ndarray]], preds: Seque
         if among is not None:
             m = p.noc & ok & np.asarray(among[i], bool)
             e = np.abs(d[m] - gt[m])
-            epes_a.append(float(e.mean()) if e.size else 0.0)
+            if e.size:  # a pair the two share no pixel of counts for nothing
+                epes_a.append(float(e.mean()))
             bad_a += int(flow_outliers(e, gt[m]).sum())
             tot_a += e.size
         d = interpolate_background(np.where(ok, d, 0), ok)
@@ -593,5 +595,6 @@ def score_disparities(items: Sequence[tuple[FlowPair, np.ndarray]], preds: Seque
     out = {"n": len(items), "epe": float(np.mean(epes)), "bad3": 100.0 * bad / max(tot, 1),
            "invalid_pct": float(np.mean(holes))}
     if among is not None:
-        out |= {"epe_among": float(np.mean(epes_a)), "bad3_among": 100.0 * bad_a / max(tot_a, 1)}
+        out |= {"epe_among": float(np.mean(epes_a)) if epes_a else None,
+                "bad3_among": 100.0 * bad_a / tot_a if tot_a else None}
     return out
