@@ -45,7 +45,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _pipelines(models: Path, threads: int, size: str, flow_net: str | None = None, flow_refine: str | None = None,
-               depth_refine: str | None = None) -> dict:
+               depth_refine: str | None = None, depth_size: str = "model") -> dict:
     """``{method: pipeline or None}`` for one ``--size`` (None: zero flow)."""
     from effiscene.runtime.classical import ClassicalPipeline
     from effiscene.runtime.pipeline import Pipeline
@@ -55,9 +55,10 @@ def _pipelines(models: Path, threads: int, size: str, flow_net: str | None = Non
     out: dict = {}
     try:
         # "default": the networks as infer runs them (DepthCNN at its own size, its disparity brought
-        # to the working size and refined there); an explicit --size runs both networks at it
+        # to the working size and refined there; --depth-size same: at the working size); an explicit
+        # --size runs both networks at it
         out["learned"] = Pipeline.from_dir(models, threads=threads, working_size=ws,
-                                          depth_working_size="model" if ws is None else "same",
+                                          depth_working_size=depth_size if ws is None else "same",
                                           flow_net=flow_net,
                                           **{k: v for k, v in (("flow_refine", flow_refine), ("depth_refine", depth_refine))
                                              if v is not None})
@@ -142,6 +143,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="the learned pipeline's flow_refine (default: the pipeline's own; the OpenCV peer is unchanged)")
     ap.add_argument("--depth-refine", default=None, choices=DEPTH_REFINES,
                     help="the learned pipeline's depth_refine (default: the pipeline's own)")
+    ap.add_argument("--depth-size", default="model", choices=("model", "same"),
+                    help="with --size default: DepthCNN at its model's own size (default) or at the flow's "
+                    "working size, as infer's --depth-size")
     ap.add_argument("--split", action="append", choices=("val", "tune"), help="repeatable; default val")
     ap.add_argument("--size", action="append", help="working size HxW or 'default'; repeatable")
     ap.add_argument("-n", type=int, default=8, help="pairs per photograph family (default 8)")
@@ -169,7 +173,8 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         flow_rows, stereo_rows = [], []
         for size in sizes:
-            pipes = _pipelines(args.models, args.threads, size, args.flow_net, args.flow_refine, args.depth_refine)
+            pipes = _pipelines(args.models, args.threads, size, args.flow_net, args.flow_refine, args.depth_refine,
+                               args.depth_size)
             flow_rows += _flow_rows(pairs, pipes, size)
             for fam, items in stereo.items():
                 stereo_rows += _stereo_rows(items, pipes, size, fam)

@@ -29,7 +29,8 @@ domain-transfer check, not a benchmark.
 
 Usage::
 
-    python benchmarks/real_motorcycle.py [--models models/] [--flow-net NAME] [--flow-refine none] [--depth-refine R] [--json FILE]
+    python benchmarks/real_motorcycle.py [--models models/] [--flow-net NAME] [--flow-refine none] [--depth-refine R]
+        [--depth-size model|same] [--json FILE]
 """
 
 from __future__ import annotations
@@ -62,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--depth-refine", default=None, choices=DEPTH_REFINES,
                     help="EffiScene's disparity as Pipeline(depth_refine=...) makes it (default: the pipeline's own; "
                     "the OpenCV row is unchanged)")
+    ap.add_argument("--depth-size", default="model", choices=("model", "same"),
+                    help="DepthCNN's working size, as infer's --depth-size: its model's own (default) or the flow's "
+                    "working size (the OpenCV row is unchanged)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args(argv)
@@ -95,7 +99,8 @@ def main(argv: list[str] | None = None) -> int:
         return fit_size(H, W, (info.working_size if info is not None else None) or (256, 832), be.size_divisor)
 
     for name, be in backends.items():
-        hw, dhw = size_of(be, "flow_model"), size_of(be, "depth_model")
+        hw = size_of(be, "flow_model")
+        dhw = hw if (args.depth_size == "same" and name == "effiscene") else size_of(be, "depth_model")
         # the pipeline's own depth and flow stages, with the backend's defaults unless an option is given
         opts = {k: v for k, v in (("flow_refine", args.flow_refine), ("depth_refine", args.depth_refine))
                 if v is not None and name == "effiscene"}

@@ -249,6 +249,9 @@ def test_real_checks_script_builds_the_learned_pipeline_with_its_defaults(models
     pipes = mod._pipelines(models_dir, 1, "default")
     assert set(pipes) == {"learned", "dis", "zero"}
     assert pipes["learned"].flow_refine == "dis-fine" and pipes["learned"].depth_refine == "match+select"
+    # --depth-size same: DepthCNN at the flow's working size (no size of its own), as infer runs it
+    assert pipes["learned"].depth_working_size is not None
+    assert mod._pipelines(models_dir, 1, "default", depth_size="same")["learned"].depth_working_size is None
     pipes = mod._pipelines(models_dir, 1, "64x208", None, "none", "variational")
     assert pipes["learned"].flow_refine == "none" and pipes["learned"].depth_refine == "variational"
     assert pipes["learned"].working_size == (64, 208)
