@@ -12,6 +12,8 @@ from typing import Annotated, Optional
 
 import typer
 
+from effiscene.errors import InputError
+
 from ._common import JsonOpt, ModelsOpt, ThreadsOpt, console, err_console, guarded, hw_param, write_json
 
 __all__ = ["register", "bench_cmd"]
@@ -21,7 +23,20 @@ __all__ = ["register", "bench_cmd"]
 def bench_cmd(
     fps: Annotated[bool, typer.Option("--fps/--no-fps", help="Measure run time / FPS (Table 5; the default "
                                       "mode; --no-fps with --memory: only the memory figure).")] = True,
-    size: Annotated[str, typer.Option("--size", help="Input (and by default working) size HxW.")] = "256x832",
+    size: Annotated[Optional[str], typer.Option("--size", help="Input (and by default working) size HxW "
+                                                "[default: 256x832, or the size of --frames].")] = None,
+    frames: Annotated[
+        Optional[tuple[Path, Path, Path]],
+        typer.Option("--frames", help="LEFT_T LEFT_T1 RIGHT_T: time every row on these images (your own "
+                     "footage, with --calib or --fx --fy --cx --cy --baseline as for infer) instead of the "
+                     "bench's rendered street scene; the methods' ratio depends on the content."),
+    ] = None,
+    calib: Annotated[Optional[Path], typer.Option("--calib", help="KITTI calibration of --frames.")] = None,
+    fx: Annotated[Optional[float], typer.Option("--fx", help="Focal length x of --frames (px).")] = None,
+    fy: Annotated[Optional[float], typer.Option("--fy", help="Focal length y (px).")] = None,
+    cx: Annotated[Optional[float], typer.Option("--cx", help="Principal point x (px).")] = None,
+    cy: Annotated[Optional[float], typer.Option("--cy", help="Principal point y (px).")] = None,
+    baseline: Annotated[Optional[float], typer.Option("--baseline", help="Stereo baseline of --frames (m).")] = None,
     working_size: Annotated[
         Optional[str],
         typer.Option("--working-size", help="HxW the EffiScene networks run at, or 'model' (the size the "
@@ -56,10 +71,29 @@ def bench_cmd(
 
     Example (two flow networks at two working sizes, and the memory of infer):
     effiscene bench --fps --flow-models /tmp/fast_models --working-size model,256x832 --memory
+
+    Example (your own frames): effiscene bench --working-size model --frames examples/left_t.png
+    examples/left_t1.png examples/right_t.png --calib examples/calib.txt
     """
     from effiscene.runtime.bench import load_avg, machine_busy, print_bench, run_bench
 
-    hw = hw_param(size, "--size")
+    given = frames_in = None
+    if frames is None:
+        if calib is not None or any(v is not None for v in (fx, fy, cx, cy, baseline)):
+            raise InputError(None, "--calib and --fx ... describe --frames: give the frames too, or drop them")
+        hw = hw_param(size or "256x832", "--size")
+    else:
+        from effiscene.runtime.checks import check_calibration
+
+        from .infer import read_frames, resolve_calibration
+
+        if size is not None:
+            raise InputError(None, "--frames sets the input size: drop --size")
+        imgs = read_frames(*frames)
+        K, B = resolve_calibration(calib, fx, fy, cx, cy, baseline)
+        check_calibration(K, B, imgs[0].shape[:2], calib if calib is not None else "--fx/--fy/--cx/--cy/--baseline")
+        hw = tuple(int(v) for v in imgs[0].shape[:2])
+        frames_in, given = (*imgs, K, B), ", ".join(str(p) for p in frames)
     wsz: list[tuple[int, int] | str | None] | None = None
     if working_size is not None:
         parts = [w.strip() for w in working_size.split(",") if w.strip()] or [working_size]
@@ -73,7 +107,8 @@ def bench_cmd(
         result = run_bench(size=hw, runs=runs, warmup=warmup, threads=threads, models_dir=models, ckpt=ckpt,
                            classical_only=classical_only, torch_rows=not no_torch, int8_rows=not no_int8,
                            working_size=wsz, flow_models=flow_models, fps=fps, memory=memory,
-                           memory_size=mem_hw, log=lambda m: status.update(f"benchmarking: {m}"))
+                           memory_size=mem_hw, frames=frames_in, frames_label=given,
+                           log=lambda m: status.update(f"benchmarking: {m}"))
     print_bench(result, console, err_console, skip_busy_note=True)
     if json_out is not None:
         write_json(json_out, result)

@@ -42,7 +42,7 @@ from effiscene.cli._common import (
 )
 from effiscene.errors import InputError
 
-__all__ = ["register", "infer", "resolve_calibration"]
+__all__ = ["register", "infer", "resolve_calibration", "read_frames"]
 
 _CALIB_FLAGS = ("fx", "fy", "cx", "cy", "baseline")
 
@@ -92,7 +92,13 @@ def resolve_calibration(
     return K, float(baseline)  # type: ignore[arg-type]
 
 
-def _read_pair(left_t: Path, left_t1: Path, right_t: Path):
+def read_frames(left_t: Path, left_t1: Path, right_t: Path):
+    """The three images of one stereo frame pair, read and checked (``infer``, ``bench --frames``).
+
+    Raises:
+        InputError: a file that cannot be read as an image, one too small, or sizes that differ
+            (the error names the file).
+    """
     from effiscene.io import read_image
     from effiscene.runtime.checks import check_image_size
 
@@ -198,7 +204,7 @@ def infer(
     if workers != 1 or overwrite:
         raise InputError(None, "--workers and --overwrite are for --kitti (one pair always replaces OUT)")
     K, B = resolve_calibration(calib, fx, fy, cx, cy, baseline)
-    imgs = _read_pair(left_t, left_t1, right_t)  # type: ignore[arg-type]
+    imgs = read_frames(left_t, left_t1, right_t)  # type: ignore[arg-type]
     from effiscene.runtime.checks import check_calibration
 
     check_calibration(K, B, imgs[0].shape[:2], calib if calib is not None else "--fx/--fy/--cx/--cy/--baseline")

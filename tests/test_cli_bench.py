@@ -343,3 +343,41 @@ def test_flow_source_never_mixes_twins(with_int8, fast_models, tmp_path):
     assert (got / "depth.onnx").resolve() == (with_int8 / "depth.onnx").resolve()
     assert flow_source(fast_models, with_int8, tmp_path / "tmp") == fast_models  # complete: used as it is
 
+
+
+def test_bench_on_the_users_own_frames(tmp_path):
+    """``--frames`` times every row on the given images with their calibration: the input size is
+    theirs, the JSON names them; calibration without frames, frames without calibration, frames with
+    --size and a missing file are one-line errors (exit 2) that write nothing."""
+    from pathlib import Path
+
+    import numpy as np
+
+    from effiscene.runtime.bench import BENCH_INPUT, run_bench
+
+    ex = Path(__file__).resolve().parents[1] / "examples"
+    imgs = [str(ex / f"{n}.png") for n in ("left_t", "left_t1", "right_t")]
+    js = tmp_path / "b.json"
+    res = CliRunner().invoke(app, ["bench", "--classical-only", "--runs", "1", "--warmup", "0", "--frames", *imgs,
+                                   "--calib", str(ex / "calib.txt"), "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    data = json.loads(js.read_text())
+    assert data["size"] == [256, 832] and data["input"] == ", ".join(imgs)
+    assert [r["working_size"] for r in data["rows"]] == [[256, 832]]
+    for args, what in (([], "missing calibration"), (["--calib", str(ex / "calib.txt"), "--size", "64x192"], "drop --size")):
+        bad = tmp_path / "bad.json"
+        res = CliRunner().invoke(app, ["bench", "--classical-only", "--runs", "1", "--frames", *imgs, *args,
+                                       "--json", str(bad)])
+        assert res.exit_code == 2 and what in res.output and len(res.output.strip().splitlines()) == 1, res.output
+        assert not bad.exists()
+    res = CliRunner().invoke(app, ["bench", "--classical-only", "--runs", "1", "--calib", str(ex / "calib.txt")])
+    assert res.exit_code == 2 and "give the frames too" in res.output
+    res = CliRunner().invoke(app, ["bench", "--classical-only", "--runs", "1", "--frames", imgs[0],
+                                   str(tmp_path / "nope.png"), imgs[2], "--calib", str(ex / "calib.txt")])
+    assert res.exit_code == 2 and "nope.png" in res.output
+    # the library: frames of another size than the one asked for are refused; without frames the
+    # bench's own scene is named
+    z = np.zeros((32, 96, 3), np.float32)
+    with pytest.raises(ValueError, match="frames must be 64x192"):
+        run_bench(size=(64, 192), runs=1, warmup=0, classical_only=True, frames=(z, z, z, np.eye(3), 0.5))
+    assert run_bench(size=(64, 192), runs=1, warmup=0, classical_only=True, models_dir=tmp_path)["input"] == BENCH_INPUT

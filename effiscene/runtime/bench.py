@@ -63,6 +63,7 @@ from effiscene.runtime.result import TIMING_KEYS
 from effiscene.runtime.session import resolve_spinning
 
 __all__ = [
+    "BENCH_INPUT",
     "PAPER_ROW",
     "STAGES",
     "MEMORY_LIMIT_MB",
@@ -94,6 +95,10 @@ MEMORY_LIMIT_MB = 1024.0
 Say = Callable[[str], None]
 #: A working size: (H, W), ``"model"`` (the flow model's declared size) or None (the input size).
 WorkingSize = Optional[tuple[int, int] | str]
+
+
+#: The JSON's ``input`` when no ``frames`` are given: :func:`bench_frames`.
+BENCH_INPUT = "the bench's own frames (a rendered street scene)"
 
 
 def bench_frames(size: tuple[int, int], seed: int = 7) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float]:
@@ -527,6 +532,8 @@ def run_bench(
     fps: bool = True,
     memory: bool = False,
     memory_size: tuple[int, int] = (375, 1242),
+    frames: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float] | None = None,
+    frames_label: str | None = None,
     log: Say | None = None,
 ) -> dict[str, Any]:
     """Build every pipeline, time it, and return the bench JSON (docs/DESIGN.md §6).
@@ -554,15 +561,24 @@ def run_bench(
             ``memory_size`` for each flow model (:func:`infer_peak_rss`), as
             ``memory`` in the result: at ``infer``'s default working size, and
             at each explicit ``working_size`` given.
+        frames: ``(left_t, left_t1, right_t, K, baseline)`` to time every row on instead of
+            :func:`bench_frames`' rendered street scene (``effiscene bench --frames``: a user's
+            own footage; the methods' ratio depends on the content, models/README.md); its images
+            must be ``size``.
+        frames_label: what ``frames`` are (the JSON's ``input``; default: the rendered scene).
         log: called with a short progress message before each phase.
 
     Raises:
         ModelError: the models folder lacks a required model (unless ``classical_only``).
+        ValueError: ``frames`` whose images are not ``size``.
     """
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported (torch_bench)
     from effiscene.runtime.classical import ClassicalPipeline
     from effiscene.runtime.models import default_models_dir
 
+    if frames is not None and any(np.asarray(a).shape[:2] != tuple(size) for a in frames[:3]):
+        raise ValueError(f"frames must be {size[0]}x{size[1]} like size, got "
+                         f"{[np.asarray(a).shape[:2] for a in frames[:3]]}")
     say = log or (lambda msg: None)
     notes: list[str] = []
     load_before = load_avg()
@@ -591,7 +607,8 @@ def run_bench(
             mem = None
     if memory and not sources:
         notes.append("no memory figure: it measures the EffiScene models (not with --classical-only)")
-    walls, stages = _time_rows(pipelines, bench_frames(size), runs, warmup, say) if pipelines else ([], [])
+    inputs = frames if frames is not None else (bench_frames(size) if pipelines else None)
+    walls, stages = _time_rows(pipelines, inputs, runs, warmup, say) if pipelines else ([], [])
     rows = []
     for (info, pipe), wall, st in zip(pipelines, walls, stages):
         med = float(np.median(wall))
@@ -625,6 +642,7 @@ def run_bench(
         "threads": threads,
         "spinning": resolve_spinning(),
         "size": [int(size[0]), int(size[1])],
+        "input": frames_label if frames is not None else BENCH_INPUT,
         "runs": runs,
         "warmup": warmup,
         "rows": rows,
@@ -652,6 +670,8 @@ def bench_tables(result: dict[str, Any]) -> tuple[Any, ...]:
     rows = result["rows"]
     wss = sorted({tuple(r.get("working_size", (h, w))) for r in rows} - {(h, w)})
     at = f"{h}x{w}" + (" input, networks at " + ", ".join(f"{a}x{b}" for a, b in wss) if wss else "")
+    if result.get("input") not in (None, BENCH_INPUT):
+        at += f" ({result['input']})"
     title = (f"EffiScene complexity (paper Table 5) at {at}, {result['threads']} threads"
              f"{' (spinning)' if result.get('spinning') else ''}, "
              f"median of {result['runs']} runs after {result['warmup']} warm-up")
