@@ -58,6 +58,10 @@ __all__ = [
     "hw_param",
     "PipelineOptions",
     "pipeline_options",
+    "CalibrationOptions",
+    "calibration_options",
+    "resolve_calibration",
+    "read_frames",
     "JsonOpt",
     "ModelsOpt",
     "ThreadsOpt",
@@ -308,25 +312,18 @@ _PIPELINE_PARAMS = (
 )
 
 
-def pipeline_options(fn: F) -> F:
-    """Give a command the pipeline options in place of its ``pipe`` parameter.
-
-    The decorated command declares ``pipe: PipelineOptions``; its command line
-    shows ``--models --threads --variant --classical --int8 --size --pnp-mask
-    --pnp-refine --flow-refine --depth-refine --wide-depth --rfm-evidence --depth-size --flow-net`` there instead, and the command receives them checked
-    (:meth:`PipelineOptions.from_cli`) as ``pipe``. Put :func:`guarded` above it
-    so that a bad value is a one-line error.
-    """
+def _inject(fn: F, name: str, table: tuple, build: Callable[..., Any]) -> F:
+    """``fn`` with its parameter ``name`` replaced on the command line by the options of ``table``
+    (``(name, annotation, default)`` each); the command receives ``build(**their values)`` as ``name``."""
     sig = inspect.signature(fn, eval_str=True)
-    if "pipe" not in sig.parameters:
-        raise TypeError(f"{fn.__name__} must take a 'pipe: PipelineOptions' parameter")
-    names = [n for n, _, _ in _PIPELINE_PARAMS]
-    extra = [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=d, annotation=a)
-             for n, a, d in _PIPELINE_PARAMS]
+    if name not in sig.parameters:
+        raise TypeError(f"{fn.__name__} must take a {name!r} parameter")
+    names = [n for n, _, _ in table]
+    extra = [inspect.Parameter(n, inspect.Parameter.KEYWORD_ONLY, default=d, annotation=a) for n, a, d in table]
     params: list[inspect.Parameter] = []
     after = False  # parameters after the inserted ones must be keyword-only too
     for p in sig.parameters.values():
-        if p.name == "pipe":
+        if p.name == name:
             params += extra
             after = True
         elif after and p.kind is p.POSITIONAL_OR_KEYWORD:
@@ -337,11 +334,139 @@ def pipeline_options(fn: F) -> F:
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         raw = {n: kwargs.pop(n) for n in names if n in kwargs}
-        return fn(*args, pipe=PipelineOptions.from_cli(**raw), **kwargs)
+        return fn(*args, **{name: build(**raw)}, **kwargs)
 
     wrapper.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
     wrapper.__annotations__ = {**{p.name: p.annotation for p in params}, "return": sig.return_annotation}
     return wrapper  # type: ignore[return-value]
+
+
+def pipeline_options(fn: F) -> F:
+    """Give a command the pipeline options in place of its ``pipe`` parameter.
+
+    The decorated command declares ``pipe: PipelineOptions``; its command line
+    shows ``--models --threads --variant --classical --int8 --size --pnp-mask
+    --pnp-refine --flow-refine --depth-refine --wide-depth --rfm-evidence --depth-size --flow-net`` there instead, and the command receives them checked
+    (:meth:`PipelineOptions.from_cli`) as ``pipe``. Put :func:`guarded` above it
+    so that a bad value is a one-line error.
+    """
+    return _inject(fn, "pipe", _PIPELINE_PARAMS, PipelineOptions.from_cli)
+
+
+_CALIB_FLAGS = ("fx", "fy", "cx", "cy", "baseline")
+
+
+def resolve_calibration(
+    calib: Path | None,
+    fx: float | None,
+    fy: float | None,
+    cx: float | None,
+    cy: float | None,
+    baseline: float | None,
+):
+    """K ``(3, 3)`` and the baseline (metres) from ``--calib FILE`` or the five flags.
+
+    Raises:
+        InputError: neither given, both given, some flags missing, a NaN / inf, or a non-positive value.
+    """
+    import numpy as np
+
+    from effiscene.runtime.checks import check_finite_flags
+
+    flags = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "baseline": baseline}
+    check_finite_flags(**flags)
+    given = [k for k, v in flags.items() if v is not None]
+    if calib is not None:
+        if given:
+            raise InputError(
+                None, f"give either --calib or the flags, not both (got --calib and --{', --'.join(given)})"
+            )
+        from effiscene.io import read_calib
+
+        c = read_calib(calib)
+        return np.array(c.K, dtype=np.float64), float(c.baseline)
+    if not given:
+        raise InputError(
+            None, "missing calibration: give --calib FILE (KITTI calib) or --fx --fy --cx --cy --baseline"
+        )
+    missing = [k for k in _CALIB_FLAGS if flags[k] is None]
+    if missing:
+        raise InputError(
+            None, f"incomplete calibration: missing --{', --'.join(missing)} (or give --calib FILE)"
+        )
+    for k in ("fx", "fy", "baseline"):
+        if not flags[k] > 0:  # type: ignore[operator]
+            raise InputError(None, f"--{k} must be positive, got {flags[k]}")
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+    return K, float(baseline)  # type: ignore[arg-type]
+
+
+def read_frames(left_t: Path, left_t1: Path, right_t: Path):
+    """The three images of one stereo frame pair, read and checked (``infer``, ``bench --frames``).
+
+    Raises:
+        InputError: a file that cannot be read as an image, one too small, or sizes that differ
+            (the error names the file).
+    """
+    from effiscene.io import read_image
+    from effiscene.runtime.checks import check_image_size
+
+    imgs = [read_image(p) for p in (left_t, left_t1, right_t)]
+    H, W = imgs[0].shape[:2]
+    check_image_size((H, W), left_t)
+    for p, a in zip((left_t1, right_t), imgs[1:]):
+        h, w = a.shape[:2]
+        if (h, w) != (H, W):
+            raise InputError(p, f"is {w}x{h} but {left_t.name} is {W}x{H} (the three images must have one size)")
+    return imgs
+
+
+#: The calibration of one frame pair (``infer``, ``bench --frames``): a KITTI file or the five flags.
+CalibOpt = Annotated[
+    Optional[Path],
+    typer.Option("--calib", help="KITTI calibration (calib_cam_to_cam.txt, KITTI 2012 or odometry calib.txt)."),
+]
+_CALIB_PARAMS = (  # what calibration_options adds, in --help order
+    ("calib", CalibOpt, None),
+    ("fx", Annotated[Optional[float], typer.Option("--fx", help="Focal length x (px) at the input resolution.")], None),
+    ("fy", Annotated[Optional[float], typer.Option("--fy", help="Focal length y (px).")], None),
+    ("cx", Annotated[Optional[float], typer.Option("--cx", help="Principal point x (px).")], None),
+    ("cy", Annotated[Optional[float], typer.Option("--cy", help="Principal point y (px).")], None),
+    ("baseline", Annotated[Optional[float], typer.Option("--baseline", help="Stereo baseline (m).")], None),
+)
+
+
+@dataclass(frozen=True)
+class CalibrationOptions:
+    """``--calib FILE`` or ``--fx --fy --cx --cy --baseline``, as given (:func:`calibration_options`)."""
+
+    calib: Optional[Path] = None
+    fx: Optional[float] = None
+    fy: Optional[float] = None
+    cx: Optional[float] = None
+    cy: Optional[float] = None
+    baseline: Optional[float] = None
+
+    def given(self) -> bool:
+        """Whether any of them was given."""
+        return self.calib is not None or any(getattr(self, k) is not None for k in _CALIB_FLAGS)
+
+    def resolve(self) -> tuple[Any, float]:
+        """K ``(3, 3)`` and the baseline in metres (:func:`resolve_calibration`)."""
+        return resolve_calibration(self.calib, self.fx, self.fy, self.cx, self.cy, self.baseline)
+
+    def check(self, K: Any, baseline: float, hw: tuple[int, int]) -> None:
+        """Refuse a calibration that cannot belong to ``H × W`` images (``effiscene.runtime.checks``),
+        the error naming the file or the flags."""
+        from effiscene.runtime.checks import check_calibration
+
+        check_calibration(K, baseline, hw, self.calib if self.calib is not None else "--fx/--fy/--cx/--cy/--baseline")
+
+
+def calibration_options(fn: F) -> F:
+    """Give a command ``--calib --fx --fy --cx --cy --baseline`` in place of its
+    ``cal: CalibrationOptions`` parameter, as :func:`pipeline_options` gives ``pipe``."""
+    return _inject(fn, "cal", _CALIB_PARAMS, CalibrationOptions)
 
 
 def guarded(fn: F) -> F:

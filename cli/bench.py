@@ -14,12 +14,14 @@ import typer
 
 from effiscene.errors import InputError
 
-from ._common import JsonOpt, ModelsOpt, ThreadsOpt, console, err_console, guarded, hw_param, write_json
+from ._common import (CalibrationOptions, JsonOpt, ModelsOpt, ThreadsOpt, calibration_options, console, err_console,
+                      guarded, hw_param, read_frames, write_json)
 
 __all__ = ["register", "bench_cmd"]
 
 
 @guarded
+@calibration_options
 def bench_cmd(
     fps: Annotated[bool, typer.Option("--fps/--no-fps", help="Measure run time / FPS (Table 5; the default "
                                       "mode; --no-fps with --memory: only the memory figure).")] = True,
@@ -31,12 +33,7 @@ def bench_cmd(
                      "footage, with --calib or --fx --fy --cx --cy --baseline as for infer) instead of the "
                      "bench's rendered street scene; the methods' ratio depends on the content."),
     ] = None,
-    calib: Annotated[Optional[Path], typer.Option("--calib", help="KITTI calibration of --frames.")] = None,
-    fx: Annotated[Optional[float], typer.Option("--fx", help="Focal length x of --frames (px).")] = None,
-    fy: Annotated[Optional[float], typer.Option("--fy", help="Focal length y (px).")] = None,
-    cx: Annotated[Optional[float], typer.Option("--cx", help="Principal point x (px).")] = None,
-    cy: Annotated[Optional[float], typer.Option("--cy", help="Principal point y (px).")] = None,
-    baseline: Annotated[Optional[float], typer.Option("--baseline", help="Stereo baseline of --frames (m).")] = None,
+    cal: CalibrationOptions = CalibrationOptions(),
     working_size: Annotated[
         Optional[str],
         typer.Option("--working-size", help="HxW the EffiScene networks run at, or 'model' (the size the "
@@ -79,19 +76,15 @@ def bench_cmd(
 
     given = frames_in = None
     if frames is None:
-        if calib is not None or any(v is not None for v in (fx, fy, cx, cy, baseline)):
+        if cal.given():
             raise InputError(None, "--calib and --fx ... describe --frames: give the frames too, or drop them")
         hw = hw_param(size or "256x832", "--size")
     else:
-        from effiscene.runtime.checks import check_calibration
-
-        from .infer import read_frames, resolve_calibration
-
         if size is not None:
             raise InputError(None, "--frames sets the input size: drop --size")
+        K, B = cal.resolve()
         imgs = read_frames(*frames)
-        K, B = resolve_calibration(calib, fx, fy, cx, cy, baseline)
-        check_calibration(K, B, imgs[0].shape[:2], calib if calib is not None else "--fx/--fy/--cx/--cy/--baseline")
+        cal.check(K, B, imgs[0].shape[:2])
         hw = tuple(int(v) for v in imgs[0].shape[:2])
         frames_in, given = (*imgs, K, B), ", ".join(str(p) for p in frames)
     wsz: list[tuple[int, int] | str | None] | None = None

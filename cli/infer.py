@@ -27,6 +27,7 @@ from typing import Annotated, Any, Optional
 import typer
 
 from effiscene.cli._common import (
+    CalibrationOptions,
     JsonOpt,
     OverwriteOpt,
     PipelineOptions,
@@ -34,7 +35,9 @@ from effiscene.cli._common import (
     console,
     finish_run,
     guarded,
+    calibration_options,
     pipeline_options,
+    read_frames,
     run_line,
     run_resumable,
     staged_output,
@@ -42,75 +45,7 @@ from effiscene.cli._common import (
 )
 from effiscene.errors import InputError
 
-__all__ = ["register", "infer", "resolve_calibration", "read_frames"]
-
-_CALIB_FLAGS = ("fx", "fy", "cx", "cy", "baseline")
-
-
-def resolve_calibration(
-    calib: Path | None,
-    fx: float | None,
-    fy: float | None,
-    cx: float | None,
-    cy: float | None,
-    baseline: float | None,
-):
-    """K ``(3, 3)`` and the baseline (metres) from ``--calib FILE`` or the five flags.
-
-    Raises:
-        InputError: neither given, both given, some flags missing, a NaN / inf, or a non-positive value.
-    """
-    import numpy as np
-
-    from effiscene.runtime.checks import check_finite_flags
-
-    flags = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "baseline": baseline}
-    check_finite_flags(**flags)
-    given = [k for k, v in flags.items() if v is not None]
-    if calib is not None:
-        if given:
-            raise InputError(
-                None, f"give either --calib or the flags, not both (got --calib and --{', --'.join(given)})"
-            )
-        from effiscene.io import read_calib
-
-        c = read_calib(calib)
-        return np.array(c.K, dtype=np.float64), float(c.baseline)
-    if not given:
-        raise InputError(
-            None, "missing calibration: give --calib FILE (KITTI calib) or --fx --fy --cx --cy --baseline"
-        )
-    missing = [k for k in _CALIB_FLAGS if flags[k] is None]
-    if missing:
-        raise InputError(
-            None, f"incomplete calibration: missing --{', --'.join(missing)} (or give --calib FILE)"
-        )
-    for k in ("fx", "fy", "baseline"):
-        if not flags[k] > 0:  # type: ignore[operator]
-            raise InputError(None, f"--{k} must be positive, got {flags[k]}")
-    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
-    return K, float(baseline)  # type: ignore[arg-type]
-
-
-def read_frames(left_t: Path, left_t1: Path, right_t: Path):
-    """The three images of one stereo frame pair, read and checked (``infer``, ``bench --frames``).
-
-    Raises:
-        InputError: a file that cannot be read as an image, one too small, or sizes that differ
-            (the error names the file).
-    """
-    from effiscene.io import read_image
-    from effiscene.runtime.checks import check_image_size
-
-    imgs = [read_image(p) for p in (left_t, left_t1, right_t)]
-    H, W = imgs[0].shape[:2]
-    check_image_size((H, W), left_t)
-    for p, a in zip((left_t1, right_t), imgs[1:]):
-        h, w = a.shape[:2]
-        if (h, w) != (H, W):
-            raise InputError(p, f"is {w}x{h} but {left_t.name} is {W}x{H} (the three images must have one size)")
-    return imgs
-
+__all__ = ["register", "infer"]
 
 def _summary(report: dict[str, Any]) -> None:
     from rich.table import Table
@@ -137,6 +72,7 @@ def _summary(report: dict[str, Any]) -> None:
 
 @guarded
 @pipeline_options
+@calibration_options
 def infer(
     left_t: Annotated[Optional[Path], typer.Argument(help="Left image at time t.", show_default=False)] = None,
     left_t1: Annotated[Optional[Path], typer.Argument(help="Left image at time t+1.", show_default=False)] = None,
@@ -145,15 +81,7 @@ def infer(
     kitti: Annotated[
         Optional[Path], typer.Option("--kitti", help="Run over a whole KITTI 2015/2012 (or synth) layout instead.")
     ] = None,
-    calib: Annotated[
-        Optional[Path],
-        typer.Option("--calib", help="KITTI calibration (calib_cam_to_cam.txt, KITTI 2012 or odometry calib.txt)."),
-    ] = None,
-    fx: Annotated[Optional[float], typer.Option("--fx", help="Focal length x (px) at the input resolution.")] = None,
-    fy: Annotated[Optional[float], typer.Option("--fy", help="Focal length y (px).")] = None,
-    cx: Annotated[Optional[float], typer.Option("--cx", help="Principal point x (px).")] = None,
-    cy: Annotated[Optional[float], typer.Option("--cy", help="Principal point y (px).")] = None,
-    baseline: Annotated[Optional[float], typer.Option("--baseline", help="Stereo baseline (m).")] = None,
+    cal: CalibrationOptions = CalibrationOptions(),
     pipe: PipelineOptions = PipelineOptions(),
     workers: WorkersOpt = 1,
     overwrite: OverwriteOpt = False,
@@ -177,7 +105,7 @@ def infer(
     if kitti is not None:
         if any(p is not None for p in (left_t, left_t1, right_t)):
             raise InputError(None, "give either LEFT_T LEFT_T1 RIGHT_T or --kitti ROOT, not both")
-        if calib is not None or any(v is not None for v in (fx, fy, cx, cy, baseline)):
+        if cal.given():
             raise InputError(None, "--kitti reads each frame's own calibration: drop --calib / --fx ...")
         kitti = Path(kitti)
         if not kitti.is_dir():
@@ -203,11 +131,9 @@ def infer(
         raise InputError(None, f"missing {' '.join(missing)}: give LEFT_T LEFT_T1 RIGHT_T, or --kitti ROOT")
     if workers != 1 or overwrite:
         raise InputError(None, "--workers and --overwrite are for --kitti (one pair always replaces OUT)")
-    K, B = resolve_calibration(calib, fx, fy, cx, cy, baseline)
+    K, B = cal.resolve()
     imgs = read_frames(left_t, left_t1, right_t)  # type: ignore[arg-type]
-    from effiscene.runtime.checks import check_calibration
-
-    check_calibration(K, B, imgs[0].shape[:2], calib if calib is not None else "--fx/--fy/--cx/--cy/--baseline")
+    cal.check(K, B, imgs[0].shape[:2])
     pipeline = pipe.build()
     result = pipeline(imgs[0], imgs[1], imgs[2], K, B)
     from effiscene.runtime.writer import build_report, write_result
