@@ -31,7 +31,7 @@ def bench_cmd(
         Optional[tuple[Path, Path, Path]],
         typer.Option("--frames", help="LEFT_T LEFT_T1 RIGHT_T: time every row on these images (your own "
                      "footage, with --calib or --fx --fy --cx --cy --baseline as for infer) instead of the "
-                     "bench's rendered street scene; the methods' ratio depends on the content."),
+                     "bench's rendered street scene."),
     ] = None,
     cal: CalibrationOptions = CalibrationOptions(),
     working_size: Annotated[

@@ -563,9 +563,9 @@ def run_bench(
             at each explicit ``working_size`` given.
         frames: ``(left_t, left_t1, right_t, K, baseline)`` to time every row on instead of
             :func:`bench_frames`' rendered street scene (``effiscene bench --frames``: a user's
-            own footage; the methods' ratio depends on the content, models/README.md); its images
-            must be ``size``.
-        frames_label: what ``frames`` are (the JSON's ``input``; default: the rendered scene).
+            own footage); its images must be ``size``.
+        frames_label: what ``frames`` are, the JSON's ``input`` (:data:`BENCH_INPUT` without
+            ``frames``).
         log: called with a short progress message before each phase.
 
     Raises:
@@ -642,7 +642,7 @@ def run_bench(
         "threads": threads,
         "spinning": resolve_spinning(),
         "size": [int(size[0]), int(size[1])],
-        "input": frames_label if frames is not None else BENCH_INPUT,
+        "input": (frames_label or "frames given") if frames is not None else BENCH_INPUT,
         "runs": runs,
         "warmup": warmup,
         "rows": rows,
