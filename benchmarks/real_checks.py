@@ -93,19 +93,20 @@ def _flow_rows(pairs: list, pipes: dict, size: str) -> list[dict]:
 def _stereo_rows(items: list, pipes: dict, size: str, family: str) -> list[dict]:
     from effiscene.metrics.realcheck import runtime_disparity, score_disparities
 
-    rows, preds = [], {}
-    # the OpenCV peer first: every row is also scored on the pixels SGBM covers (its own figure, and
-    # the motorcycle check's protocol for the networks)
-    for method in sorted((m for m, pipe in pipes.items() if pipe is not None), key=lambda m: m == "learned"):
+    rows, covers = [], None
+    # the OpenCV peer ("dis": DIS and SGBM) first: every row is also scored on the pixels SGBM
+    # covers (its own figure, and the motorcycle check's protocol for the networks)
+    for method in (m for m in ("dis", "learned") if pipes.get(m) is not None):
         pipe = pipes[method]
-        preds[method] = [runtime_disparity(pipe, p.img1, p.img2) for p, _ in items]
-        covers = [d > 0 for d in preds["dis"]] if "dis" in preds else None
+        preds = [runtime_disparity(pipe, p.img1, p.img2) for p, _ in items]
+        if method == "dis":
+            covers = [d > 0 for d in preds]
         hw = items[0][0].img1.shape[:2]
         ws, ds = ("x".join(map(str, f(*hw))) for f in (pipe.working_size_for, pipe.depth_size_for))
         ws = ws if ds == ws else f"{ws} (depth {ds})"
         rows.append({"family": family, "size": size, "working_size": ws,
                      "method": "depthcnn" if method == "learned" else "sgbm",
-                     **score_disparities(items, preds[method], among=covers)})
+                     **score_disparities(items, preds, among=covers)})
     return rows
 
 

@@ -60,7 +60,6 @@ __all__ = [
     "pipeline_options",
     "CalibrationOptions",
     "calibration_options",
-    "resolve_calibration",
     "read_frames",
     "JsonOpt",
     "ModelsOpt",
@@ -143,7 +142,7 @@ DepthRefineOpt = Annotated[
                                 "(the same, with OpenCV's block matcher offering its matches as one more candidate), "
                                 "match+select+full (and the selection once more at the input's size, the block matcher's "
                                 "matches there among its candidates, for the written disparity and depth: sharper edges "
-                                "and thin structure on real photographs, 31-34 ms a frame more at 375x1242), "
+                                "and thin structure on real photographs, 31-39 ms a frame more at 375x1242), "
                                 "variational (refined densely by the same energy on the stereo pair; about 10 ms a "
                                 "frame more), select+variational, or none. Default: match+select for the networks, "
                                 "none for --classical.")
@@ -356,51 +355,6 @@ def pipeline_options(fn: F) -> F:
 _CALIB_FLAGS = ("fx", "fy", "cx", "cy", "baseline")
 
 
-def resolve_calibration(
-    calib: Path | None,
-    fx: float | None,
-    fy: float | None,
-    cx: float | None,
-    cy: float | None,
-    baseline: float | None,
-):
-    """K ``(3, 3)`` and the baseline (metres) from ``--calib FILE`` or the five flags.
-
-    Raises:
-        InputError: neither given, both given, some flags missing, a NaN / inf, or a non-positive value.
-    """
-    import numpy as np
-
-    from effiscene.runtime.checks import check_finite_flags
-
-    flags = {"fx": fx, "fy": fy, "cx": cx, "cy": cy, "baseline": baseline}
-    check_finite_flags(**flags)
-    given = [k for k, v in flags.items() if v is not None]
-    if calib is not None:
-        if given:
-            raise InputError(
-                None, f"give either --calib or the flags, not both (got --calib and --{', --'.join(given)})"
-            )
-        from effiscene.io import read_calib
-
-        c = read_calib(calib)
-        return np.array(c.K, dtype=np.float64), float(c.baseline)
-    if not given:
-        raise InputError(
-            None, "missing calibration: give --calib FILE (KITTI calib) or --fx --fy --cx --cy --baseline"
-        )
-    missing = [k for k in _CALIB_FLAGS if flags[k] is None]
-    if missing:
-        raise InputError(
-            None, f"incomplete calibration: missing --{', --'.join(missing)} (or give --calib FILE)"
-        )
-    for k in ("fx", "fy", "baseline"):
-        if not flags[k] > 0:  # type: ignore[operator]
-            raise InputError(None, f"--{k} must be positive, got {flags[k]}")
-    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
-    return K, float(baseline)  # type: ignore[arg-type]
-
-
 def read_frames(left_t: Path, left_t1: Path, right_t: Path):
     """The three images of one stereo frame pair, read and checked (``infer``, ``bench --frames``).
 
@@ -452,8 +406,41 @@ class CalibrationOptions:
         return self.calib is not None or any(getattr(self, k) is not None for k in _CALIB_FLAGS)
 
     def resolve(self) -> tuple[Any, float]:
-        """K ``(3, 3)`` and the baseline in metres (:func:`resolve_calibration`)."""
-        return resolve_calibration(self.calib, self.fx, self.fy, self.cx, self.cy, self.baseline)
+        """K ``(3, 3)`` and the baseline (metres) from ``--calib FILE`` or the five flags.
+
+        Raises:
+            InputError: neither given, both given, some flags missing, a NaN / inf, or a non-positive value.
+        """
+        import numpy as np
+
+        from effiscene.runtime.checks import check_finite_flags
+
+        flags = {k: getattr(self, k) for k in _CALIB_FLAGS}
+        check_finite_flags(**flags)
+        given = [k for k, v in flags.items() if v is not None]
+        if self.calib is not None:
+            if given:
+                raise InputError(
+                    None, f"give either --calib or the flags, not both (got --calib and --{', --'.join(given)})"
+                )
+            from effiscene.io import read_calib
+
+            c = read_calib(self.calib)
+            return np.array(c.K, dtype=np.float64), float(c.baseline)
+        if not given:
+            raise InputError(
+                None, "missing calibration: give --calib FILE (KITTI calib) or --fx --fy --cx --cy --baseline"
+            )
+        missing = [k for k in _CALIB_FLAGS if flags[k] is None]
+        if missing:
+            raise InputError(
+                None, f"incomplete calibration: missing --{', --'.join(missing)} (or give --calib FILE)"
+            )
+        for k in ("fx", "fy", "baseline"):
+            if not flags[k] > 0:  # type: ignore[operator]
+                raise InputError(None, f"--{k} must be positive, got {flags[k]}")
+        K = np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+        return K, float(self.baseline)  # type: ignore[arg-type]
 
     def check(self, K: Any, baseline: float, hw: tuple[int, int]) -> None:
         """Refuse a calibration that cannot belong to ``H × W`` images (``effiscene.runtime.checks``),

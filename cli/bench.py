@@ -74,7 +74,7 @@ def bench_cmd(
     """
     from effiscene.runtime.bench import load_avg, machine_busy, print_bench, run_bench
 
-    given = frames_in = None
+    label = frames_in = None
     if frames is None:
         if cal.given():
             raise InputError(None, "--calib and --fx ... describe --frames: give the frames too, or drop them")
@@ -86,7 +86,7 @@ def bench_cmd(
         imgs = read_frames(*frames)
         cal.check(K, B, imgs[0].shape[:2])
         hw = tuple(int(v) for v in imgs[0].shape[:2])
-        frames_in, given = (*imgs, K, B), ", ".join(str(p) for p in frames)
+        frames_in, label = (*imgs, K, B), ", ".join(str(p) for p in frames)
     wsz: list[tuple[int, int] | str | None] | None = None
     if working_size is not None:
         parts = [w.strip() for w in working_size.split(",") if w.strip()] or [working_size]
@@ -100,7 +100,7 @@ def bench_cmd(
         result = run_bench(size=hw, runs=runs, warmup=warmup, threads=threads, models_dir=models, ckpt=ckpt,
                            classical_only=classical_only, torch_rows=not no_torch, int8_rows=not no_int8,
                            working_size=wsz, flow_models=flow_models, fps=fps, memory=memory,
-                           memory_size=mem_hw, frames=frames_in, frames_label=given,
+                           memory_size=mem_hw, frames=frames_in, frames_label=label,
                            log=lambda m: status.update(f"benchmarking: {m}"))
     print_bench(result, console, err_console, skip_busy_note=True)
     if json_out is not None:

@@ -32,10 +32,10 @@ from effiscene.cli._common import (
     OverwriteOpt,
     PipelineOptions,
     WorkersOpt,
+    calibration_options,
     console,
     finish_run,
     guarded,
-    calibration_options,
     pipeline_options,
     read_frames,
     run_line,
@@ -46,6 +46,7 @@ from effiscene.cli._common import (
 from effiscene.errors import InputError
 
 __all__ = ["register", "infer"]
+
 
 def _summary(report: dict[str, Any]) -> None:
     from rich.table import Table

@@ -70,7 +70,8 @@ SELECT_WORKING_PASSES = 1
 #: over the working size's) and its margin (``select_disparity(margin=)``: without one, on slanted
 #: street surfaces, neighbours a step away won by noise and the tuning streets' AbsRel rose 1.5–5 %).
 #: One pass: with the block matcher's disparity at that size offered, a second gained 1.2 % on the
-#: slanted tuning stereo pairs (4.659 → 4.602 px) for 6 ms more at 375×1242. Picked on the tuning splits
+#: slanted tuning stereo pairs (4.659 → 4.602 px) for 6 ms more at 375×1242; with shiftable windows,
+#: 1.0 % on SGBM's pixels (3.352 → 3.318) for 13.6 ms (57.9 → 71.5 ms). Picked on the tuning splits
 #: (models/README.md, "Selection at the input's size" and "The block matcher at the input's size").
 SELECT_FULL_PASSES = 1
 SELECT_FULL_MARGIN = 0.1

@@ -607,8 +607,8 @@ def run_bench(
             mem = None
     if memory and not sources:
         notes.append("no memory figure: it measures the EffiScene models (not with --classical-only)")
-    inputs = frames if frames is not None else (bench_frames(size) if pipelines else None)
-    walls, stages = _time_rows(pipelines, inputs, runs, warmup, say) if pipelines else ([], [])
+    walls, stages = (_time_rows(pipelines, frames if frames is not None else bench_frames(size), runs, warmup, say)
+                     if pipelines else ([], []))
     rows = []
     for (info, pipe), wall, st in zip(pipelines, walls, stages):
         med = float(np.median(wall))
