@@ -26,7 +26,7 @@ import numpy as np
 
 from effiscene.geometry.cv_cache import cached
 
-__all__ = ["num_disparities", "prior_num_disparities", "block_match", "BM_BLOCK", "BM_RANGE", "BM_UNIQUENESS",
+__all__ = ["num_disparities", "prior_num_disparities", "block_match", "block_match_crop", "BM_BLOCK", "BM_RANGE", "BM_UNIQUENESS",
            "BM_TEXTURE", "BM_SPECKLE_WINDOW", "BM_SPECKLE_RANGE", "BM_LR_MAX_DIFF", "BM_PRIOR_PAD"]
 
 #: Side (px) of the block matcher's windows.
@@ -109,5 +109,40 @@ def block_match(img_l: np.ndarray, img_r: np.ndarray, num_disp: int | None = Non
     bm = cached(("stereo_bm", H, W), lambda: _matcher(nd))
     bm.setNumDisparities(nd)
     d = bm.compute(gl, gr).astype(np.float32) * np.float32(1 / 16.0)
+    d[d <= 0] = 0.0  # no match is −1 (scaled), and a match at 0 is no depth
+    return d
+
+
+def block_match_crop(gray_l: np.ndarray, gray_r: np.ndarray, crop: tuple[int, int, int, int], num_disp: int) -> np.ndarray:
+    """:func:`block_match`'s disparity inside ``crop = (y0, y1, x0, x1)`` of a pair of ``(H, W)``
+    uint8 grey images (:func:`effiscene.io.images.gray_u8`): the matcher runs on those rows and on
+    the columns from ``num_disp`` left of ``x0`` (those its range reaches) to ``x1``, so inside the
+    crop it sees what it sees on the whole image, but for its speckle filter and uniqueness test,
+    which read only the rows given. Columns its range does not fit in (within ``num_disp`` of the
+    image's left edge) get no match, as there. Its cost is about that of the crop's own pixels: the
+    matcher leaves its left band of ``num_disp`` columns nearly free (models/README.md, "The input
+    size's selection in the tiles that mismatch").
+
+    Returns:
+        ``(y1 − y0, x1 − x0)`` float32, 0 where there is no match.
+
+    Raises:
+        ValueError: images that are not uint8 grey of one size, or a range that is not a positive
+            multiple of 16.
+    """
+    if gray_l.dtype != np.uint8 or gray_l.ndim != 2 or gray_l.shape != gray_r.shape or gray_r.dtype != np.uint8:
+        raise ValueError(f"gray_l and gray_r must be uint8 (H, W) of one size, got {gray_l.shape}, {gray_r.shape}")
+    nd = int(num_disp)
+    if nd < 16 or nd % 16:
+        raise ValueError(f"num_disp must be a positive multiple of 16, got {num_disp}")
+    y0, y1, x0, x1 = (int(v) for v in crop)
+    bx0 = max(0, x0 - nd)
+    gl = np.ascontiguousarray(gray_l[y0:y1, bx0:x1])
+    gr = np.ascontiguousarray(gray_r[y0:y1, bx0:x1])
+    if min(gl.shape) <= BM_BLOCK or gl.shape[1] <= nd:  # no column the range fits in, or too small
+        return np.zeros((y1 - y0, x1 - x0), np.float32)
+    bm = cached(("stereo_bm_crop",), lambda: _matcher(nd))  # one object for every crop of a thread
+    bm.setNumDisparities(nd)
+    d = bm.compute(gl, gr)[:, x0 - bx0:].astype(np.float32) * np.float32(1 / 16.0)
     d[d <= 0] = 0.0  # no match is −1 (scaled), and a match at 0 is no depth
     return d

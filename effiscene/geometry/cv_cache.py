@@ -24,7 +24,8 @@ __all__ = ["CACHE_SIZE", "cached"]
 #: Objects kept per thread: a configuration at a size each (the pipeline's flow thread uses five
 #: or fewer: the search and the refinement's two levels, forward and, with ``pnp_mask="fb"``,
 #: backward at the same sizes; its depth worker a block matcher at DepthCNN's size, and with
-#: ``depth_refine="match+select+full"`` one at the input's size).
+#: ``depth_refine="match+select+full"`` one at the input's size, with ``"match+select+tiles"`` one for
+#: all its crops).
 CACHE_SIZE = 8
 
 _local = threading.local()

@@ -29,7 +29,9 @@ a third time on the disparity the pipeline writes, at the input's own size where
 than the working size (:data:`SELECT_FULL_PASSES`, with a ``margin``: there a candidate must match
 clearly better, since on a slanted surface neighbours a scaled step away differ by a little and
 noise would otherwise pick among them), the block matcher's disparity at the input's size offered
-in it. The step, window, passes and margin were picked on the tuning splits (models/README.md).
+in it; ``"match+select+tiles"`` runs that pass only in the tiles where the written disparity
+matches badly (:mod:`effiscene.geometry.tile_select`, which scores its mosaic of crops with this
+module's cost). The step, window, passes and margin were picked on the tuning splits (models/README.md).
 Costs about 5.4 ms at 128×416 on two threads (two passes, the block matcher's candidate offered;
 4.8 ms with the centred box alone, on the same host).
 
@@ -109,13 +111,21 @@ def _gray(img: np.ndarray, name: str, hw: tuple[int, int] | None = None) -> np.n
 
 
 def _normalised(g: np.ndarray) -> np.ndarray:
-    """``(g − local mean) / (local standard deviation + eps)`` over :data:`SELECT_NORM_WINDOW`."""
+    """``(g − local mean) / (local standard deviation + eps)`` over :data:`SELECT_NORM_WINDOW`
+    (OpenCV's elementwise calls into two buffers: the same bytes as the numpy expression, in 80 %
+    of its time)."""
     import cv2
 
     box = (SELECT_NORM_WINDOW, SELECT_NORM_WINDOW)
     mean = cv2.boxFilter(g, -1, box)
-    var = cv2.boxFilter(g * g, -1, box) - mean * mean
-    return ((g - mean) / (np.sqrt(np.maximum(var, 0.0)) + np.float32(SELECT_NORM_EPS))).astype(np.float32)
+    sq = cv2.multiply(g, g)
+    var = cv2.boxFilter(sq, -1, box)
+    cv2.subtract(var, cv2.multiply(mean, mean, dst=sq), dst=var)  # E[g²] − E[g]²
+    cv2.max(var, 0.0, dst=var)
+    cv2.sqrt(var, dst=var)
+    cv2.add(var, float(np.float32(SELECT_NORM_EPS)), dst=var)
+    cv2.subtract(g, mean, dst=mean)
+    return cv2.divide(mean, var, dst=mean)
 
 
 def select_disparity(
@@ -194,11 +204,36 @@ def _min_kernel(box: tuple[int, int]) -> np.ndarray | None:
     return None if box == (1, 1) else np.ones(box[::-1], np.uint8)
 
 
-def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int], margin: float = 0.0) -> np.ndarray:
+def _match_cost(L: np.ndarray, R: np.ndarray, c: np.ndarray, box: tuple[int, int], out: np.ndarray,
+                bufs: tuple[np.ndarray, np.ndarray, np.ndarray], grid: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """The matching cost of one candidate disparity map ``c`` into ``out``: the ``box``-summed
+    absolute difference of ``L`` and ``R`` sampled at ``x − c`` (the least over the boxes that hold
+    the pixel where :data:`SELECT_SHIFTABLE`). ``grid``: each pixel's ``(x, y)`` in ``R``, float32
+    of ``L``'s shape (None: ``L`` and ``R`` are one image size and a pixel is where it is; a mosaic of
+    crops, :mod:`effiscene.geometry.tile_select`, says where its pixels came from); ``bufs`` are three
+    scratch arrays of ``L``'s shape."""
+    import cv2
+
+    xs, ys = _grid(*L.shape) if grid is None else grid
+    mapx, warped, diff = bufs
+    cv2.subtract(xs, c, dst=mapx)
+    cv2.remap(R, mapx, ys, cv2.INTER_LINEAR, dst=warped, borderMode=cv2.BORDER_REPLICATE)
+    cv2.absdiff(L, warped, dst=diff)
+    shift = _min_kernel(box) if SELECT_SHIFTABLE else None
+    if shift is None:
+        cv2.boxFilter(diff, -1, box, dst=out)
+    else:  # the least box sum among the boxes that hold the pixel (warped is free again by now)
+        cv2.boxFilter(diff, -1, box, dst=warped)
+        cv2.erode(warped, shift, dst=out, borderType=cv2.BORDER_REPLICATE)
+    return out
+
+
+def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int], margin: float = 0.0,
+              grid: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Per pixel, the candidate disparity map whose match of the normalised images ``L``, ``R`` has
-    the lowest ``box``-summed absolute difference (the least over the boxes that hold the pixel,
-    :data:`SELECT_SHIFTABLE`); the first candidate wins ties, and with a
+    the lowest cost (:func:`_match_cost`); the first candidate wins ties, and with a
     ``margin`` every candidate not cheaper than ``(1 − margin)`` × the cost of the one held.
+    ``grid`` as :func:`_match_cost` reads it.
 
     Every candidate is scored into the same few buffers (OpenCV's ``dst``): at 192×624 and above a
     fresh array a step is a fresh block of memory pages, and the first touch of each page is a
@@ -206,22 +241,14 @@ def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int], ma
     import cv2
 
     H, W = L.shape
-    xs, ys = _grid(H, W)
-    mapx, warped, diff, cost = (np.empty((H, W), np.float32) for _ in range(4))
+    bufs = tuple(np.empty((H, W), np.float32) for _ in range(3))
+    cost = np.empty((H, W), np.float32)
     bar = np.empty((H, W), np.float32) if margin else None
     cheaper = np.empty((H, W), np.uint8)
-    shift = _min_kernel(box) if SELECT_SHIFTABLE else None
     best = cost_best = None
     for c in candidates:
-        cv2.subtract(xs, c, dst=mapx)
-        cv2.remap(R, mapx, ys, cv2.INTER_LINEAR, dst=warped, borderMode=cv2.BORDER_REPLICATE)
-        cv2.absdiff(L, warped, dst=diff)
         out = cost if best is not None else np.empty((H, W), np.float32)
-        if shift is None:
-            cv2.boxFilter(diff, -1, box, dst=out)
-        else:  # the least box sum among the boxes that hold the pixel (warped is free again by now)
-            cv2.boxFilter(diff, -1, box, dst=warped)
-            cv2.erode(warped, shift, dst=out, borderType=cv2.BORDER_REPLICATE)
+        _match_cost(L, R, c, box, out, bufs, grid)
         if best is None:
             best, cost_best = np.array(c, dtype=np.float32), out
             continue

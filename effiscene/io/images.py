@@ -84,8 +84,8 @@ def gray_u8(img: np.ndarray) -> np.ndarray:
     import cv2
 
     a = np.asarray(img)
-    if a.dtype != np.uint8:
-        a = np.round(np.clip(a.astype(np.float32, copy=False), 0.0, 1.0) * 255.0).astype(np.uint8)
+    if a.dtype != np.uint8:  # OpenCV's saturating round: the same bytes as np.round(np.clip(a, 0, 1) * 255)
+        a = cv2.convertScaleAbs(cv2.max(a.astype(np.float32, copy=False), 0.0), alpha=255.0)
     return cv2.cvtColor(a, cv2.COLOR_RGB2GRAY) if a.ndim == 3 else a
 
 

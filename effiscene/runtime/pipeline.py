@@ -123,8 +123,12 @@ FLOW_BRIGHTNESS_RANGE = (0.25, 0.75)
 #: or the selection and then the energy. ``"match+select+full"`` is ``"match+select"`` and the
 #: selection once more at the input's own size where that is wider than the working size, with the
 #: block matcher's disparity at that size among its candidates (the disparity and depth outputs
-#: read it; F^r and RfM read the working size's). PnP reads the network's own.
-DEPTH_REFINES = ("none", "select", "match+select", "match+select+full", "variational", "select+variational")
+#: read it; F^r and RfM read the working size's); ``"match+select+tiles"`` the same at the input's
+#: size, but only in the tiles where the resized disparity matches badly
+#: (:func:`effiscene.geometry.tile_select.select_in_tiles`: there two passes, elsewhere the resize
+#: as it is). PnP reads the network's own.
+DEPTH_REFINES = ("none", "select", "match+select", "match+select+tiles", "match+select+full", "variational",
+                 "select+variational")
 
 
 def as_rgb_float(img: np.ndarray, name: str) -> np.ndarray:
@@ -256,7 +260,8 @@ class Pipeline:
             ``"match+select"`` with :func:`effiscene.geometry.block_match.block_match`'s disparity
             among the first pass's candidates at DepthCNN's size; ``"match+select+full"`` and once more
             at the input's size, the block matcher's disparity there among the candidates, for the
-            disparity and depth outputs only), refined by the variational energy (``"variational"``,
+            disparity and depth outputs only; ``"match+select+tiles"`` that only in the tiles whose
+            resized disparity matches badly, :func:`effiscene.geometry.tile_select.select_in_tiles`), refined by the variational energy (``"variational"``,
             :func:`effiscene.geometry.variational.refine_disp_variational`), both in that order, or
             left alone, for the depth, F^r and RfM; PnP reads the network's own. None (default): as
             the backend declares (``Backend.depth_refine``: ``"match+select"`` for the networks, ``"none"``
@@ -456,8 +461,10 @@ class Pipeline:
                                                                    self.depth_size_for(H, W))[1])
 
     def _selects_at_input(self, input_w: int, working_w: int) -> bool:
-        """Whether :meth:`_disp_at_input` selects at the input's size: ``+full`` and a wider input."""
-        return "full" in self.depth_refine.split("+") and input_w > working_w
+        """Whether :meth:`_disp_at_input` selects at the input's size: ``+full`` or ``+tiles`` and a
+        wider input."""
+        steps = self.depth_refine.split("+")
+        return ("full" in steps or "tiles" in steps) and input_w > working_w
 
     def _disp_at_input(self, left: np.ndarray, right: np.ndarray, disp_w: np.ndarray) -> np.ndarray:
         """The working size's disparity ``disp_w`` brought to the input size of ``left, right``; with
@@ -468,7 +475,9 @@ class Pipeline:
         over that many more pixels, which the input's own pixels can place. The block matcher's
         disparity at the input's size is offered too (its range bounded by the resized disparity,
         :func:`~effiscene.geometry.block_match.prior_num_disparities`): it resolves structure thinner
-        than a cell of DepthCNN's output, which no neighbour's value can give."""
+        than a cell of DepthCNN's output, which no neighbour's value can give. With
+        ``"match+select+tiles"`` both run only in the tiles where the resized disparity matches badly
+        (:func:`~effiscene.geometry.tile_select.select_in_tiles`)."""
         H, W = np.asarray(left).shape[:2]
         d = resize_disp(disp_w, (H, W))
         if not self._selects_at_input(W, disp_w.shape[1]):
@@ -476,9 +485,14 @@ class Pipeline:
         from effiscene.geometry.block_match import block_match, prior_num_disparities
         from effiscene.geometry.select import SELECT_FULL_MARGIN, SELECT_FULL_PASSES, SELECT_STEP, select_disparity
 
+        step = max(1, round(SELECT_STEP * W / disp_w.shape[1]))
+        if "tiles" in self.depth_refine.split("+"):
+            from effiscene.geometry.tile_select import select_in_tiles
+
+            return select_in_tiles(left, right, d, step=step)
         offered = block_match(left, right, prior_num_disparities(d))
-        return select_disparity(left, right, d, step=max(1, round(SELECT_STEP * W / disp_w.shape[1])),
-                                passes=SELECT_FULL_PASSES, margin=SELECT_FULL_MARGIN, offered=offered)
+        return select_disparity(left, right, d, step=step, passes=SELECT_FULL_PASSES, margin=SELECT_FULL_MARGIN,
+                                offered=offered)
 
     def _depth_stage(self, left: np.ndarray, right: np.ndarray, work_l: np.ndarray, work_r: np.ndarray,
                      depth_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, float, float, bool]:
@@ -690,7 +704,7 @@ class Pipeline:
         depth_future = None if worker is None else worker.submit(depth_stage)
 
         def full_stage() -> tuple[np.ndarray, float]:
-            """With ``+full``, the input size's disparity and its time: it reads only frames t and
+            """With ``+full`` or ``+tiles``, the input size's disparity and its time: it reads only frames t and
             right and the working size's disparity, so in the worker it runs after the depth stage,
             beside the pose and the fusion."""
             t_f = time.perf_counter()
