@@ -142,7 +142,9 @@ DepthRefineOpt = Annotated[
                                 "(the same, with OpenCV's block matcher offering its matches as one more candidate), "
                                 "match+select+full (and the selection once more at the input's size, the block matcher's "
                                 "matches there among its candidates, for the written disparity and depth: sharper edges "
-                                "and thin structure on real photographs, 31-39 ms a frame more at 375x1242), "
+                                "and thin structure on real photographs, 31-45 ms a frame more at 375x1242), match+select+tiles "
+                                "(that only in the tiles where the written disparity matches badly: about as good on "
+                                "the slanted real checks, less so on layered scenes, at under half the cost), "
                                 "variational (refined densely by the same energy on the stereo pair; about 10 ms a "
                                 "frame more), select+variational, or none. Default: match+select for the networks, "
                                 "none for --classical.")

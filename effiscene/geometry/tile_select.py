@@ -47,6 +47,9 @@ TILE_SHARE = 0.01
 #: value's cost by (``select_disparity(margin=)``).
 TILE_PASSES = 2
 TILE_MARGIN = 0.1
+# Picked together on the real slanted tuning stereo pairs, on SGBM's pixels (default 3.704 px, SGBM
+# 3.258): 3.266 with 16 % of the tiles refined on the tuning street frames; a third pass 3.246 (within
+# 1 %, so the cheaper), cost 0.4 3.319 on 7 %, 0.25 3.269 on 23 % (models/README.md).
 
 
 def _halo() -> int:
