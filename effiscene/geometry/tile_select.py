@@ -130,10 +130,14 @@ def select_in_tiles(img_l: np.ndarray, img_r: np.ndarray, disp: np.ndarray, *, s
     runs = _runs(on, tile, H, W)
     gx, gy, spans = _mosaic(runs, tile, halo, H, W)
     Lm = cv2.remap(L, gx, gy, cv2.INTER_NEAREST)
-    extra = _block_matches(img_l, img_r, d, runs, tile, halo) if match else None
+    extra = _block_matches(img_l, img_r, d, runs, halo) if match else None
     s, box = int(step), (SELECT_WINDOW, SELECT_WINDOW)
-    near = lambda src, oy, ox: cv2.remap(src, gx + np.float32(ox * s) if ox else gx, gy + np.float32(oy * s) if oy else gy,
-                                         cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+
+    def near(src: np.ndarray, oy: int, ox: int) -> np.ndarray:
+        """``src`` at each mosaic pixel's place moved by ``(oy, ox)`` steps (the image's border replicated)."""
+        return cv2.remap(src, gx + np.float32(ox * s) if ox else gx, gy + np.float32(oy * s) if oy else gy,
+                         cv2.INTER_NEAREST, borderMode=cv2.BORDER_REPLICATE)
+
     cur = d.copy()
     for i in range(int(passes)):
         cands = [near(cur, oy, ox) for oy, ox in _OFFSETS]
@@ -179,7 +183,7 @@ def _mosaic(runs, tile: int, halo: int, H: int, W: int) -> tuple[np.ndarray, np.
     return np.ascontiguousarray(gx), gy, spans
 
 
-def _block_matches(img_l: np.ndarray, img_r: np.ndarray, d: np.ndarray, runs, tile: int, halo: int) -> np.ndarray:
+def _block_matches(img_l: np.ndarray, img_r: np.ndarray, d: np.ndarray, runs, halo: int) -> np.ndarray:
     """The block matcher's candidate over the image: its disparity where it found a match in a run's
     crop (the run and its halo), the held ``d`` elsewhere. Its range is the one the whole disparity
     needs (:func:`~effiscene.geometry.block_match.prior_num_disparities`): bounded by a crop's own,
