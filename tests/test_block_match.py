@@ -9,6 +9,7 @@ import pytest
 
 from effiscene.geometry.block_match import BM_BLOCK, BM_PRIOR_PAD, block_match, num_disparities, prior_num_disparities
 from effiscene.geometry.select import select_disparity
+from effiscene.geometry.tile_select import select_in_tiles
 
 from test_select import BOX, D_FAR, D_NEAR, H, W, _texture, blurred, layered_stereo, near_an_edge
 
@@ -180,9 +181,14 @@ def test_pipeline_full_selects_once_more_at_the_input_size():
     d_base, d_full = base.stereo_disparity(left, right), full.stereo_disparity(left, right)
     work = base._depth_stage(left, right, resize_image(left, ws), resize_image(right, ws), ws)[1]
     up = resize_disp(work, (H, W))
-    expect = select_disparity(left, right, up, step=sel.SELECT_STEP * 2, passes=sel.SELECT_FULL_PASSES,
-                              margin=sel.SELECT_FULL_MARGIN, offered=block_match(left, right, prior_num_disparities(up)))
+    whole = select_disparity(left, right, up, step=sel.SELECT_STEP * 2, passes=sel.SELECT_FULL_PASSES,
+                             margin=sel.SELECT_FULL_MARGIN, offered=block_match(left, right, prior_num_disparities(up)))
+    # then more passes, no matcher, in the tiles that still mismatch (tile_select scores them by that
+    # pass's own costs, which here are the whole disparity's)
+    expect = select_in_tiles(left, right, whole, step=sel.SELECT_STEP * 2, passes=sel.SELECT_FULL_TILE_PASSES,
+                             cost=sel.SELECT_FULL_TILE_COST, share=sel.SELECT_FULL_TILE_SHARE, match=False)
     np.testing.assert_array_equal(d_full, expect)
+    assert not np.array_equal(expect, whole)  # the tiles' pass did something here
     vis = ~occluded
     err_base, err_full = (np.abs(d - gt)[vis] for d in (d_base, d_full))
     assert np.mean(err_full > 0.5) < 0.7 * np.mean(err_base > 0.5)  # much of the resize's blend undone

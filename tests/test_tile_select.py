@@ -128,3 +128,23 @@ def test_pipeline_tiles_finds_the_bar_as_full_does():
     assert np.mean(np.abs(got["match+select"] - gt)[bar] < 1.0) == 0.0
     assert np.mean(np.abs(got["match+select+tiles"] - gt)[bar] < 1.0) > 0.6
     assert np.abs(got["match+select+tiles"] - gt)[~bar].mean() < 0.05
+
+
+def test_select_then_tiles_is_the_whole_pass_then_the_tiles_that_still_mismatch():
+    """Scored by the whole pass's own costs, the tiles are those a fresh scoring of its output finds:
+    the result is the two calls in a row."""
+    from effiscene.geometry.block_match import prior_num_disparities
+    from effiscene.geometry.tile_select import select_then_tiles
+
+    left, right, gt, bar, prior = _bar_case()
+    offer = block_match(left, right, prior_num_disparities(prior))
+    got = select_then_tiles(left, right, prior, step=4, whole_passes=1, whole_margin=0.1, offered=offer, passes=1,
+                            cost=0.4, share=0.0)
+    whole = select_disparity(left, right, prior, step=4, passes=1, margin=0.1, offered=offer)
+    np.testing.assert_array_equal(got, select_in_tiles(left, right, whole, step=4, passes=1, cost=0.4, share=0.0,
+                                                       match=False))
+    assert np.mean(np.abs(got - gt)[bar] < 1.0) > 0.6
+    with pytest.raises(ValueError, match="margins"):
+        select_then_tiles(left, right, prior, step=4, whole_passes=1, whole_margin=1.0)
+    with pytest.raises(ValueError, match="step"):
+        select_then_tiles(left, right, prior, step=4, whole_passes=0, whole_margin=0.1)

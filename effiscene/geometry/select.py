@@ -44,7 +44,7 @@ from functools import lru_cache
 import numpy as np
 
 __all__ = ["SELECT_STEP", "SELECT_WINDOW", "SELECT_SHIFTABLE", "SELECT_PASSES", "SELECT_WORKING_PASSES", "SELECT_FULL_PASSES",
-           "SELECT_FULL_MARGIN", "SELECT_NORM_WINDOW",
+           "SELECT_FULL_MARGIN", "SELECT_FULL_TILE_PASSES", "SELECT_FULL_TILE_COST", "SELECT_FULL_TILE_SHARE", "SELECT_NORM_WINDOW",
            "SELECT_NORM_EPS", "WIDE_MIN_DISP", "WIDE_MIN_SHARE", "select_disparity", "fuse_disparities",
            "needs_wide_pass"]
 
@@ -77,6 +77,15 @@ SELECT_WORKING_PASSES = 1
 #: (models/README.md, "Selection at the input's size" and "The block matcher at the input's size").
 SELECT_FULL_PASSES = 1
 SELECT_FULL_MARGIN = 0.1
+#: Then, in the tiles that still mismatch by that pass's own costs (more than
+#: :data:`SELECT_FULL_TILE_SHARE` of a tile's pixels above :data:`SELECT_FULL_TILE_COST`), this many
+#: passes more, without the matcher (:func:`effiscene.geometry.tile_select.select_then_tiles`). On the
+#: slanted tuning stereo pairs, on SGBM's pixels, 3.352 → 3.296 px for about 3 ms at 375×1242; two
+#: passes at cost 0.3 and share 0.01 gave 3.270, within 1 %, for 5 ms (models/README.md, "The input
+#: size's selection in the tiles that mismatch").
+SELECT_FULL_TILE_PASSES = 1
+SELECT_FULL_TILE_COST = 0.4
+SELECT_FULL_TILE_SHARE = 0.0
 
 #: The local normalisation of both images before they are compared: the box (px) of the mean and
 #: standard deviation, and the standard deviation's floor (grey in [0, 1]), which keeps flat
@@ -172,7 +181,17 @@ def select_disparity(
     H, W = d.shape
     L = _normalised(_gray(img_l, "img_l", (H, W)))
     R = _normalised(_gray(img_r, "img_r", (H, W)))
-    d = np.where(np.isfinite(d), d, np.float32(0)).astype(np.float32)
+    return _select_normalised(L, R, d, step=step, window=window, passes=passes, offered=offered, margin=margin)[0]
+
+
+def _select_normalised(L: np.ndarray, R: np.ndarray, disp: np.ndarray, *, step: int, window: int, passes: int,
+                       offered: np.ndarray | None, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`select_disparity` on images already normalised (:func:`_normalised`), its arguments
+    checked: ``(the disparity, the cost of each pixel's held candidate in the last pass)``."""
+    import cv2
+
+    H, W = disp.shape
+    d = np.where(np.isfinite(disp), disp, np.float32(0)).astype(np.float32)
     extra = None
     if offered is not None:
         o = np.asarray(offered, dtype=np.float32)
@@ -180,13 +199,14 @@ def select_disparity(
             raise ValueError(f"offered must be {H}x{W} like the disparity, got {o.shape}")
         extra = np.where(np.isfinite(o) & (o > 0), o, d).astype(np.float32)  # elsewhere: the pixel's own
     s, box = int(step), (int(window), int(window))
+    cost = None
     for i in range(int(passes)):
         pad = cv2.copyMakeBorder(d, s, s, s, s, cv2.BORDER_REPLICATE)
         cands = [pad[s + oy * s:s + oy * s + H, s + ox * s:s + ox * s + W] for oy, ox in _OFFSETS]
         if i == 0 and extra is not None:
             cands.append(extra)
-        d = _cheapest(L, R, cands, box, float(margin))
-    return d
+        d, cost = _cheapest(L, R, cands, box, float(margin))
+    return d, cost
 
 
 @lru_cache(maxsize=8)
@@ -229,9 +249,9 @@ def _match_cost(L: np.ndarray, R: np.ndarray, c: np.ndarray, box: tuple[int, int
 
 
 def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int], margin: float = 0.0,
-              grid: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+              grid: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per pixel, the candidate disparity map whose match of the normalised images ``L``, ``R`` has
-    the lowest cost (:func:`_match_cost`); the first candidate wins ties, and with a
+    the lowest cost (:func:`_match_cost`), and that cost; the first candidate wins ties, and with a
     ``margin`` every candidate not cheaper than ``(1 − margin)`` × the cost of the one held.
     ``grid`` as :func:`_match_cost` reads it.
 
@@ -256,7 +276,7 @@ def _cheapest(L: np.ndarray, R: np.ndarray, candidates, box: tuple[int, int], ma
         cv2.compare(cost, held, cv2.CMP_LT, dst=cheaper)
         cv2.copyTo(cost, cheaper, cost_best)
         cv2.copyTo(c, cheaper, best)
-    return best
+    return best, cost_best
 
 
 def needs_wide_pass(disp: np.ndarray) -> bool:
@@ -290,4 +310,4 @@ def fuse_disparities(img_l: np.ndarray, img_r: np.ndarray, candidates, *, window
     H, W = maps[0].shape
     L = _normalised(_gray(img_l, "img_l", (H, W)))
     R = _normalised(_gray(img_r, "img_r", (H, W)))
-    return _cheapest(L, R, maps, (int(window), int(window)))
+    return _cheapest(L, R, maps, (int(window), int(window)))[0]

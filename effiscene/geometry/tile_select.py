@@ -34,7 +34,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["TILE", "TILE_COST", "TILE_SHARE", "TILE_PASSES", "TILE_MARGIN", "mismatched_tiles", "select_in_tiles"]
+__all__ = ["TILE", "TILE_COST", "TILE_SHARE", "TILE_PASSES", "TILE_MARGIN", "mismatched_tiles", "select_in_tiles",
+           "select_then_tiles"]
 
 #: Side (px, of the input) of the tiles that are refined or left as they are.
 TILE = 32
@@ -66,18 +67,25 @@ def mismatched_tiles(L: np.ndarray, R: np.ndarray, disp: np.ndarray, *, tile: in
     """``(ceil(H / tile), ceil(W / tile))`` bool: the tiles where more than ``share`` of the
     pixels match badly under ``disp`` (module docstring); ``L``, ``R`` the locally normalised grey
     images (:func:`effiscene.geometry.select._normalised`), all three of one size."""
-    import cv2
-
     from effiscene.geometry.select import SELECT_WINDOW, _match_cost
 
     H, W = disp.shape
     box = (SELECT_WINDOW, SELECT_WINDOW)
-    bufs = tuple(np.empty((H, W), np.float32) for _ in range(3))
-    c = _match_cost(L, R, disp, box, np.empty((H, W), np.float32), bufs)
+    c = _match_cost(L, R, disp, box, np.empty((H, W), np.float32), tuple(np.empty((H, W), np.float32) for _ in range(3)))
+    return _tiles_of(c, disp, tile, cost, share)
+
+
+def _tiles_of(c: np.ndarray, disp: np.ndarray, tile: int, cost: float, share: float) -> np.ndarray:
+    """:func:`mismatched_tiles` from each pixel's cost ``c`` under ``disp``."""
+    import cv2
+
+    from effiscene.geometry.select import _grid
+
+    H, W = disp.shape
     bad, seen = np.empty((H, W), np.uint8), np.empty((H, W), np.uint8)
     cv2.compare(c, float(cost), cv2.CMP_GT, dst=bad)  # the box filter averages: c is a mean
     # a pixel the right image does not see (x − d left of its first column) has no match to find
-    cv2.compare(bufs[0], 0.0, cv2.CMP_GE, dst=seen)  # bufs[0]: x − d, as the cost sampled it
+    cv2.compare(cv2.subtract(_grid(H, W)[0], disp), 0.0, cv2.CMP_GE, dst=seen)
     cv2.bitwise_and(bad, seen, dst=bad)
     gh, gw = -(-H // tile), -(-W // tile)
     pad = np.zeros((gh * tile, gw * tile), np.float32)  # a partial tile's missing pixels count as good
@@ -109,9 +117,7 @@ def select_in_tiles(img_l: np.ndarray, img_r: np.ndarray, disp: np.ndarray, *, s
     Raises:
         ValueError: shapes that do not agree, or a step, pass count or tile out of range.
     """
-    import cv2
-
-    from effiscene.geometry.select import SELECT_WINDOW, _OFFSETS, _cheapest, _gray, _normalised
+    from effiscene.geometry.select import _gray, _normalised
 
     d = np.asarray(disp, dtype=np.float32)
     if d.ndim != 2:
@@ -124,8 +130,48 @@ def select_in_tiles(img_l: np.ndarray, img_r: np.ndarray, disp: np.ndarray, *, s
     L, R = _normalised(_gray(img_l, "img_l", (H, W))), _normalised(_gray(img_r, "img_r", (H, W)))
     d = np.where(np.isfinite(d), d, np.float32(0)).astype(np.float32)
     on = mismatched_tiles(L, R, d, tile=tile, cost=cost, share=share)
+    return _refine(img_l, img_r, L, R, d, on, step=step, passes=passes, margin=margin, tile=tile, match=match)
+
+
+def select_then_tiles(img_l: np.ndarray, img_r: np.ndarray, disp: np.ndarray, *, step: int, whole_passes: int,
+                      whole_margin: float, offered: np.ndarray | None = None, passes: int = TILE_PASSES,
+                      margin: float = TILE_MARGIN, tile: int = TILE, cost: float = TILE_COST,
+                      share: float = TILE_SHARE) -> np.ndarray:
+    """The selection over the whole image (``whole_passes`` passes at ``whole_margin``, ``offered`` a
+    candidate of the first), then ``passes`` more, without a matcher, in the tiles that still
+    mismatch. The tiles are scored by the whole image's last pass's own costs and images, so
+    scoring them costs nothing more.
+
+    Args and Raises as :func:`select_in_tiles` and
+    :func:`effiscene.geometry.select.select_disparity`."""
+    from effiscene.geometry.select import SELECT_WINDOW, _gray, _normalised, _select_normalised
+
+    d = np.asarray(disp, dtype=np.float32)
+    if d.ndim != 2:
+        raise ValueError(f"disp must have shape (H, W), got {d.shape}")
+    if min(int(step), int(passes), int(whole_passes), int(tile)) < 1:
+        raise ValueError(f"step, passes and tile must be >= 1, got {step}, {whole_passes}/{passes}, {tile}")
+    if not (0.0 <= float(margin) < 1.0 and 0.0 <= float(whole_margin) < 1.0):
+        raise ValueError(f"margins must be in [0, 1), got {whole_margin}, {margin}")
+    H, W = d.shape
+    L, R = _normalised(_gray(img_l, "img_l", (H, W))), _normalised(_gray(img_r, "img_r", (H, W)))
+    d, c = _select_normalised(L, R, d, step=step, window=SELECT_WINDOW, passes=whole_passes, offered=offered,
+                              margin=whole_margin)
+    on = _tiles_of(c, d, tile, cost, share)
+    return _refine(img_l, img_r, L, R, d, on, step=step, passes=passes, margin=margin, tile=tile, match=False)
+
+
+def _refine(img_l: np.ndarray, img_r: np.ndarray, L: np.ndarray, R: np.ndarray, d: np.ndarray, on: np.ndarray, *,
+            step: int, passes: int, margin: float, tile: int, match: bool) -> np.ndarray:
+    """The passes of the selection in the tiles ``on`` of the disparity ``d`` (finite), the
+    normalised images ``L``, ``R`` given: :func:`select_in_tiles` after its scoring."""
+    import cv2
+
+    from effiscene.geometry.select import SELECT_WINDOW, _OFFSETS, _cheapest
+
     if not on.any():
         return d
+    H, W = d.shape
     halo = _halo()
     runs = _runs(on, tile, H, W)
     gx, gy, spans = _mosaic(runs, tile, halo, H, W)
@@ -143,7 +189,7 @@ def select_in_tiles(img_l: np.ndarray, img_r: np.ndarray, disp: np.ndarray, *, s
         cands = [near(cur, oy, ox) for oy, ox in _OFFSETS]
         if i == 0 and extra is not None:
             cands.append(near(extra, 0, 0))
-        best = _cheapest(Lm, R, cands, box, float(margin), grid=(gx, gy))
+        best = _cheapest(Lm, R, cands, box, float(margin), grid=(gx, gy))[0]
         for (y0, y1, x0, x1), m0 in zip(runs, spans):  # each run's own pixels back, its halo left
             cur[y0:y1, x0:x1] = best[halo:halo + y1 - y0, m0 + halo:m0 + halo + x1 - x0]
     return cur

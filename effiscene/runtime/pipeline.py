@@ -475,24 +475,26 @@ class Pipeline:
         over that many more pixels, which the input's own pixels can place. The block matcher's
         disparity at the input's size is offered too (its range bounded by the resized disparity,
         :func:`~effiscene.geometry.block_match.prior_num_disparities`): it resolves structure thinner
-        than a cell of DepthCNN's output, which no neighbour's value can give. With
+        than a cell of DepthCNN's output, which no neighbour's value can give; then
+        :data:`~effiscene.geometry.select.SELECT_FULL_TILE_PASSES` more passes in the tiles that still
+        mismatch (:func:`~effiscene.geometry.tile_select.select_then_tiles`). With
         ``"match+select+tiles"`` both run only in the tiles where the resized disparity matches badly
         (:func:`~effiscene.geometry.tile_select.select_in_tiles`)."""
         H, W = np.asarray(left).shape[:2]
         d = resize_disp(disp_w, (H, W))
         if not self._selects_at_input(W, disp_w.shape[1]):
             return d
+        from effiscene.geometry import select as sel
         from effiscene.geometry.block_match import block_match, prior_num_disparities
-        from effiscene.geometry.select import SELECT_FULL_MARGIN, SELECT_FULL_PASSES, SELECT_STEP, select_disparity
+        from effiscene.geometry.tile_select import select_in_tiles, select_then_tiles
 
-        step = max(1, round(SELECT_STEP * W / disp_w.shape[1]))
+        step = max(1, round(sel.SELECT_STEP * W / disp_w.shape[1]))
         if "tiles" in self.depth_refine.split("+"):
-            from effiscene.geometry.tile_select import select_in_tiles
-
             return select_in_tiles(left, right, d, step=step)
         offered = block_match(left, right, prior_num_disparities(d))
-        return select_disparity(left, right, d, step=step, passes=SELECT_FULL_PASSES, margin=SELECT_FULL_MARGIN,
-                                offered=offered)
+        return select_then_tiles(left, right, d, step=step, whole_passes=sel.SELECT_FULL_PASSES,
+                                 whole_margin=sel.SELECT_FULL_MARGIN, offered=offered, passes=sel.SELECT_FULL_TILE_PASSES,
+                                 cost=sel.SELECT_FULL_TILE_COST, share=sel.SELECT_FULL_TILE_SHARE)
 
     def _depth_stage(self, left: np.ndarray, right: np.ndarray, work_l: np.ndarray, work_r: np.ndarray,
                      depth_hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, float, float, bool]:
