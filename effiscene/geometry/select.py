@@ -30,8 +30,9 @@ than the working size (:data:`SELECT_FULL_PASSES`, with a ``margin``: there a ca
 clearly better, since on a slanted surface neighbours a scaled step away differ by a little and
 noise would otherwise pick among them), the block matcher's disparity at the input's size offered
 in it, and then :data:`SELECT_FULL_TILE_PASSES` more in the tiles that still match badly;
-``"match+select+tiles"`` runs that pass only in the tiles where the written disparity matches badly (:mod:`effiscene.geometry.tile_select`, which scores its mosaic of crops with this
-module's cost). The step, window, passes and margin were picked on the tuning splits (models/README.md).
+``"match+select+tiles"`` runs that pass only in the tiles where the written disparity matches
+badly (:mod:`effiscene.geometry.tile_select`, which scores its mosaic of crops with this module's
+cost). The step, window, passes and margin were picked on the tuning splits (models/README.md).
 Costs about 5.4 ms at 128×416 on two threads (two passes, the block matcher's candidate offered;
 4.8 ms with the centred box alone, on the same host).
 
