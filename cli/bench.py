@@ -40,6 +40,12 @@ def bench_cmd(
                      "flow model was trained at, as `infer` does); comma-separated for one set of rows "
                      "per size, e.g. model,256x832; default: --size."),
     ] = None,
+    depth_refine: Annotated[
+        Optional[str],
+        typer.Option("--depth-refine", help="The EffiScene rows' --depth-refine, as for infer (default: the "
+                     "networks' own, match+select); comma-separated for one set of rows per value, e.g. "
+                     "match+select,match+select+full to time an option beside the default in one run."),
+    ] = None,
     flow_models: Annotated[
         Optional[list[Path]],
         typer.Option("--flow-models", help="Another flow model to time beside the --models folder's own "
@@ -71,6 +77,9 @@ def bench_cmd(
 
     Example (your own frames): effiscene bench --working-size model --frames examples/left_t.png
     examples/left_t1.png examples/right_t.png --calib examples/calib.txt
+
+    Example (the depth options beside the default): effiscene bench --working-size model --no-torch
+    --depth-refine match+select,match+select+tiles,match+select+full
     """
     from effiscene.runtime.bench import load_avg, machine_busy, print_bench, run_bench
 
@@ -91,6 +100,14 @@ def bench_cmd(
     if working_size is not None:
         parts = [w.strip() for w in working_size.split(",") if w.strip()] or [working_size]
         wsz = ["model" if w.lower() == "model" else hw_param(w, "--working-size") for w in parts]
+    refines = None
+    if depth_refine is not None:
+        from effiscene.runtime.pipeline import DEPTH_REFINES
+
+        refines = [r.strip() for r in depth_refine.split(",") if r.strip()]
+        bad = [r for r in refines if r not in DEPTH_REFINES] or ([] if refines else [depth_refine])
+        if bad:
+            raise InputError(None, f"--depth-refine takes values among {', '.join(DEPTH_REFINES)}, got {bad[0]!r}")
     mem_hw = hw_param(memory_size, "--memory-size")
     la = load_avg()
     if machine_busy(la):
@@ -100,7 +117,7 @@ def bench_cmd(
         result = run_bench(size=hw, runs=runs, warmup=warmup, threads=threads, models_dir=models, ckpt=ckpt,
                            classical_only=classical_only, torch_rows=not no_torch, int8_rows=not no_int8,
                            working_size=wsz, flow_models=flow_models, fps=fps, memory=memory,
-                           memory_size=mem_hw, frames=frames_in, frames_label=label,
+                           memory_size=mem_hw, frames=frames_in, frames_label=label, depth_refine=refines,
                            log=lambda m: status.update(f"benchmarking: {m}"))
     print_bench(result, console, err_console, skip_busy_note=True)
     if json_out is not None:

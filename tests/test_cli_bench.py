@@ -172,6 +172,40 @@ def test_bench_at_the_models_working_size(models, tmp_path):
     assert "networks at 64x128" in res.output
 
 
+def test_bench_times_depth_refines_side_by_side(models, tmp_path):
+    """--depth-refine A,B: one set of EffiScene rows per value, labelled by it, each row reporting the
+    refinement it ran (the OpenCV row its own, none); a value not among the pipeline's is a one-line
+    error (exit 2) that writes nothing."""
+    from effiscene.runtime.bench import run_bench
+
+    ckpt, out = models
+    js = tmp_path / "bench.json"
+    res = CliRunner().invoke(app, ["bench", "--runs", "1", "--warmup", "0", "--size", "128x256", "--no-torch",
+                                   "--working-size", "model", "--models", str(out), "--threads", "1",
+                                   "--depth-refine", "match+select, match+select+full", "--json", str(js)])
+    assert res.exit_code == 0, res.output
+    rows = {(r["method"], r["backend"]): r for r in json.loads(js.read_text())["rows"]}
+    for refine in ("match+select", "match+select+full"):
+        for method in ("EffiScene", "EffiScene (-dnn)"):
+            r = rows[(f"{method} (depth {refine})", "onnxruntime")]
+            assert r["depth_refine"] == refine and r["working_size"] == [64, 128]
+    assert rows[("OpenCV (DIS + SGBM)", "opencv")]["depth_refine"] == "none"
+    assert len([k for k in rows if k[1] == "onnxruntime"]) == 4
+    assert "depth match+select+full" in res.output
+    bad = tmp_path / "bad.json"
+    res = CliRunner().invoke(app, ["bench", "--runs", "1", "--models", str(out), "--depth-refine", "match+select,sharp",
+                                   "--json", str(bad)])
+    assert res.exit_code == 2 and "'sharp'" in res.output and len(res.output.strip().splitlines()) == 1, res.output
+    assert not bad.exists()
+    with pytest.raises(ValueError, match="depth_refine"):
+        run_bench(size=(64, 192), runs=1, warmup=0, classical_only=True, depth_refine="sharp")
+    # without the option every EffiScene row runs the networks' own refinement, unlabelled
+    plain = run_bench(size=(128, 256), runs=1, warmup=0, threads=1, models_dir=out, torch_rows=False,
+                      working_size="model")
+    assert {r["method"]: r["depth_refine"] for r in plain["rows"] if r["backend"] == "onnxruntime"} == {
+        "EffiScene": "match+select", "EffiScene (-dnn)": "match+select"}
+
+
 def test_bench_library_without_the_cli(tmp_path, monkeypatch):
     """run_bench and print_bench are library functions (what benchmarks/ scripts import)."""
     import io

@@ -174,7 +174,8 @@ def _row(method: str, backend: str, precision: str, params: tuple[float, float],
 
 
 def _torch_rows(src: Path, variants: list[tuple[str, str]], threads: int, ws: Any, own: dict[str, Any],
-                notes: list[str], say: Say, flow_meta: dict[str, Any] | None = None) -> list[tuple[dict[str, Any], Any]]:
+                notes: list[str], say: Say, flow_meta: dict[str, Any] | None = None,
+                refine: dict[str, Any] | None = None) -> list[tuple[dict[str, Any], Any]]:
     """The torch-eager rows from a checkpoint or ``weights.pt`` (torch imported here only).
 
     ``own``: the ``depth_working_size`` / ``pose_working_size`` of the onnxruntime rows
@@ -204,13 +205,15 @@ def _torch_rows(src: Path, variants: list[tuple[str, str]], threads: int, ws: An
             notes.append(f"{src}: no PoseNet weights, so no torch EffiScene (-dnn) row")
             continue
         rows.append(_row(method, "torch", "fp32", count_params_m(tb, variant),
-                         Pipeline(tb, variant=variant, working_size=ws, **own), tb.providers))
+                         Pipeline(tb, variant=variant, working_size=ws, **own, **(refine or {})), tb.providers))
     return rows
 
 
 def _learned_rows(models: Path, threads: int, ws: Any, ckpt: Optional[Path], torch_rows: bool, int8_rows: bool,
-                  notes: list[str], say: Say) -> tuple[list[tuple[dict[str, Any], Any]], Any]:
-    """The EffiScene rows (onnxruntime fp32, int8, torch) and the working size they settled on."""
+                  notes: list[str], say: Say, refine: dict[str, Any] | None = None
+                  ) -> tuple[list[tuple[dict[str, Any], Any]], Any]:
+    """The EffiScene rows (onnxruntime fp32, int8, torch) and the working size they settled on;
+    ``refine``: more ``Pipeline`` keywords of every row (``depth_refine``)."""
     from effiscene.errors import ModelError
     from effiscene.runtime.models import REQUIRED_KINDS, model_path
     from effiscene.runtime.pipeline import Pipeline
@@ -228,8 +231,9 @@ def _learned_rows(models: Path, threads: int, ws: Any, ckpt: Optional[Path], tor
         notes.append(f"{models}: no pose.onnx, so no EffiScene (-dnn) rows")
     rows = []
     own: dict[str, Any] = {}
+    refine = refine or {}
     for method, variant in variants:
-        pipe = Pipeline.from_dir(models, threads=threads, variant=variant, working_size=ws)
+        pipe = Pipeline.from_dir(models, threads=threads, variant=variant, working_size=ws, **refine)
         ws = pipe.working_size  # None ("model"): the declared size, for the int8 and torch rows too
         own = {"depth_working_size": pipe.depth_working_size, "pose_working_size": pipe.pose_working_size}
         rows.append(_row(method, "onnxruntime", "fp32", _params_m(pipe.models, variant), pipe, pipe.providers))
@@ -240,7 +244,7 @@ def _learned_rows(models: Path, threads: int, ws: Any, ckpt: Optional[Path], tor
             if not used:  # it would time the fp32 row again under an int8 label
                 notes.append(f"{models}: no int8 twin of a network {method} runs, so no int8 row for it")
                 continue
-            pipe = Pipeline.from_dir(models, threads=threads, variant=variant, working_size=ws, int8=True)
+            pipe = Pipeline.from_dir(models, threads=threads, variant=variant, working_size=ws, int8=True, **refine)
             info, pipe = _row(method, "onnxruntime-int8", "int8 (" + ", ".join(used) + ")",
                               _params_m(pipe.models, variant), pipe, pipe.providers)
             rows.append((dict(info, int8_networks=used), pipe))
@@ -249,7 +253,7 @@ def _learned_rows(models: Path, threads: int, ws: Any, ckpt: Optional[Path], tor
 
         src = Path(ckpt) if ckpt is not None else models / WEIGHTS_FILE
         if src.is_file():
-            rows += _torch_rows(src, variants, threads, ws, own, notes, say, rows[0][1].models.get("flow"))
+            rows += _torch_rows(src, variants, threads, ws, own, notes, say, rows[0][1].models.get("flow"), refine)
         else:
             notes.append(f"no torch weights ({src} missing; pass --ckpt): no torch rows")
     return rows, ws
@@ -492,21 +496,27 @@ def _sources(models: Path, flow_models: Optional[list[Path]], tmp: Path) -> list
 
 
 def _source_rows(src: dict[str, Any], wss: list[Any], threads: int, ckpt: Optional[Path], torch_rows: bool,
-                 int8_rows: bool, notes: list[str], say: Say) -> list[tuple[dict[str, Any], Any]]:
-    """Every row of one flow model: :func:`_learned_rows` at each working size, labelled."""
+                 int8_rows: bool, notes: list[str], say: Say,
+                 depth_refines: list[str | None] | None = None) -> list[tuple[dict[str, Any], Any]]:
+    """Every row of one flow model: :func:`_learned_rows` at each working size and depth refinement
+    (None: the backend's own), labelled."""
     from effiscene.runtime.models import model_path
 
     use_torch = torch_rows and src["own_weights"]
     if torch_rows and not use_torch:
         notes.append(f"{src['shown']}: flow models only, no torch rows for {src['method']}")
     rows, done = [], []
-    for ws in wss:
-        got, resolved = _learned_rows(src["folder"], threads, ws, ckpt if src["is_models"] else None,
-                                      use_torch, int8_rows, notes, say)
-        if tuple(resolved) in done:  # "model" is the same size as an explicit one
-            continue
-        done.append(tuple(resolved))
-        rows += got
+    for refine in depth_refines or [None]:
+        for ws in wss:
+            got, resolved = _learned_rows(src["folder"], threads, ws, ckpt if src["is_models"] else None, use_torch,
+                                          int8_rows, notes, say, {} if refine is None else {"depth_refine": refine})
+            if (tuple(resolved), refine) in done:  # "model" is the same size as an explicit one
+                continue
+            done.append((tuple(resolved), refine))
+            if refine is not None:
+                for info, _ in got:
+                    info["method"] = f"{info['method']} (depth {refine})"
+            rows += got
     for info, _ in rows:
         int8 = info["backend"] == "onnxruntime-int8" and model_path(src["folder"], "flow", int8=True).is_file()
         info["flow_model"] = src["name"]
@@ -534,6 +544,7 @@ def run_bench(
     memory_size: tuple[int, int] = (375, 1242),
     frames: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, float] | None = None,
     frames_label: str | None = None,
+    depth_refine: str | list[str] | None = None,
     log: Say | None = None,
 ) -> dict[str, Any]:
     """Build every pipeline, time it, and return the bench JSON (docs/DESIGN.md §6).
@@ -566,15 +577,25 @@ def run_bench(
             own footage); its images must be ``size``.
         frames_label: what ``frames`` are, the JSON's ``input`` (:data:`BENCH_INPUT` without
             ``frames``).
+        depth_refine: the EffiScene rows' ``Pipeline(depth_refine=)`` (None: the backend's own,
+            ``match+select``); a list gives one set of rows per value, labelled by it, to time an
+            option beside the default in one run. Each row reports its ``depth_refine``.
         log: called with a short progress message before each phase.
 
     Raises:
         ModelError: the models folder lacks a required model (unless ``classical_only``).
-        ValueError: ``frames`` whose images are not ``size``.
+        ValueError: ``frames`` whose images are not ``size``, or a ``depth_refine`` not among
+            :data:`~effiscene.runtime.pipeline.DEPTH_REFINES`.
     """
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")  # before torch is imported (torch_bench)
     from effiscene.runtime.classical import ClassicalPipeline
     from effiscene.runtime.models import default_models_dir
+    from effiscene.runtime.pipeline import DEPTH_REFINES
+
+    refines = None if depth_refine is None else ([depth_refine] if isinstance(depth_refine, str) else list(depth_refine))
+    bad = [r for r in refines or [] if r not in DEPTH_REFINES]
+    if bad:
+        raise ValueError(f"depth_refine must be among {', '.join(DEPTH_REFINES)}, got {', '.join(map(repr, bad))}")
 
     if frames is not None and any(np.asarray(a).shape[:2] != tuple(size) for a in frames[:3]):
         raise ValueError(f"frames must be {size[0]}x{size[1]} like size, got "
@@ -595,7 +616,7 @@ def run_bench(
         pipelines: list[tuple[dict[str, Any], Any]] = []
         if fps:
             for src in sources:
-                pipelines += _source_rows(src, wss, threads, ckpt, torch_rows, int8_rows, notes, say)
+                pipelines += _source_rows(src, wss, threads, ckpt, torch_rows, int8_rows, notes, say, refines)
             classical = ClassicalPipeline(threads=threads, models_dir=models if models.is_dir() else None,
                                           working_size=size)
             seg = _params_m(classical.models, "pnp")[1]
@@ -628,6 +649,7 @@ def run_bench(
             "working_size": [int(v) for v in pipe.working_size_for(*size)],
             "depth_working_size": [int(v) for v in pipe.depth_size_for(*size)],
             "pose_working_size": [int(v) for v in pipe.pose_size_for(*size)] if pipe.variant == "dnn" else None,
+            "depth_refine": pipe.depth_refine,
             "flow_model": info.get("flow_model"),
             "flow_file": info.get("flow_file"),
         })
