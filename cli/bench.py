@@ -19,6 +19,12 @@ from ._common import (CalibrationOptions, JsonOpt, ModelsOpt, ThreadsOpt, calibr
 
 __all__ = ["register", "bench_cmd"]
 
+#: ``--depth-refine`` of the bench: infer's values, several at once.
+DepthRefinesOpt = Annotated[Optional[str], typer.Option(
+    "--depth-refine", help="The EffiScene rows' --depth-refine, as for infer (default: the networks' own, "
+    "match+select); comma-separated for one set of rows per value, e.g. match+select,match+select+full to "
+    "time an option beside the default in one run.")]
+
 
 @guarded
 @calibration_options
@@ -40,12 +46,7 @@ def bench_cmd(
                      "flow model was trained at, as `infer` does); comma-separated for one set of rows "
                      "per size, e.g. model,256x832; default: --size."),
     ] = None,
-    depth_refine: Annotated[
-        Optional[str],
-        typer.Option("--depth-refine", help="The EffiScene rows' --depth-refine, as for infer (default: the "
-                     "networks' own, match+select); comma-separated for one set of rows per value, e.g. "
-                     "match+select,match+select+full to time an option beside the default in one run."),
-    ] = None,
+    depth_refine: DepthRefinesOpt = None,
     flow_models: Annotated[
         Optional[list[Path]],
         typer.Option("--flow-models", help="Another flow model to time beside the --models folder's own "
