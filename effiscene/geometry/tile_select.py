@@ -28,6 +28,10 @@ Outside the mismatched tiles the disparity is the resized one, unchanged. The co
 on the tuning splits (models/README.md, "The input size's selection in the tiles that mismatch"). It
 is an option (``Pipeline(depth_refine="match+select+tiles")``), not the default: it costs the bench
 case more than the default's time allows.
+
+:func:`select_then_tiles` is ``"match+select+full"``'s: the selection over the whole image at the
+input's size, then more passes in the tiles that still mismatch, scored by that pass's own costs
+(so the scoring, most of :func:`select_in_tiles`' fixed cost, comes free).
 """
 
 from __future__ import annotations
