@@ -144,7 +144,7 @@ def test_select_then_tiles_is_the_whole_pass_then_the_tiles_that_still_mismatch(
     np.testing.assert_array_equal(got, select_in_tiles(left, right, whole, step=4, passes=1, cost=0.4, share=0.0,
                                                        match=False))
     assert np.mean(np.abs(got - gt)[bar] < 1.0) > 0.6
-    with pytest.raises(ValueError, match="margins"):
+    with pytest.raises(ValueError, match="margin"):
         select_then_tiles(left, right, prior, step=4, whole_passes=1, whole_margin=1.0)
     with pytest.raises(ValueError, match="step"):
         select_then_tiles(left, right, prior, step=4, whole_passes=0, whole_margin=0.1)

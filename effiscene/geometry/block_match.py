@@ -100,13 +100,25 @@ def block_match(img_l: np.ndarray, img_r: np.ndarray, num_disp: int | None = Non
     if gl.shape != gr.shape:
         raise ValueError(f"img_l is {gl.shape[1]}x{gl.shape[0]} but img_r is {gr.shape[1]}x{gr.shape[0]} (WxH)")
     H, W = gl.shape
-    nd = num_disparities(W) if num_disp is None else int(num_disp)
-    if nd < 16 or nd % 16:
-        raise ValueError(f"num_disp must be a positive multiple of 16, got {num_disp}")
+    nd = _checked_range(num_disparities(W) if num_disp is None else num_disp)
     if min(H, W) <= BM_BLOCK:  # cv2.StereoBM rejects a window as large as a side
         return np.zeros((H, W), np.float32)
-    # the object is kept per thread (its buffers are the frame's size); its range is set per call
-    bm = cached(("stereo_bm", H, W), lambda: _matcher(nd))
+    # the object is kept per thread (its buffers are the frame's size)
+    return _disparity(("stereo_bm", H, W), gl, gr, nd)
+
+
+def _checked_range(num_disp: int) -> int:
+    """``num_disp`` as an int, if it is a positive multiple of 16 (the matcher takes no other)."""
+    nd = int(num_disp)
+    if nd < 16 or nd % 16:
+        raise ValueError(f"num_disp must be a positive multiple of 16, got {num_disp}")
+    return nd
+
+
+def _disparity(key: tuple, gl: np.ndarray, gr: np.ndarray, nd: int) -> np.ndarray:
+    """The matcher kept for ``key`` (:func:`~effiscene.geometry.cv_cache.cached`) run on uint8 grey
+    ``gl``, ``gr`` with the range ``nd`` set for this call: float32 px, 0 where there is no match."""
+    bm = cached(key, lambda: _matcher(nd))
     bm.setNumDisparities(nd)
     d = bm.compute(gl, gr).astype(np.float32) * np.float32(1 / 16.0)
     d[d <= 0] = 0.0  # no match is −1 (scaled), and a match at 0 is no depth
@@ -132,17 +144,12 @@ def block_match_crop(gray_l: np.ndarray, gray_r: np.ndarray, crop: tuple[int, in
     """
     if gray_l.dtype != np.uint8 or gray_l.ndim != 2 or gray_l.shape != gray_r.shape or gray_r.dtype != np.uint8:
         raise ValueError(f"gray_l and gray_r must be uint8 (H, W) of one size, got {gray_l.shape}, {gray_r.shape}")
-    nd = int(num_disp)
-    if nd < 16 or nd % 16:
-        raise ValueError(f"num_disp must be a positive multiple of 16, got {num_disp}")
+    nd = _checked_range(num_disp)
     y0, y1, x0, x1 = (int(v) for v in crop)
     bx0 = max(0, x0 - nd)
     gl = np.ascontiguousarray(gray_l[y0:y1, bx0:x1])
     gr = np.ascontiguousarray(gray_r[y0:y1, bx0:x1])
     if min(gl.shape) <= BM_BLOCK or gl.shape[1] <= nd:  # no column the range fits in, or too small
         return np.zeros((y1 - y0, x1 - x0), np.float32)
-    bm = cached(("stereo_bm_crop",), lambda: _matcher(nd))  # one object for every crop of a thread
-    bm.setNumDisparities(nd)
-    d = bm.compute(gl, gr)[:, x0 - bx0:].astype(np.float32) * np.float32(1 / 16.0)
-    d[d <= 0] = 0.0  # no match is −1 (scaled), and a match at 0 is no depth
-    return d
+    # one object for every crop of a thread (the crops differ in size: its buffers follow them)
+    return _disparity(("stereo_bm_crop",), gl, gr, nd)[:, x0 - bx0:]

@@ -122,8 +122,8 @@ def _gray(img: np.ndarray, name: str, hw: tuple[int, int] | None = None) -> np.n
 
 def _normalised(g: np.ndarray) -> np.ndarray:
     """``(g − local mean) / (local standard deviation + eps)`` over :data:`SELECT_NORM_WINDOW`
-    (OpenCV's elementwise calls into two buffers: the same bytes as the numpy expression, in 80 %
-    of its time)."""
+    (OpenCV's elementwise calls into two buffers: the same bytes as the numpy expression, in 60–70 %
+    of its time at 256×832, models/README.md)."""
     import cv2
 
     box = (SELECT_NORM_WINDOW, SELECT_NORM_WINDOW)

@@ -105,7 +105,7 @@ def select_in_tiles(img_l: np.ndarray, img_r: np.ndarray, disp: np.ndarray, *, s
 
     The mismatched tiles' crops are laid side by side in one mosaic, each with the :func:`_halo` its
     windows read, so that every candidate is scored over all of them in a few OpenCV calls (a call
-    per crop costs about four times as much a pixel); the mosaic's pixels sample the right image and
+    per crop cost 4.7× as much a pixel, models/README.md); the mosaic's pixels sample the right image and
     the candidates where they came from.
 
     Args:
@@ -121,18 +121,7 @@ def select_in_tiles(img_l: np.ndarray, img_r: np.ndarray, disp: np.ndarray, *, s
     Raises:
         ValueError: shapes that do not agree, or a step, pass count or tile out of range.
     """
-    from effiscene.geometry.select import _gray, _normalised
-
-    d = np.asarray(disp, dtype=np.float32)
-    if d.ndim != 2:
-        raise ValueError(f"disp must have shape (H, W), got {d.shape}")
-    if int(step) < 1 or int(passes) < 1 or int(tile) < 1:
-        raise ValueError(f"step, passes and tile must be >= 1, got {step}, {passes}, {tile}")
-    if not 0.0 <= float(margin) < 1.0:
-        raise ValueError(f"margin must be in [0, 1), got {margin}")
-    H, W = d.shape
-    L, R = _normalised(_gray(img_l, "img_l", (H, W))), _normalised(_gray(img_r, "img_r", (H, W)))
-    d = np.where(np.isfinite(d), d, np.float32(0)).astype(np.float32)
+    L, R, d = _inputs(img_l, img_r, disp, (step, passes, tile), (margin,))
     on = mismatched_tiles(L, R, d, tile=tile, cost=cost, share=share)
     return _refine(img_l, img_r, L, R, d, on, step=step, passes=passes, margin=margin, tile=tile, match=match)
 
@@ -148,21 +137,31 @@ def select_then_tiles(img_l: np.ndarray, img_r: np.ndarray, disp: np.ndarray, *,
 
     Args and Raises as :func:`select_in_tiles` and
     :func:`effiscene.geometry.select.select_disparity`."""
-    from effiscene.geometry.select import SELECT_WINDOW, _gray, _normalised, _select_normalised
+    from effiscene.geometry.select import SELECT_WINDOW, _select_normalised
 
-    d = np.asarray(disp, dtype=np.float32)
-    if d.ndim != 2:
-        raise ValueError(f"disp must have shape (H, W), got {d.shape}")
-    if min(int(step), int(passes), int(whole_passes), int(tile)) < 1:
-        raise ValueError(f"step, passes and tile must be >= 1, got {step}, {whole_passes}/{passes}, {tile}")
-    if not (0.0 <= float(margin) < 1.0 and 0.0 <= float(whole_margin) < 1.0):
-        raise ValueError(f"margins must be in [0, 1), got {whole_margin}, {margin}")
-    H, W = d.shape
-    L, R = _normalised(_gray(img_l, "img_l", (H, W))), _normalised(_gray(img_r, "img_r", (H, W)))
+    L, R, d = _inputs(img_l, img_r, disp, (step, whole_passes, passes, tile), (whole_margin, margin))
     d, c = _select_normalised(L, R, d, step=step, window=SELECT_WINDOW, passes=whole_passes, offered=offered,
                               margin=whole_margin)
     on = _tiles_of(c, d, tile, cost, share)
     return _refine(img_l, img_r, L, R, d, on, step=step, passes=passes, margin=margin, tile=tile, match=False)
+
+
+def _inputs(img_l: np.ndarray, img_r: np.ndarray, disp: np.ndarray, counts: tuple, margins: tuple
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The arguments checked (``counts``: the step, passes and tile, each ≥ 1; ``margins`` in [0, 1)):
+    the normalised grey images and the disparity, non-finite values read as 0."""
+    from effiscene.geometry.select import _gray, _normalised
+
+    d = np.asarray(disp, dtype=np.float32)
+    if d.ndim != 2:
+        raise ValueError(f"disp must have shape (H, W), got {d.shape}")
+    if min(int(n) for n in counts) < 1:
+        raise ValueError(f"step, passes and tile must be >= 1, got {', '.join(map(str, counts))}")
+    if not all(0.0 <= float(m) < 1.0 for m in margins):
+        raise ValueError(f"margin must be in [0, 1), got {', '.join(map(str, margins))}")
+    H, W = d.shape
+    L, R = _normalised(_gray(img_l, "img_l", (H, W))), _normalised(_gray(img_r, "img_r", (H, W)))
+    return L, R, np.where(np.isfinite(d), d, np.float32(0)).astype(np.float32)
 
 
 def _refine(img_l: np.ndarray, img_r: np.ndarray, L: np.ndarray, R: np.ndarray, d: np.ndarray, on: np.ndarray, *,

@@ -261,7 +261,8 @@ class Pipeline:
             among the first pass's candidates at DepthCNN's size; ``"match+select+full"`` and once more
             at the input's size, the block matcher's disparity there among the candidates, for the
             disparity and depth outputs only; ``"match+select+tiles"`` that only in the tiles whose
-            resized disparity matches badly, :func:`effiscene.geometry.tile_select.select_in_tiles`), refined by the variational energy (``"variational"``,
+            resized disparity matches badly, :func:`effiscene.geometry.tile_select.select_in_tiles`),
+            refined by the variational energy (``"variational"``,
             :func:`effiscene.geometry.variational.refine_disp_variational`), both in that order, or
             left alone, for the depth, F^r and RfM; PnP reads the network's own. None (default): as
             the backend declares (``Backend.depth_refine``: ``"match+select"`` for the networks, ``"none"``
